@@ -1,0 +1,1 @@
+"""Fusion methods behind one interface (iSAM2, fixed-lag, replace-on-arrival, EKF)."""

@@ -1,0 +1,1 @@
+"""Trajectory metrics (via evo), comparison runner, plots."""

@@ -1,0 +1,1 @@
+"""GTSAM factor helpers, one module per sensor."""

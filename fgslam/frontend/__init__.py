@@ -1,0 +1,1 @@
+"""Visual front-end: camera model, features, tracking, keyframes, PnP, triangulation."""

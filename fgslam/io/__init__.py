@@ -1,0 +1,1 @@
+"""Readers of logs and datasets, exporters, sinks."""

@@ -1,0 +1,1 @@
+"""Simulator: world, renderer, sensor models, trajectories, scenarios."""
