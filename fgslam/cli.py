@@ -1,0 +1,242 @@
+"""The ``fgslam`` command line (typer). Heavy imports happen inside the commands.
+
+Known errors (:class:`~fgslam.errors.FgslamError`) print one line on stderr and exit with code 1.
+"""
+
+from __future__ import annotations
+
+import functools
+import json
+import sys
+from collections.abc import Callable
+from enum import Enum
+from pathlib import Path
+from typing import Annotated, Any, TypeVar
+
+import typer
+
+from fgslam import __version__
+from fgslam.errors import FgslamError
+
+F = TypeVar("F", bound=Callable[..., Any])
+
+app = typer.Typer(
+    name="fgslam",
+    help="Factor-graph state estimation for small drones: simulate, replay, compare, export.\n\n"
+    "Example: fgslam simulate --scenario translate-y-2m --out runs/ty2 && fgslam info runs/ty2",
+    no_args_is_help=True,
+    add_completion=False,
+    pretty_exceptions_enable=False,
+    context_settings={"help_option_names": ["-h", "--help"]},
+)
+config_app = typer.Typer(help="Show and check configuration files.", no_args_is_help=True)
+app.add_typer(config_app, name="config")
+
+
+def known_errors(fn: F) -> F:
+    """Turn known errors into one line on stderr and exit code 1."""
+
+    @functools.wraps(fn)
+    def wrapper(*args: Any, **kwargs: Any) -> Any:
+        try:
+            return fn(*args, **kwargs)
+        except FgslamError as exc:
+            typer.echo(f"fgslam: error: {exc}", err=True)
+            raise typer.Exit(1) from None
+        except KeyboardInterrupt:
+            typer.echo("fgslam: interrupted", err=True)
+            raise typer.Exit(130) from None
+
+    return wrapper  # type: ignore[return-value]
+
+
+def _version_callback(value: bool) -> None:
+    if value:
+        typer.echo(f"fgslam {__version__}")
+        raise typer.Exit()
+
+
+@app.callback()
+def _root(
+    version: Annotated[
+        bool, typer.Option("--version", callback=_version_callback, is_eager=True, help="Print the version and exit.")
+    ] = False,
+) -> None:
+    """fgslam: a GTSAM iSAM2 smoother that replaces replace-on-arrival fusion on small drones."""
+
+
+class CameraChoice(str, Enum):
+    bottom = "bottom"
+    front = "front"
+
+
+def _user_sim_overrides(config_path: Path | None) -> dict[str, Any]:
+    """The ``sim`` keys a user's YAML sets (the whole file is validated first)."""
+    import yaml
+
+    from fgslam.config import load_config
+
+    if config_path is None:
+        return {}
+    load_config(config_path)  # validates every key, names the bad one
+    raw = yaml.safe_load(config_path.read_text()) or {}
+    return dict(raw.get("sim") or {})
+
+
+@app.command()
+@known_errors
+def simulate(
+    out: Annotated[Path | None, typer.Option("--out", "-o", help="Output log folder.")] = None,
+    scenario: Annotated[str | None, typer.Option("--scenario", "-s", help="Scenario name (see --list).")] = None,
+    trajectory: Annotated[
+        Path | None, typer.Option("--trajectory", "-t", help="Fly this TUM trajectory (t x y z qx qy qz qw, s).")
+    ] = None,
+    seed: Annotated[int, typer.Option("--seed", help="Seed of every random draw (world, sensors, noise).")] = 0,
+    camera: Annotated[CameraChoice | None, typer.Option("--camera", help="Camera: bottom (default) or front.")] = None,
+    distortion: Annotated[bool, typer.Option("--distortion", help="Render with the real AR.Drone lens distortion.")] = False,
+    imu: Annotated[bool, typer.Option("--imu", help="Also simulate a raw IMU (imu0/).")] = False,
+    config: Annotated[Path | None, typer.Option("--config", "-c", help="YAML config (see 'fgslam config dump').")] = None,
+    overwrite: Annotated[bool, typer.Option("--overwrite", help="Replace an existing log in --out.")] = False,
+    list_: Annotated[bool, typer.Option("--list", help="List the scenarios and exit.")] = False,
+    quiet: Annotated[bool, typer.Option("--quiet", "-q", help="No progress bar or summary.")] = False,
+) -> None:
+    """Fly a simulated drone over a textured world and write a log with ground truth.
+
+    Examples:
+
+      fgslam simulate --list
+
+      fgslam simulate --scenario translate-y-2m --out runs/ty2 --seed 1
+
+      fgslam simulate --scenario cluttered-y-2m --camera front --distortion --out runs/front
+
+      fgslam simulate --trajectory my_flight.tum --out runs/mine
+    """
+    from fgslam.sim.scenarios import SCENARIOS, get_scenario, scenario_from_trajectory_file
+
+    if list_:
+        width = max(len(n) for n in SCENARIOS)
+        for name, sc in SCENARIOS.items():
+            typer.echo(f"{name:<{width}}  {sc.duration_s:5.1f} s  {sc.description}")
+        return
+    if out is None:
+        raise FgslamError("--out is required (the folder to write the log to)")
+    if (scenario is None) == (trajectory is None):
+        raise FgslamError("give exactly one of --scenario NAME or --trajectory FILE")
+    sc = get_scenario(scenario) if scenario is not None else scenario_from_trajectory_file(trajectory)  # type: ignore[arg-type]
+
+    from fgslam.sim.simulate import resolve_sim_config
+    from fgslam.sim.simulate import simulate as run_simulation
+
+    from fgslam.config import SimConfig, merge
+
+    user = _user_sim_overrides(config)
+    cfg = resolve_sim_config(sc, SimConfig(), user, camera.value if camera else None)
+    if distortion:
+        cfg = merge(cfg, {"camera": {"distortion": True}}, "sim")
+    if imu:
+        cfg = merge(cfg, {"sensors": {"imu_enabled": True}}, "sim")
+
+    if quiet:
+        res = run_simulation(sc, out, seed=seed, config=cfg, overwrite=overwrite)
+    else:
+        from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeRemainingColumn
+
+        with Progress(TextColumn("[bold]simulate[/] {task.description}"), BarColumn(), MofNCompleteColumn(),
+                      TimeRemainingColumn(), transient=True) as bar:
+            task = bar.add_task(sc.name, total=None)
+
+            def progress(done: int, total: int) -> None:
+                bar.update(task, completed=done, total=total)
+
+            res = run_simulation(sc, out, seed=seed, config=cfg, progress=progress, overwrite=overwrite)
+    from fgslam.config import dump_config
+
+    from fgslam.config import Config
+
+    dump_config(Config(sim=cfg), Path(out) / "config.yaml")
+    if not quiet:
+        counts = ", ".join(f"{k} {v}" for k, v in res.counts.items())
+        typer.echo(f"wrote {res.path} ({sc.name}, seed {seed}, {res.duration_s:.1f} s): {counts}; "
+                   f"{res.wall_s:.2f} s wall, {res.render_ms_mean:.1f} ms/frame render")
+
+
+@app.command()
+@known_errors
+def info(
+    log: Annotated[Path, typer.Argument(help="A log folder.")],
+    as_json: Annotated[bool, typer.Option("--json", help="Print JSON instead of a table.")] = False,
+    lenient: Annotated[bool, typer.Option("--lenient", help="Skip bad rows/images instead of failing.")] = False,
+) -> None:
+    """Print what a log holds: streams, counts, rates, time spans, ground-truth path length.
+
+    Example: fgslam info runs/ty2 --json
+    """
+    from fgslam.io.logformat import LogReader
+
+    reader = LogReader(log, strict=not lenient)
+    summary = reader.summary()
+    if as_json:
+        typer.echo(json.dumps(summary, indent=2))
+        return
+    from rich.console import Console
+    from rich.table import Table
+
+    console = Console()
+    title = f"{summary['path']}  ({summary['scenario'] or 'no scenario'}; {summary['source']})"
+    table = Table(title=title)
+    for col in ("stream", "count", "duration s", "rate Hz", "declared Hz"):
+        table.add_column(col, justify="right" if col != "stream" else "left")
+    for name, s in summary["streams"].items():
+        rate = f"{s['rate_hz']:.2f}" if s["rate_hz"] else "-"
+        decl = f"{s['declared_rate_hz']:.2f}" if s["declared_rate_hz"] else "-"
+        table.add_row(name, str(s["count"]), f"{s['duration_s']:.3f}", rate, decl)
+    console.print(table)
+    if "camera" in summary:
+        c = summary["camera"]
+        console.print(f"camera: {c['width']}x{c['height']} fx={c['fx']:.1f} fy={c['fy']:.1f} "
+                      f"cx={c['cx']:.1f} cy={c['cy']:.1f} distortion={c['distortion']}")
+    if "groundtruth_path_length_m" in summary:
+        console.print(f"ground-truth path length: {summary['groundtruth_path_length_m']:.3f} m")
+    for p in summary["problems"]:
+        console.print(f"[yellow]skipped:[/] {p}")
+
+
+@config_app.command("dump")
+@known_errors
+def config_dump(
+    config: Annotated[Path | None, typer.Argument(help="A YAML file to resolve over the defaults.")] = None,
+    section: Annotated[str | None, typer.Option("--section", help="Only this section (e.g. sim, sim.sensors).")] = None,
+) -> None:
+    """Print the configuration (the defaults, or a file resolved over them) as YAML.
+
+    Example: fgslam config dump > my.yaml; edit; fgslam simulate --config my.yaml ...
+    """
+    from fgslam.config import dump_config, load_config
+
+    cfg: Any = load_config(config)
+    if section:
+        for part in section.split("."):
+            if not hasattr(cfg, part):
+                raise FgslamError(f"unknown config section {section!r}")
+            cfg = getattr(cfg, part)
+    sys.stdout.write(dump_config(cfg))
+
+
+@config_app.command("check")
+@known_errors
+def config_check(config: Annotated[Path, typer.Argument(help="A YAML config file.")]) -> None:
+    """Validate a config file; prints 'ok' or the bad key and exits 1."""
+    from fgslam.config import load_config
+
+    load_config(config)
+    typer.echo(f"{config}: ok")
+
+
+def main() -> None:
+    """Console-script entry point."""
+    app()
+
+
+if __name__ == "__main__":
+    main()

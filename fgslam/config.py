@@ -1,0 +1,210 @@
+"""Typed configuration sections, loaded from YAML and validated on load.
+
+Each part of fgslam owns the frozen dataclass of its settings (units in the field names); this module
+composes them into :class:`Config` and provides the YAML round trip:
+
+* :func:`load_config` reads a YAML file (or dict) *over the defaults*: a file needs only the keys it changes;
+  an unknown key, a wrong type or a non-finite number raises :class:`~fgslam.errors.ConfigError` naming
+  the key (``sim.sensors.navdata_rate_hz``);
+* :func:`dump_config` writes the resolved configuration (what ``fgslam config dump`` prints, and what every
+  run writes next to its outputs as ``config.yaml``).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import types
+import typing
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, TypeVar
+
+import yaml
+
+from fgslam.errors import ConfigError
+from fgslam.sim.render import RenderConfig
+from fgslam.sim.sensors import SensorModelConfig
+
+T = TypeVar("T")
+
+
+@dataclass(frozen=True)
+class SimCameraConfig:
+    """Which simulated camera: the ucl_drone ``bottom`` camera or the AR.Drone ``front`` camera.
+
+    ``distortion`` renders with the real ardrone_autonomy calibration (K and plumb-bob distortion);
+    without it the bottom camera is the ucl_drone pinhole (fx = fy = 529.1, cx = 350.6, cy = 182.2).
+    """
+
+    model: str = "bottom"
+    distortion: bool = False
+    rate_hz: float = 30.0
+
+    def __post_init__(self) -> None:
+        if self.model not in ("bottom", "front"):
+            raise ConfigError(f"sim.camera.model: must be 'bottom' or 'front', got {self.model!r}")
+        if not self.rate_hz > 0:
+            raise ConfigError(f"sim.camera.rate_hz: must be positive, got {self.rate_hz}")
+
+
+@dataclass(frozen=True)
+class SimConfig:
+    """Settings of ``fgslam simulate``: camera, renderer, sensor models and how the log is written."""
+
+    camera: SimCameraConfig = field(default_factory=SimCameraConfig)
+    render: RenderConfig = field(default_factory=RenderConfig)
+    sensors: SensorModelConfig = field(default_factory=SensorModelConfig)
+    png_compression: int = 1
+    workers: int = 2
+
+    def __post_init__(self) -> None:
+        if not 0 <= self.png_compression <= 9:
+            raise ConfigError(f"sim.png_compression: must be 0..9, got {self.png_compression}")
+        if self.workers < 1:
+            raise ConfigError(f"sim.workers: must be >= 1, got {self.workers}")
+
+
+@dataclass(frozen=True)
+class Config:
+    """The whole configuration. Sections are added by the parts that own them."""
+
+    sim: SimConfig = field(default_factory=SimConfig)
+
+
+def _type_name(tp: Any) -> str:
+    return getattr(tp, "__name__", str(tp))
+
+
+def _coerce(value: Any, tp: Any, key: str) -> Any:
+    """Check ``value`` against the annotation ``tp`` and convert it (lists to tuples, ints to floats)."""
+    origin = typing.get_origin(tp)
+    args = typing.get_args(tp)
+    if origin in (typing.Union, types.UnionType):
+        if value is None and type(None) in args:
+            return None
+        errors = []
+        for arg in args:
+            if arg is type(None):
+                continue
+            try:
+                return _coerce(value, arg, key)
+            except ConfigError as exc:
+                errors.append(str(exc))
+        raise ConfigError(errors[0] if errors else f"{key}: invalid value {value!r}")
+    if dataclasses.is_dataclass(tp):
+        if isinstance(value, tp):
+            return value
+        if not isinstance(value, dict):
+            raise ConfigError(f"{key}: expected a mapping (section), got {type(value).__name__}")
+        return _build(tp, value, key)
+    if tp is bool:
+        if isinstance(value, bool):
+            return value
+        raise ConfigError(f"{key}: expected true/false, got {value!r}")
+    if tp is int:
+        if isinstance(value, bool) or not isinstance(value, int):
+            raise ConfigError(f"{key}: expected an integer, got {value!r}")
+        return value
+    if tp is float:
+        if isinstance(value, bool) or not isinstance(value, (int, float)):
+            raise ConfigError(f"{key}: expected a number, got {value!r}")
+        if not math.isfinite(value):
+            raise ConfigError(f"{key}: must be finite, got {value!r}")
+        return float(value)
+    if tp is str:
+        if not isinstance(value, str):
+            raise ConfigError(f"{key}: expected a string, got {value!r}")
+        return value
+    if origin is tuple:
+        if not isinstance(value, (list, tuple)):
+            raise ConfigError(f"{key}: expected a list, got {value!r}")
+        if len(args) == 2 and args[1] is Ellipsis:
+            return tuple(_coerce(v, args[0], f"{key}[{i}]") for i, v in enumerate(value))
+        if len(value) != len(args):
+            raise ConfigError(f"{key}: expected a list of {len(args)} values, got {len(value)}")
+        return tuple(_coerce(v, a, f"{key}[{i}]") for i, (v, a) in enumerate(zip(value, args, strict=True)))
+    if origin is dict:
+        if not isinstance(value, dict):
+            raise ConfigError(f"{key}: expected a mapping, got {value!r}")
+        return {str(k): _coerce(v, args[1], f"{key}.{k}") if args else v for k, v in value.items()}
+    if tp is Any:
+        return value
+    raise ConfigError(f"{key}: unsupported setting type {_type_name(tp)}")
+
+
+def _build(cls: type[T], data: dict[str, Any], prefix: str, base: T | None = None) -> T:
+    """Instantiate the dataclass ``cls`` from ``data`` over ``base`` (or the defaults)."""
+    hints = typing.get_type_hints(cls)
+    fields = {f.name: f for f in dataclasses.fields(cls)}  # type: ignore[arg-type]
+    for k in data:
+        if k not in fields:
+            known = ", ".join(sorted(fields))
+            raise ConfigError(f"{prefix + '.' if prefix else ''}{k}: unknown key (known here: {known})")
+    kwargs: dict[str, Any] = {}
+    for name, value in data.items():
+        key = f"{prefix}.{name}" if prefix else name
+        tp = hints[name]
+        current = getattr(base, name) if base is not None else None
+        if dataclasses.is_dataclass(tp) and isinstance(value, dict):
+            kwargs[name] = _build(tp, value, key, current)
+        else:
+            kwargs[name] = _coerce(value, tp, key)
+    try:
+        if base is not None:
+            return dataclasses.replace(base, **kwargs)  # type: ignore[type-var]
+        return cls(**kwargs)
+    except ConfigError:
+        raise
+    except (TypeError, ValueError) as exc:
+        raise ConfigError(f"{prefix or 'config'}: {exc}") from exc
+
+
+def merge(base: T, overrides: dict[str, Any], prefix: str = "") -> T:
+    """A copy of the dataclass ``base`` with ``overrides`` (a possibly nested dict) applied and validated."""
+    return _build(type(base), overrides, prefix, base)
+
+
+def load_config(source: str | Path | dict[str, Any] | None = None, base: Config | None = None) -> Config:
+    """Load a YAML file (or a dict) over ``base`` (default: the defaults). ``None`` returns the defaults."""
+    base = base or Config()
+    if source is None:
+        return base
+    if isinstance(source, dict):
+        return merge(base, source)
+    path = Path(source)
+    try:
+        text = path.read_text()
+    except OSError as exc:
+        raise ConfigError(f"{path}: cannot read config file ({exc.strerror or exc})") from exc
+    try:
+        data = yaml.safe_load(text)
+    except yaml.YAMLError as exc:
+        raise ConfigError(f"{path}: not valid YAML ({str(exc).splitlines()[0]})") from exc
+    if data is None:
+        return base
+    if not isinstance(data, dict):
+        raise ConfigError(f"{path}: the top level must be a mapping of sections")
+    try:
+        return merge(base, data)
+    except ConfigError as exc:
+        raise ConfigError(f"{path}: {exc}") from exc
+
+
+def to_dict(obj: Any) -> Any:
+    """Plain-YAML form of a config dataclass (tuples become lists)."""
+    if dataclasses.is_dataclass(obj) and not isinstance(obj, type):
+        return {f.name: to_dict(getattr(obj, f.name)) for f in dataclasses.fields(obj)}
+    if isinstance(obj, (list, tuple)):
+        return [to_dict(v) for v in obj]
+    if isinstance(obj, dict):
+        return {k: to_dict(v) for k, v in obj.items()}
+    return obj
+
+
+def dump_config(config: Any, path: str | Path | None = None) -> str:
+    """YAML text of a config (a whole :class:`Config` or one section); written to ``path`` if given."""
+    text = yaml.safe_dump(to_dict(config), sort_keys=False, default_flow_style=None)
+    if path is not None:
+        Path(path).write_text(text)
+    return text

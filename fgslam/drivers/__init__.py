@@ -1,0 +1,43 @@
+"""Drivers behind one :class:`~fgslam.drivers.base.Driver` protocol, chosen by name from :data:`DRIVERS`."""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+from fgslam.drivers.base import Driver
+from fgslam.errors import FgslamError
+
+
+def _log_driver(path: str | Path, **kwargs: Any) -> Driver:
+    from fgslam.io.logformat import LogReader
+
+    return LogReader(path, **kwargs)
+
+
+# name -> factory. Readers of datasets and live drivers register here as they are added.
+DRIVERS: dict[str, Callable[..., Driver]] = {
+    "log": _log_driver,
+}
+
+
+def open_driver(name: str, *args: Any, **kwargs: Any) -> Driver:
+    """Make the driver registered as ``name``."""
+    try:
+        factory = DRIVERS[name]
+    except KeyError:
+        raise FgslamError(f"unknown driver {name!r} (known: {', '.join(sorted(DRIVERS))})") from None
+    return factory(*args, **kwargs)
+
+
+def guess_driver(path: str | Path) -> str:
+    """Name of the reader for a path on disk (an fgslam log folder for now)."""
+    p = Path(path)
+    if (p / "meta.yaml").is_file():
+        return "log"
+    raise FgslamError(f"{p}: cannot tell what kind of recording this is (no meta.yaml; known drivers: "
+                      f"{', '.join(sorted(DRIVERS))})")
+
+
+__all__ = ["DRIVERS", "Driver", "guess_driver", "open_driver"]

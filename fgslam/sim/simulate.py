@@ -1,0 +1,181 @@
+"""``fgslam simulate``: fly a scenario (or any TUM trajectory) over the simulated world and write a log.
+
+The pipeline: scenario → trajectory (seeded) → world around the trajectory → sensor streams (navdata, sonar,
+attitude, optional IMU, ground truth) → camera frames rendered at the camera rate → :class:`LogWriter`.
+Every random draw comes from one ``--seed`` through independent child streams, so a seed reproduces a log
+bit for bit.
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable
+from concurrent.futures import ThreadPoolExecutor
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from fgslam import __version__
+from fgslam.config import SimConfig, merge
+from fgslam.geometry import T_BODY_CAM_BOTTOM, T_BODY_CAM_FRONT
+from fgslam.io.logformat import LogMeta, LogWriter
+from fgslam.sim.render import Renderer
+from fgslam.sim.scenarios import Scenario
+from fgslam.sim.sensors import SensorStreams, simulate_sensors
+from fgslam.sim.trajectory import SimTrajectory
+from fgslam.sim.world import World
+from fgslam.types import (
+    ARDRONE_BOTTOM_CALIB,
+    ARDRONE_FRONT_CALIB,
+    UCL_DRONE_BOTTOM,
+    Attitude,
+    CameraIntrinsics,
+    GroundTruthPose,
+    Imu,
+    Measurement,
+    Navdata,
+    Sensor,
+    SonarAltitude,
+)
+
+ProgressFn = Callable[[int, int], None]
+
+
+@dataclass
+class SimResult:
+    """What a simulation wrote and how long it took."""
+
+    path: Path
+    scenario: str
+    seed: int
+    duration_s: float
+    frames: int
+    counts: dict[str, int]
+    wall_s: float
+    render_ms_mean: float
+
+
+def camera_for(model: str, distortion: bool, rate_hz: float) -> tuple[CameraIntrinsics, np.ndarray]:
+    """Intrinsics and ``T_body_cam`` of the simulated ``bottom`` or ``front`` camera."""
+    if model == "bottom":
+        base = ARDRONE_BOTTOM_CALIB if distortion else UCL_DRONE_BOTTOM
+        T = T_BODY_CAM_BOTTOM
+    else:
+        base = ARDRONE_FRONT_CALIB
+        T = T_BODY_CAM_FRONT
+    dist = base.distortion if distortion else (0.0, 0.0, 0.0, 0.0, 0.0)
+    cam = CameraIntrinsics(base.width, base.height, base.fx, base.fy, base.cx, base.cy, dist, rate_hz)
+    return cam, T.copy()
+
+
+def resolve_sim_config(scenario: Scenario, config: SimConfig, user_overrides: dict[str, Any] | None,
+                       camera: str | None) -> SimConfig:
+    """Defaults < the scenario's own settings < the user's config file < command-line flags."""
+    cfg = config
+    scen: dict[str, Any] = {}
+    if scenario.sensor_overrides:
+        scen["sensors"] = dict(scenario.sensor_overrides)
+    if scenario.render_overrides:
+        scen["render"] = dict(scenario.render_overrides)
+    if scenario.camera and scenario.camera != cfg.camera.model:
+        scen["camera"] = {"model": scenario.camera}
+    if scen:
+        cfg = merge(cfg, scen, "sim")
+    if user_overrides:
+        cfg = merge(cfg, user_overrides, "sim")
+    if camera is not None:
+        cfg = merge(cfg, {"camera": {"model": camera}}, "sim")
+    return cfg
+
+
+def world_extent(traj: SimTrajectory, camera: CameraIntrinsics, model: str, margin_m: float = 1.0) -> tuple[
+        float, float, float, float]:
+    """Floor region the camera can see along the trajectory (bounding box plus footprint and margin)."""
+    t = np.linspace(0.0, traj.duration_s, max(2, int(traj.duration_s * 20) + 1))
+    p = traj.position(t)
+    if model == "front":
+        reach = 8.0
+    else:
+        half_diag = 0.5 * np.hypot(camera.width / camera.fx, camera.height / camera.fy)
+        reach = float(p[:, 2].max()) * half_diag * 1.3
+    r = reach + margin_m
+    return (float(p[:, 0].min() - r), float(p[:, 0].max() + r), float(p[:, 1].min() - r), float(p[:, 1].max() + r))
+
+
+def _rates(cfg: SimConfig) -> dict[str, float]:
+    s = cfg.sensors
+    rates = {
+        Sensor.CAMERA.value: cfg.camera.rate_hz,
+        Sensor.NAVDATA.value: s.navdata_rate_hz,
+        Sensor.ALTITUDE.value: s.altitude_rate_hz,
+        Sensor.ATTITUDE.value: s.attitude_rate_hz,
+        Sensor.GROUND_TRUTH.value: s.groundtruth_rate_hz,
+    }
+    if s.imu_enabled:
+        rates[Sensor.IMU.value] = s.imu_rate_hz
+    return rates
+
+
+def _write_sensor_streams(w: LogWriter, streams: SensorStreams) -> None:
+    for t, row in zip(streams.navdata_t_ns.tolist(), streams.navdata.tolist(), strict=True):
+        w.write(Measurement(t, Sensor.NAVDATA, Navdata(*row[:7], battery_pct=row[7], state=int(row[8]))))
+    for t, v in zip(streams.altitude_t_ns.tolist(), streams.altitude_m.tolist(), strict=True):
+        w.write(Measurement(t, Sensor.ALTITUDE, SonarAltitude(v)))
+    for t, row in zip(streams.attitude_t_ns.tolist(), streams.attitude.tolist(), strict=True):
+        w.write(Measurement(t, Sensor.ATTITUDE, Attitude(*row)))
+    if streams.imu_t_ns is not None and streams.imu is not None:
+        for t, row in zip(streams.imu_t_ns.tolist(), streams.imu.tolist(), strict=True):
+            w.write(Measurement(t, Sensor.IMU, Imu(*row)))
+    for t, row in zip(streams.groundtruth_t_ns.tolist(), streams.groundtruth.tolist(), strict=True):
+        w.write(Measurement(t, Sensor.GROUND_TRUTH, GroundTruthPose(*row)))
+
+
+def simulate(scenario: Scenario, out: str | Path, seed: int = 0, config: SimConfig | None = None,
+             progress: ProgressFn | None = None, overwrite: bool = False) -> SimResult:
+    """Simulate ``scenario`` with ``seed`` and write the log to ``out``; returns counts and timings."""
+    t0 = time.perf_counter()
+    cfg = config or SimConfig()
+    seq = np.random.SeedSequence(seed)
+    rng_traj, rng_sensors = (np.random.default_rng(s) for s in seq.spawn(2))
+    world_seed = int(seq.generate_state(1)[0])
+
+    traj = scenario.trajectory(rng_traj)
+    camera, T_body_cam = camera_for(cfg.camera.model, cfg.camera.distortion, cfg.camera.rate_hz)
+    world = World(scenario.world, seed=world_seed, extent_m=world_extent(traj, camera, cfg.camera.model))
+    renderer = Renderer(world, camera, T_body_cam, cfg.render, seed=world_seed)
+    streams = simulate_sensors(traj, world.height_at, cfg.sensors, rng_sensors)
+
+    meta = LogMeta(camera=camera, T_body_cam=T_body_cam, rates_hz=_rates(cfg),
+                   source=f"fgslam simulate {__version__} (seed {seed})", scenario=scenario.name,
+                   extra={"seed": seed, "duration_s": float(traj.duration_s),
+                          "camera_model": cfg.camera.model, "description": scenario.description})
+    n_frames = int(np.floor(traj.duration_s * cfg.camera.rate_hz + 1e-9)) + 1
+    frame_t_ns = np.round(np.arange(n_frames) * (1e9 / cfg.camera.rate_hz)).astype(np.int64)
+
+    render_s: list[float] = []
+    with LogWriter(out, meta, png_compression=cfg.png_compression, overwrite=overwrite) as w:
+        _write_sensor_streams(w, streams)
+
+        def render_one(t_ns: int) -> int:
+            r0 = time.perf_counter()
+            t_s = t_ns / 1e9
+            img = renderer.render(traj.pose(t_s), t_s)
+            render_s.append(time.perf_counter() - r0)
+            w.write_image_file(t_ns, img)
+            return t_ns
+
+        with ThreadPoolExecutor(max_workers=cfg.workers) as pool:
+            for i, t_ns in enumerate(pool.map(render_one, frame_t_ns.tolist())):
+                w.write_camera_row(t_ns)
+                if progress is not None:
+                    progress(i + 1, n_frames)
+        if world.target is not None:
+            for t_ns in frame_t_ns.tolist():
+                x, y, yaw = world.target_pose_at(t_ns / 1e9)
+                w.write_target(t_ns, x, y, yaw)
+        counts = {s.value: n for s, n in w.counts.items()}
+    return SimResult(path=Path(out), scenario=scenario.name, seed=seed, duration_s=float(traj.duration_s),
+                     frames=n_frames, counts=counts, wall_s=time.perf_counter() - t0,
+                     render_ms_mean=1e3 * float(np.mean(render_s)) if render_s else 0.0)
