@@ -10,9 +10,11 @@ import numpy as np
 from scipy.spatial.transform import Rotation
 
 
-def rot_from_euler(roll_rad: float, pitch_rad: float, yaw_rad: float) -> np.ndarray:
-    """``Rz(yaw) Ry(pitch) Rx(roll)`` as a 3x3 matrix."""
-    return Rotation.from_euler("ZYX", [yaw_rad, pitch_rad, roll_rad]).as_matrix()
+def rot_from_euler(roll_rad: float | np.ndarray, pitch_rad: float | np.ndarray,
+                   yaw_rad: float | np.ndarray) -> np.ndarray:
+    """``Rz(yaw) Ry(pitch) Rx(roll)`` as a 3x3 matrix, or an (N, 3, 3) stack for arrays of angles."""
+    ypr = np.stack(np.broadcast_arrays(yaw_rad, pitch_rad, roll_rad), axis=-1).astype(float)
+    return Rotation.from_euler("ZYX", ypr).as_matrix()
 
 
 def euler_from_rot(R: np.ndarray) -> np.ndarray:
@@ -63,3 +65,16 @@ R_BODY_CAM_FRONT = np.array([[0.0, -1.0, 0.0], [0.0, 0.0, -1.0], [1.0, 0.0, 0.0]
 
 T_BODY_CAM_BOTTOM = make_T(R_BODY_CAM_BOTTOM, [0.05, 0.0, -0.03])
 T_BODY_CAM_FRONT = make_T(R_BODY_CAM_FRONT, [0.20, 0.0, 0.0])
+
+
+def floor_homography(K: np.ndarray, T_world_cam: np.ndarray) -> np.ndarray:
+    """Homography mapping floor points ``(x, y, 1)`` (world plane z = 0) to pixels of a pinhole camera."""
+    T_cam_world = inv_T(T_world_cam)
+    H = K @ np.column_stack([T_cam_world[:3, 0], T_cam_world[:3, 1], T_cam_world[:3, 3]])
+    return H / H[2, 2]
+
+
+def image_to_image_floor_homography(K: np.ndarray, T_world_cam1: np.ndarray, T_world_cam2: np.ndarray) -> np.ndarray:
+    """Homography taking pixels of camera 1 to pixels of camera 2 for points on the floor (z = 0)."""
+    H = floor_homography(K, T_world_cam2) @ np.linalg.inv(floor_homography(K, T_world_cam1))
+    return H / H[2, 2]
