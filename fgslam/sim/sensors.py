@@ -20,6 +20,7 @@ from __future__ import annotations
 import math
 from collections.abc import Callable
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 from scipy.signal import lfilter
@@ -53,11 +54,13 @@ class SensorModelConfig:
     bias (steady-state std ``navdata_v{x,y}_bias_std_mps``, time constant
     ``navdata_vel_bias_tau_s``: over a 10 s flight it is mostly the offset drawn at the start) plus
     noise (white when ``navdata_vel_noise_tau_s`` is 0, else first-order low-passed with that time
-    constant and the same std). Angles come from one AHRS error model shared by navdata and the
-    attitude stream: a constant roll/pitch bias plus white noise, and a yaw drift that starts at a
-    random rate and whose rate random-walks. ``altitude_m`` in navdata is the onboard estimate: the
-    tilt-compensated sonar height above the surface below, low-passed, without outliers, plus
-    ``navdata_altitude_offset_m``. The sonar stream is the raw range along the body -z axis.
+    constant and the same std), all after multiplying the true velocity by a per-flight, per-axis
+    scale factor ``1 + N(0, navdata_vel_scale_error_std^2)`` (optical-flow scale error). Angles
+    come from one AHRS error model shared by navdata and the attitude stream: a constant roll/pitch
+    bias plus white noise, and a yaw drift that starts at a random rate and whose rate random-walks.
+    ``altitude_m`` in navdata is the onboard estimate: the tilt-compensated sonar height above the
+    surface below, low-passed, without outliers, plus ``navdata_altitude_offset_m``. The sonar
+    stream is the raw range along the body -z axis.
     """
 
     gravity_mps2: float = 9.81
@@ -66,8 +69,9 @@ class SensorModelConfig:
     navdata_vx_bias_std_mps: float = 0.01
     navdata_vy_bias_std_mps: float = 0.06
     navdata_vel_bias_tau_s: float = 60.0
-    navdata_vel_noise_std_mps: float = 0.02
+    navdata_vel_noise_std_mps: float = 0.025
     navdata_vel_noise_tau_s: float = 0.0
+    navdata_vel_scale_error_std: float = 0.0
     navdata_vz_noise_std_mps: float = 0.02
     navdata_vz_reports_zero: bool = False
     navdata_altitude_lowpass_tau_s: float = 0.1
@@ -102,14 +106,32 @@ class SensorModelConfig:
     # ground truth (OptiTrack-like)
     groundtruth_rate_hz: float = 120.0
 
+    @classmethod
+    def tud_flight_2020(cls, **overrides: Any) -> SensorModelConfig:
+        """Navdata errors as measured on the TU Delft AR.Drone 2.0 flight with OptiTrack (2020-10-29).
+
+        Against mocap the navdata velocities there had a 0.75 / 0.85 scale on x / y, a slow error of
+        about 0.007 m/s std and a residual of 0.024 / 0.033 m/s correlated over about 0.15 s, vz
+        reported as 0, and a yaw drift averaging -0.57 deg/s. This preset models that flight more
+        closely than the thesis-based defaults; ``overrides`` replace any field.
+        """
+        measured: dict[str, Any] = dict(
+            navdata_vx_bias_std_mps=0.007, navdata_vy_bias_std_mps=0.007, navdata_vel_noise_std_mps=0.03,
+            navdata_vel_noise_tau_s=0.15, navdata_vel_scale_error_std=0.15, navdata_vz_reports_zero=True,
+            ahrs_yaw_drift_rate_std_radps=math.radians(0.6), ahrs_roll_pitch_bias_std_rad=math.radians(0.8),
+        )
+        measured.update(overrides)
+        return cls(**measured)
+
     def __post_init__(self) -> None:
         for name in ("navdata_rate_hz", "attitude_rate_hz", "sonar_rate_hz", "imu_rate_hz", "groundtruth_rate_hz"):
             value = getattr(self, name)
             if not (value > 0.0 and math.isfinite(value)):
                 raise ValueError(f"{name} must be positive and finite, got {value}")
+        signed = {"gravity_mps2", "navdata_altitude_offset_m", "navdata_battery_start_pct"}
         for name, value in vars(self).items():
-            if isinstance(value, float) and name != "gravity_mps2" and value < 0.0 and name != "navdata_altitude_offset_m":
-                raise ValueError(f"{name} must not be negative, got {value}")
+            if isinstance(value, float) and name not in signed and not value >= 0.0:
+                raise ValueError(f"{name} must be a non-negative number, got {value}")
         if not 0.0 <= self.sonar_outlier_probability <= 1.0:
             raise ValueError(f"sonar_outlier_probability must be in [0, 1], got {self.sonar_outlier_probability}")
         if not 0.0 <= self.sonar_min_range_m < self.sonar_max_range_m:
@@ -283,6 +305,7 @@ def simulate_sensors(traj: SimTrajectory, surface_height: SurfaceHeightFn, confi
     vel_noise = gauss_markov(nav_rng, n, nav_dt, config.navdata_vel_noise_std_mps,
                              config.navdata_vel_noise_tau_s, dims=2)
     vz_noise = nav_rng.standard_normal(n) * config.navdata_vz_noise_std_mps
+    vel_scale = 1.0 + nav_rng.standard_normal(2) * config.navdata_vel_scale_error_std
     ahrs = _ahrs_errors(config, nav_t, ahrs_rng)
     nav_angles = _ahrs_angles(traj, nav_t, ahrs, config, nav_rng)
     p_nav = traj.position(nav_t)
@@ -293,7 +316,7 @@ def simulate_sensors(traj: SimTrajectory, surface_height: SurfaceHeightFn, confi
     battery = np.maximum(np.floor(config.navdata_battery_start_pct - config.navdata_battery_drain_pct_per_s * nav_t),
                          0.0)
     navdata = np.empty((n, 9))
-    navdata[:, 0:2] = v_body[:, :2] + vel_bias + vel_noise
+    navdata[:, 0:2] = v_body[:, :2] * vel_scale + vel_bias + vel_noise
     navdata[:, 2] = 0.0 if config.navdata_vz_reports_zero else v_body[:, 2] + vz_noise
     navdata[:, 3:6] = nav_angles
     navdata[:, 6] = altitude_est

@@ -327,7 +327,7 @@ def min_jerk_trajectory(start_position_m: Sequence[float], waypoints: Sequence[W
     if attitude_from_accel:
         rot = attitude_from_acceleration(acc, yaw, gravity_mps2)
     else:
-        rot = Rotation.from_euler("z", yaw)
+        rot = Rotation.from_euler("z", yaw[:, None])
     # Clamped end conditions carry the analytic start/end velocities into the spline.
     spline = CubicSpline(t, pos, axis=0, bc_type=((1, vel[0]), (1, vel[-1])))
     return SimTrajectory(spline, RotationSpline(t, rot), duration, name)
@@ -338,4 +338,5 @@ def static_trajectory(position_m: Sequence[float], duration_s: float, yaw_rad: f
     """A body held perfectly still at ``position_m`` with level attitude and yaw ``yaw_rad``."""
     p = np.asarray(position_m, dtype=float).reshape(1, 3)
     t = np.array([0.0, float(duration_s)])
-    return SimTrajectory.from_samples(t, np.repeat(p, 2, axis=0), Rotation.from_euler("z", [yaw_rad, yaw_rad]), name)
+    rot = Rotation.from_euler("z", [[yaw_rad], [yaw_rad]])
+    return SimTrajectory.from_samples(t, np.repeat(p, 2, axis=0), rot, name)

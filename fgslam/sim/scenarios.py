@@ -1,0 +1,164 @@
+"""Named simulation scenarios modelled on the experiments of the 2016 thesis (chapters 4.3 and 5).
+
+Every scenario starts at the world origin heading +x, hovers 1 s, moves, and hovers 1 s at the
+end (the hover and still scenarios hold for their whole duration). The world comes from the
+:class:`~fgslam.sim.world.WorldSpec` of the scenario; ``sensor_overrides`` are
+:class:`~fgslam.sim.sensors.SensorModelConfig` fields and ``render_overrides`` renderer options.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from fgslam.errors import ScenarioError
+from fgslam.sim.sensors import SensorModelConfig
+from fgslam.sim.trajectory import HoverOscillation, SimTrajectory, Waypoint, min_jerk_trajectory, static_trajectory
+from fgslam.sim.world import TargetSpec, WorldSpec
+
+DEFAULT_HEIGHT_M = 1.0
+HOLD_S = 1.0
+
+
+@dataclass(frozen=True)
+class Scenario:
+    """A named flight: how to build its trajectory from an rng, the world, and sensor/render overrides."""
+
+    name: str
+    description: str
+    duration_s: float
+    build_trajectory: Callable[[np.random.Generator], SimTrajectory]
+    world: WorldSpec = field(default_factory=WorldSpec)
+    sensor_overrides: dict[str, Any] = field(default_factory=dict)
+    render_overrides: dict[str, Any] = field(default_factory=dict)
+    camera: str = "bottom"
+
+    def trajectory(self, seed: int = 0) -> SimTrajectory:
+        """The scenario's trajectory for ``seed`` (only hover oscillations depend on it)."""
+        return self.build_trajectory(np.random.default_rng(seed))
+
+    def sensor_config(self, base: SensorModelConfig | None = None) -> SensorModelConfig:
+        """``base`` (default config when None) with this scenario's ``sensor_overrides`` applied."""
+        base = base if base is not None else SensorModelConfig()
+        known = {f.name for f in dataclasses.fields(SensorModelConfig)}
+        unknown = sorted(set(self.sensor_overrides) - known)
+        if unknown:
+            raise ScenarioError(f"scenario {self.name!r}: unknown sensor settings {unknown}")
+        return dataclasses.replace(base, **self.sensor_overrides)
+
+
+def _line(target_m: tuple[float, float, float], *, height_m: float = DEFAULT_HEIGHT_M, move_s: float,
+          name: str) -> Callable[[np.random.Generator], SimTrajectory]:
+    """Straight minimum-jerk move from (0, 0, height) to ``target_m``, 1 s holds, no oscillation."""
+
+    def build(rng: np.random.Generator) -> SimTrajectory:
+        return min_jerk_trajectory((0.0, 0.0, height_m), [Waypoint(target_m, hold_s=HOLD_S, move_s=move_s)],
+                                   initial_hold_s=HOLD_S, name=name)
+
+    return build
+
+
+def _back_and_forth(rng: np.random.Generator) -> SimTrajectory:
+    h = DEFAULT_HEIGHT_M
+    return min_jerk_trajectory((0.0, 0.0, h), [Waypoint((0.0, 2.0, h), hold_s=HOLD_S, move_s=6.0),
+                                               Waypoint((0.0, 0.0, h), hold_s=HOLD_S, move_s=6.0)],
+                               initial_hold_s=HOLD_S, name="back-and-forth-y-2m")
+
+
+def _hover(duration_s: float, height_m: float, oscillation: HoverOscillation, name: str
+           ) -> Callable[[np.random.Generator], SimTrajectory]:
+    def build(rng: np.random.Generator) -> SimTrajectory:
+        return min_jerk_trajectory((0.0, 0.0, height_m), [], initial_hold_s=duration_s,
+                                   oscillation=oscillation, rng=rng, name=name)
+
+    return build
+
+
+def _fixed(rng: np.random.Generator) -> SimTrajectory:
+    return static_trajectory((0.0, 0.0, 0.81), 30.0, name="fixed-81cm")
+
+
+def _square(rng: np.random.Generator) -> SimTrajectory:
+    h = DEFAULT_HEIGHT_M
+    corners = [(1.0, 0.0, h), (1.0, 1.0, h), (0.0, 1.0, h), (0.0, 0.0, h)]
+    waypoints = [Waypoint(c, hold_s=0.5 if i < 3 else HOLD_S, move_s=3.0) for i, c in enumerate(corners)]
+    return min_jerk_trajectory((0.0, 0.0, h), waypoints, initial_hold_s=HOLD_S, name="square-loop-4m")
+
+
+def _moving_target(rng: np.random.Generator) -> SimTrajectory:
+    osc = HoverOscillation(amplitude_m=0.02, z_amplitude_m=0.01, yaw_amplitude_rad=math.radians(0.5))
+    return min_jerk_trajectory((0.0, 0.0, DEFAULT_HEIGHT_M), [Waypoint((0.2, 0.0, DEFAULT_HEIGHT_M), hold_s=3.0,
+                                                                         move_s=6.0)],
+                               initial_hold_s=HOLD_S, oscillation=osc, rng=rng, name="moving-target")
+
+
+def _line_duration(move_s: float) -> float:
+    return 2 * HOLD_S + move_s
+
+
+_HOVER_OSC = HoverOscillation(amplitude_m=0.03, z_amplitude_m=0.03, yaw_amplitude_rad=math.radians(1.0))
+_STILL_OSC = HoverOscillation(amplitude_m=0.01, z_amplitude_m=0.005, yaw_amplitude_rad=math.radians(0.3))
+_GAP = (1.0, 2.0, -1.5, 1.5)
+
+SCENARIOS: dict[str, Scenario] = {
+    s.name: s
+    for s in (
+        Scenario("translate-x-2m", "5.1.2: 2.00 m straight along +x at 1.0 m over a textured floor with posters",
+                 _line_duration(6.0), _line((2.0, 0.0, DEFAULT_HEIGHT_M), move_s=6.0, name="translate-x-2m"),
+                 WorldSpec(posters_per_m2=1.0)),
+        Scenario("translate-y-2m", "5.1.2: 2.00 m straight along +y at 1.0 m over a textured floor with posters",
+                 _line_duration(6.0), _line((0.0, 2.0, DEFAULT_HEIGHT_M), move_s=6.0, name="translate-y-2m"),
+                 WorldSpec(posters_per_m2=1.0)),
+        Scenario("cluttered-y-2m", "5.1.3: 2.00 m along +y at 1.1 m over 12 random boxes (tops < 0.5 m), few posters",
+                 _line_duration(6.0),
+                 _line((0.0, 2.0, 1.1), height_m=1.1, move_s=6.0, name="cluttered-y-2m"),
+                 WorldSpec(posters_per_m2=0.1, random_boxes=12, random_box_region_m=(-1.0, 1.0, -0.6, 2.6),
+                           extra={"random_box_max_height_m": 0.45})),
+        Scenario("back-and-forth-y-2m", "5.2: out 2 m along +y and back to the start at 1.0 m, textured floor",
+                 3 * HOLD_S + 12.0, _back_and_forth, WorldSpec(posters_per_m2=1.0)),
+        Scenario("hover-60s", "5.3.1: 60 s hover at 0.6 m with a few cm of oscillation and ~1 deg yaw wobble",
+                 60.0, _hover(60.0, 0.6, _HOVER_OSC, "hover-60s"), WorldSpec(posters_per_m2=1.0)),
+        Scenario("fixed-81cm", "5.3.2: held perfectly still at 0.81 m for 30 s; navdata drift, altitude reads +15 cm",
+                 30.0, _fixed, WorldSpec(posters_per_m2=1.0), sensor_overrides={"navdata_altitude_offset_m": 0.15}),
+        Scenario("square-loop-4m", "square loop with 1 m sides (4 m perimeter) at 1.0 m, heading +x, back to start",
+                 2 * HOLD_S + 4 * 3.0 + 3 * 0.5, _square, WorldSpec(posters_per_m2=1.0)),
+        Scenario("texture-gap", "5.3.3: 3 m along +x at 1.0 m crossing 1 m of untextured floor (x in 1..2 m)",
+                 _line_duration(9.0), _line((3.0, 0.0, DEFAULT_HEIGHT_M), move_s=9.0, name="texture-gap"),
+                 WorldSpec(posters_per_m2=0.5, untextured_patches=(_GAP,))),
+        Scenario("moving-target", "4.3: a 30 cm target slides 0.6 m on the floor under a slowly moving drone at 1.0 m",
+                 HOLD_S + 6.0 + 3.0, _moving_target,
+                 WorldSpec(posters_per_m2=0.5,
+                           target=TargetSpec(path=((0.0, -0.2, -0.2, 0.0), (1.0, -0.2, -0.2, 0.0),
+                                                   (8.0, 0.3, 0.2, 0.6)), size_m=(0.30, 0.30)))),
+        Scenario("neon-flicker", "5.4: 10 s near-still hover at 1.0 m above posters under 100 Hz neon flicker",
+                 10.0, _hover(10.0, DEFAULT_HEIGHT_M, _STILL_OSC, "neon-flicker"), WorldSpec(posters_per_m2=2.0),
+                 render_overrides={"flicker": True}),
+    )
+}
+
+
+def get_scenario(name: str) -> Scenario:
+    """The registered scenario ``name``; :class:`~fgslam.errors.ScenarioError` listing the known ones if unknown."""
+    try:
+        return SCENARIOS[name]
+    except KeyError:
+        raise ScenarioError(f"unknown scenario {name!r}; known: {', '.join(sorted(SCENARIOS))}") from None
+
+
+def scenario_from_trajectory_file(path: str | Path) -> Scenario:
+    """A ``custom`` scenario flying the TUM trajectory in ``path`` over the default textured floor.
+
+    The file is read (and validated, raising :class:`~fgslam.errors.TrajectoryError`) once, here.
+    """
+    traj = SimTrajectory.from_tum(path)
+
+    def build(rng: np.random.Generator) -> SimTrajectory:
+        return traj
+
+    return Scenario("custom", f"trajectory from {Path(path)}", traj.duration_s, build, WorldSpec())
