@@ -50,8 +50,9 @@ TARGET_Z_M = 0.001
 TARGET_WIDTH_PX = 256
 POSTER_TILE_M = 1.0
 POSTER_SIZE_RANGE_M = (0.2, 0.6)
-NOISE_OCTAVE_CELLS_M = (0.016, 0.032, 0.064, 0.128, 0.256, 0.512, 1.024)
-NOISE_STD_DN = 38.0
+NOISE_OCTAVE_CELLS_M = (0.006, 0.012, 0.024, 0.048, 0.096, 0.2, 0.4, 0.8)
+NOISE_AMPLITUDE_DN = 70.0
+NOISE_SHARPNESS = 1.3
 MIN_PYRAMID_SIDE_PX = 16
 
 _MASK64 = (1 << 64) - 1
@@ -195,7 +196,7 @@ def _value_noise(
     """
     h, w = shape
     total = np.zeros(shape, dtype=np.float32)
-    weights = np.array([c**0.25 for c in cells_m])
+    weights = np.array([c**0.1 for c in cells_m])
     weights = weights / math.sqrt(float((weights**2).sum()))
     for octave, (cell, weight) in enumerate(zip(cells_m, weights, strict=True)):
         i0 = math.floor(origin_m[0] / cell) - 2
@@ -339,7 +340,10 @@ class World:
             return np.full(shape, FLOOR_MEAN_DN, dtype=np.uint8)
         noise = _value_noise(self.seed, shape, self._floor_origin_m, res, NOISE_OCTAVE_CELLS_M)
         contrast = np.float32(spec.texture_contrast)
-        floor = np.float32(FLOOR_MEAN_DN) + np.float32(NOISE_STD_DN) * contrast * noise
+        # tanh shaping turns the smooth value noise into sharper-edged blobs (corners for feature detectors).
+        floor = np.float32(FLOOR_MEAN_DN) + np.float32(NOISE_AMPLITUDE_DN) * contrast * np.tanh(
+            np.float32(NOISE_SHARPNESS) * noise
+        )
         img = np.clip(floor, 0, 255).astype(np.uint8)
         self._paint_posters(img, first_px)
         for pxmin, pxmax, pymin, pymax in spec.untextured_patches:

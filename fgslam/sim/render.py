@@ -1,0 +1,312 @@
+"""Camera renderer for the simulated :class:`~fgslam.sim.world.World`: exact perspective, fast, gray 8-bit.
+
+Every surface of the world is planar (floor, target, box faces), so the image of each is a homography of its
+texture: ``H = K' [R | t] A`` with ``[R | t]`` the world->camera transform, ``A`` the surface's texture->world
+mapping (see ``world.py``) and ``K'`` the intrinsics of the ideal pinhole canvas. Surfaces are drawn with
+``cv2.warpPerspective`` from the pyramid level that matches their ground sampling distance, in painter's
+order: floor (rays that do not hit the floor, i.e. above the horizon, show ``background_dn``; the floor is
+split into tiles when the needed pyramid level varies across the image), target, then boxes far-to-near,
+each face back-face culled, clipped to the near plane (Sutherland-Hodgman), warped only inside its bounding
+ROI and composited through its polygon mask.
+
+With lens distortion the ideal pinhole image is rendered on a canvas large enough to cover the distorted
+field of view and then remapped (maps precomputed once with ``cv2.undistortPoints``, iterated to
+convergence). Photometry follows: vignetting, rolling-shutter flicker bands, exposure gain, Gaussian
+noise, clipping to uint8.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+
+from fgslam.geometry import inv_T
+from fgslam.sim.world import FLOOR_BORDER_DN, PlanarTexture, World
+from fgslam.types import CameraIntrinsics, s_to_ns
+
+NEAR_PLANE_M = 0.01
+FLOOR_TILES = (4, 4)
+MAX_CANVAS_SCALE = 2.0
+NOISE_BANK_FRAMES = 3
+
+
+@dataclass(frozen=True)
+class RenderConfig:
+    """Sensor/photometric settings of the renderer.
+
+    ``noise_sigma_dn``: Gaussian sensor noise (8-bit levels); ``flicker``: 100 Hz neon flicker seen through a
+    rolling shutter (per-row gain ``1 - depth (1 + cos(2 pi f (t + row * row_readout_s))) / 2``);
+    ``exposure_gain``: global gain; ``vignetting``: relative darkening at the image corners (quadratic in
+    radius); ``background_dn``: what rays that miss the floor see (walls, sky).
+    """
+
+    noise_sigma_dn: float = 2.0
+    flicker: bool = False
+    flicker_depth: float = 0.35
+    flicker_hz: float = 100.0
+    row_readout_s: float = 30e-6
+    exposure_gain: float = 1.0
+    vignetting: float = 0.15
+    background_dn: int = 90
+
+
+def clip_polygon(poly: np.ndarray, normal: np.ndarray, offset: float) -> np.ndarray:
+    """Sutherland-Hodgman clip of a convex polygon ``(N, D)`` to the half-space ``normal . p + offset >= 0``."""
+    if len(poly) == 0:
+        return poly
+    d = poly @ normal + offset
+    out: list[np.ndarray] = []
+    n = len(poly)
+    for k in range(n):
+        p, q = poly[k], poly[(k + 1) % n]
+        dp, dq = d[k], d[(k + 1) % n]
+        if dp >= 0:
+            out.append(p)
+        if (dp >= 0) != (dq >= 0):
+            out.append(p + (q - p) * (dp / (dp - dq)))
+    return np.array(out).reshape(-1, poly.shape[1])
+
+
+def _homography_jacobian_max_sv(H_src_from_img: np.ndarray, u: np.ndarray, v: np.ndarray) -> np.ndarray:
+    """Largest singular value of d(src)/d(img) of a homography at image points (src pixels per image pixel)."""
+    w = H_src_from_img @ np.stack([u, v, np.ones_like(u)])
+    w2 = w[2]
+    J = np.empty((len(u), 2, 2))
+    for r in range(2):
+        for c in range(2):
+            J[:, r, c] = (H_src_from_img[r, c] * w2 - w[r] * H_src_from_img[2, c]) / (w2 * w2)
+    return np.linalg.svd(J, compute_uv=False)[:, 0]
+
+
+def _level_scale(level: int) -> np.ndarray:
+    s = float(2**level)
+    return np.diag([s, s, 1.0])
+
+
+class Renderer:
+    """Renders gray images of a :class:`World` seen by a camera mounted on the body at ``T_body_cam``.
+
+    ``render(T_world_body, t_s)`` returns a uint8 (H, W) image; the same ``(seed, t_s)`` and pose give the
+    same image. Noise is taken from a bank of Gaussian samples drawn once from ``seed``, at an offset drawn
+    from a Generator seeded by ``(seed, t_ns)`` (cheap, deterministic, white in space).
+    """
+
+    def __init__(
+        self,
+        world: World,
+        camera: CameraIntrinsics,
+        T_body_cam: np.ndarray,
+        config: RenderConfig = RenderConfig(),  # noqa: B008 - frozen dataclass, immutable default
+        seed: int = 0,
+    ) -> None:
+        self.world = world
+        self.camera = camera
+        self.T_body_cam = np.asarray(T_body_cam, dtype=float).copy()
+        self.config = config
+        self.seed = int(seed)
+        W, H = camera.width, camera.height
+        self._maps: tuple[np.ndarray, np.ndarray] | None = None
+        canvas_K = camera.K
+        canvas_size = (W, H)
+        if camera.has_distortion:
+            canvas_K, canvas_size, self._maps = self._distortion_maps(camera)
+        self.canvas_K = canvas_K
+        self.canvas_size = canvas_size
+        cw, ch = canvas_size
+        self._canvas_u = np.arange(cw, dtype=np.float32)[None, :]
+        self._canvas_v = np.arange(ch, dtype=np.float32)[:, None]
+        uu, vv = np.meshgrid(np.arange(W, dtype=np.float32), np.arange(H, dtype=np.float32))
+        r2 = (uu - camera.cx) ** 2 + (vv - camera.cy) ** 2
+        r2_corner = max((x - camera.cx) ** 2 + (y - camera.cy) ** 2 for x in (0, W - 1) for y in (0, H - 1))
+        self._gain = (config.exposure_gain * (1.0 - config.vignetting * r2 / r2_corner)).astype(np.float32)
+        self._rows = np.arange(H, dtype=np.float64)
+        self._noise_bank = np.empty(0, dtype=np.float32)
+        if config.noise_sigma_dn > 0:
+            bank_rng = np.random.default_rng([self.seed & 0xFFFFFFFF, 0x4015E])
+            self._noise_bank = config.noise_sigma_dn * bank_rng.standard_normal(
+                NOISE_BANK_FRAMES * W * H, dtype=np.float32
+            )
+
+    # ------------------------------------------------------------------ setup
+    @staticmethod
+    def _distortion_maps(
+        camera: CameraIntrinsics,
+    ) -> tuple[np.ndarray, tuple[int, int], tuple[np.ndarray, np.ndarray]]:
+        """Ideal canvas intrinsics/size covering the distorted view, and the remap maps (fixed point)."""
+        W, H = camera.width, camera.height
+        uu, vv = np.meshgrid(np.arange(W, dtype=np.float64), np.arange(H, dtype=np.float64))
+        pts = np.stack([uu.ravel(), vv.ravel()], axis=1).reshape(-1, 1, 2)
+        criteria = (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 50, 1e-6)
+        K = camera.K
+        ideal = cv2.undistortPoints(pts, K, camera.dist, R=None, P=K, criteria=criteria).reshape(H, W, 2)
+        umin = max(float(ideal[..., 0].min()), -0.5 * (MAX_CANVAS_SCALE - 1.0) * W) - 2.0
+        vmin = max(float(ideal[..., 1].min()), -0.5 * (MAX_CANVAS_SCALE - 1.0) * H) - 2.0
+        umax = min(float(ideal[..., 0].max()), W + 0.5 * (MAX_CANVAS_SCALE - 1.0) * W) + 2.0
+        vmax = min(float(ideal[..., 1].max()), H + 0.5 * (MAX_CANVAS_SCALE - 1.0) * H) + 2.0
+        ox, oy = math.floor(umin), math.floor(vmin)
+        size = (math.ceil(umax) - ox + 1, math.ceil(vmax) - oy + 1)
+        canvas_K = K.copy()
+        canvas_K[0, 2] -= ox
+        canvas_K[1, 2] -= oy
+        mx = (ideal[..., 0] - ox).astype(np.float32)
+        my = (ideal[..., 1] - oy).astype(np.float32)
+        maps = cv2.convertMaps(mx, my, cv2.CV_16SC2)
+        return canvas_K, size, maps
+
+    # ------------------------------------------------------------------ public
+    def camera_pose(self, T_world_body: np.ndarray) -> np.ndarray:
+        """``T_world_cam`` for a body pose."""
+        return np.asarray(T_world_body, dtype=float) @ self.T_body_cam
+
+    def render(self, T_world_body: np.ndarray, t_s: float) -> np.ndarray:
+        """The camera image (uint8, H x W gray) at body pose ``T_world_body`` and time ``t_s``."""
+        T_world_cam = self.camera_pose(T_world_body)
+        canvas = self.render_ideal(T_world_cam, t_s)
+        if self._maps is not None:
+            img = cv2.remap(canvas, self._maps[0], self._maps[1], cv2.INTER_LINEAR,
+                            borderMode=cv2.BORDER_CONSTANT, borderValue=self.config.background_dn)
+        else:
+            img = canvas
+        return self._photometry(img, t_s)
+
+    def render_ideal(self, T_world_cam: np.ndarray, t_s: float) -> np.ndarray:
+        """Noise-free pinhole image on the ideal canvas (``canvas_K``, ``canvas_size``) without photometry."""
+        T_cam_world = inv_T(np.asarray(T_world_cam, dtype=float))
+        P = self.canvas_K @ T_cam_world[:3, :]
+        centre = np.asarray(T_world_cam, dtype=float)[:3, 3]
+        cw, ch = self.canvas_size
+        canvas = np.full((ch, cw), self.config.background_dn, dtype=np.uint8)
+        self._draw_floor(canvas, P, T_world_cam)
+        target = self.world.target_texture(t_s)
+        if target is not None:
+            self._draw_planar(canvas, P, T_cam_world, centre, target)
+        boxes = sorted(self.world.boxes, key=lambda b: -float(np.linalg.norm(b.centre_world - centre)))
+        for box in boxes:
+            for face in box.faces:
+                self._draw_planar(canvas, P, T_cam_world, centre, face)
+        return canvas
+
+    # ------------------------------------------------------------------ drawing
+    def _draw_floor(self, canvas: np.ndarray, P: np.ndarray, T_world_cam: np.ndarray) -> None:
+        """Warp the floor texture; mask out rays that do not reach the floor (horizon)."""
+        floor = self.world.floor
+        cz = float(T_world_cam[2, 3])
+        if cz <= 0.0:
+            return
+        ch, cw = canvas.shape
+        # World z of the ray through pixel (u, v): a u + b v + c; the ray hits the floor where it is < 0.
+        a, b, c = T_world_cam[2, :3] @ np.linalg.inv(self.canvas_K)
+        corners_dz = [a * u + b * v + c for u in (0, cw - 1) for v in (0, ch - 1)]
+        if max(corners_dz) >= 0.0 and min(corners_dz) >= 0.0:
+            return
+        H0 = P @ floor.tex_to_world
+        H0_inv = np.linalg.inv(H0)
+        n_levels = len(floor.levels)
+        ty, tx = FLOOR_TILES
+        xs = np.linspace(0, cw, tx + 1).round().astype(int)
+        ys = np.linspace(0, ch, ty + 1).round().astype(int)
+        uc, vc = np.meshgrid(0.5 * (xs[:-1] + xs[1:]) - 0.5, 0.5 * (ys[:-1] + ys[1:]) - 0.5)
+        uc, vc = uc.ravel(), vc.ravel()
+        hits = a * uc + b * vc + c < 0.0
+        levels = np.full(len(uc), n_levels - 1)
+        if hits.any():
+            sv = _homography_jacobian_max_sv(H0_inv, uc[hits], vc[hits])
+            levels[hits] = np.clip(np.round(np.log2(np.maximum(sv, 1e-12))), 0, n_levels - 1)
+        if levels.min() == levels.max():
+            lvl = int(levels[0])
+            Hl = H0 @ _level_scale(lvl)
+            canvas[:] = cv2.warpPerspective(floor.levels[lvl], Hl, (cw, ch), flags=cv2.INTER_LINEAR,
+                                            borderMode=cv2.BORDER_CONSTANT, borderValue=FLOOR_BORDER_DN)
+        else:
+            for k, lvl in enumerate(levels.reshape(ty, tx).ravel()):
+                i, j = divmod(k, tx)
+                x0, x1, y0, y1 = xs[j], xs[j + 1], ys[i], ys[i + 1]
+                shift = np.array([[1.0, 0, -x0], [0, 1.0, -y0], [0, 0, 1.0]])
+                Hl = shift @ H0 @ _level_scale(int(lvl))
+                canvas[y0:y1, x0:x1] = cv2.warpPerspective(
+                    floor.levels[int(lvl)], Hl, (int(x1 - x0), int(y1 - y0)), flags=cv2.INTER_LINEAR,
+                    borderMode=cv2.BORDER_CONSTANT, borderValue=FLOOR_BORDER_DN)
+        if max(corners_dz) >= 0.0:
+            sky = (a * self._canvas_u + (b * self._canvas_v + c)) >= 0.0
+            canvas[sky] = self.config.background_dn
+
+    def _draw_planar(
+        self, canvas: np.ndarray, P: np.ndarray, T_cam_world: np.ndarray, centre: np.ndarray, tex: PlanarTexture
+    ) -> None:
+        """Draw one textured planar rectangle (back-face culled, near-clipped, ROI-warped, polygon-masked)."""
+        if float(tex.normal @ (centre - tex.corners_world[0])) <= 0.0:
+            return
+        pc = tex.corners_world @ T_cam_world[:3, :3].T + T_cam_world[:3, 3]
+        poly = clip_polygon(pc, np.array([0.0, 0.0, 1.0]), -NEAR_PLANE_M)
+        if len(poly) < 3:
+            return
+        uvw = poly @ self.canvas_K.T
+        pts = uvw[:, :2] / uvw[:, 2:3]
+        ch, cw = canvas.shape
+        for normal, offset in (((1.0, 0.0), 1.0), ((-1.0, 0.0), cw), ((0.0, 1.0), 1.0), ((0.0, -1.0), ch)):
+            pts = clip_polygon(pts, np.array(normal), float(offset))
+            if len(pts) < 3:
+                return
+        x0 = max(0, math.floor(pts[:, 0].min()))
+        y0 = max(0, math.floor(pts[:, 1].min()))
+        x1 = min(cw, math.ceil(pts[:, 0].max()) + 1)
+        y1 = min(ch, math.ceil(pts[:, 1].max()) + 1)
+        if x1 <= x0 or y1 <= y0:
+            return
+        H0 = P @ tex.tex_to_world
+        centroid = pts.mean(axis=0)
+        sv = _homography_jacobian_max_sv(np.linalg.inv(H0), centroid[:1], centroid[1:])
+        lvl = int(np.clip(np.round(np.log2(max(float(sv[0]), 1e-12))), 0, len(tex.levels) - 1))
+        shift = np.array([[1.0, 0, -x0], [0, 1.0, -y0], [0, 0, 1.0]])
+        Hl = shift @ H0 @ _level_scale(lvl)
+        size = (x1 - x0, y1 - y0)
+        warped = cv2.warpPerspective(tex.levels[lvl], Hl, size, flags=cv2.INTER_LINEAR,
+                                     borderMode=cv2.BORDER_REPLICATE)
+        mask = np.zeros((size[1], size[0]), dtype=np.uint8)
+        local = np.round((pts - [x0, y0]) * 16.0).astype(np.int32)
+        cv2.fillPoly(mask, [local], 255, cv2.LINE_8, shift=4)
+        np.copyto(canvas[y0:y1, x0:x1], warped, where=mask.view(bool))
+
+    # ------------------------------------------------------------------ photometry
+    def flicker_gain(self, t_s: float) -> np.ndarray:
+        """Per-row flicker gain (H,) at frame time ``t_s`` (ones when flicker is off)."""
+        cfg = self.config
+        if not cfg.flicker:
+            return np.ones(self.camera.height)
+        phase = 2.0 * math.pi * cfg.flicker_hz * (t_s + self._rows * cfg.row_readout_s)
+        return 1.0 - cfg.flicker_depth * 0.5 * (1.0 + np.cos(phase))
+
+    def _photometry(self, img: np.ndarray, t_s: float) -> np.ndarray:
+        cfg = self.config
+        plain = cfg.vignetting == 0.0 and cfg.exposure_gain == 1.0 and not cfg.flicker
+        if plain and cfg.noise_sigma_dn <= 0:
+            return np.ascontiguousarray(img)
+        out = img.astype(np.float32)
+        if not plain:
+            gain = self._gain
+            if cfg.flicker:
+                gain = gain * self.flicker_gain(t_s).astype(np.float32)[:, None]
+            out *= gain
+        if cfg.noise_sigma_dn > 0:
+            n = out.size
+            rng = np.random.default_rng([self.seed & 0xFFFFFFFF, s_to_ns(t_s) & ((1 << 64) - 1)])
+            offset = int(rng.integers(0, len(self._noise_bank) - n + 1))
+            out += self._noise_bank[offset : offset + n].reshape(out.shape)
+        out += 0.5
+        np.clip(out, 0.0, 255.0, out=out)
+        return out.astype(np.uint8)
+
+
+def project_points(
+    camera: CameraIntrinsics, T_world_cam: np.ndarray, points_world: Sequence[Sequence[float]] | np.ndarray
+) -> np.ndarray:
+    """Pixel positions (N, 2) of world points (with the camera's distortion), via cv2.projectPoints."""
+    T_cam_world = inv_T(np.asarray(T_world_cam, dtype=float))
+    rvec, _ = cv2.Rodrigues(T_cam_world[:3, :3])
+    pts, _ = cv2.projectPoints(np.asarray(points_world, dtype=np.float64).reshape(-1, 1, 3), rvec,
+                               T_cam_world[:3, 3], camera.K, camera.dist)
+    return pts.reshape(-1, 2)
