@@ -48,7 +48,7 @@ def integrate_navdata_xy(streams: SensorStreams) -> np.ndarray:
 
 def test_rates_and_timestamps_match_config() -> None:
     traj = static_trajectory((0.0, 0.0, 1.0), 10.0)
-    cfg = dict(navdata_rate_hz=200.0, sonar_rate_hz=25.0, attitude_rate_hz=50.0, imu_rate_hz=333.0,
+    cfg = dict(navdata_rate_hz=200.0, altitude_rate_hz=25.0, attitude_rate_hz=50.0, imu_rate_hz=333.0,
                groundtruth_rate_hz=120.0, imu_enabled=True)
     s = _simulate(traj, **cfg)
     for t_ns, rate in ((s.navdata_t_ns, 200.0), (s.altitude_t_ns, 25.0), (s.attitude_t_ns, 50.0),

@@ -39,9 +39,10 @@ class Scenario:
     render_overrides: dict[str, Any] = field(default_factory=dict)
     camera: str = "bottom"
 
-    def trajectory(self, seed: int = 0) -> SimTrajectory:
-        """The scenario's trajectory for ``seed`` (only hover oscillations depend on it)."""
-        return self.build_trajectory(np.random.default_rng(seed))
+    def trajectory(self, seed: int | np.random.Generator = 0) -> SimTrajectory:
+        """The scenario's trajectory for an int seed or a Generator (only hover oscillations use it)."""
+        rng = seed if isinstance(seed, np.random.Generator) else np.random.default_rng(seed)
+        return self.build_trajectory(rng)
 
     def sensor_config(self, base: SensorModelConfig | None = None) -> SensorModelConfig:
         """``base`` (default config when None) with this scenario's ``sensor_overrides`` applied."""
@@ -115,11 +116,11 @@ SCENARIOS: dict[str, Scenario] = {
         Scenario("translate-y-2m", "5.1.2: 2.00 m straight along +y at 1.0 m over a textured floor with posters",
                  _line_duration(6.0), _line((0.0, 2.0, DEFAULT_HEIGHT_M), move_s=6.0, name="translate-y-2m"),
                  WorldSpec(posters_per_m2=1.0)),
-        Scenario("cluttered-y-2m", "5.1.3: 2.00 m along +y at 1.1 m over 12 random boxes (tops < 0.5 m), few posters",
+        Scenario("cluttered-y-2m",
+                 "5.1.3: 2.00 m along +y at 1.1 m over 12 random boxes (0.1-0.45 m tall), sparse posters",
                  _line_duration(6.0),
                  _line((0.0, 2.0, 1.1), height_m=1.1, move_s=6.0, name="cluttered-y-2m"),
-                 WorldSpec(posters_per_m2=0.1, random_boxes=12, random_box_region_m=(-1.0, 1.0, -0.6, 2.6),
-                           extra={"random_box_max_height_m": 0.45})),
+                 WorldSpec(posters_per_m2=0.1, random_boxes=12, random_box_region_m=(-1.0, 1.0, -0.6, 2.6))),
         Scenario("back-and-forth-y-2m", "5.2: out 2 m along +y and back to the start at 1.0 m, textured floor",
                  3 * HOLD_S + 12.0, _back_and_forth, WorldSpec(posters_per_m2=1.0)),
         Scenario("hover-60s", "5.3.1: 60 s hover at 0.6 m with a few cm of oscillation and ~1 deg yaw wobble",

@@ -89,7 +89,7 @@ class SensorModelConfig:
     ahrs_yaw_drift_rate_std_radps: float = math.radians(0.3)
     ahrs_yaw_drift_rate_random_walk_radps_per_sqrt_s: float = math.radians(0.02)
     # ultrasonic range finder (altitude.csv)
-    sonar_rate_hz: float = 25.0
+    altitude_rate_hz: float = 25.0
     sonar_noise_std_m: float = 0.01
     sonar_outlier_probability: float = 0.01
     sonar_min_range_m: float = 0.05
@@ -124,7 +124,7 @@ class SensorModelConfig:
         return cls(**measured)
 
     def __post_init__(self) -> None:
-        for name in ("navdata_rate_hz", "attitude_rate_hz", "sonar_rate_hz", "imu_rate_hz", "groundtruth_rate_hz"):
+        for name in ("navdata_rate_hz", "attitude_rate_hz", "altitude_rate_hz", "imu_rate_hz", "groundtruth_rate_hz"):
             value = getattr(self, name)
             if not (value > 0.0 and math.isfinite(value)):
                 raise ValueError(f"{name} must be positive and finite, got {value}")
@@ -324,7 +324,7 @@ def simulate_sensors(traj: SimTrajectory, surface_height: SurfaceHeightFn, confi
     navdata[:, 8] = config.navdata_state
 
     # --- sonar
-    alt_t, alt_t_ns = sample_times(traj.duration_s, config.sonar_rate_hz)
+    alt_t, alt_t_ns = sample_times(traj.duration_s, config.altitude_rate_hz)
     m = len(alt_t)
     true_range = sonar_range(traj, surface_height, alt_t)
     meas = true_range + sonar_rng.standard_normal(m) * config.sonar_noise_std_m
