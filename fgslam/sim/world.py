@@ -5,9 +5,11 @@ global state. Conventions: world frame z up, metres, radians.
 
 Floor (the plane z = 0)
     A multi-scale gray texture: value noise from an integer hash of ``(seed, octave, i, j)`` on a lattice
-    per octave (cells from ~1.6 cm to ~1 m), interpolated with cv2 (bicubic) onto a texture grid whose
+    per octave (cells from 6 mm to 0.8 m), interpolated with cv2 (bicubic) onto a texture grid whose
     pixel centres sit at global multiples of the texture resolution, so the texture at a world point does
-    not depend on the extent asked for. On top of it lie "printed posters": rectangles of 0.2-0.6 m with
+    not depend on the extent asked for (``sample_floor`` reads it back at world points). The summed
+    octaves go through a ``tanh`` so the result has sharp-edged, granite-like blobs that give ORB/FAST
+    corners at every altitude from 0.5 m to 2 m. On top of it lie "printed posters": rectangles of 0.2-0.6 m with
     strong, feature-rich content (shapes, circles, checker/blocks, line art, blobs), placed with density
     ``posters_per_m2``; each 1 m tile draws its own posters from ``(seed, tile)``. ``untextured_patches``
     are painted uniform mid-gray (no features) last. ``texture=False`` gives a uniform mid-gray floor.
