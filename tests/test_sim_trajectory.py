@@ -198,3 +198,11 @@ def test_scenario_from_trajectory_file(tmp_path: Path) -> None:
     np.testing.assert_allclose(scenario.trajectory(0).position(1.0), src.position(1.0), atol=1e-6)
     with pytest.raises(TrajectoryError):
         scenario_from_trajectory_file(tmp_path / "missing.tum")
+
+
+def test_scenario_trajectory_accepts_a_generator() -> None:
+    s = get_scenario("neon-flicker")
+    a = s.trajectory(np.random.default_rng(4))
+    b = s.trajectory(np.random.default_rng(4))
+    t = a.sample_times_s(10.0)
+    np.testing.assert_array_equal(a.position(t), b.position(t))
