@@ -227,6 +227,7 @@ class LogWriter:
 
     def write_image_file(self, t_ns: int, image: np.ndarray) -> None:
         """Encode and store an image (without adding its row; :meth:`write` does both)."""
+        self.image_path(t_ns).parent.mkdir(parents=True, exist_ok=True)
         ok = cv2.imwrite(str(self.image_path(t_ns)), image, [cv2.IMWRITE_PNG_COMPRESSION, self.png_compression])
         if not ok:
             raise LogFormatError(self.image_path(t_ns), "could not write image")

@@ -171,7 +171,7 @@ def simulate(scenario: Scenario, out: str | Path, seed: int = 0, config: SimConf
                 w.write_camera_row(t_ns)
                 if progress is not None:
                     progress(i + 1, n_frames)
-        if world.target is not None:
+        if world.spec.target is not None:
             for t_ns in frame_t_ns.tolist():
                 x, y, yaw = world.target_pose_at(t_ns / 1e9)
                 w.write_target(t_ns, x, y, yaw)
