@@ -72,8 +72,16 @@ def homography_error_px(reader: LogReader, i: int, j: int) -> dict[str, float]:
     b = b[:, :2] / b[:, 2:]
     inside = (a[:, 0] >= 0) & (a[:, 0] < cam.width) & (a[:, 1] >= 0) & (a[:, 1] < cam.height)
     err = np.linalg.norm(a[inside] - b[inside], axis=1)
+    # sub-pixel check: corners of image 1 tracked by LK into image 2, against where H_gt puts them
+    c1 = cv2.goodFeaturesToTrack(img1, 800, 0.01, 8).reshape(-1, 2).astype(np.float32)
+    c2_gt = cv2.perspectiveTransform(c1[None], H_gt)[0].astype(np.float32)
+    c2, st, _ = cv2.calcOpticalFlowPyrLK(img1, img2, c1, c2_gt.copy(), winSize=(21, 21),
+                                         flags=cv2.OPTFLOW_USE_INITIAL_FLOW)
+    ok = st.ravel() == 1
+    klt = np.linalg.norm(c2[ok] - c2_gt[ok], axis=1)
     return {"frames": [i, j], "matches": len(matches), "inliers": int(inl.sum()),
-            "overlap_points": int(inside.sum()), "mean_px": float(err.mean()), "max_px": float(err.max())}
+            "overlap_points": int(inside.sum()), "mean_px": float(err.mean()), "max_px": float(err.max()),
+            "klt_tracked": int(ok.sum()), "klt_residual_median_px": float(np.median(klt))}
 
 
 def navdata_drift(reader: LogReader) -> dict[str, float]:
@@ -135,7 +143,7 @@ def main() -> int:
               f"(expected {ty['expected_frames']}), navdata {ty['streams']['navdata']['rate_hz']:.2f} Hz")
         for h in ty["homography"]:
             print(f"  homography frames {h['frames']}: mean {h['mean_px']:.3f} px, max {h['max_px']:.3f} px, "
-                  f"{h['inliers']}/{h['matches']} inliers")
+                  f"{h['inliers']}/{h['matches']} inliers; KLT residual median {h['klt_residual_median_px']:.3f} px")
     args.out.parent.mkdir(parents=True, exist_ok=True)
     args.out.write_text(json.dumps(results, indent=2))
     print(f"wrote {args.out}")

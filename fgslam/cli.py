@@ -9,7 +9,7 @@ import functools
 import json
 import sys
 from collections.abc import Callable
-from enum import Enum
+from enum import StrEnum
 from pathlib import Path
 from typing import Annotated, Any, TypeVar
 
@@ -65,7 +65,7 @@ def _root(
     """fgslam: a GTSAM iSAM2 smoother that replaces replace-on-arrival fusion on small drones."""
 
 
-class CameraChoice(str, Enum):
+class CameraChoice(StrEnum):
     bottom = "bottom"
     front = "front"
 
@@ -93,9 +93,13 @@ def simulate(
     ] = None,
     seed: Annotated[int, typer.Option("--seed", help="Seed of every random draw (world, sensors, noise).")] = 0,
     camera: Annotated[CameraChoice | None, typer.Option("--camera", help="Camera: bottom (default) or front.")] = None,
-    distortion: Annotated[bool, typer.Option("--distortion", help="Render with the real AR.Drone lens distortion.")] = False,
+    distortion: Annotated[
+        bool, typer.Option("--distortion", help="Render with the real AR.Drone lens distortion.")
+    ] = False,
     imu: Annotated[bool, typer.Option("--imu", help="Also simulate a raw IMU (imu0/).")] = False,
-    config: Annotated[Path | None, typer.Option("--config", "-c", help="YAML config (see 'fgslam config dump').")] = None,
+    config: Annotated[
+        Path | None, typer.Option("--config", "-c", help="YAML config (see 'fgslam config dump').")
+    ] = None,
     overwrite: Annotated[bool, typer.Option("--overwrite", help="Replace an existing log in --out.")] = False,
     list_: Annotated[bool, typer.Option("--list", help="List the scenarios and exit.")] = False,
     quiet: Annotated[bool, typer.Option("--quiet", "-q", help="No progress bar or summary.")] = False,
@@ -125,10 +129,9 @@ def simulate(
         raise FgslamError("give exactly one of --scenario NAME or --trajectory FILE")
     sc = get_scenario(scenario) if scenario is not None else scenario_from_trajectory_file(trajectory)  # type: ignore[arg-type]
 
+    from fgslam.config import SimConfig, merge
     from fgslam.sim.simulate import resolve_sim_config
     from fgslam.sim.simulate import simulate as run_simulation
-
-    from fgslam.config import SimConfig, merge
 
     user = _user_sim_overrides(config)
     cfg = resolve_sim_config(sc, SimConfig(), user, camera.value if camera else None)
@@ -150,9 +153,7 @@ def simulate(
                 bar.update(task, completed=done, total=total)
 
             res = run_simulation(sc, out, seed=seed, config=cfg, progress=progress, overwrite=overwrite)
-    from fgslam.config import dump_config
-
-    from fgslam.config import Config
+    from fgslam.config import Config, dump_config
 
     dump_config(Config(sim=cfg), Path(out) / "config.yaml")
     if not quiet:

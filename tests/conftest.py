@@ -34,7 +34,8 @@ def datasets_dir() -> Path:
     return p
 
 
-def make_measurements(seed: int = 0, duration_s: float = 1.0, imu: bool = True, images: bool = True) -> list[Measurement]:
+def make_measurements(seed: int = 0, duration_s: float = 1.0, imu: bool = True,
+                      images: bool = True) -> list[Measurement]:
     """A small, seeded, time-ordered set of measurements of every stream."""
     rng = np.random.default_rng(seed)
     out: list[Measurement] = []
@@ -50,7 +51,8 @@ def make_measurements(seed: int = 0, duration_s: float = 1.0, imu: bool = True, 
         if k % 2 == 0:
             q = rng.normal(size=4)
             q /= np.linalg.norm(q)
-            out.append(Measurement(t + 4, Sensor.GROUND_TRUTH, GroundTruthPose(*rng.normal(size=3).tolist(), *q.tolist())))
+            pose = GroundTruthPose(*rng.normal(size=3).tolist(), *q.tolist())
+            out.append(Measurement(t + 4, Sensor.GROUND_TRUTH, pose))
         if images and k % 20 == 0:
             img = rng.integers(0, 256, size=(36, 64), dtype=np.uint8)
             out.append(Measurement(t + 5, Sensor.CAMERA, CameraFrame(img)))

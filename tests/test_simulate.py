@@ -74,7 +74,7 @@ def test_same_seed_same_log_different_seed_different(tmp_path: Path):
 
     a = simulate(sc, tmp_path / "a", seed=7, config=cfg)
     b = simulate(sc, tmp_path / "b", seed=7, config=cfg)
-    c = simulate(sc, tmp_path / "c", seed=8, config=cfg)
+    simulate(sc, tmp_path / "c", seed=8, config=cfg)
     assert a.frames == b.frames > 50
     assert digest(tmp_path / "a") == digest(tmp_path / "b")
     assert digest(tmp_path / "a") != digest(tmp_path / "c")
