@@ -184,8 +184,8 @@ def info(
     from rich.table import Table
 
     console = Console()
-    title = f"{summary['path']}  ({summary['scenario'] or 'no scenario'}; {summary['source']})"
-    table = Table(title=title)
+    console.print(f"[bold]{summary['path']}[/]  scenario: {summary['scenario'] or '-'}  source: {summary['source']}")
+    table = Table()
     for col in ("stream", "count", "duration s", "rate Hz", "declared Hz"):
         table.add_column(col, justify="right" if col != "stream" else "left")
     for name, s in summary["streams"].items():
@@ -232,6 +232,18 @@ def config_check(config: Annotated[Path, typer.Argument(help="A YAML config file
 
     load_config(config)
     typer.echo(f"{config}: ok")
+
+
+def _register_command_modules() -> None:
+    import importlib
+
+    from fgslam.commands import COMMAND_MODULES
+
+    for name in COMMAND_MODULES:
+        importlib.import_module(name).register(app)
+
+
+_register_command_modules()
 
 
 def main() -> None:

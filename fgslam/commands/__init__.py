@@ -1,0 +1,9 @@
+"""CLI command groups, one module per part; each module has ``register(app: typer.Typer) -> None``.
+
+Modules must import only typer and the standard library at import time (heavy imports go inside commands),
+so that ``fgslam --help`` stays fast. :data:`COMMAND_MODULES` lists them; ``fgslam.cli`` registers each.
+"""
+
+from __future__ import annotations
+
+COMMAND_MODULES: tuple[str, ...] = ()
