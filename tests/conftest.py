@@ -71,3 +71,23 @@ def write_log(path: Path, measurements: list[Measurement]) -> Path:
 @pytest.fixture
 def small_log(tmp_path: Path) -> Path:
     return write_log(tmp_path / "log", make_measurements())
+
+
+@pytest.fixture(scope="session")
+def simulated_log(tmp_path_factory: pytest.TempPathFactory):
+    """``simulated_log("translate-y-2m", seed=0)`` -> Path of that simulated log, made once per test session."""
+    from fgslam.sim.scenarios import get_scenario
+    from fgslam.sim.simulate import simulate
+
+    cache: dict[tuple[str, int], Path] = {}
+    root = tmp_path_factory.mktemp("simlogs")
+
+    def get(name: str, seed: int = 0) -> Path:
+        key = (name, seed)
+        if key not in cache:
+            out = root / f"{name}-{seed}"
+            simulate(get_scenario(name), out, seed=seed)
+            cache[key] = out
+        return cache[key]
+
+    return get

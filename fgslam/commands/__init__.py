@@ -6,4 +6,9 @@ so that ``fgslam --help`` stays fast. :data:`COMMAND_MODULES` lists them; ``fgsl
 
 from __future__ import annotations
 
-COMMAND_MODULES: tuple[str, ...] = ()
+COMMAND_MODULES: tuple[str, ...] = (
+    "fgslam.commands.frontend",
+    "fgslam.commands.replay",
+    "fgslam.commands.ardrone",
+    "fgslam.commands.mavlink",
+)
