@@ -34,7 +34,7 @@ def rot_from_quat_wxyz(q: np.ndarray) -> np.ndarray:
     return Rotation.from_quat(np.asarray(q, dtype=float), scalar_first=True).as_matrix()
 
 
-def make_T(R: np.ndarray, t: np.ndarray) -> np.ndarray:
+def make_T(R: np.ndarray, t: np.ndarray | list[float] | tuple[float, ...]) -> np.ndarray:
     """4x4 homogeneous transform from rotation and translation."""
     T = np.eye(4)
     T[:3, :3] = R

@@ -30,14 +30,8 @@ from fgslam.types import (
     ARDRONE_BOTTOM_CALIB,
     ARDRONE_FRONT_CALIB,
     UCL_DRONE_BOTTOM,
-    Attitude,
     CameraIntrinsics,
-    GroundTruthPose,
-    Imu,
-    Measurement,
-    Navdata,
     Sensor,
-    SonarAltitude,
 )
 
 ProgressFn = Callable[[int, int], None]
@@ -119,17 +113,8 @@ def _rates(cfg: SimConfig) -> dict[str, float]:
 
 
 def _write_sensor_streams(w: LogWriter, streams: SensorStreams) -> None:
-    for t, row in zip(streams.navdata_t_ns.tolist(), streams.navdata.tolist(), strict=True):
-        w.write(Measurement(t, Sensor.NAVDATA, Navdata(*row[:7], battery_pct=row[7], state=int(row[8]))))
-    for t, v in zip(streams.altitude_t_ns.tolist(), streams.altitude_m.tolist(), strict=True):
-        w.write(Measurement(t, Sensor.ALTITUDE, SonarAltitude(v)))
-    for t, row in zip(streams.attitude_t_ns.tolist(), streams.attitude.tolist(), strict=True):
-        w.write(Measurement(t, Sensor.ATTITUDE, Attitude(*row)))
-    if streams.imu_t_ns is not None and streams.imu is not None:
-        for t, row in zip(streams.imu_t_ns.tolist(), streams.imu.tolist(), strict=True):
-            w.write(Measurement(t, Sensor.IMU, Imu(*row)))
-    for t, row in zip(streams.groundtruth_t_ns.tolist(), streams.groundtruth.tolist(), strict=True):
-        w.write(Measurement(t, Sensor.GROUND_TRUTH, GroundTruthPose(*row)))
+    for m in streams.measurements():
+        w.write(m)
 
 
 def simulate(scenario: Scenario, out: str | Path, seed: int = 0, config: SimConfig | None = None,
