@@ -42,3 +42,51 @@ class TrajectoryError(FgslamError):
 
 class ScenarioError(FgslamError):
     """An unknown scenario name or an invalid scenario/trajectory request."""
+
+
+class DriverError(FgslamError):
+    """A vehicle driver cannot connect, lost its link, or was given bad options."""
+
+
+class NavdataError(DriverError):
+    """An AR.Drone navdata datagram is malformed (base of the specific navdata errors)."""
+
+
+class NavdataHeaderError(NavdataError):
+    """A navdata datagram does not start with the 0x55667788/0x55667789 magic."""
+
+
+class NavdataTruncatedError(NavdataError):
+    """A navdata datagram or one of its options ends before its declared size."""
+
+
+class NavdataOptionError(NavdataError):
+    """A navdata option has an impossible size, or the datagram has no checksum option."""
+
+
+class NavdataChecksumError(NavdataError):
+    """The checksum option does not match the sum of the bytes before it."""
+
+
+class PaveError(DriverError):
+    """A PaVE video frame header is malformed or its H.264 payload cannot be decoded."""
+
+
+class MavlinkError(FgslamError):
+    """A MAVLink link, byte stream or message is unusable (base of the specific MAVLink errors)."""
+
+
+class MavlinkFrameError(MavlinkError):
+    """Bytes that are not a valid MAVLink frame: bad start marker, length, CRC, signature or incompat flags."""
+
+
+class MavlinkMessageError(MavlinkError):
+    """A well-framed MAVLink message whose content cannot be used (non-finite values, zero quaternion, ...)."""
+
+
+class MavlinkConnectionError(MavlinkError):
+    """A MAVLink connection cannot be opened, or no autopilot heartbeat arrived in time."""
+
+
+class CameraSourceError(FgslamError):
+    """A camera source (device, video file, RTSP stream, log) cannot be opened or read."""
