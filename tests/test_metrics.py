@@ -1,0 +1,102 @@
+"""Trajectory metrics: evo's archived reference numbers, and synthetic trajectories with known errors."""
+
+from __future__ import annotations
+
+import zipfile
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from fgslam.errors import FgslamError
+from fgslam.eval.metrics import ape_statistics, associate, interpolate, rpe_statistics, trajectory_metrics
+from fgslam.geometry import quat_wxyz_from_rot, rot_from_euler
+from fgslam.io.tum import read_kitti, read_tum
+from fgslam.types import Trajectory
+
+
+def _line(n: int = 101, length_m: float = 2.0, dt_ns: int = 33_333_333, t0_ns: int = 0) -> Trajectory:
+    s = np.linspace(0.0, length_m, n)
+    p = np.column_stack([np.zeros(n), s, np.ones(n)])
+    return Trajectory(t0_ns + np.arange(n) * dt_ns, p, np.tile([1.0, 0, 0, 0], (n, 1)), name="gt")
+
+
+def test_kitti00_ape_se3_matches_evo_reference(datasets_dir: Path) -> None:
+    d = datasets_dir / "evo_test_data"
+    gt = read_kitti(d / "KITTI_00_gt.txt")
+    for name, rmse, mean, mx in (("ORB", 1.3034497, 1.1569971, 3.5879491), ("SPTAM", 3.7384879, 3.4909766, 7.7689774)):
+        e, g = associate(read_kitti(d / f"KITTI_00_{name}.txt"), gt)
+        stats = ape_statistics(e, g, "se3")
+        assert stats["rmse"] == pytest.approx(rmse, abs=1e-4)
+        assert stats["mean"] == pytest.approx(mean, abs=1e-4)
+        assert stats["max"] == pytest.approx(mx, abs=1e-4)
+    assert trajectory_metrics(read_kitti(d / "KITTI_00_ORB.txt"), gt)["ate_rmse_se3_m"] == pytest.approx(1.3034497,
+                                                                                                          abs=1e-4)
+
+
+def test_kitti00_rpe_matches_evo_reference(datasets_dir: Path) -> None:
+    """RPE, delta 10 m, consecutive pairs. evo's 2018 archive lacks the first pair (0, k) that today's evo
+    includes; without it the RMSE is the archived 0.2262613 m and the errors equal the archived array."""
+    d = datasets_dir / "evo_test_data"
+    from evo.core import metrics
+    from evo.core.units import Unit
+
+    from fgslam.eval.metrics import _evo_traj
+
+    e, g = associate(read_kitti(d / "KITTI_00_ORB.txt"), read_kitti(d / "KITTI_00_gt.txt"))
+    rpe = metrics.RPE(metrics.PoseRelation.translation_part, delta=10, delta_unit=Unit.meters)
+    rpe.process_data((_evo_traj(g), _evo_traj(e)))
+    with zipfile.ZipFile(d / "res_files" / "orb_rpe.zip") as z, z.open("error_array.npz") as f:
+        archived = np.load(f)
+    np.testing.assert_allclose(rpe.error[1:], archived, atol=1e-4)
+    assert float(np.sqrt(np.mean(rpe.error[1:] ** 2))) == pytest.approx(0.2262613, abs=1e-4)
+    assert rpe_statistics(e, g, 10, "meters")["rmse"] == pytest.approx(float(rpe.get_all_statistics()["rmse"]))
+
+
+def test_tum_association_by_time(datasets_dir: Path) -> None:
+    d = datasets_dir / "evo_test_data"
+    gt = read_tum(d / "freiburg1_xyz-groundtruth.txt")
+    est = read_tum(d / "freiburg1_xyz-rgbdslam.txt")
+    nearest = trajectory_metrics(est, gt, max_diff_s=0.01)
+    interp = trajectory_metrics(est, gt)
+    assert 0.0 < nearest["ate_rmse_se3_m"] < 0.05
+    assert interp["ate_rmse_se3_m"] == pytest.approx(nearest["ate_rmse_se3_m"], rel=0.05)
+    assert nearest["ate_rmse_se3_m"] <= nearest["ate_rmse_m"]
+
+
+def test_anchoring_removes_start_offset_and_yaw() -> None:
+    gt = _line()
+    # the estimate lives in another frame: rotated by 30 deg and shifted, but moves exactly like gt
+    R = rot_from_euler(0.0, 0.0, np.radians(30.0))
+    p = (R @ gt.positions_m.T).T + [5.0, -3.0, 0.2]
+    est = Trajectory(gt.t_ns, p, np.tile(quat_wxyz_from_rot(R), (len(gt), 1)))
+    m = trajectory_metrics(est, gt)
+    assert m["ate_rmse_m"] < 1e-9 and m["final_position_error_m"] < 1e-9 and m["max_jump_m"] < 1e-9
+    assert m["path_length_m"] == pytest.approx(2.0)
+
+
+def test_known_scale_drift_and_jump() -> None:
+    gt = _line()
+    p = gt.positions_m.copy()
+    p[:, 1] *= 1.05  # 5 % scale error: 0.1 m at the end of 2 m
+    p[60:, 0] += 0.03  # one 3 cm sideways jump between outputs 59 and 60
+    est = Trajectory(gt.t_ns, p, gt.quats_wxyz)
+    m = trajectory_metrics(est, gt)
+    final = float(np.hypot(0.1, 0.03))
+    assert m["final_position_error_m"] == pytest.approx(final, abs=1e-9)
+    assert m["drift_percent"] == pytest.approx(100 * final / 2.0, abs=1e-7)
+    assert m["max_jump_m"] == pytest.approx(np.hypot(0.03, 0.05 * 0.02), abs=1e-9)
+    err = np.hypot(0.05 * gt.positions_m[:, 1], np.where(np.arange(len(gt)) >= 60, 0.03, 0.0))
+    assert m["ate_rmse_m"] == pytest.approx(float(np.sqrt(np.mean(err**2))), abs=1e-9)
+    assert m["ate_rmse_se3_m"] < m["ate_rmse_m"]
+
+
+def test_interpolation_at_other_stamps() -> None:
+    gt = _line(n=201, dt_ns=10_000_000)
+    est_t = np.arange(5, 1995, 33) * 1_000_000
+    est = interpolate(gt, est_t)
+    np.testing.assert_allclose(est.positions_m[:, 1], est_t / 1e9, atol=1e-12)
+    m = trajectory_metrics(est, gt)
+    assert m["ate_rmse_m"] < 1e-12 and m["poses_compared"] == len(est_t)
+    with pytest.raises(FgslamError, match="do not overlap"):
+        trajectory_metrics(Trajectory(gt.t_ns + 10**12, gt.positions_m, gt.quats_wxyz), gt)
