@@ -1,0 +1,121 @@
+"""Navdata odometry: body velocities and attitude integrated between two states into a relative pose.
+
+Between state i (time t_i) and state j, each navdata sample k contributes its body-frame (FLU) velocity,
+rotated into the frame of state i with the AHRS attitude (``R_i^T R_k``, so only the *change* of the drifting
+yaw is used), times its interval. The relative rotation is ``R_i^T R_j`` from the AHRS. The result is a
+``BetweenFactorPose3`` whose covariance grows with the interval T:
+
+* translation (per body axis): ``sigma^2 = q_v * T + (b * T)^2`` — white velocity noise (density ``q_v``,
+  m^2/s) plus an unknown velocity bias of size ``b`` (m/s) over the interval, floored at ``min_sigma_m``;
+* rotation: yaw ``sigma = yaw_rate_sigma_radps * T`` (gyro drift), roll/pitch ``tilt_sigma_rad`` (the
+  attitude factor constrains them absolutely).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import gtsam
+import numpy as np
+
+from fgslam.factors.noise import diagonal, pose_sigmas, robust
+from fgslam.geometry import rot_from_euler
+
+
+@dataclass(frozen=True)
+class NavdataNoiseConfig:
+    """Noise of navdata odometry, SI units (see the module docstring for how each enters)."""
+
+    vel_noise_density_m2ps: float = 0.025**2 * 0.15
+    vel_bias_x_mps: float = 0.01
+    vel_bias_y_mps: float = 0.06
+    vel_bias_z_mps: float = 0.02
+    yaw_rate_sigma_radps: float = 0.01
+    tilt_sigma_rad: float = 0.01
+    min_sigma_m: float = 1e-3
+    min_sigma_rad: float = 1e-4
+    robust_kernel: str = "none"
+    robust_k: float = 3.0
+
+
+class NavdataIntegrator:
+    """Accumulates navdata samples since an anchor state into a relative pose and its sigmas."""
+
+    def __init__(self, noise: NavdataNoiseConfig | None = None) -> None:
+        self.noise = noise or NavdataNoiseConfig()
+        self._R_i = np.eye(3)
+        self._R_last = np.eye(3)
+        self._p = np.zeros(3)
+        self._t0_ns: int | None = None
+        self._t_last_ns: int | None = None
+        self._v_last = np.zeros(3)
+        self.samples = 0
+
+    def reset(self, t_ns: int, roll_rad: float, pitch_rad: float, yaw_rad: float) -> None:
+        """Start a new interval at state time ``t_ns`` with the AHRS attitude there."""
+        self._R_i = rot_from_euler(roll_rad, pitch_rad, yaw_rad)
+        self._R_last = self._R_i
+        self._p = np.zeros(3)
+        self._t0_ns = self._t_last_ns = int(t_ns)
+        self.samples = 0
+
+    @property
+    def started(self) -> bool:
+        return self._t0_ns is not None
+
+    @property
+    def duration_s(self) -> float:
+        if self._t0_ns is None or self._t_last_ns is None:
+            return 0.0
+        return (self._t_last_ns - self._t0_ns) / 1e9
+
+    def add(self, t_ns: int, vx_mps: float, vy_mps: float, vz_mps: float, roll_rad: float, pitch_rad: float,
+            yaw_rad: float) -> None:
+        """Add one navdata sample (zero-order hold of its velocity back to the previous sample)."""
+        if self._t_last_ns is None:
+            raise RuntimeError("NavdataIntegrator.add before reset")
+        t_ns = int(t_ns)
+        if t_ns <= self._t_last_ns:
+            raise ValueError(f"navdata time {t_ns} does not increase (last {self._t_last_ns})")
+        dt = (t_ns - self._t_last_ns) / 1e9
+        R_k = rot_from_euler(roll_rad, pitch_rad, yaw_rad)
+        v_i = self._R_i.T @ R_k @ np.array([vx_mps, vy_mps, vz_mps])
+        self._p += v_i * dt
+        self._R_last = R_k
+        self._t_last_ns = t_ns
+        self.samples += 1
+
+    def extend_to(self, t_ns: int) -> None:
+        """Hold the last velocity up to ``t_ns`` (a state between two navdata samples)."""
+        if self._t_last_ns is None or t_ns <= self._t_last_ns:
+            return
+        self._t_last_ns = int(t_ns)
+
+    def delta(self) -> gtsam.Pose3:
+        """Relative pose ``T_i_j`` of the interval so far."""
+        return gtsam.Pose3(gtsam.Rot3(self._R_i.T @ self._R_last), self._p.copy())
+
+    def sigmas(self) -> np.ndarray:
+        """Pose3 sigmas ``[rot, trans]`` of :meth:`delta`."""
+        n = self.noise
+        T = max(self.duration_s, 1e-3)
+        bias = np.array([n.vel_bias_x_mps, n.vel_bias_y_mps, n.vel_bias_z_mps])
+        trans = np.sqrt(n.vel_noise_density_m2ps * T + (bias * T) ** 2)
+        trans = np.maximum(trans, n.min_sigma_m)
+        rot = np.array([n.tilt_sigma_rad, n.tilt_sigma_rad, max(n.yaw_rate_sigma_radps * T, n.min_sigma_rad)])
+        return pose_sigmas(np.maximum(rot, n.min_sigma_rad), trans)
+
+    def factor(self, key_i: int, key_j: int) -> gtsam.BetweenFactorPose3:
+        """The odometry factor between ``key_i`` (the anchor) and ``key_j`` (now)."""
+        return navdata_odometry_factor(key_i, key_j, self.delta(), self.sigmas(), self.noise.robust_kernel,
+                                       self.noise.robust_k)
+
+
+def navdata_odometry_factor(key_i: int, key_j: int, T_i_j: gtsam.Pose3, sigmas: np.ndarray,
+                            kernel: str | None = None, k: float | None = None) -> gtsam.BetweenFactorPose3:
+    """``BetweenFactorPose3`` from a relative pose and Pose3 sigmas ``[rot (rad), trans (m)]``."""
+    s = np.asarray(sigmas, dtype=float)
+    if s.shape != (6,) or not all(math.isfinite(v) for v in s):
+        raise ValueError(f"odometry sigmas must be 6 finite values, got {s}")
+    return gtsam.BetweenFactorPose3(key_i, key_j, T_i_j, robust(diagonal(s), kernel, k))

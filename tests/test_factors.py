@@ -1,0 +1,147 @@
+"""Every factor: zero error at the truth, Jacobians equal to numerical derivatives."""
+
+from __future__ import annotations
+
+import gtsam
+import numpy as np
+import pytest
+
+from fgslam.factors.altitude import altitude_factor, sonar_height_m
+from fgslam.factors.attitude import attitude_factor
+from fgslam.factors.keys import X
+from fgslam.factors.navdata import NavdataIntegrator, NavdataNoiseConfig, navdata_odometry_factor
+from fgslam.factors.noise import pose_sigmas, robust
+from fgslam.geometry import euler_from_rot, rot_from_euler
+
+
+def numerical_jacobians(factor: gtsam.NonlinearFactor, values: gtsam.Values, eps: float = 1e-6) -> list[np.ndarray]:
+    """Central differences of the whitened error over each Pose3 key's tangent space."""
+    out = []
+    for key in factor.keys():
+        pose = values.atPose3(key)
+        cols = []
+        for d in range(6):
+            delta = np.zeros(6)
+            delta[d] = eps
+            vp, vm = gtsam.Values(values), gtsam.Values(values)
+            vp.update(key, pose.retract(delta))
+            vm.update(key, pose.retract(-delta))
+            cols.append((factor.whitenedError(vp) - factor.whitenedError(vm)) / (2 * eps))
+        out.append(np.column_stack(cols))
+    return out
+
+
+def check_jacobians(factor: gtsam.NonlinearFactor, values: gtsam.Values) -> None:
+    lin = factor.linearize(values)
+    A, _ = lin.jacobian()
+    num = np.hstack(numerical_jacobians(factor, values))
+    np.testing.assert_allclose(A, num, atol=1e-5, rtol=1e-4)
+
+
+def random_pose(rng: np.random.Generator) -> gtsam.Pose3:
+    R = rot_from_euler(*rng.uniform([-0.3, -0.3, -np.pi], [0.3, 0.3, np.pi]))
+    return gtsam.Pose3(gtsam.Rot3(R), rng.uniform(-2, 2, size=3))
+
+
+def test_pose_sigmas_order_is_rotation_then_translation():
+    np.testing.assert_allclose(pose_sigmas(0.1, [1, 2, 3]), [0.1, 0.1, 0.1, 1, 2, 3])
+
+
+def test_altitude_factor_zero_at_truth_and_jacobians():
+    rng = np.random.default_rng(0)
+    for _ in range(5):
+        pose = random_pose(rng)
+        v = gtsam.Values()
+        v.insert(X(0), pose)
+        f = altitude_factor(X(0), float(pose.translation()[2]), 0.02, kernel=None)
+        assert f.error(v) == pytest.approx(0.0, abs=1e-12)
+        f_off = altitude_factor(X(0), float(pose.translation()[2]) + 0.1, 0.02, kernel=None)
+        assert f_off.error(v) == pytest.approx(0.5 * (0.1 / 0.02) ** 2, rel=1e-9)
+        check_jacobians(f_off, v)
+    assert sonar_height_m(1.0, 0.0, 0.0) == 1.0
+    assert sonar_height_m(1.0, 0.1, 0.2) == pytest.approx(np.cos(0.1) * np.cos(0.2))
+    with pytest.raises(ValueError):
+        altitude_factor(X(0), float("nan"), 0.02)
+
+
+def test_altitude_factor_robust_down_weights_outlier():
+    v = gtsam.Values()
+    v.insert(X(0), gtsam.Pose3(gtsam.Rot3(), np.array([0, 0, 1.0])))
+    plain = altitude_factor(X(0), 0.6, 0.02, kernel=None)
+    huber = altitude_factor(X(0), 0.6, 0.02, kernel="huber", k=1.345)
+    assert huber.error(v) < 0.2 * plain.error(v)
+
+
+def test_attitude_factor_zero_at_truth_any_yaw_and_jacobians():
+    rng = np.random.default_rng(1)
+    for _ in range(5):
+        pose = random_pose(rng)
+        roll, pitch, _ = euler_from_rot(pose.rotation().matrix())
+        v = gtsam.Values()
+        v.insert(X(1), pose)
+        f = attitude_factor(X(1), roll, pitch, 0.01)
+        assert f.error(v) == pytest.approx(0.0, abs=1e-12)
+        # yaw is free: rotating the pose about world z changes nothing
+        R_yawed = rot_from_euler(0, 0, 0.7) @ pose.rotation().matrix()
+        v2 = gtsam.Values()
+        v2.insert(X(1), gtsam.Pose3(gtsam.Rot3(R_yawed), pose.translation()))
+        assert f.error(v2) == pytest.approx(0.0, abs=1e-10)
+        f_off = attitude_factor(X(1), roll + 0.02, pitch - 0.01, 0.01)
+        assert f_off.error(v) > 1.0
+        check_jacobians(f_off, v)
+
+
+def test_navdata_integrator_recovers_relative_pose_and_grows_sigma():
+    T = 1.0
+    n = 200
+    yaw0 = 0.4
+    v_world = np.array([0.3, -0.2, 0.05])
+    wz = 0.2
+    integ = NavdataIntegrator(NavdataNoiseConfig())
+    integ.reset(0, 0.0, 0.0, yaw0)
+    p = np.zeros(3)
+    for k in range(1, n + 1):
+        t = k * T / n
+        yaw = yaw0 + wz * t
+        v_body = rot_from_euler(0, 0, yaw).T @ v_world
+        integ.add(int(t * 1e9), *v_body, 0.0, 0.0, yaw)
+        p += v_world * (T / n)
+    delta = integ.delta()
+    R0 = rot_from_euler(0, 0, yaw0)
+    np.testing.assert_allclose(delta.translation(), R0.T @ p, atol=1e-9)
+    np.testing.assert_allclose(euler_from_rot(delta.rotation().matrix())[2], wz * T, atol=1e-9)
+    s1 = integ.sigmas()
+    assert integ.duration_s == pytest.approx(1.0)
+    integ.extend_to(int(2e9))
+    s2 = integ.sigmas()
+    assert np.all(s2[3:] > s1[3:]) and s2[2] > s1[2]
+    assert s1[4] > s1[3]  # the y bias is larger than the x bias
+
+
+def test_navdata_factor_zero_at_truth_and_jacobians():
+    rng = np.random.default_rng(2)
+    a, b = random_pose(rng), random_pose(rng)
+    v = gtsam.Values()
+    v.insert(X(0), a)
+    v.insert(X(1), b)
+    f = navdata_odometry_factor(X(0), X(1), a.between(b), pose_sigmas(0.01, 0.02))
+    assert f.error(v) == pytest.approx(0.0, abs=1e-12)
+    noisy = a.between(b).compose(gtsam.Pose3(gtsam.Rot3.Rz(0.01), np.array([0.01, -0.02, 0.0])))
+    f2 = navdata_odometry_factor(X(0), X(1), noisy, pose_sigmas(0.01, 0.02))
+    check_jacobians(f2, v)
+    with pytest.raises(ValueError):
+        navdata_odometry_factor(X(0), X(1), noisy, np.array([1.0, 2.0]))
+
+
+def test_integrator_rejects_non_increasing_time():
+    integ = NavdataIntegrator()
+    integ.reset(100, 0, 0, 0)
+    with pytest.raises(ValueError, match="does not increase"):
+        integ.add(100, 0, 0, 0, 0, 0, 0)
+
+
+def test_unknown_kernel_is_a_config_error():
+    from fgslam.errors import ConfigError
+
+    with pytest.raises(ConfigError, match="kernel"):
+        robust(gtsam.noiseModel.Isotropic.Sigma(1, 1.0), "welsh2", 1.0)
