@@ -23,6 +23,7 @@ from typing import Any, TypeVar
 import yaml
 
 from fgslam.errors import ConfigError
+from fgslam.frontend.config import FrontendConfig
 from fgslam.sim.render import RenderConfig
 from fgslam.sim.sensors import SensorModelConfig
 
@@ -70,6 +71,7 @@ class Config:
     """The whole configuration. Sections are added by the parts that own them."""
 
     sim: SimConfig = field(default_factory=SimConfig)
+    frontend: FrontendConfig = field(default_factory=FrontendConfig)
 
 
 def _type_name(tp: Any) -> str:

@@ -44,6 +44,10 @@ class ScenarioError(FgslamError):
     """An unknown scenario name or an invalid scenario/trajectory request."""
 
 
+class FrontendError(FgslamError):
+    """Bad input to the visual front-end: an image of the wrong size or type, a bad calibration file."""
+
+
 class DriverError(FgslamError):
     """A vehicle driver cannot connect, lost its link, or was given bad options."""
 

@@ -1,0 +1,70 @@
+"""Settings of the visual front-end (the ``frontend`` section of :class:`fgslam.config.Config`)."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+from fgslam.errors import ConfigError
+
+
+@dataclass(frozen=True)
+class FrontendConfig:
+    """Front-end settings; pixel thresholds are in undistorted pixels, angles in degrees, times in seconds.
+
+    Detection: ``features`` (``orb`` or ``sift``) finds at most ``max_features`` corners, bucketed on a
+    ``grid_cols`` x ``grid_rows`` grid, and is run only when fewer than ``min_tracks`` features survive
+    tracking (the thesis's 4.2.3 scheme). Tracking: pyramidal Lucas-Kanade (``klt_window_px``,
+    ``klt_levels``) with a forward-backward check (``fb_max_px``). Keyframes: see :mod:`fgslam.frontend.keyframes`.
+    Landmarks: triangulated when the rays of a track span ``min_parallax_deg``, otherwise the ray meets the
+    floor plane ``altitude_m`` below the body. PnP: AP3P sampling in RANSAC (``pnp_reproj_px``), then
+    Levenberg-Marquardt refinement on the inliers; a pose needs ``pnp_min_inliers``.
+    """
+
+    features: str = "orb"
+    max_features: int = 300
+    min_tracks: int = 150
+    grid_cols: int = 8
+    grid_rows: int = 5
+    min_distance_px: float = 12.0
+    fast_threshold: int = 12
+    klt_window_px: int = 21
+    klt_levels: int = 3
+    fb_max_px: float = 1.0
+    kf_min_tracked_ratio: float = 0.6
+    kf_parallax_px: float = 40.0
+    kf_max_interval_s: float = 1.0
+    kf_min_interval_s: float = 0.1
+    min_parallax_deg: float = 5.0
+    max_reproj_triangulation_px: float = 2.0
+    pnp_reproj_px: float = 2.0
+    pnp_min_inliers: int = 12
+    pnp_ransac_iterations: int = 100
+    lost_min_tracks: int = 15
+    match_max_hamming: int = 64
+    match_ratio: float = 0.8
+    reacquire_radius_px: float = 20.0
+    loop_min_age_s: float = 5.0
+    loop_min_visible: int = 30
+    loop_max_candidates: int = 3
+    target_min_matches: int = 12
+    target_margin_px: float = 12.0
+    target_hold_frames: int = 5
+    target_detect_features: int = 1500
+    floor_z_m: float = 0.0
+
+    def __post_init__(self) -> None:
+        if self.features not in ("orb", "sift"):
+            raise ConfigError(f"frontend.features: must be 'orb' or 'sift', got {self.features!r}")
+        positive = ("max_features", "grid_cols", "grid_rows", "klt_levels", "pnp_min_inliers",
+                    "pnp_ransac_iterations", "klt_window_px", "target_min_matches")
+        for name in positive:
+            if getattr(self, name) <= 0:
+                raise ConfigError(f"frontend.{name}: must be positive, got {getattr(self, name)}")
+        if not 0 <= self.min_tracks <= self.max_features:
+            raise ConfigError(f"frontend.min_tracks: must be in 0..max_features, got {self.min_tracks}")
+        if not 0.0 < self.kf_min_tracked_ratio <= 1.0:
+            raise ConfigError(f"frontend.kf_min_tracked_ratio: must be in (0, 1], got {self.kf_min_tracked_ratio}")
+        if self.klt_window_px % 2 == 0:
+            raise ConfigError(f"frontend.klt_window_px: must be odd, got {self.klt_window_px}")
+        if not 0.0 < self.match_ratio <= 1.0:
+            raise ConfigError(f"frontend.match_ratio: must be in (0, 1], got {self.match_ratio}")
