@@ -23,6 +23,7 @@ Landmark ids are stable integers, never reused. The camera pose is ``T_world_cam
 
 from __future__ import annotations
 
+import dataclasses
 import enum
 import time
 from dataclasses import dataclass, field
@@ -150,8 +151,8 @@ class Frontend:
         self.extractor = FeatureExtractor(cfg.features, cfg)
         self.klt = KltTracker(cfg.klt_window_px, cfg.klt_levels, cfg.fb_max_px)
         self.policy = KeyframePolicy(cfg)
-        self.target = (TargetDetector(target_image, FeatureExtractor(cfg.features, cfg), cfg.target_min_matches,
-                                      cfg.match_ratio) if target_image is not None else None)
+        self.target = (TargetDetector(target_image, cfg.features, cfg.target_min_matches,
+                                      n_features=cfg.target_detect_features) if target_image is not None else None)
         desc_dim = 32 if self.extractor.binary else 128
         self._desc_dtype = np.uint8 if self.extractor.binary else np.float32
         # Active tracks (parallel arrays).
@@ -201,6 +202,7 @@ class Frontend:
         # 1. KLT from the previous frame (a blank frame loses every track).
         blank = float(gray.std()) < _BLANK_STD_DN
         n_carried = 0
+        prev_gray = self._prev_gray
         if self._prev_gray is not None and len(self._ids):
             if blank:
                 self._keep(np.zeros(len(self._ids), bool))
@@ -216,8 +218,7 @@ class Frontend:
         target_det = None
         target_poly = None
         if self.target is not None and not blank:
-            frame_feats = self.extractor.detect(gray, cfg.target_detect_features)
-            target_det, target_poly = self._detect_target(frame_feats)
+            target_det, target_poly = self._detect_target(prev_gray, gray)
 
         # 3. Visual pose from the tracked landmarks.
         pose = self._pnp_tracked()
@@ -241,6 +242,11 @@ class Frontend:
         if state is TrackingState.LOST and self._state is not TrackingState.LOST:
             self._lost_since_id = self._next_id
         T_cam = pose.T_world_cam if pose is not None else T_pred_cam
+
+        if target_det is not None and T_cam is not None and self.target is not None:
+            plane_z = (T_cam @ self.T_cam_body)[2, 3] - alt if alt is not None else cfg.floor_z_m
+            target_det = dataclasses.replace(
+                target_det, pose_floor=self.target.floor_pose(target_det.H_img_target, self.camera, T_cam, plane_z))
 
         # 5. Re-detect below the threshold; re-acquire map landmarks by descriptor.
         n_new = 0
@@ -364,14 +370,14 @@ class Frontend:
         return Features(feats.uv_px[keep], feats.response[keep],
                         None if feats.descriptors is None else feats.descriptors[keep])
 
-    def _detect_target(self, feats: Features) -> tuple[TargetDetection | None, np.ndarray | None]:
+    def _detect_target(self, prev_gray: np.ndarray | None,
+                       gray: np.ndarray) -> tuple[TargetDetection | None, np.ndarray | None]:
         assert self.target is not None
         cfg = self.config
-        found = self.target.detect(feats)
+        found = self.target.update(prev_gray, gray)
         if found is not None:
-            H, counts, n_in = found
-            corners = self.target.corners(H)
-            det = TargetDetection(corners, H, int(counts[1]), n_in, 0, None)
+            H, n_matches, n_in, by_klt = found
+            det = TargetDetection(self.target.corners(H), H, n_matches, n_in, 0, None, held=by_klt)
             self._target_age = 0
         elif self._target_last is not None and self._target_age < cfg.target_hold_frames:
             self._target_age += 1
@@ -381,9 +387,10 @@ class Frontend:
             self._target_last = None
             return None, None
         inside = points_in_polygon(self._uv, det.corners_px, cfg.target_margin_px)
+        removed = self._uv[inside].astype(float)
         self._keep(~inside)
         det = TargetDetection(det.corners_px, det.H_img_target, det.n_matches, det.n_inliers, int(inside.sum()),
-                              None, det.held)
+                              None, det.held, removed)
         self._target_last = det
         return det, det.corners_px
 
