@@ -16,9 +16,16 @@ def _log_driver(path: str | Path, **kwargs: Any) -> Driver:
     return LogReader(path, **kwargs)
 
 
+def _mavlink_driver(connection: str = "udpin:0.0.0.0:14550", **kwargs: Any) -> Driver:
+    from fgslam.drivers.mavlink import open_mavlink
+
+    return open_mavlink(connection, **kwargs)
+
+
 # name -> factory. Readers of datasets and live drivers register here as they are added.
 DRIVERS: dict[str, Callable[..., Driver]] = {
     "log": _log_driver,
+    "mavlink": _mavlink_driver,
 }
 
 
