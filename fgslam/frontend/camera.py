@@ -84,7 +84,8 @@ class CameraModel:
             if row[0].endswith(":"):
                 row = row[1:]
             P = np.asarray([float(v) for v in row], dtype=float).reshape(3, 4)
-            return cls(CameraIntrinsics(int(width), int(height), P[0, 0], P[1, 1], P[0, 2], P[1, 2],
+            return cls(CameraIntrinsics(int(width), int(height), float(P[0, 0]), float(P[1, 1]), float(P[0, 2]),
+                                        float(P[1, 2]),
                                         rate_hz=rate_hz))
         except (IndexError, ValueError) as exc:
             raise FrontendError(f"{p}: not a KITTI calib.txt (camera {camera}: {exc})") from exc
