@@ -16,6 +16,12 @@ def _log_driver(path: str | Path, **kwargs: Any) -> Driver:
     return LogReader(path, **kwargs)
 
 
+def _ardrone_driver(**kwargs: Any) -> Driver:
+    from fgslam.drivers.ardrone.driver import ArdroneDriver
+
+    return ArdroneDriver(**kwargs)
+
+
 def _mavlink_driver(connection: str = "udpin:0.0.0.0:14550", **kwargs: Any) -> Driver:
     from fgslam.drivers.mavlink import open_mavlink
 
@@ -26,6 +32,7 @@ def _mavlink_driver(connection: str = "udpin:0.0.0.0:14550", **kwargs: Any) -> D
 DRIVERS: dict[str, Callable[..., Driver]] = {
     "log": _log_driver,
     "mavlink": _mavlink_driver,
+    "ardrone": _ardrone_driver,
 }
 
 

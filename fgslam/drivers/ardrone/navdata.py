@@ -326,7 +326,7 @@ def _pack_option(tag: int, values: Mapping[str, Any]) -> bytes:
     layout = OPTION_LAYOUTS[tag]
     flat: list[Any] = []
     for name, code, count in layout.fields:
-        v = values.get(name, 0)
+        v = values.get(name, 0 if count == 1 else [0] * count)
         items = list(v) if count > 1 else [v]
         if len(items) != count:
             raise NavdataOptionError(f"option {layout.name}: field {name} needs {count} values, got {len(items)}")

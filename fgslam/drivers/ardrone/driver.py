@@ -1,0 +1,458 @@
+"""``ArdroneDriver``: a Parrot AR.Drone 2.0 (or the ``fake-drone`` peer) as a :class:`~fgslam.drivers.base.Driver`.
+
+Links (ports configurable; the drone uses 5554 navdata, 5555 video, 5556 AT at 192.168.1.1):
+
+* navdata, UDP: the driver sends ``01 00 00 00`` to the navdata port; the drone answers in bootstrap mode; the
+  driver then sends ``AT*CONFIG general:navdata_demo FALSE`` (and the full option mask) and ``AT*CTRL 5`` and
+  the drone streams every option at 200 Hz. Datagrams are checksum-verified, stale/duplicate sequence numbers
+  dropped; after ``navdata_timeout_s`` of silence the driver re-sends the trigger (reconnect) and re-configures.
+* AT, UDP: a sender thread sends queued commands, repeats the current PCMD and sends COMWDG every
+  ``at_period_s`` (30 ms, the SDK's cadence). :meth:`takeoff`, :meth:`land`, :meth:`emergency`,
+  :meth:`move`, :meth:`flat_trim`, :meth:`set_camera` queue commands.
+* video, TCP: PaVE frames, decoded with PyAV; reconnects on a dropped connection.
+
+Time: navdata times come from the time option (drone clock, unwrapped across its 2048 s wrap) mapped to the host
+clock with a lower-envelope offset (minimum of receive time minus drone time, allowed to grow 100 ppm for clock
+drift). PaVE timestamps (ms, same drone clock) are aligned with the latest navdata drone time and mapped with the
+same offset, so frames land on the navdata clock. ``stream()`` merges all measurements in time order through a
+``reorder_s`` buffer. See :mod:`.navdata` for units and frames.
+"""
+
+from __future__ import annotations
+
+import heapq
+import itertools
+import queue
+import socket
+import threading
+import time
+from collections import Counter
+from collections.abc import Iterator
+from dataclasses import dataclass, field, fields
+from typing import Any
+
+from fgslam.drivers.ardrone.at import AT_PERIOD_S, VIDEO_CHANNEL_BOTTOM, VIDEO_CHANNEL_FRONT, AtEncoder
+from fgslam.drivers.ardrone.navdata import (
+    SequenceFilter,
+    decode_navdata,
+    navdata_time_to_s,
+    packet_measurements,
+)
+from fgslam.drivers.ardrone.pave import H264Decoder, PaveDeframer
+from fgslam.errors import DriverError, NavdataError
+from fgslam.types import CameraFrame, Measurement, Sensor, Trajectory
+
+NAVDATA_TRIGGER = b"\x01\x00\x00\x00"
+NAVDATA_FULL_MASK = (1 << 28) - 1
+DRONE_WRAP_NS = 2048 * 1_000_000_000
+CLOCK_DRIFT_ALLOWANCE = 1e-4
+
+
+@dataclass(frozen=True)
+class ArdroneConfig:
+    """Connection settings; ports default to the drone's (navdata 5554, video 5555, AT 5556)."""
+
+    host: str = "192.168.1.1"
+    navdata_port: int = 5554
+    video_port: int = 5555
+    at_port: int = 5556
+    video: bool = True
+    navdata_demo: bool = False
+    video_channel: str | None = None  # "front" / "bottom" / None (leave as is)
+    connect_timeout_s: float = 5.0
+    navdata_timeout_s: float = 0.5
+    at_period_s: float = AT_PERIOD_S
+    reorder_s: float = 0.15
+    queue_size: int = 20000
+
+    @classmethod
+    def from_kwargs(cls, **kwargs: Any) -> ArdroneConfig:
+        """Config from driver options; ``port_base`` sets navdata/video/AT to base, base+1, base+2."""
+        kw = dict(kwargs)
+        base = kw.pop("port_base", None)
+        if base is not None:
+            base = int(base)
+            kw.setdefault("navdata_port", base)
+            kw.setdefault("video_port", base + 1)
+            kw.setdefault("at_port", base + 2)
+        known = {f.name: f for f in fields(cls)}
+        unknown = sorted(set(kw) - set(known))
+        if unknown:
+            raise DriverError(f"ardrone driver: unknown options {unknown} (known: port_base, {', '.join(known)})")
+        try:
+            for k in ("navdata_port", "video_port", "at_port", "queue_size"):
+                if k in kw:
+                    kw[k] = int(kw[k])
+            for k in ("connect_timeout_s", "navdata_timeout_s", "at_period_s", "reorder_s"):
+                if k in kw:
+                    kw[k] = float(kw[k])
+            for k in ("video", "navdata_demo"):
+                if k in kw and isinstance(kw[k], str):
+                    kw[k] = kw[k].lower() in ("1", "true", "yes", "on")
+        except ValueError as exc:
+            raise DriverError(f"ardrone driver: bad option value ({exc})") from exc
+        if kw.get("video_channel") not in (None, "front", "bottom"):
+            raise DriverError(f"ardrone driver: video_channel must be front or bottom, got {kw['video_channel']!r}")
+        return cls(**kw)
+
+
+@dataclass
+class _ClockMap:
+    """Drone clock (unwrapped ns) -> host ns, lower-envelope offset with a drift allowance."""
+
+    offset_ns: int | None = None
+    last_drone_ns: int | None = None
+    last_raw_ns: int | None = None
+    wraps: int = 0
+
+    def unwrap(self, raw_ns: int) -> int:
+        if self.last_raw_ns is not None and raw_ns < self.last_raw_ns - DRONE_WRAP_NS // 2:
+            self.wraps += 1
+        self.last_raw_ns = raw_ns
+        return self.wraps * DRONE_WRAP_NS + raw_ns
+
+    def update(self, drone_ns: int, host_ns: int) -> int:
+        cand = host_ns - drone_ns
+        if self.offset_ns is None or self.last_drone_ns is None:
+            self.offset_ns = cand
+        else:
+            grown = self.offset_ns + int(max(0, drone_ns - self.last_drone_ns) * CLOCK_DRIFT_ALLOWANCE)
+            self.offset_ns = min(grown, cand)
+        self.last_drone_ns = drone_ns
+        return drone_ns + self.offset_ns
+
+    def reset(self) -> None:
+        self.offset_ns = None
+        self.last_drone_ns = None
+        self.last_raw_ns = None
+        self.wraps = 0
+
+
+@dataclass
+class DriverStats:
+    """Counters of one driver session."""
+
+    navdata_datagrams: int = 0
+    navdata_packets: int = 0
+    navdata_dropped_sequence: int = 0
+    navdata_errors: Counter[str] = field(default_factory=Counter)
+    reconnects: int = 0
+    at_commands: int = 0
+    video_frames: int = 0
+    video_pictures: int = 0
+    video_undecodable: int = 0
+    video_connects: int = 0
+    last_drone_state: int = 0
+    last_sequence: int = 0
+
+    def to_json(self) -> dict[str, Any]:
+        d = {f.name: getattr(self, f.name) for f in fields(self)}
+        d["navdata_errors"] = dict(self.navdata_errors)
+        return d
+
+
+class ArdroneDriver:
+    """AR.Drone 2.0 driver: ``with ArdroneDriver(host="127.0.0.1") as d: for m in d.stream(): ...``.
+
+    Yields NAVDATA (body FLU velocities, attitude, altitude estimate, battery %, control state), ATTITUDE,
+    ALTITUDE (raw sonar range), IMU (phys measures) and CAMERA (BGR frames) measurements.
+    """
+
+    name = "ardrone"
+
+    def __init__(self, config: ArdroneConfig | None = None, **kwargs: Any) -> None:
+        self.config = config if config is not None else ArdroneConfig.from_kwargs(**kwargs)
+        self.stats = DriverStats()
+        self._host_mono0 = time.monotonic_ns()
+        self._host_wall0 = time.time_ns()
+        self._queue: queue.Queue[Measurement] = queue.Queue(self.config.queue_size)
+        self._stop = threading.Event()
+        self._first_navdata = threading.Event()
+        self._configured = threading.Event()
+        self._threads: list[threading.Thread] = []
+        self._lock = threading.Lock()
+        self._at = AtEncoder()
+        self._at_pending: list[bytes] = []
+        self._pcmd: tuple[float, float, float, float] | None = None
+        self._clock = _ClockMap()
+        self._last_nav_raw_ns: int | None = None
+        self._last_nav_drone_ns: int | None = None
+        self._last_t: dict[Sensor, int] = {}
+        self._nav_sock: socket.socket | None = None
+        self._at_sock: socket.socket | None = None
+        self._open = False
+
+    # --- Driver protocol -------------------------------------------------------------------------------------
+    def open(self) -> None:
+        """Start the links and wait for the first navdata (``DriverError`` after ``connect_timeout_s``)."""
+        if self._open:
+            return
+        cfg = self.config
+        try:
+            self._nav_sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+            self._nav_sock.settimeout(0.05)
+            self._at_sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+            self._nav_sock.connect((cfg.host, cfg.navdata_port))
+            self._at_sock.connect((cfg.host, cfg.at_port))
+        except OSError as exc:
+            self._close_sockets()
+            raise DriverError(f"ardrone: cannot open UDP links to {cfg.host}: {exc}") from exc
+        self._stop.clear()
+        self._open = True
+        targets = [self._navdata_loop, self._at_loop] + ([self._video_loop] if cfg.video else [])
+        self._threads = [threading.Thread(target=t, name=f"ardrone-{t.__name__}", daemon=True) for t in targets]
+        for t in self._threads:
+            t.start()
+        if not self._first_navdata.wait(cfg.connect_timeout_s):
+            self.close()
+            raise DriverError(f"ardrone: no navdata from {cfg.host}:{cfg.navdata_port} within "
+                              f"{cfg.connect_timeout_s:g} s (is the drone on and this host on its Wi-Fi?)")
+
+    def close(self) -> None:
+        """Stop the threads and close the sockets (idempotent)."""
+        self._stop.set()
+        for t in self._threads:
+            t.join(timeout=2.0)
+        self._threads = []
+        self._close_sockets()
+        self._open = False
+
+    def _close_sockets(self) -> None:
+        for s in (self._nav_sock, self._at_sock):
+            if s is not None:
+                s.close()
+        self._nav_sock = self._at_sock = None
+
+    def __enter__(self) -> ArdroneDriver:
+        self.open()
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+    def stream(self) -> Iterator[Measurement]:
+        """Measurements in time order until :meth:`close` (a ``reorder_s`` buffer merges the links)."""
+        if not self._open:
+            self.open()
+        heap: list[tuple[int, int, Measurement]] = []
+        tie = itertools.count()
+        delay_ns = int(self.config.reorder_s * 1e9)
+        while True:
+            stopped = self._stop.is_set()
+            try:
+                m = self._queue.get(timeout=0.02)
+                heapq.heappush(heap, (m.t_ns, next(tie), m))
+                while True:
+                    m = self._queue.get_nowait()
+                    heapq.heappush(heap, (m.t_ns, next(tie), m))
+            except queue.Empty:
+                pass
+            horizon = self.host_ns() - delay_ns
+            while heap and (stopped or heap[0][0] <= horizon):
+                yield heapq.heappop(heap)[2]
+            if stopped and self._queue.empty():
+                return
+
+    def ground_truth(self) -> Trajectory | None:
+        return None
+
+    def send_pose(self, *args: object, **kwargs: object) -> None:
+        """The AR.Drone takes no external pose; nothing is sent."""
+        return None
+
+    # --- commands --------------------------------------------------------------------------------------------
+    def takeoff(self) -> None:
+        with self._lock:
+            self._at_pending.append(self._at.takeoff())
+
+    def land(self) -> None:
+        with self._lock:
+            self._pcmd = None
+            self._at_pending.append(self._at.land())
+
+    def emergency(self) -> None:
+        with self._lock:
+            self._at_pending.append(self._at.emergency())
+
+    def flat_trim(self) -> None:
+        with self._lock:
+            self._at_pending.append(self._at.ftrim())
+
+    def move(self, roll: float = 0.0, pitch: float = 0.0, gaz: float = 0.0, yaw: float = 0.0) -> None:
+        """Progressive command repeated at the AT cadence until :meth:`hover` or :meth:`land`."""
+        with self._lock:
+            self._pcmd = (roll, pitch, gaz, yaw)
+
+    def hover(self) -> None:
+        with self._lock:
+            self._pcmd = None
+            self._at_pending.append(self._at.pcmd(hover=True))
+
+    def set_camera(self, channel: str) -> None:
+        """Stream the ``front`` or ``bottom`` camera (``AT*CONFIG video:video_channel``)."""
+        if channel not in ("front", "bottom"):
+            raise DriverError(f"camera must be front or bottom, got {channel!r}")
+        value = VIDEO_CHANNEL_FRONT if channel == "front" else VIDEO_CHANNEL_BOTTOM
+        with self._lock:
+            self._at_pending.append(self._at.config("video:video_channel", str(value)))
+
+    # --- time ------------------------------------------------------------------------------------------------
+    def host_ns(self) -> int:
+        """Host clock: wall time at start advanced by the monotonic clock."""
+        return self._host_wall0 + time.monotonic_ns() - self._host_mono0
+
+    def _emit(self, m: Measurement) -> None:
+        last = self._last_t.get(m.sensor)
+        if last is not None and m.t_ns <= last:
+            m = m._replace(t_ns=last + 1)
+        self._last_t[m.sensor] = m.t_ns
+        try:
+            self._queue.put(m, timeout=0.5)
+        except queue.Full:
+            self.stats.navdata_errors["QueueFull"] += 1
+
+    # --- threads ---------------------------------------------------------------------------------------------
+    def _configure_commands(self) -> list[bytes]:
+        with self._lock:
+            cmds = [self._at.config("general:navdata_demo", "TRUE" if self.config.navdata_demo else "FALSE")]
+            if not self.config.navdata_demo:
+                cmds.append(self._at.config("general:navdata_options", str(NAVDATA_FULL_MASK)))
+            if self.config.video_channel is not None:
+                ch = VIDEO_CHANNEL_FRONT if self.config.video_channel == "front" else VIDEO_CHANNEL_BOTTOM
+                cmds.append(self._at.config("video:video_channel", str(ch)))
+            cmds.append(self._at.ctrl())
+        return cmds
+
+    def _navdata_loop(self) -> None:
+        sock = self._nav_sock
+        assert sock is not None
+        seq = SequenceFilter()
+        last_rx = last_trigger = -1e9
+        connected = False
+        while not self._stop.is_set():
+            now = time.monotonic()
+            if now - last_rx > self.config.navdata_timeout_s and now - last_trigger > self.config.navdata_timeout_s:
+                if connected:
+                    self.stats.reconnects += 1
+                    connected = False
+                    seq.reset()
+                    self._configured.clear()
+                try:
+                    sock.send(NAVDATA_TRIGGER)
+                except OSError:
+                    pass
+                last_trigger = now
+            try:
+                data = sock.recv(8192)
+            except TimeoutError:
+                continue
+            except OSError:
+                if self._stop.wait(0.05):
+                    return
+                continue
+            host = self.host_ns()
+            last_rx = time.monotonic()
+            connected = True
+            self.stats.navdata_datagrams += 1
+            try:
+                pkt = decode_navdata(data)
+            except NavdataError as exc:
+                self.stats.navdata_errors[type(exc).__name__] += 1
+                continue
+            if not seq.accept(pkt.sequence):
+                self.stats.navdata_dropped_sequence += 1
+                continue
+            self.stats.navdata_packets += 1
+            self.stats.last_drone_state = pkt.drone_state
+            self.stats.last_sequence = pkt.sequence
+            if not self._configured.is_set():
+                self._configured.set()
+                cmds = self._configure_commands()
+                with self._lock:
+                    self._at_pending.extend(cmds)
+            t_ns = host
+            time_opt = pkt.options.get("time")
+            if time_opt is not None:
+                raw_s = navdata_time_to_s(int(time_opt["time"]))
+                raw_ns = int(round(raw_s * 1e9))
+                drone_ns = self._clock.unwrap(raw_ns)
+                t_ns = self._clock.update(drone_ns, host)
+                self._last_nav_raw_ns, self._last_nav_drone_ns = raw_ns, drone_ns
+            for m in packet_measurements(pkt, t_ns):
+                self._emit(m)
+            self._first_navdata.set()
+
+    def _at_loop(self) -> None:
+        sock = self._at_sock
+        assert sock is not None
+        period = self.config.at_period_s
+        while not self._stop.wait(period):
+            with self._lock:
+                cmds = self._at_pending
+                self._at_pending = []
+                if self._pcmd is not None:
+                    cmds.append(self._at.pcmd(*self._pcmd))
+                cmds.append(self._at.comwdg())
+            datagram = b""
+            for c in cmds:
+                if len(datagram) + len(c) > 1024:
+                    self._send_at(sock, datagram)
+                    datagram = b""
+                datagram += c
+            self._send_at(sock, datagram)
+            self.stats.at_commands += len(cmds)
+
+    @staticmethod
+    def _send_at(sock: socket.socket, datagram: bytes) -> None:
+        if datagram:
+            try:
+                sock.send(datagram)
+            except OSError:
+                pass
+
+    def _frame_time_ns(self, timestamp_ms: int, host: int) -> int:
+        """PaVE drone-clock ms -> host ns, through the navdata clock (host receive time before any navdata)."""
+        if self._last_nav_raw_ns is None or self._last_nav_drone_ns is None or self._clock.offset_ns is None:
+            return host
+        raw_ns = (timestamp_ms * 1_000_000) % DRONE_WRAP_NS
+        diff = (raw_ns - self._last_nav_raw_ns + DRONE_WRAP_NS // 2) % DRONE_WRAP_NS - DRONE_WRAP_NS // 2
+        return self._last_nav_drone_ns + diff + self._clock.offset_ns
+
+    def _video_loop(self) -> None:
+        cfg = self.config
+        while not self._stop.is_set():
+            try:
+                conn = socket.create_connection((cfg.host, cfg.video_port), timeout=1.0)
+            except OSError:
+                if self._stop.wait(0.2):
+                    return
+                continue
+            self.stats.video_connects += 1
+            conn.settimeout(0.1)
+            deframer = PaveDeframer()
+            decoder = H264Decoder()
+            try:
+                while not self._stop.is_set():
+                    try:
+                        chunk = conn.recv(65536)
+                    except TimeoutError:
+                        continue
+                    if not chunk:
+                        break
+                    host = self.host_ns()
+                    for frame in deframer.feed(chunk):
+                        self.stats.video_frames += 1
+                        pics = decoder.decode(frame.payload)
+                        if not pics:
+                            self.stats.video_undecodable += 1
+                        for pic in pics:
+                            self.stats.video_pictures += 1
+                            t_ns = self._frame_time_ns(frame.timestamp_ms, host)
+                            self._emit(Measurement(t_ns, Sensor.CAMERA, CameraFrame(pic, "cam0")))
+            except OSError:
+                pass
+            finally:
+                conn.close()
+
+
+__all__ = ["ArdroneConfig", "ArdroneDriver", "DriverStats"]

@@ -1,0 +1,523 @@
+"""``fake-drone``: a loopback AR.Drone 2.0 that serves a simulated scenario (or a log) on the drone's ports.
+
+It speaks the real protocol: navdata datagrams built by :func:`~.navdata.encode_navdata` with the layout of the
+real firmware 2.4.8 packet (28 options + checksum; demo-only at 15 Hz until the client sends
+``general:navdata_demo FALSE``, then 200 Hz), PaVE-framed H.264 (PyAV libx264) on TCP, and AT commands parsed
+from UDP. It obeys REF (take-off, land, emergency toggle), CONFIG ``general:navdata_demo`` and
+``video:video_channel`` (0 front, 1 bottom), CTRL (acknowledge), COMWDG, and records every AT command it
+received and a summary of everything it served (:meth:`FakeDrone.report`).
+
+The flight plays from the start when the fake starts (``airborne=True``) or after a take-off; landing or an
+emergency pauses it (the drone sits landed with zero velocity and altitude). Navdata and PaVE timestamps share one
+drone clock (seconds since the fake's "boot").
+"""
+
+from __future__ import annotations
+
+import socket
+import threading
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from fgslam.drivers.ardrone.at import REF_EMERGENCY, REF_TAKEOFF, AtCommand, parse_at
+from fgslam.drivers.ardrone.navdata import (
+    CTRL_FLYING,
+    CTRL_LANDED,
+    CTRL_LANDING,
+    CTRL_TAKEOFF,
+    OPTION_LAYOUTS,
+    STATE_CAMERA_READY,
+    STATE_COM_WATCHDOG,
+    STATE_COMMAND_ACK,
+    STATE_EMERGENCY,
+    STATE_FLYING,
+    STATE_NAVDATA_BOOTSTRAP,
+    STATE_NAVDATA_DEMO,
+    STATE_THREADS_ON,
+    STATE_VIDEO_ENABLED,
+    encode_navdata,
+    flu_to_demo,
+    flu_to_phys,
+    s_to_navdata_time,
+)
+from fgslam.drivers.ardrone.pave import FRAME_IDR, FRAME_P, H264Encoder, encode_pave
+from fgslam.errors import DriverError
+from fgslam.types import Imu, Navdata
+
+DEMO_RATE_HZ = 15.0
+TRANSITION_S = 1.0
+COM_WATCHDOG_S = 2.0
+CLIENT_TIMEOUT_S = 5.0
+BOOT_OFFSET_S = 42.0
+
+
+@dataclass
+class FlightData:
+    """What the fake flies: navdata/sonar/IMU samples on their own clocks and a frame source per camera.
+
+    ``navdata`` rows are FLU/SI :class:`~fgslam.types.Navdata` fields (vx, vy, vz, roll, pitch, yaw, altitude,
+    battery, state); ``render(t_s, channel)`` returns the image of camera ``front``/``bottom`` at flight time
+    ``t_s`` (or None when there is no picture for that camera).
+    """
+
+    duration_s: float
+    navdata_t_s: np.ndarray
+    navdata: np.ndarray
+    sonar_t_s: np.ndarray
+    sonar_m: np.ndarray
+    imu_t_s: np.ndarray | None
+    imu: np.ndarray | None
+    render: Any
+    camera_rate_hz: float = 30.0
+    width: int = 640
+    height: int = 360
+    channel: str = "bottom"
+    name: str = ""
+
+    @staticmethod
+    def _at(t_arr: np.ndarray, t_s: float) -> int:
+        return int(max(0, min(len(t_arr) - 1, np.searchsorted(t_arr, t_s, side="right") - 1)))
+
+    def navdata_at(self, t_s: float) -> Navdata:
+        row = self.navdata[self._at(self.navdata_t_s, t_s)]
+        return Navdata(*(float(v) for v in row[:8]), state=int(row[8]))
+
+    def sonar_at(self, t_s: float) -> float:
+        return float(self.sonar_m[self._at(self.sonar_t_s, t_s)])
+
+    def imu_at(self, t_s: float) -> Imu | None:
+        if self.imu_t_s is None or self.imu is None:
+            return None
+        return Imu(*(float(v) for v in self.imu[self._at(self.imu_t_s, t_s)]))
+
+
+def flight_from_scenario(name: str, seed: int = 0) -> FlightData:
+    """A simulated flight of scenario ``name`` (navdata, sonar, IMU; bottom and front cameras rendered on demand)."""
+    from fgslam.config import SimConfig, merge
+    from fgslam.sim.render import Renderer
+    from fgslam.sim.scenarios import get_scenario
+    from fgslam.sim.sensors import simulate_sensors
+    from fgslam.sim.simulate import camera_for, resolve_sim_config, world_extent
+    from fgslam.sim.world import World
+
+    sc = get_scenario(name)
+    cfg = merge(resolve_sim_config(sc, SimConfig(), None, None), {"sensors": {"imu_enabled": True}}, "sim")
+    seq = np.random.SeedSequence(seed)
+    rng_traj, rng_sensors = (np.random.default_rng(s) for s in seq.spawn(2))
+    world_seed = int(seq.generate_state(1)[0])
+    traj = sc.trajectory(rng_traj)
+    model = cfg.camera.model
+    camera, T_body_cam = camera_for(model, cfg.camera.distortion, cfg.camera.rate_hz)
+    world = World(sc.world, seed=world_seed, extent_m=world_extent(traj, camera, model))
+    streams = simulate_sensors(traj, world.height_at, cfg.sensors, rng_sensors)
+    renderers: dict[str, Any] = {model: Renderer(world, camera, T_body_cam, cfg.render, seed=world_seed)}
+    lock = threading.Lock()
+
+    def render(t_s: float, channel: str) -> np.ndarray | None:
+        with lock:
+            if channel not in renderers:
+                cam, T = camera_for(channel, cfg.camera.distortion, cfg.camera.rate_hz)
+                renderers[channel] = Renderer(world, cam, T, cfg.render, seed=world_seed)
+            r = renderers[channel]
+        return r.render(traj.pose(t_s), t_s)
+
+    assert streams.imu_t_ns is not None
+    return FlightData(duration_s=float(traj.duration_s), navdata_t_s=streams.navdata_t_ns / 1e9,
+                      navdata=streams.navdata, sonar_t_s=streams.altitude_t_ns / 1e9, sonar_m=streams.altitude_m,
+                      imu_t_s=streams.imu_t_ns / 1e9, imu=streams.imu, render=render,
+                      camera_rate_hz=cfg.camera.rate_hz, width=camera.width, height=camera.height, channel=model,
+                      name=name)
+
+
+def flight_from_log(path: str | Path) -> FlightData:
+    """A flight replayed from an fgslam log (its camera is served on whichever channel is selected)."""
+    import cv2
+
+    from fgslam.io.logformat import LogReader
+    from fgslam.types import Sensor
+
+    reader = LogReader(path, load_images=False)
+    if Sensor.NAVDATA not in reader.streams:
+        raise DriverError(f"{path}: the log has no navdata stream to serve")
+    nav_t = reader.times(Sensor.NAVDATA)
+    t0 = int(nav_t[0])
+    nav = np.asarray(reader.values(Sensor.NAVDATA), dtype=float)
+    if nav.shape[1] < 9:
+        pad = np.zeros((len(nav), 9 - nav.shape[1]))
+        pad[:, 0] = 100.0
+        pad[:, -1] = CTRL_FLYING
+        nav = np.hstack([nav, pad[:, : 9 - nav.shape[1]]])
+    if Sensor.ALTITUDE in reader.streams:
+        son_t, son = (reader.times(Sensor.ALTITUDE) - t0) / 1e9, np.asarray(reader.values(Sensor.ALTITUDE))[:, 0]
+    else:
+        son_t, son = (nav_t - t0) / 1e9, nav[:, 6]
+    imu_t = imu = None
+    if Sensor.IMU in reader.streams:
+        imu_t, imu = (reader.times(Sensor.IMU) - t0) / 1e9, np.asarray(reader.values(Sensor.IMU))
+    files = reader.image_files() if Sensor.CAMERA in reader.streams else []
+    cam_t = (reader.times(Sensor.CAMERA) - t0) / 1e9 if files else np.zeros(0)
+    cam = reader.meta.camera
+    width, height = (cam.width, cam.height) if cam is not None else (640, 360)
+    rate = cam.rate_hz if cam is not None else 30.0
+
+    def render(t_s: float, channel: str) -> np.ndarray | None:
+        if not files:
+            return None
+        i = int(max(0, min(len(files) - 1, np.searchsorted(cam_t, t_s, side="right") - 1)))
+        return cv2.imread(str(files[i]), cv2.IMREAD_UNCHANGED)
+
+    duration = float((int(nav_t[-1]) - t0) / 1e9)
+    return FlightData(duration_s=duration, navdata_t_s=(nav_t - t0) / 1e9, navdata=nav, sonar_t_s=son_t,
+                      sonar_m=son, imu_t_s=imu_t, imu=imu, render=render, camera_rate_hz=rate, width=width,
+                      height=height, name=str(path))
+
+
+@dataclass(frozen=True)
+class FakeDroneConfig:
+    """Where and how the fake serves. Ports default to the drone's; tests use ``port_base`` on 127.0.0.1."""
+
+    host: str = "127.0.0.1"
+    navdata_port: int = 5554
+    video_port: int = 5555
+    at_port: int = 5556
+    navdata_rate_hz: float = 200.0
+    video_rate_hz: float | None = None  # None: the flight's camera rate
+    pave_header_size: int = 64
+    airborne: bool = True
+    duration_s: float | None = None
+
+    @classmethod
+    def with_port_base(cls, port_base: int, **kwargs: Any) -> FakeDroneConfig:
+        return cls(navdata_port=port_base, video_port=port_base + 1, at_port=port_base + 2, **kwargs)
+
+
+@dataclass
+class _DroneState:
+    ctrl: int = CTRL_FLYING
+    flight_t_s: float = 0.0
+    transition_end: float = 0.0
+    emergency: bool = False
+    demo_mode: bool = True
+    bootstrap: bool = True
+    command_ack: bool = False
+    channel: str = "bottom"
+    last_at_mono: float = 0.0
+    client: tuple[str, int] | None = None
+    last_client_mono: float = 0.0
+    sequence: int = 0
+
+
+@dataclass
+class _Served:
+    navdata: list[list[float]] = field(default_factory=list)
+    frames: list[dict[str, Any]] = field(default_factory=list)
+    demo_packets: int = 0
+
+
+class FakeDrone:
+    """The loopback peer: ``with FakeDrone(flight, config) as fake: ...; fake.report()``."""
+
+    def __init__(self, flight: FlightData, config: FakeDroneConfig | None = None) -> None:
+        self.flight = flight
+        self.config = config or FakeDroneConfig()
+        self.state = _DroneState(ctrl=CTRL_FLYING if self.config.airborne else CTRL_LANDED, channel=flight.channel)
+        self.received: list[dict[str, Any]] = []
+        self.served = _Served()
+        self._lock = threading.Lock()
+        self._stop = threading.Event()
+        self._threads: list[threading.Thread] = []
+        self._socks: list[socket.socket] = []
+        self._boot_mono = time.monotonic() - BOOT_OFFSET_S
+        self._started_mono = 0.0
+        self._last_tick = 0.0
+
+    # --- lifecycle -------------------------------------------------------------------------------------------
+    def start(self) -> None:
+        """Bind the three ports and start serving; :class:`DriverError` if a port is taken."""
+        cfg = self.config
+        try:
+            self._nav = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+            self._nav.bind((cfg.host, cfg.navdata_port))
+            self._nav.settimeout(0.005)
+            self._atsock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+            self._atsock.bind((cfg.host, cfg.at_port))
+            self._atsock.settimeout(0.05)
+            self._video = socket.socket(socket.AF_INET, socket.SOCK_STREAM)
+            self._video.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+            self._video.bind((cfg.host, cfg.video_port))
+            self._video.listen(1)
+            self._video.settimeout(0.1)
+        except OSError as exc:
+            self.stop()
+            raise DriverError(f"fake-drone: cannot bind {cfg.host} ports {cfg.navdata_port}/{cfg.video_port}/"
+                              f"{cfg.at_port}: {exc}") from exc
+        finally:
+            self._socks = [s for s in (getattr(self, n, None) for n in ("_nav", "_atsock", "_video")) if s]
+        self._started_mono = self._last_tick = time.monotonic()
+        self._threads = [threading.Thread(target=f, name=f"fake-drone-{f.__name__}", daemon=True)
+                         for f in (self._navdata_loop, self._at_loop, self._video_loop)]
+        for t in self._threads:
+            t.start()
+
+    def stop(self) -> None:
+        self._stop.set()
+        for t in self._threads:
+            t.join(timeout=2.0)
+        self._threads = []
+        for s in self._socks:
+            s.close()
+        self._socks = []
+
+    def __enter__(self) -> FakeDrone:
+        self.start()
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.stop()
+
+    def wait(self, duration_s: float | None) -> None:
+        """Serve for ``duration_s`` (None: until the flight ends and 1 s more), or until stopped."""
+        limit = duration_s if duration_s is not None else self.flight.duration_s + 1.0
+        self._stop.wait(limit)
+
+    def drone_time_s(self) -> float:
+        return time.monotonic() - self._boot_mono
+
+    # --- flight state ----------------------------------------------------------------------------------------
+    def _advance(self) -> _DroneState:
+        """Advance the flight clock and the take-off/landing transitions to now."""
+        now = time.monotonic()
+        st = self.state
+        with self._lock:
+            dt = now - self._last_tick
+            self._last_tick = now
+            if st.ctrl in (CTRL_TAKEOFF, CTRL_LANDING) and now >= st.transition_end:
+                st.ctrl = CTRL_FLYING if st.ctrl == CTRL_TAKEOFF else CTRL_LANDED
+            if st.client is not None and st.ctrl in (CTRL_FLYING, CTRL_TAKEOFF, CTRL_LANDING) and not st.emergency:
+                st.flight_t_s = min(st.flight_t_s + dt, self.flight.duration_s)
+        return st
+
+    def _drone_state_bits(self, st: _DroneState) -> int:
+        bits = STATE_THREADS_ON | STATE_CAMERA_READY | STATE_VIDEO_ENABLED
+        if st.ctrl != CTRL_LANDED and not st.emergency:
+            bits |= STATE_FLYING
+        if st.demo_mode:
+            bits |= STATE_NAVDATA_DEMO
+        if st.bootstrap:
+            bits |= STATE_NAVDATA_BOOTSTRAP
+        if st.command_ack:
+            bits |= STATE_COMMAND_ACK
+        if st.emergency:
+            bits |= STATE_EMERGENCY
+        if time.monotonic() - st.last_at_mono > COM_WATCHDOG_S:
+            bits |= STATE_COM_WATCHDOG
+        return bits
+
+    def _sample(self, st: _DroneState) -> tuple[Navdata, float, Imu | None]:
+        t = st.flight_t_s
+        nav = self.flight.navdata_at(t)
+        sonar = self.flight.sonar_at(t)
+        imu = self.flight.imu_at(t)
+        if st.ctrl == CTRL_LANDED or st.emergency:
+            nav = nav._replace(vx_mps=0.0, vy_mps=0.0, vz_mps=0.0, altitude_m=0.0, state=CTRL_LANDED)
+            sonar = 0.0
+        else:
+            nav = nav._replace(state=st.ctrl)
+        return nav, sonar, imu
+
+    def _packet(self, st: _DroneState) -> bytes:
+        nav, sonar_m, imu = self._sample(st)
+        drone_t = self.drone_time_s()
+        demo = flu_to_demo(nav)
+        with self._lock:
+            st.sequence += 1
+            seq = st.sequence
+        if st.demo_mode:
+            options: list[tuple[int | str, dict[str, Any]]] = [("demo", demo)]
+            self.served.demo_packets += 1
+        else:
+            sonar_mm = int(round(sonar_m * 1000.0))
+            options = []
+            for tag, layout in OPTION_LAYOUTS.items():
+                vals: dict[str, Any] = {}
+                if tag == 0:
+                    vals = demo
+                elif layout.name == "time":
+                    vals = {"time": s_to_navdata_time(drone_t)}
+                elif layout.name == "raw_measures":
+                    vals = {"alt_temp_raw": sonar_mm, "vbat_raw": 11686, "nb_echo": 1, "flag_echo_ini": 1}
+                elif layout.name == "phys_measures" and imu is not None:
+                    vals = flu_to_phys(imu)
+                elif layout.name == "altitude":
+                    vals = {"altitude_vision": demo["altitude"], "altitude_raw": sonar_mm,
+                            "altitude_vz": demo["vz"]}
+                elif layout.name == "video_stream":
+                    vals = {"frame_number": len(self.served.frames)}
+                options.append((tag, vals))
+            row = [seq, drone_t, st.flight_t_s, *nav[:7], nav.battery_pct, nav.state, sonar_m]
+            if imu is not None:
+                row.extend(imu)
+            self.served.navdata.append(row)
+        return encode_navdata(self._drone_state_bits(st), seq, options)
+
+    # --- threads ---------------------------------------------------------------------------------------------
+    def _navdata_loop(self) -> None:
+        next_t = time.monotonic()
+        while not self._stop.is_set():
+            st = self._advance()
+            now = time.monotonic()
+            if self._expired(now):
+                self._stop.set()
+                return
+            idle = st.client is None or now - max(st.last_client_mono, st.last_at_mono) > CLIENT_TIMEOUT_S
+            wait = 0.05 if idle else next_t - now
+            if wait > 0:
+                self._receive_trigger(min(max(wait, 0.0002), 0.05))
+                if idle:
+                    next_t = time.monotonic()
+                continue
+            rate = DEMO_RATE_HZ if st.demo_mode else self.config.navdata_rate_hz
+            next_t = max(next_t + 1.0 / rate, now - 0.05)
+            try:
+                self._nav.sendto(self._packet(st), st.client)
+            except OSError:
+                pass
+
+    def _receive_trigger(self, timeout_s: float) -> None:
+        """Wait up to ``timeout_s`` for a datagram on the navdata port (a client's wake-up / keep-alive)."""
+        try:
+            self._nav.settimeout(timeout_s)
+            _, addr = self._nav.recvfrom(64)
+        except (TimeoutError, OSError):
+            return
+        with self._lock:
+            if self.state.client != addr:
+                self.state.client = addr
+                self.state.sequence = 0
+                self.state.bootstrap = True
+                self.state.demo_mode = True
+            self.state.last_client_mono = time.monotonic()
+
+    def _expired(self, now: float) -> bool:
+        d = self.config.duration_s
+        return d is not None and now - self._started_mono >= d
+
+    def _at_loop(self) -> None:
+        while not self._stop.is_set():
+            try:
+                data, addr = self._atsock.recvfrom(2048)
+            except TimeoutError:
+                continue
+            except OSError:
+                return
+            t = self.drone_time_s()
+            for cmd in parse_at(data):
+                self._obey(cmd)
+                self.received.append({"drone_time_s": t, **cmd.to_json()})
+
+    def _obey(self, cmd: AtCommand) -> None:
+        st = self.state
+        now = time.monotonic()
+        with self._lock:
+            st.last_at_mono = now
+            if cmd.name == "REF" and cmd.args and isinstance(cmd.args[0], int):
+                arg = cmd.args[0]
+                if arg & REF_EMERGENCY:
+                    st.emergency = not st.emergency
+                    if st.emergency:
+                        st.ctrl = CTRL_LANDED
+                elif arg & REF_TAKEOFF:
+                    if st.ctrl == CTRL_LANDED and not st.emergency:
+                        st.ctrl, st.transition_end = CTRL_TAKEOFF, now + TRANSITION_S
+                elif st.ctrl in (CTRL_FLYING, CTRL_TAKEOFF):
+                    st.ctrl, st.transition_end = CTRL_LANDING, now + TRANSITION_S
+            elif cmd.name == "CONFIG" and len(cmd.args) >= 2:
+                key, value = str(cmd.args[0]), str(cmd.args[1])
+                st.command_ack = True
+                if key == "general:navdata_demo":
+                    st.demo_mode = value.upper() == "TRUE"
+                    st.bootstrap = False
+                elif key == "video:video_channel":
+                    st.channel = "front" if value.strip() == "0" else "bottom"
+            elif cmd.name == "CTRL" and cmd.args and cmd.args[0] == 5:
+                st.command_ack = False
+
+    def _video_loop(self) -> None:
+        while not self._stop.is_set():
+            try:
+                conn, _ = self._video.accept()
+            except TimeoutError:
+                continue
+            except OSError:
+                return
+            conn.settimeout(1.0)
+            try:
+                self._serve_video(conn)
+            except OSError:
+                pass
+            finally:
+                conn.close()
+
+    def _serve_video(self, conn: socket.socket) -> None:
+        rate = self.config.video_rate_hz or self.flight.camera_rate_hz
+        enc = H264Encoder(self.flight.width, self.flight.height, rate)
+        next_t = time.monotonic()
+        while not self._stop.is_set():
+            delay = next_t - time.monotonic()
+            if delay > 0 and self._stop.wait(delay):
+                return
+            next_t = max(next_t + 1.0 / rate, time.monotonic() - 0.1)
+            st = self._advance()
+            capture_t = self.drone_time_s()
+            img = self.flight.render(st.flight_t_s, st.channel)
+            if img is None:
+                continue
+            for payload, key in enc.encode(img):
+                number = len(self.served.frames) + 1
+                ts_ms = int(capture_t * 1000.0)
+                conn.sendall(encode_pave(payload, number, ts_ms, FRAME_IDR if key else FRAME_P,
+                                         self.flight.width, self.flight.height, self.config.pave_header_size))
+                self.served.frames.append({"frame_number": number, "timestamp_ms": ts_ms, "flight_t_s": st.flight_t_s,
+                                           "channel": st.channel, "type": "IDR" if key else "P",
+                                           "size_bytes": len(payload), "mean": float(np.mean(img))})
+
+    # --- report ----------------------------------------------------------------------------------------------
+    def report(self) -> dict[str, Any]:
+        """What the fake received (AT commands) and served (navdata rows, frames), with rates."""
+        nav = self.served.navdata
+        frames = self.served.frames
+
+        def rate(times: list[float]) -> float:
+            return (len(times) - 1) / (times[-1] - times[0]) if len(times) > 1 and times[-1] > times[0] else 0.0
+
+        names: dict[str, int] = {}
+        for c in self.received:
+            names[c["name"]] = names.get(c["name"], 0) + 1
+        seqs = [c["sequence"] for c in self.received]
+        return {
+            "flight": self.flight.name,
+            "served": {
+                "navdata_packets": len(nav), "demo_packets": self.served.demo_packets,
+                "navdata_rate_hz": rate([r[1] for r in nav]),
+                "frames": len(frames), "video_rate_hz": rate([f["timestamp_ms"] / 1e3 for f in frames]),
+                "navdata_columns": ["sequence", "drone_time_s", "flight_t_s", "vx_mps", "vy_mps", "vz_mps",
+                                    "roll_rad", "pitch_rad", "yaw_rad", "altitude_m", "battery_pct", "state",
+                                    "sonar_m", "wx_radps", "wy_radps", "wz_radps", "ax_mps2", "ay_mps2", "az_mps2"],
+                "navdata": nav, "frame_list": frames,
+            },
+            "received": {
+                "at_commands": len(self.received), "by_name": names,
+                "sequence_increasing": all(b > a for a, b in zip(seqs, seqs[1:], strict=False)),
+                "commands": self.received,
+            },
+            "final_state": {"ctrl_state": self.state.ctrl, "emergency": self.state.emergency,
+                            "channel": self.state.channel, "navdata_demo": self.state.demo_mode,
+                            "flight_t_s": self.state.flight_t_s},
+        }
+
+
+__all__ = ["FakeDrone", "FakeDroneConfig", "FlightData", "flight_from_log", "flight_from_scenario"]
