@@ -1,9 +1,58 @@
-"""CLI commands of the mavlink part (registered by fgslam.cli)."""
+"""CLI commands of the mavlink part (registered by fgslam.cli): ``fake-autopilot`` and ``inspect-tlog``."""
 
 from __future__ import annotations
+
+import json
+from pathlib import Path
+from typing import Annotated
 
 import typer
 
 
 def register(app: typer.Typer) -> None:
     """Add this part's commands to the fgslam app."""
+    from fgslam.cli import known_errors
+
+    @app.command("fake-autopilot")
+    @known_errors
+    def fake_autopilot(
+        connection: Annotated[
+            str, typer.Option("--connection", help="pymavlink connection string to stream to.")
+        ] = "udpout:127.0.0.1:14550",
+        scenario: Annotated[str, typer.Option("--scenario", "-s", help="Scenario to fly.")] = "translate-y-2m",
+        seed: Annotated[int, typer.Option("--seed", help="Seed of the simulated flight.")] = 0,
+        duration: Annotated[
+            float | None, typer.Option("--duration", help="Seconds of simulation to stream (default: the scenario's).")
+        ] = None,
+        speed: Annotated[float, typer.Option("--speed", help="Stream this many times faster than real time.")] = 1.0,
+        record_odometry: Annotated[
+            Path | None, typer.Option("--record-odometry", help="Write every ODOMETRY received to this JSON file.")
+        ] = None,
+    ) -> None:
+        """A loopback MAVLink autopilot: streams a simulated flight and records the ODOMETRY it receives.
+
+        Example (two shells): fgslam fake-autopilot --connection udpout:127.0.0.1:14550 --record-odometry odo.json
+        and fgslam record --driver mavlink --connection udpin:127.0.0.1:14550 --duration 10 --out runs/mav
+        """
+        from fgslam.drivers.fake_autopilot import FakeAutopilot
+
+        fake = FakeAutopilot(connection, scenario=scenario, seed=seed, duration_s=duration, speed=speed,
+                             record_odometry=record_odometry)
+        typer.echo(f"fake-autopilot: {scenario} ({fake.duration_s:.1f} s at x{speed:g}) -> {connection}", err=True)
+        summary = fake.run()
+        typer.echo(json.dumps(summary, indent=2))
+
+    @app.command("inspect-tlog")
+    @known_errors
+    def inspect_tlog(
+        tlog: Annotated[Path, typer.Argument(help="A MAVLink telemetry log (.tlog).")],
+        strict: Annotated[bool, typer.Option("--strict", help="Fail on the first bad record.")] = False,
+    ) -> None:
+        """Print a .tlog's message counts, rates, time span and decoded streams as JSON.
+
+        Example: fgslam inspect-tlog ../shared/datasets/mavlink_tlog_sitl_vtol/vtol.tlog
+        """
+        from fgslam.drivers.mavlink import MavlinkLogReader
+
+        with MavlinkLogReader(tlog, strict=strict) as reader:
+            typer.echo(json.dumps(reader.summary(), indent=2))
