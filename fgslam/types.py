@@ -153,6 +153,14 @@ class GroundTruthPose(NamedTuple):
     qz: float
 
 
+class PoseEstimate(NamedTuple):
+    """A fused pose ``T_world_body`` (4x4) at ``t_ns``; ``covariance`` (6x6, [rot, trans]) when known."""
+
+    t_ns: int
+    T_world_body: np.ndarray
+    covariance: np.ndarray | None = None
+
+
 Payload: TypeAlias = CameraFrame | Navdata | SonarAltitude | Attitude | Imu | GroundTruthPose
 
 PAYLOAD_TYPES: dict[Sensor, type] = {

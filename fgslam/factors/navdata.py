@@ -47,13 +47,21 @@ class NavdataIntegrator:
         self._R_i = np.eye(3)
         self._R_last = np.eye(3)
         self._p = np.zeros(3)
+        self._p_raw = np.zeros(3)
+        self._bias = np.zeros(3)
         self._t0_ns: int | None = None
         self._t_last_ns: int | None = None
         self._v_last = np.zeros(3)
         self.samples = 0
 
-    def reset(self, t_ns: int, roll_rad: float, pitch_rad: float, yaw_rad: float) -> None:
-        """Start a new interval at state time ``t_ns`` with the AHRS attitude there."""
+    def reset(self, t_ns: int, roll_rad: float, pitch_rad: float, yaw_rad: float,
+              vel_bias_mps: np.ndarray | None = None) -> None:
+        """Start a new interval at state time ``t_ns`` with the AHRS attitude there.
+
+        ``vel_bias_mps`` (body frame) is subtracted from every velocity of the interval (an estimated bias).
+        """
+        self._bias = np.zeros(3) if vel_bias_mps is None else np.asarray(vel_bias_mps, dtype=float).reshape(3)
+        self._p_raw = np.zeros(3)
         self._R_i = rot_from_euler(roll_rad, pitch_rad, yaw_rad)
         self._R_last = self._R_i
         self._p = np.zeros(3)
@@ -80,8 +88,10 @@ class NavdataIntegrator:
             raise ValueError(f"navdata time {t_ns} does not increase (last {self._t_last_ns})")
         dt = (t_ns - self._t_last_ns) / 1e9
         R_k = rot_from_euler(roll_rad, pitch_rad, yaw_rad)
-        v_i = self._R_i.T @ R_k @ np.array([vx_mps, vy_mps, vz_mps])
-        self._p += v_i * dt
+        R_ik = self._R_i.T @ R_k
+        v = np.array([vx_mps, vy_mps, vz_mps])
+        self._p += R_ik @ (v - self._bias) * dt
+        self._p_raw += R_ik @ v * dt
         self._R_last = R_k
         self._t_last_ns = t_ns
         self.samples += 1
@@ -91,6 +101,10 @@ class NavdataIntegrator:
         if self._t_last_ns is None or t_ns <= self._t_last_ns:
             return
         self._t_last_ns = int(t_ns)
+
+    def raw_translation_m(self) -> np.ndarray:
+        """Translation of the interval integrated without the bias correction (frame of the anchor state)."""
+        return self._p_raw.copy()
 
     def delta(self) -> gtsam.Pose3:
         """Relative pose ``T_i_j`` of the interval so far."""

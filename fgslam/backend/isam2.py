@@ -1,0 +1,541 @@
+"""The iSAM2 smoother: navdata odometry, sonar altitude, AHRS attitude and landmark observations in one graph.
+
+``Isam2Fusion.process(m)`` takes measurements in any arrival order; a camera measurement carries the
+front-end's :class:`~fgslam.frontend.frontend.FrameResult` (``Measurement(t_ns, Sensor.CAMERA, frame_result)``).
+
+* **States** ``X(i)`` are created at keyframe capture times (and, without camera, every
+  ``sensor_state_interval_s``). A keyframe whose image arrives late — after newer navdata — still lands on a
+  state at its capture time: the navdata buffer is split at that time, the odometry factor covers the part
+  before it, and the prediction is re-integrated over the part after it. No queue of increments.
+* **Factors** per state: navdata odometry from the previous state (``BetweenFactorPose3`` with a covariance that
+  grows with the interval), sonar height (robust, native ``PoseTranslationPrior3D``), AHRS roll/pitch (native
+  ``AttitudeFactorPose3``; yaw free), and reprojection factors of landmarks ``L(j)`` once a landmark has been
+  seen from ``min_landmark_observations`` keyframes (initialised by the front-end, or triangulated here).
+* **Output**: for every navdata sample, the last optimized state plus the navdata integrated since — the
+  high-rate fused pose, re-anchored after each update. ``marginal_covariance()`` gives the latest pose's.
+* **Robustness**: non-finite, duplicate and out-of-order samples are logged and skipped; a failed iSAM2
+  update (GTSAM's indeterminant system) is recovered from by re-solving the whole graph with Levenberg-Marquardt
+  and restarting iSAM2 from it (a failed update leaves iSAM2 half-modified, so it is never retried).
+"""
+
+from __future__ import annotations
+
+import bisect
+import logging
+import math
+import time
+from collections import deque
+from dataclasses import dataclass, field
+from typing import Any
+
+import cv2
+import gtsam
+import numpy as np
+
+from fgslam.factors.altitude import altitude_factor, sonar_height_m
+from fgslam.factors.attitude import attitude_factor
+from fgslam.factors.keys import L, X
+from fgslam.factors.navdata import NavdataIntegrator, NavdataNoiseConfig
+from fgslam.factors.noise import diagonal, pose_sigmas, robust
+from fgslam.factors.projection import calibration, projection_factor
+from fgslam.geometry import inv_T, rot_from_euler
+from fgslam.types import Measurement, PoseEstimate, Sensor, Trajectory
+
+log = logging.getLogger(__name__)
+
+
+@dataclass(frozen=True)
+class Isam2Config:
+    """Settings of the iSAM2 smoother (the ``backend`` section); sigmas in SI units, pixels undistorted."""
+
+    navdata: NavdataNoiseConfig = field(default_factory=NavdataNoiseConfig)
+    sonar_sigma_m: float = 0.02
+    sonar_kernel: str = "huber"
+    sonar_k: float = 1.5
+    sonar_max_dt_s: float = 0.06
+    attitude_sigma_rad: float = 0.006
+    attitude_max_dt_s: float = 0.03
+    pixel_sigma_px: float = 1.0
+    pixel_kernel: str = "huber"
+    pixel_k: float = 2.0
+    min_landmark_observations: int = 2
+    landmark_floor_sigma_m: float = 0.02
+    landmark_floor_kernel: str = "cauchy"
+    landmark_floor_k: float = 1.0
+    floor_z_m: float = 0.0
+    same_state_tolerance_s: float = 0.003
+    max_landmark_reproj_px: float = 4.0
+    prior_position_sigma_m: float = 0.001
+    prior_rotation_sigma_rad: float = 0.001
+    sensor_state_interval_s: float = 0.25
+    relinearize_threshold: float = 0.01
+    relinearize_skip: int = 1
+    factorization: str = "CHOLESKY"
+    navdata_buffer_s: float = 5.0
+    use_vision: bool = True
+    bias_window_s: float = 3.0
+    estimate_velocity_bias: bool = True
+
+    def __post_init__(self) -> None:
+        from fgslam.errors import ConfigError
+
+        if self.factorization not in ("CHOLESKY", "QR"):
+            raise ConfigError(f"backend.factorization: must be CHOLESKY or QR, got {self.factorization!r}")
+        for name in ("sonar_sigma_m", "attitude_sigma_rad", "pixel_sigma_px", "sensor_state_interval_s"):
+            if not getattr(self, name) > 0:
+                raise ConfigError(f"backend.{name}: must be positive, got {getattr(self, name)}")
+
+
+@dataclass
+class _State:
+    index: int
+    t_ns: int
+    has_altitude: bool = False
+    has_attitude: bool = False
+    # navdata of the interval that ends at this state: raw translation (frame of the previous state), duration,
+    # and the bias that the odometry factor had subtracted
+    raw_translation_m: np.ndarray | None = None
+    interval_s: float = 0.0
+    has_vision: bool = False
+
+
+@dataclass
+class _NavSample:
+    t_ns: int
+    v: np.ndarray
+    rpy: np.ndarray
+    altitude_m: float
+
+
+class Isam2Fusion:
+    """Online factor-graph fusion (see the module docstring). No I/O."""
+
+    name = "isam2"
+
+    def __init__(self, K_px: np.ndarray | None, T_body_cam: np.ndarray | None, config: Isam2Config | None = None,
+                 T_world_body0: np.ndarray | None = None) -> None:
+        self.config = cfg = config or Isam2Config()
+        self.T_body_cam = np.eye(4) if T_body_cam is None else np.asarray(T_body_cam, dtype=float)
+        self.K = None if K_px is None else calibration(K_px[0, 0], K_px[1, 1], K_px[0, 2], K_px[1, 2])
+        params = gtsam.ISAM2Params()
+        params.setRelinearizeThreshold(cfg.relinearize_threshold)
+        params.relinearizeSkip = cfg.relinearize_skip
+        params.setFactorization(cfg.factorization)
+        self._params = params
+        self.isam = gtsam.ISAM2(params)
+        self._T_world_body0 = T_world_body0
+        self.states: list[_State] = []
+        self._state_times: list[int] = []
+        self._nav: deque[_NavSample] = deque()
+        self._alt: deque[tuple[int, float]] = deque(maxlen=400)
+        self._att: deque[tuple[int, np.ndarray]] = deque(maxlen=800)
+        self._pending = gtsam.NonlinearFactorGraph()
+        self._all_factors = gtsam.NonlinearFactorGraph()
+        self._estimate = gtsam.Values()
+        self._landmark_init: dict[int, np.ndarray] = {}
+        self._landmark_obs: dict[int, list[tuple[int, np.ndarray]]] = {}
+        self._landmarks_in_graph: set[int] = set()
+        self._camera_seen = False
+        self._last_nav_t: int | None = None
+        self._pred = NavdataIntegrator(cfg.navdata)
+        self._pred_anchor = np.eye(4)
+        self.vel_bias_mps = np.zeros(3)
+        self._outputs_t: list[int] = []
+        self._outputs_T: list[np.ndarray] = []
+        self.update_ms: list[float] = []
+        self.skipped: dict[str, int] = {}
+        self.recoveries = 0
+        self.frames = 0
+
+    # -- public API --------------------------------------------------------------------------------------
+    def process(self, m: Measurement) -> PoseEstimate | None:
+        """Consume one measurement; returns the fused pose for navdata samples once initialised."""
+        if m.sensor is Sensor.NAVDATA:
+            return self._on_navdata(m)
+        if m.sensor is Sensor.ALTITUDE:
+            self._on_altitude(m)
+        elif m.sensor is Sensor.ATTITUDE:
+            self._on_attitude(m)
+        elif m.sensor is Sensor.CAMERA:
+            self._on_frame(m)
+        return None
+
+    def predict(self, t_ns: int) -> np.ndarray | None:
+        """The current best pose at ``t_ns`` (last output held), or ``None`` before initialisation."""
+        if not self._outputs_T:
+            return None
+        return self._outputs_T[-1]
+
+    def trajectory(self) -> Trajectory:
+        """The high-rate fused output, one pose per navdata sample."""
+        return _to_trajectory(self._outputs_t, self._outputs_T, "isam2")
+
+    def keyframes(self) -> Trajectory:
+        """The smoothed states (latest estimate of every state)."""
+        ts, Ts = [], []
+        for s in self.states:
+            if self._estimate.exists(X(s.index)):
+                ts.append(s.t_ns)
+                Ts.append(self._estimate.atPose3(X(s.index)).matrix())
+        return _to_trajectory(ts, Ts, "isam2-keyframes")
+
+    def landmarks(self) -> dict[int, np.ndarray]:
+        """Landmark positions as currently estimated, by front-end id."""
+        return {j: self._estimate.atPoint3(L(j)) for j in self._landmarks_in_graph if self._estimate.exists(L(j))}
+
+    def marginal_covariance(self) -> np.ndarray | None:
+        """6x6 marginal covariance ``[rot, trans]`` of the latest state."""
+        if not self.states:
+            return None
+        try:
+            return self.isam.marginalCovariance(X(self.states[-1].index))
+        except RuntimeError as exc:
+            log.warning("marginal covariance unavailable: %s", exc)
+            return None
+
+    def factor_graph(self) -> tuple[gtsam.NonlinearFactorGraph, gtsam.Values]:
+        """Every factor added so far and the current estimate (for batch optimisation and export)."""
+        return self._all_factors, gtsam.Values(self._estimate)
+
+    def stats(self) -> dict[str, Any]:
+        ms = np.asarray(self.update_ms) if self.update_ms else np.zeros(1)
+        return {"frames": self.frames, "keyframes": len(self.states), "landmarks": len(self._landmarks_in_graph),
+                "update_ms_p50": float(np.percentile(ms, 50)), "update_ms_p99": float(np.percentile(ms, 99)),
+                "recoveries": self.recoveries, "skipped": dict(self.skipped)}
+
+    def finish(self) -> None:
+        """Flush factors still pending (sonar/attitude that arrived after the last state)."""
+        if self._pending.size():
+            self._update(gtsam.Values())
+
+    # -- sensors -----------------------------------------------------------------------------------------
+    def _skip(self, what: str, msg: str) -> None:
+        self.skipped[what] = self.skipped.get(what, 0) + 1
+        if self.skipped[what] <= 5:
+            log.warning("skipped %s: %s", what, msg)
+
+    def _on_navdata(self, m: Measurement) -> PoseEstimate | None:
+        d = m.data
+        vals = (d.vx_mps, d.vy_mps, d.vz_mps, d.roll_rad, d.pitch_rad, d.yaw_rad, d.altitude_m)
+        if not all(math.isfinite(v) for v in vals):
+            self._skip("navdata", f"non-finite value at t_ns={m.t_ns}")
+            return None
+        if self._last_nav_t is not None and m.t_ns <= self._last_nav_t:
+            kind = "duplicate" if m.t_ns == self._last_nav_t else "out-of-order"
+            self._skip("navdata", f"{kind} timestamp {m.t_ns}")
+            return None
+        self._last_nav_t = m.t_ns
+        s = _NavSample(int(m.t_ns), np.array(vals[:3]), np.array(vals[3:6]), float(d.altitude_m))
+        self._nav.append(s)
+        if not self.states:
+            self._initialise(s)
+        else:
+            self._pred.add(s.t_ns, *s.v, *s.rpy)
+            while len(self._nav) > 2 and self._nav[0].t_ns < self.states[-1].t_ns and \
+                    (s.t_ns - self._nav[0].t_ns) > self.config.navdata_buffer_s * 1e9:
+                self._nav.popleft()
+            if not self._camera_seen and (s.t_ns - self.states[-1].t_ns) >= self.config.sensor_state_interval_s * 1e9:
+                self._add_state(s.t_ns, frame=None)
+        T = self._pred_anchor @ self._pred.delta().matrix()
+        self._outputs_t.append(s.t_ns)
+        self._outputs_T.append(T)
+        return PoseEstimate(s.t_ns, T)
+
+    def _on_altitude(self, m: Measurement) -> None:
+        z = m.data.altitude_m
+        if not math.isfinite(z):
+            self._skip("altitude", f"non-finite value at t_ns={m.t_ns}")
+            return
+        self._alt.append((int(m.t_ns), float(z)))
+        # a sonar sample that arrives after its state was made is attached late
+        if self.states:
+            st = self.states[-1]
+            if not st.has_altitude and abs(m.t_ns - st.t_ns) <= self.config.sonar_max_dt_s * 1e9:
+                self._attach_altitude(st)
+
+    def _on_attitude(self, m: Measurement) -> None:
+        rpy = np.array(m.data[:3], dtype=float)
+        if not np.all(np.isfinite(rpy)):
+            self._skip("attitude", f"non-finite value at t_ns={m.t_ns}")
+            return
+        self._att.append((int(m.t_ns), rpy))
+        if self.states:
+            st = self.states[-1]
+            if not st.has_attitude and abs(m.t_ns - st.t_ns) <= self.config.attitude_max_dt_s * 1e9:
+                self._attach_attitude(st)
+
+    def _on_frame(self, m: Measurement) -> None:
+        fr = m.data
+        self.frames += 1
+        self._camera_seen = True
+        for lm in (*fr.new_landmarks, *fr.updated_landmarks):
+            if lm.landmark_id not in self._landmarks_in_graph:
+                self._landmark_init[lm.landmark_id] = np.asarray(lm.p_world_m, dtype=float)
+        if not fr.is_keyframe or not self.states:
+            return
+        if abs(fr.t_ns - self.states[-1].t_ns) <= self.config.same_state_tolerance_s * 1e9:
+            # a keyframe at the time of an existing state (the first image) observes from that state
+            if self.config.use_vision and self.K is not None:
+                values = gtsam.Values()
+                self._add_observations(self.states[-1], fr, values)
+                self._update(values)
+            return
+        if fr.t_ns <= self.states[-1].t_ns:
+            self._skip("keyframe", f"keyframe at {fr.t_ns} is not after the last state ({self.states[-1].t_ns})")
+            return
+        if self._last_nav_t is None or fr.t_ns > self._last_nav_t + int(0.2e9):
+            self._skip("keyframe", f"keyframe at {fr.t_ns} has no navdata up to its time")
+            return
+        self._add_state(int(fr.t_ns), frame=fr)
+
+    # -- graph building ----------------------------------------------------------------------------------
+    def _initialise(self, s: _NavSample) -> None:
+        if self._T_world_body0 is not None:
+            T0 = np.asarray(self._T_world_body0, dtype=float)
+        else:
+            T0 = np.eye(4)
+            T0[:3, :3] = rot_from_euler(*s.rpy)
+            T0[2, 3] = s.altitude_m
+        st = _State(0, s.t_ns)
+        self.states.append(st)
+        self._state_times.append(s.t_ns)
+        cfg = self.config
+        prior = gtsam.PriorFactorPose3(X(0), gtsam.Pose3(T0), diagonal(pose_sigmas(
+            cfg.prior_rotation_sigma_rad, cfg.prior_position_sigma_m)))
+        values = gtsam.Values()
+        values.insert(X(0), gtsam.Pose3(T0))
+        self._pending.add(prior)
+        self._attach_altitude(st)
+        self._attach_attitude(st)
+        self._update(values)
+        self._reanchor()
+
+    def _nearest(self, buf: deque, t_ns: int, max_dt_s: float) -> Any | None:
+        best, best_dt = None, max_dt_s * 1e9
+        for t, v in reversed(buf):
+            dt = abs(t - t_ns)
+            if dt <= best_dt:
+                best, best_dt = v, dt
+            elif t < t_ns:
+                break
+        return best
+
+    def _attitude_at(self, t_ns: int) -> np.ndarray | None:
+        return self._nearest(self._att, t_ns, self.config.attitude_max_dt_s)
+
+    def _attach_altitude(self, st: _State) -> None:
+        z = self._nearest(self._alt, st.t_ns, self.config.sonar_max_dt_s)
+        if z is None:
+            return
+        rpy = self._attitude_at(st.t_ns)
+        if rpy is None:
+            rpy = self._nav_rpy_at(st.t_ns)
+        h = sonar_height_m(z, rpy[0], rpy[1]) if rpy is not None else z
+        cfg = self.config
+        self._pending.add(altitude_factor(X(st.index), h, cfg.sonar_sigma_m, cfg.sonar_kernel, cfg.sonar_k))
+        st.has_altitude = True
+
+    def _attach_attitude(self, st: _State) -> None:
+        rpy = self._attitude_at(st.t_ns)
+        if rpy is None:
+            rpy = self._nav_rpy_at(st.t_ns)
+        if rpy is None:
+            return
+        self._pending.add(attitude_factor(X(st.index), float(rpy[0]), float(rpy[1]), self.config.attitude_sigma_rad))
+        st.has_attitude = True
+
+    def _nav_rpy_at(self, t_ns: int) -> np.ndarray | None:
+        for s in reversed(self._nav):
+            if abs(s.t_ns - t_ns) <= 0.01e9:
+                return s.rpy
+            if s.t_ns < t_ns:
+                break
+        return None
+
+    def _integrate(self, t_from: int, t_to: int) -> NavdataIntegrator:
+        """Navdata integrated over (t_from, t_to], anchored at the attitude of the sample at/before t_from."""
+        integ = NavdataIntegrator(self.config.navdata)
+        samples = list(self._nav)
+        times = [s.t_ns for s in samples]
+        i0 = max(bisect.bisect_right(times, t_from) - 1, 0)
+        integ.reset(t_from, *samples[i0].rpy, vel_bias_mps=self.vel_bias_mps)
+        for s in samples[i0 + 1:]:
+            if s.t_ns > t_to:
+                break
+            if s.t_ns > t_from:
+                integ.add(s.t_ns, *s.v, *s.rpy)
+        integ.extend_to(t_to)
+        return integ
+
+    def _add_state(self, t_ns: int, frame: Any | None) -> None:
+        prev = self.states[-1]
+        st = _State(prev.index + 1, t_ns)
+        odo = self._integrate(prev.t_ns, t_ns)
+        st.raw_translation_m = odo.raw_translation_m()
+        st.interval_s = odo.duration_s
+        T_prev = self._estimate.atPose3(X(prev.index))
+        values = gtsam.Values()
+        values.insert(X(st.index), T_prev.compose(odo.delta()))
+        self._pending.add(odo.factor(X(prev.index), X(st.index)))
+        self.states.append(st)
+        self._state_times.append(t_ns)
+        self._attach_altitude(st)
+        self._attach_attitude(st)
+        if frame is not None and self.config.use_vision and self.K is not None:
+            self._add_observations(st, frame, values)
+            st.has_vision = len(frame.obs_ids) >= 10
+        self._update(values)
+        if self.config.estimate_velocity_bias:
+            self._estimate_velocity_bias()
+        self._reanchor()
+
+    def _estimate_velocity_bias(self) -> None:
+        """Navdata velocity bias (body x, y) from the smoothed states of the last ``bias_window_s``.
+
+        Over each recent interval whose both ends saw landmarks, the raw integrated navdata translation minus the
+        smoothed one (both in the frame of the interval's first state) is bias times duration; the estimate is
+        their ratio of sums. It corrects the high-rate prediction and the next odometry factors; z is left to
+        the sonar. Without vision in the window the previous estimate is kept.
+        """
+        t_end = self.states[-1].t_ns
+        num = np.zeros(3)
+        den = 0.0
+        for a, b in zip(reversed(self.states[:-1]), reversed(self.states[1:]), strict=True):
+            if (t_end - b.t_ns) > self.config.bias_window_s * 1e9:
+                break
+            if b.raw_translation_m is None or not (a.has_vision or a.index == 0) or not b.has_vision:
+                continue
+            Ta = self._estimate.atPose3(X(a.index))
+            Tb = self._estimate.atPose3(X(b.index))
+            d_opt = Ta.rotation().matrix().T @ (Tb.translation() - Ta.translation())
+            num += b.raw_translation_m - d_opt
+            den += b.interval_s
+        if den >= 0.5:
+            bias = num / den
+            self.vel_bias_mps = np.array([bias[0], bias[1], 0.0])
+
+    def _add_observations(self, st: _State, fr: Any, values: gtsam.Values) -> None:
+        cfg = self.config
+        for j, uv in zip(fr.obs_ids.tolist(), np.asarray(fr.obs_uv_px, dtype=float), strict=True):
+            if j in self._landmarks_in_graph:
+                self._pending.add(self._proj(st.index, j, uv))
+                continue
+            obs = self._landmark_obs.setdefault(j, [])
+            obs.append((st.index, uv))
+            if len(obs) < cfg.min_landmark_observations:
+                continue
+            p = self._initial_landmark(j, obs, values)
+            if p is None:
+                continue
+            values.insert(L(j), gtsam.Point3(p))
+            if cfg.landmark_floor_sigma_m > 0:
+                self._pending.add(self._floor_prior(j))
+            for idx, uv_k in obs:
+                self._pending.add(self._proj(idx, j, uv_k))
+            self._landmarks_in_graph.add(j)
+            del self._landmark_obs[j]
+
+    def _proj(self, state_index: int, j: int, uv: np.ndarray) -> gtsam.NonlinearFactor:
+        cfg = self.config
+        return projection_factor(X(state_index), L(j), uv, self.K, self.T_body_cam, cfg.pixel_sigma_px,
+                                 cfg.pixel_kernel, cfg.pixel_k)
+
+    def _floor_prior(self, j: int) -> gtsam.NonlinearFactor:
+        """Landmarks lie on the floor (z = ``floor_z_m``), robustly: features on boxes are outliers of it.
+
+        This is what makes metric scale observable from the sonar for a downward camera at constant height:
+        the sonar fixes the camera's height above the floor, the floor fixes the landmarks' depth.
+        """
+        cfg = self.config
+        model = gtsam.noiseModel.Diagonal.Precisions(np.array([0.0, 0.0, 1.0 / cfg.landmark_floor_sigma_m**2]))
+        return gtsam.PriorFactorPoint3(L(j), gtsam.Point3(0.0, 0.0, cfg.floor_z_m),
+                                       robust(model, cfg.landmark_floor_kernel, cfg.landmark_floor_k))
+
+    def _pose_of(self, index: int, values: gtsam.Values) -> np.ndarray:
+        key = X(index)
+        return (values.atPose3(key) if values.exists(key) else self._estimate.atPose3(key)).matrix()
+
+    def _initial_landmark(self, j: int, obs: list[tuple[int, np.ndarray]], values: gtsam.Values) -> np.ndarray | None:
+        """The front-end's position if it reprojects well, else a two-view triangulation; None if neither."""
+        T_cams = [self._pose_of(i, values) @ self.T_body_cam for i, _ in obs]
+        uv = np.array([u for _, u in obs])
+        Kmat = self.K.K()
+        candidates = []
+        if j in self._landmark_init:
+            candidates.append(self._landmark_init[j])
+        P = [Kmat @ inv_T(T)[:3] for T in (T_cams[0], T_cams[-1])]
+        X4 = cv2.triangulatePoints(P[0], P[1], uv[0].reshape(2, 1), uv[-1].reshape(2, 1)).ravel()
+        if abs(X4[3]) > 1e-12:
+            candidates.append(X4[:3] / X4[3])
+        for p in candidates:
+            ok = True
+            for T, u in zip(T_cams, uv, strict=True):
+                pc = inv_T(T)[:3, :3] @ p + inv_T(T)[:3, 3]
+                if pc[2] <= 0.05:
+                    ok = False
+                    break
+                proj = Kmat @ pc
+                if np.linalg.norm(proj[:2] / proj[2] - u) > self.config.max_landmark_reproj_px:
+                    ok = False
+                    break
+            if ok:
+                return np.asarray(p, dtype=float)
+        return None
+
+    # -- solving -----------------------------------------------------------------------------------------
+    def _update(self, values: gtsam.Values) -> None:
+        graph = self._pending
+        self._pending = gtsam.NonlinearFactorGraph()
+        t0 = time.perf_counter()
+        try:
+            self.isam.update(graph, values)
+            self._estimate = self.isam.calculateEstimate()
+        except RuntimeError as exc:
+            log.warning("iSAM2 update failed (%s); re-solving the whole graph", str(exc).splitlines()[0])
+            self._recover(graph, values)
+        for i in range(graph.size()):
+            self._all_factors.add(graph.at(i))
+        self.update_ms.append(1e3 * (time.perf_counter() - t0))
+
+    def _recover(self, graph: gtsam.NonlinearFactorGraph, values: gtsam.Values) -> None:
+        self.recoveries += 1
+        full = gtsam.NonlinearFactorGraph(self._all_factors)
+        for i in range(graph.size()):
+            full.add(graph.at(i))
+        init = gtsam.Values(self._estimate)
+        for key in values.keys():
+            if not init.exists(key):
+                _insert_copy(init, values, key)
+        params = gtsam.LevenbergMarquardtParams()
+        result = gtsam.LevenbergMarquardtOptimizer(full, init, params).optimize()
+        qr = gtsam.ISAM2Params()
+        qr.setRelinearizeThreshold(self.config.relinearize_threshold)
+        qr.relinearizeSkip = self.config.relinearize_skip
+        qr.setFactorization("QR")
+        self.isam = gtsam.ISAM2(qr)
+        self.isam.update(full, result)
+        self._estimate = self.isam.calculateEstimate()
+
+    def _reanchor(self) -> None:
+        """Restart the high-rate prediction from the latest optimized state and re-integrate navdata since."""
+        st = self.states[-1]
+        self._pred_anchor = self._estimate.atPose3(X(st.index)).matrix()
+        last = self._nav[-1].t_ns if self._nav else st.t_ns
+        self._pred = self._integrate(st.t_ns, max(last, st.t_ns))
+
+
+def _insert_copy(dst: gtsam.Values, src: gtsam.Values, key: int) -> None:
+    """Copy one value (pose or point) between Values containers."""
+    try:
+        dst.insert(key, src.atPose3(key))
+    except RuntimeError:
+        dst.insert(key, src.atPoint3(key))
+
+
+def _to_trajectory(ts: list[int], Ts: list[np.ndarray], name: str) -> Trajectory:
+    from fgslam.geometry import quat_wxyz_from_rot
+
+    if not ts:
+        return Trajectory(np.zeros(0, np.int64), np.zeros((0, 3)), np.zeros((0, 4)), name=name)
+    T = np.asarray(Ts)
+    return Trajectory(np.asarray(ts, np.int64), T[:, :3, 3], quat_wxyz_from_rot(T[:, :3, :3]), name=name)
