@@ -1,9 +1,303 @@
-"""CLI commands of the ardrone part (registered by fgslam.cli)."""
+"""CLI commands of the ardrone part (registered by fgslam.cli): ``inspect navdata|pave``, ``fake-drone``, ``record``.
+
+Only typer and the standard library are imported here; the drivers load inside the commands.
+"""
 
 from __future__ import annotations
 
+import json
+import sys
+from pathlib import Path
+from typing import Annotated, Any
+
 import typer
+
+from fgslam.cli import known_errors
+
+
+def parse_driver_options(args: list[str]) -> dict[str, Any]:
+    """``--key value``, ``--key=value``, ``--flag`` and ``--no-flag`` to driver kwargs (dashes -> underscores).
+
+    Values read as int, then float, then ``true``/``false``, else stay strings (``udpin:0.0.0.0:14550``).
+    """
+    from fgslam.errors import FgslamError
+
+    out: dict[str, Any] = {}
+    i = 0
+    while i < len(args):
+        tok = args[i]
+        if not tok.startswith("--") or len(tok) < 3:
+            raise FgslamError(f"unexpected argument {tok!r} (driver options are --name value)")
+        key, eq, val = tok[2:].partition("=")
+        value: Any
+        if eq:
+            value = val
+        elif i + 1 < len(args) and not args[i + 1].startswith("--"):
+            value = args[i + 1]
+            i += 1
+        elif key.startswith("no-"):
+            key, value = key[3:], False
+        else:
+            value = True
+        if isinstance(value, str):
+            value = _coerce(value)
+        out[key.replace("-", "_")] = value
+        i += 1
+    return out
+
+
+def _coerce(text: str) -> Any:
+    for conv in (int, float):
+        try:
+            return conv(text)
+        except ValueError:
+            pass
+    low = text.lower()
+    if low in ("true", "false"):
+        return low == "true"
+    return text
+
+
+def record_driver(driver_name: str, options: dict[str, Any], out: Path, duration_s: float | None = None,
+                  overwrite: bool = False, max_idle_s: float = 10.0) -> dict[str, Any]:
+    """Open driver ``driver_name`` with ``options``, write every measurement to the log ``out``; a summary dict.
+
+    The driver's stream is read in a worker thread so that ``duration_s`` (or Ctrl-C) ends the recording even
+    when no data arrives; a recording also ends after ``max_idle_s`` without any measurement.
+    """
+    import queue
+    import threading
+    import time
+
+    from fgslam import __version__
+    from fgslam.drivers import open_driver
+    from fgslam.geometry import T_BODY_CAM_BOTTOM
+    from fgslam.io.logformat import LogMeta, LogWriter
+    from fgslam.types import ARDRONE_BOTTOM_CALIB, CameraIntrinsics, Measurement, Sensor
+
+    drv = open_driver(driver_name, **options)
+    meta = LogMeta(source=f"fgslam record {__version__} --driver {driver_name}", streams=(),
+                   extra={"driver": driver_name, "driver_options": {k: str(v) for k, v in options.items()}})
+    writer: LogWriter | None = None
+    items: queue.Queue[Measurement | BaseException | None] = queue.Queue(10000)
+    counts: dict[str, int] = {}
+    first: dict[str, int] = {}
+    last: dict[str, int] = {}
+    skipped = 0
+    frame_shape: tuple[int, ...] | None = None
+
+    def pump() -> None:
+        try:
+            for m in drv.stream():
+                items.put(m)
+        except BaseException as exc:  # handed to the main thread, which raises it
+            items.put(exc)
+        items.put(None)
+
+    t_start = time.monotonic()
+    try:
+        drv.open()
+        writer = LogWriter(out, meta, overwrite=overwrite)
+        worker = threading.Thread(target=pump, name="record-pump", daemon=True)
+        worker.start()
+        last_item = time.monotonic()
+        while duration_s is None or time.monotonic() - t_start < duration_s:
+            try:
+                m = items.get(timeout=0.1)
+            except queue.Empty:
+                if time.monotonic() - last_item > max_idle_s:
+                    break
+                continue
+            if m is None:
+                break
+            if isinstance(m, BaseException):
+                raise m
+            last_item = time.monotonic()
+            key = m.sensor.value
+            if key in last and m.t_ns <= last[key]:
+                skipped += 1
+                continue
+            if m.sensor is Sensor.CAMERA and frame_shape is None:
+                frame_shape = m.data.image.shape  # type: ignore[union-attr]
+            writer.write(m)
+            counts[key] = counts.get(key, 0) + 1
+            first.setdefault(key, m.t_ns)
+            last[key] = m.t_ns
+    finally:
+        drv.close()
+        rates = {k: (counts[k] - 1) * 1e9 / (last[k] - first[k]) for k in counts if last[k] > first[k]}
+        meta.rates_hz = rates
+        if writer is not None and frame_shape is not None:
+            h, w = frame_shape[:2]
+            base = ARDRONE_BOTTOM_CALIB
+            sx, sy = w / base.width, h / base.height
+            meta.camera = CameraIntrinsics(w, h, base.fx * sx, base.fy * sy, base.cx * sx, base.cy * sy,
+                                           base.distortion, rates.get(Sensor.CAMERA.value, 30.0))
+            meta.T_body_cam = T_BODY_CAM_BOTTOM.copy()
+            meta.extra["camera_note"] = "intrinsics assumed: ardrone_autonomy bottom calibration scaled to the frames"
+        meta.extra["recorded_s"] = time.monotonic() - t_start
+        if writer is not None:
+            writer.close()
+    if writer is None:
+        return {}
+    summary: dict[str, Any] = {"out": str(out), "driver": driver_name, "counts": counts,
+                               "rates_hz": {k: round(v, 3) for k, v in rates.items()},
+                               "skipped_non_increasing": skipped}
+    from fgslam.drivers.ardrone.driver import ArdroneDriver
+
+    if isinstance(drv, ArdroneDriver):
+        summary["driver_stats"] = drv.stats.to_json()
+    return summary
+
+
+def _echo_json(obj: Any) -> None:
+    sys.stdout.write(json.dumps(obj, indent=2) + "\n")
 
 
 def register(app: typer.Typer) -> None:
     """Add this part's commands to the fgslam app."""
+    inspect_app = typer.Typer(help="Decode raw AR.Drone captures (navdata datagrams, PaVE video).",
+                              no_args_is_help=True)
+    app.add_typer(inspect_app, name="inspect")
+
+    @inspect_app.command("navdata")
+    @known_errors
+    def inspect_navdata(
+        file: Annotated[Path, typer.Argument(help="A file holding one navdata UDP datagram.")],
+        no_verify: Annotated[bool, typer.Option("--no-verify", help="Do not check the checksum.")] = False,
+    ) -> None:
+        """Print a navdata datagram as JSON: header, state bits, sequence, every option, checksum, SI/FLU values.
+
+        Example: fgslam inspect navdata ../shared/datasets/ardrone_navdata_packets/navdata.bin
+        """
+        from fgslam.drivers.ardrone.navdata import decode_navdata
+        from fgslam.errors import DriverError
+
+        try:
+            data = file.read_bytes()
+        except OSError as exc:
+            raise DriverError(f"{file}: {exc.strerror}") from exc
+        _echo_json(decode_navdata(data, verify_checksum=not no_verify).to_json())
+
+    @inspect_app.command("pave")
+    @known_errors
+    def inspect_pave(
+        file: Annotated[Path, typer.Argument(help="A raw capture of the TCP 5555 video stream.")],
+        frames_out: Annotated[Path | None, typer.Option("--frames-out", help="Write decoded frames as PNG here.")
+                              ] = None,
+    ) -> None:
+        """List the PaVE frames of a capture (number, type, size, timestamp) as JSON and decode the H.264.
+
+        Example: fgslam inspect pave pave.bin --frames-out /tmp/frames
+        """
+        import cv2
+
+        from fgslam.drivers.ardrone.pave import H264Decoder, iter_pave_frames
+        from fgslam.errors import DriverError
+
+        try:
+            data = file.read_bytes()
+        except OSError as exc:
+            raise DriverError(f"{file}: {exc.strerror}") from exc
+        decoder = H264Decoder()
+        rows: list[dict[str, Any]] = []
+        written: list[str] = []
+        if frames_out is not None:
+            frames_out.mkdir(parents=True, exist_ok=True)
+        for frame in iter_pave_frames(data):
+            pics = decoder.decode(frame.payload)
+            row = frame.info()
+            row["decoded"] = bool(pics)
+            if pics and frames_out is not None:
+                path = frames_out / f"frame_{frame.frame_number:08d}.png"
+                cv2.imwrite(str(path), pics[-1])
+                written.append(str(path))
+            if pics:
+                row["picture"] = list(pics[-1].shape)
+            rows.append(row)
+        _echo_json({"file": str(file), "frames": len(rows), "decoded": sum(r["decoded"] for r in rows),
+                    "undecodable_before_first_idr": decoder.undecodable, "written": written, "frame_list": rows})
+
+    @app.command("fake-drone")
+    @known_errors
+    def fake_drone(
+        scenario: Annotated[str | None, typer.Option("--scenario", "-s", help="Simulated scenario to fly.")] = None,
+        log: Annotated[Path | None, typer.Option("--log", help="Serve an fgslam log instead.")] = None,
+        host: Annotated[str, typer.Option("--host", help="Address to serve on.")] = "127.0.0.1",
+        port_base: Annotated[int, typer.Option("--port-base", help="Navdata port; video +1, AT +2.")] = 5554,
+        duration: Annotated[float | None, typer.Option("--duration", help="Serve this long (s); default: "
+                                                       "the flight plus 1 s after the first client.")] = None,
+        seed: Annotated[int, typer.Option("--seed", help="Simulation seed.")] = 0,
+        pave_header: Annotated[int, typer.Option("--pave-header", help="PaVE header size, 64 or 68.")] = 64,
+        wait_takeoff: Annotated[bool, typer.Option("--wait-takeoff", help="Start landed; fly after AT*REF "
+                                                   "take-off.")] = False,
+        report: Annotated[Path | None, typer.Option("--report", help="Write what it served/received (JSON).")
+                          ] = None,
+    ) -> None:
+        """Serve a simulated AR.Drone 2.0 on the drone's ports (navdata, PaVE/H.264 video, AT commands).
+
+        Examples:
+
+          fgslam fake-drone --scenario back-and-forth-y-2m --report fake.json
+
+          fgslam fake-drone --log runs/ty2 --port-base 47554 --duration 20
+        """
+        import time
+
+        from fgslam.drivers.ardrone.fake import FakeDrone, FakeDroneConfig, flight_from_log, flight_from_scenario
+        from fgslam.errors import FgslamError
+
+        if (scenario is None) == (log is None):
+            raise FgslamError("give exactly one of --scenario NAME or --log LOG")
+        if pave_header not in (64, 68):
+            raise FgslamError(f"--pave-header must be 64 or 68, got {pave_header}")
+        flight = flight_from_scenario(scenario, seed) if scenario is not None else flight_from_log(log)  # type: ignore[arg-type]
+        cfg = FakeDroneConfig.with_port_base(port_base, host=host, pave_header_size=pave_header,
+                                             airborne=not wait_takeoff, duration_s=duration)
+        fake = FakeDrone(flight, cfg)
+        typer.echo(f"fake-drone: serving {flight.name} ({flight.duration_s:.1f} s) on {host} navdata "
+                   f"{cfg.navdata_port}, video {cfg.video_port}, AT {cfg.at_port}", err=True)
+        try:
+            with fake:
+                if duration is not None:
+                    fake.wait(duration)
+                else:
+                    while fake.state.client is None and not fake.wait_stopped(0.1):
+                        pass
+                    fake.wait(None)
+                time.sleep(0.05)
+        finally:
+            rep = fake.report()
+            if report is not None:
+                report.write_text(json.dumps(rep))
+            s, r = rep["served"], rep["received"]
+            typer.echo(f"fake-drone: served {s['navdata_packets']} navdata packets ({s['navdata_rate_hz']:.1f} Hz) "
+                       f"+ {s['demo_packets']} demo, {s['frames']} frames ({s['video_rate_hz']:.1f} Hz); received "
+                       f"{r['at_commands']} AT commands {r['by_name']}", err=True)
+
+    @app.command("record", context_settings={"allow_extra_args": True, "ignore_unknown_options": True})
+    @known_errors
+    def record(
+        ctx: typer.Context,
+        driver: Annotated[str, typer.Option("--driver", "-d", help="A registered driver (ardrone, mavlink, ...).")],
+        out: Annotated[Path, typer.Option("--out", "-o", help="Log folder to write.")],
+        duration: Annotated[float | None, typer.Option("--duration", help="Stop after this many seconds.")] = None,
+        overwrite: Annotated[bool, typer.Option("--overwrite", help="Replace an existing log.")] = False,
+        quiet: Annotated[bool, typer.Option("--quiet", "-q", help="No summary.")] = False,
+    ) -> None:
+        """Record every measurement of a live (or fake) vehicle into an fgslam log.
+
+        Any other option goes to the driver as a keyword (``--host 127.0.0.1`` -> host="127.0.0.1").
+
+        Examples:
+
+          fgslam record --driver ardrone --host 192.168.1.1 --duration 60 --out runs/flight1
+
+          fgslam record --driver ardrone --host 127.0.0.1 --port-base 47554 --duration 10 --out runs/fake
+
+          fgslam record --driver mavlink --connection udpin:0.0.0.0:14550 --out runs/px4
+        """
+        summary = record_driver(driver, parse_driver_options(list(ctx.args)), out, duration_s=duration,
+                                overwrite=overwrite)
+        if not quiet:
+            typer.echo(json.dumps(summary, indent=2))

@@ -284,6 +284,10 @@ class FakeDrone:
         limit = duration_s if duration_s is not None else self.flight.duration_s + 1.0
         self._stop.wait(limit)
 
+    def wait_stopped(self, timeout_s: float) -> bool:
+        """Wait up to ``timeout_s``; True once the fake has stopped (its ``duration_s`` ran out)."""
+        return self._stop.wait(timeout_s)
+
     def drone_time_s(self) -> float:
         return time.monotonic() - self._boot_mono
 
