@@ -127,7 +127,7 @@ class TargetDetector:
         if not np.all(np.isfinite(H)):
             return False
         c = self.corners(H)
-        area = 0.5 * float(np.cross(c[2] - c[0], c[3] - c[1]))
+        area = 0.5 * _cross2(c[2] - c[0], c[3] - c[1])
         return area >= 100.0 and bool(cv2.isContourConvex(c.astype(np.float32).reshape(-1, 1, 2)))
 
     def detect(self, frame_features: Features) -> tuple[np.ndarray, np.ndarray, int] | None:
@@ -177,6 +177,11 @@ class TargetDetector:
         return float(p[0, 0]), float(p[0, 1]), float(np.arctan2(d[1], d[0]))
 
 
+def _cross2(a: np.ndarray, b: np.ndarray) -> float:
+    """z component of the cross product of two 2-vectors."""
+    return float(a[0] * b[1] - a[1] * b[0])
+
+
 def points_in_polygon(uv_px: np.ndarray, polygon_px: np.ndarray, margin_px: float) -> np.ndarray:
     """Mask of points inside a convex polygon dilated by ``margin_px``."""
     if len(uv_px) == 0:
@@ -185,7 +190,7 @@ def points_in_polygon(uv_px: np.ndarray, polygon_px: np.ndarray, margin_px: floa
     centre = poly.mean(axis=0)
     inside = np.ones(len(uv_px), bool)
     n = len(poly)
-    sign = np.sign(np.cross(poly[1] - poly[0], centre - poly[0])) or 1.0
+    sign = float(np.sign(_cross2(poly[1] - poly[0], centre - poly[0]))) or 1.0
     for i in range(n):
         a, b = poly[i], poly[(i + 1) % n]
         edge = b - a

@@ -1,0 +1,157 @@
+"""Frontend behaviour: keyframe policy, tracking on a simulated log, loss and relocalisation, target masking,
+bad input (black frame, wrong size/dtype, NaN prediction, corrupt image), the dataset readers, ``fgslam track``."""
+
+from __future__ import annotations
+
+import json
+
+import cv2
+import numpy as np
+import pytest
+from typer.testing import CliRunner
+
+from fgslam.errors import FrontendError, LogFormatError
+from fgslam.frontend import Frontend, FrontendConfig, TrackingState
+from fgslam.frontend.camera import CameraModel
+from fgslam.frontend.keyframes import KeyframePolicy
+from fgslam.frontend.pipeline import iter_log_frames, make_predictor
+from fgslam.frontend.target import points_in_polygon
+from fgslam.geometry import T_BODY_CAM_BOTTOM
+from fgslam.io.datasets import EurocCameraReader, KittiOdometryReader
+from fgslam.io.logformat import LogReader
+from fgslam.sim.world import make_target_image
+from fgslam.types import UCL_DRONE_BOTTOM
+
+MS = 1_000_000
+
+
+def test_keyframe_policy_rules() -> None:
+    p = KeyframePolicy(FrontendConfig(kf_min_tracked_ratio=0.6, kf_parallax_px=40.0, kf_max_interval_s=1.0,
+                                      kf_min_interval_s=0.1))
+    assert p.decide(0, None, 0, 0, 0.0, False, 100) == "first"
+    assert p.decide(0, None, 0, 0, 0.0, False, 0) is None
+    assert p.decide(50 * MS, 0, 90, 100, 5.0, True, 100) == "recovered"
+    assert p.decide(50 * MS, 0, 10, 100, 100.0, False, 100) is None  # too soon after the last keyframe
+    assert p.decide(200 * MS, 0, 59, 100, 5.0, False, 100) == "tracked_ratio"
+    assert p.decide(200 * MS, 0, 61, 100, 41.0, False, 100) == "parallax"
+    assert p.decide(200 * MS, 0, 61, 100, 39.0, False, 100) is None
+    assert p.decide(1000 * MS, 0, 100, 100, 0.0, False, 100) == "time"
+
+
+def _frames(log):
+    reader = LogReader(log)
+    predict = make_predictor(reader, "groundtruth")
+    return reader, predict, list(iter_log_frames(reader))
+
+
+def test_tracking_translate_y_with_black_frames_then_relocalises(simulated_log) -> None:
+    reader, predict, frames = _frames(simulated_log("translate-y-2m", 0))
+    fe = Frontend(CameraModel.from_intrinsics(reader.meta.camera), reader.meta.T_body_cam, FrontendConfig())
+    states = []
+    for k, (t_ns, img, alt) in enumerate(frames[:100]):
+        if 60 <= k < 64:
+            img = np.zeros_like(img)
+        res = fe.track(t_ns, img, predict(t_ns), alt)
+        states.append(res.state)
+        if res.pose is not None:
+            assert np.linalg.norm(res.pose.T_world_body[:3, 3] - predict(t_ns)[:3, 3]) < 0.03
+        assert len(res.obs_ids) == len(set(res.obs_ids.tolist()))
+        if k == 5:
+            assert res.state is TrackingState.OK and res.pose.n_inliers > 100 and res.n_tracked > 200
+    assert states[0] is TrackingState.INITIALISING and states[1] is TrackingState.OK
+    assert all(s is TrackingState.LOST for s in states[60:64])
+    assert states[64] is TrackingState.RELOCALISED
+    assert states[65] is TrackingState.OK
+    kfs = fe.keyframes
+    assert kfs[0].t_ns == frames[0][0] and len(kfs) >= 3
+
+
+def test_black_first_frame_wrong_input_and_nan_prediction() -> None:
+    cam = CameraModel.from_intrinsics(UCL_DRONE_BOTTOM)
+    fe = Frontend(cam, T_BODY_CAM_BOTTOM)
+    black = np.zeros((360, 640), np.uint8)
+    res = fe.track(0, black, None, None)
+    assert res.state is TrackingState.INITIALISING and len(res.track_ids) == 0 and not res.is_keyframe
+    nan_pose = np.full((4, 4), np.nan)
+    rng = np.random.default_rng(0)
+    tex = cv2.GaussianBlur(rng.integers(0, 256, (360, 640), dtype=np.uint8), (0, 0), 2.0)
+    res = fe.track(33 * MS, tex, nan_pose, float("nan"))
+    assert len(res.track_ids) > 100 and not res.prediction_used and not res.new_landmarks
+    with pytest.raises(FrontendError):
+        fe.track(66 * MS, np.zeros((100, 100), np.uint8))
+    with pytest.raises(FrontendError):
+        fe.track(66 * MS, np.zeros((360, 640), np.float32))
+    with pytest.raises(FrontendError):
+        fe.track(66 * MS, tex, np.eye(3))
+    res = fe.track(66 * MS, cv2.cvtColor(tex, cv2.COLOR_GRAY2BGR))
+    assert res.n_tracked > 100
+
+
+def test_corrupt_image_file_raises_typed_error(tmp_path, datasets_dir) -> None:
+    src = datasets_dir / "euroc_v101_micro/mav0/cam0"
+    seq = tmp_path / "mav0" / "cam0"
+    (seq / "data").mkdir(parents=True)
+    (seq / "sensor.yaml").write_text((src / "sensor.yaml").read_text())
+    (seq / "data.csv").write_text("#timestamp [ns],filename\n1,1.png\n")
+    (seq / "data" / "1.png").write_bytes(b"\x89PNG\r\n\x1a\nnot really a png")
+    with pytest.raises(LogFormatError, match="corrupt"):
+        list(EurocCameraReader(tmp_path).stream())
+    lenient = EurocCameraReader(tmp_path, strict=False)
+    assert list(lenient.stream()) == [] and len(lenient.problems) == 1
+
+
+def _scene_with_target(rng: np.random.Generator, offset_px: int) -> tuple[np.ndarray, np.ndarray]:
+    tex = cv2.GaussianBlur(rng.integers(0, 256, (360, 640), dtype=np.uint8), (0, 0), 1.5)
+    target = cv2.resize(make_target_image(256), (150, 150), interpolation=cv2.INTER_AREA)
+    x0, y0 = 200 + offset_px, 100
+    img = tex.copy()
+    img[y0 : y0 + 150, x0 : x0 + 150] = target
+    corners = np.array([[x0, y0], [x0 + 150, y0], [x0 + 150, y0 + 150], [x0, y0 + 150]], float)
+    return img, corners
+
+
+def test_target_features_are_masked() -> None:
+    cam = CameraModel.from_intrinsics(UCL_DRONE_BOTTOM)
+    fe = Frontend(cam, T_BODY_CAM_BOTTOM, FrontendConfig(), target_image=make_target_image(256))
+    base = np.random.default_rng(5)
+    state = base.bit_generator.state
+    for k in range(8):
+        base.bit_generator.state = state  # the same floor, the target slides 4 px per frame
+        img, corners = _scene_with_target(base, 4 * k)
+        res = fe.track(k * 33 * MS, img)
+        assert res.target is not None
+        np.testing.assert_allclose(res.target.corners_px, corners, atol=3.0)
+        assert not points_in_polygon(res.tracks_uv_px, corners, 0.0).any()
+        assert len(res.track_ids) > 100
+
+
+def test_dataset_readers(datasets_dir) -> None:
+    e = EurocCameraReader(datasets_dir / "euroc_v101_micro",
+                          datasets_dir / "euroc_v101_micro/groundtruth/V1_01_easy_groundtruth_tum.txt")
+    assert len(e) == 95 and e.camera.width == 752
+    first = next(iter(e.stream()))
+    assert first.t_ns == 1403715273262142976 and first.data.image.shape == (480, 752)
+    assert len(e.ground_truth()) > 1000
+    k = KittiOdometryReader(datasets_dir / "kitti_mono_snippets/KITTI_sequence_1")
+    assert len(k) == 51 and (k.camera.width, k.camera.height) == (1226, 370)
+    assert k.camera.intrinsics.fx == pytest.approx(707.0912)
+    assert len(k.ground_truth()) == 51
+    fe = Frontend(k.camera, k.T_body_cam)
+    results = [fe.track(m.t_ns, m.data.image) for _, m in zip(range(5), k.stream(), strict=False)]
+    assert all(len(r.track_ids) > 50 for r in results[1:])
+
+
+def test_track_command_writes_frontend_json(simulated_log, tmp_path) -> None:
+    from fgslam.cli import app
+
+    out = tmp_path / "track"
+    res = CliRunner().invoke(app, ["track", str(simulated_log("translate-y-2m", 0)), "--out", str(out), "-q",
+                                   "--video"])
+    assert res.exit_code == 0, res.output
+    d = json.loads((out / "frontend.json").read_text())
+    assert set(d["summary"]) >= {"ms_p50", "ms_p95", "frames", "keyframes"}
+    assert d["summary"]["frames"] == len(d["frames"]) > 200
+    assert set(d["frames"][0]) >= {"t_ns", "n_tracked", "n_new", "is_keyframe", "ms"}
+    assert (out / "tracks.mp4").exists() or (out / "tracks.png").exists()
+    bad = CliRunner().invoke(app, ["track", str(tmp_path / "nope"), "--out", str(out)])
+    assert bad.exit_code == 1
