@@ -101,11 +101,17 @@ def record_driver(driver_name: str, options: dict[str, Any], out: Path, duration
         worker = threading.Thread(target=pump, name="record-pump", daemon=True)
         worker.start()
         last_item = time.monotonic()
-        while duration_s is None or time.monotonic() - t_start < duration_s:
+        stopping = False
+        while True:
+            if not stopping and duration_s is not None and time.monotonic() - t_start >= duration_s:
+                # stop receiving, then write what was already received (the stream flushes and ends)
+                stopping = True
+                drv.close()
+                last_item = time.monotonic()
             try:
                 m = items.get(timeout=0.1)
             except queue.Empty:
-                if time.monotonic() - last_item > max_idle_s:
+                if time.monotonic() - last_item > (2.0 if stopping else max_idle_s):
                     break
                 continue
             if m is None:

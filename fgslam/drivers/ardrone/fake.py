@@ -14,6 +14,7 @@ drone clock (seconds since the fake's "boot").
 
 from __future__ import annotations
 
+import math
 import socket
 import threading
 import time
@@ -524,4 +525,69 @@ class FakeDrone:
         }
 
 
-__all__ = ["FakeDrone", "FakeDroneConfig", "FlightData", "flight_from_log", "flight_from_scenario"]
+def compare_recording(log_path: str | Path, report: dict[str, Any]) -> dict[str, Any]:
+    """How a log recorded from the fake matches what the fake served (its :meth:`FakeDrone.report`).
+
+    Navdata rows are matched by value (the served FLU values pass through float32 millimetre units, so the
+    recorded values must equal the served ones quantised the same way); the offset between the recorded
+    ``t_ns`` and the served drone time must be constant up to the clock-map jitter. Frames are matched by
+    PaVE timestamp through that offset and compared by mean intensity (H.264 is lossy).
+    """
+    import cv2
+
+    from fgslam.io.logformat import LogReader
+    from fgslam.types import Sensor
+
+    reader = LogReader(log_path, load_images=False)
+    served = np.asarray(report["served"]["navdata"], dtype=float)
+    rec_t = reader.times(Sensor.NAVDATA)
+    rec = np.asarray(reader.values(Sensor.NAVDATA), dtype=float)[:, :7]
+    sv = served[:, 3:10].copy()
+    sv[:, :3] = np.float32(sv[:, :3] * 1e3).astype(float) * 1e-3  # mm/s as float32
+    sv[:, 3:6] = np.float32(sv[:, 3:6] * 180_000.0 / math.pi).astype(float) * (math.pi / 180_000.0)
+    sv[:, 6] = np.round(sv[:, 6] * 1e3) * 1e-3
+    index: dict[float, list[int]] = {}
+    for i, v in enumerate(sv[:, 0]):
+        index.setdefault(round(float(v), 12), []).append(i)
+    matched: list[tuple[int, int]] = []
+    prev = -1
+    for j, row in enumerate(rec):
+        cands = [i for i in index.get(round(float(row[0]), 12), []) if i > prev]
+        i = next((i for i in cands if np.allclose(sv[i], row, rtol=1e-9, atol=1e-9)), None)
+        if i is not None:
+            matched.append((j, i))
+            prev = i
+    out: dict[str, Any] = {"recorded_navdata": len(rec), "served_navdata": len(served), "matched": len(matched)}
+    if not matched:
+        return out
+    js, is_ = (np.array(v) for v in zip(*matched, strict=True))
+    offsets_s = rec_t[js] / 1e9 - served[is_, 1]
+    out.update({
+        "matched_in_order": bool(np.all(np.diff(is_) > 0)),
+        "max_abs_diff": float(np.max(np.abs(sv[is_] - rec[js]))),
+        "served_span_matched": [int(is_[0]), int(is_[-1])],
+        "missing_in_span": int(is_[-1] - is_[0] + 1 - len(is_)),
+        "time_offset_spread_ms": float((offsets_s.max() - offsets_s.min()) * 1e3),
+    })
+    offset_s = float(np.median(offsets_s))
+    frames = report["served"]["frame_list"]
+    if frames and Sensor.CAMERA in reader.streams:
+        by_ts = {int(f["timestamp_ms"]): f for f in frames}
+        cam_t = reader.times(Sensor.CAMERA)
+        diffs: list[float] = []
+        hits = 0
+        for t_ns, path in zip(cam_t.tolist(), reader.image_files(), strict=True):
+            ts = int(round((t_ns / 1e9 - offset_s) * 1e3))
+            f = next((by_ts[k] for k in (ts, ts - 1, ts + 1) if k in by_ts), None)
+            if f is None:
+                continue
+            hits += 1
+            img = cv2.imread(str(path), cv2.IMREAD_GRAYSCALE)
+            diffs.append(abs(float(np.mean(img)) - f["mean"]))
+        out.update({"recorded_frames": len(cam_t), "frames_matched_by_timestamp": hits,
+                    "frame_mean_abs_diff_max": max(diffs) if diffs else None})
+    return out
+
+
+__all__ = ["FakeDrone", "FakeDroneConfig", "FlightData", "compare_recording", "flight_from_log",
+           "flight_from_scenario"]
