@@ -320,14 +320,12 @@ class ClockMapper:
     Two estimates: one-way (``offset = max(remote - local arrival)``, tight when some messages arrive with little
     delay) and round trip (TIMESYNC: ``offset = tc1 - (ts1 + now) / 2`` of the fastest of the recent exchanges),
     preferred when there is one. A remote clock jumping back by more than ``reset_jump_ns`` (a reboot) resets
-    both. ``locked`` freezes the estimate (replay of a file after a first pass). Clock rate differences are not
-    modelled.
+    both. Clock rate differences are not modelled (see :class:`WindowedClock` for recorded files).
     """
 
     def __init__(self, window: int = 16, reset_jump_ns: int = 2_000_000_000) -> None:
         self.window = window
         self.reset_jump_ns = reset_jump_ns
-        self.locked = False
         self.resets = 0
         self._one_way_ns: int | None = None
         self._roundtrips: deque[tuple[int, int]] = deque(maxlen=window)
@@ -342,8 +340,6 @@ class ClockMapper:
 
     def observe_one_way(self, remote_ns: int, local_arrival_ns: int) -> None:
         """A message stamped ``remote_ns`` arrived at ``local_arrival_ns``."""
-        if self.locked:
-            return
         self._check_reset(remote_ns)
         d = remote_ns - local_arrival_ns
         if self._one_way_ns is None or d > self._one_way_ns:
@@ -351,7 +347,7 @@ class ClockMapper:
 
     def observe_roundtrip(self, remote_ns: int, local_sent_ns: int, local_received_ns: int) -> None:
         """A TIMESYNC reply: our request left at ``local_sent_ns``, the remote stamped ``remote_ns``."""
-        if self.locked or local_received_ns < local_sent_ns:
+        if local_received_ns < local_sent_ns:
             return
         self._check_reset(remote_ns)
         rtt = local_received_ns - local_sent_ns
@@ -369,6 +365,11 @@ class ClockMapper:
         """True when the offset comes from a TIMESYNC round trip."""
         return bool(self._roundtrips)
 
+    def map(self, remote_ns: int, local_arrival_ns: int) -> int:
+        """Observe a message and return its capture time on our clock (never after its arrival)."""
+        self.observe_one_way(remote_ns, local_arrival_ns)
+        return min(self.to_local(remote_ns), local_arrival_ns)
+
     def to_local(self, remote_ns: int) -> int:
         """Our time of a remote timestamp (requires an observation first)."""
         off = self.offset_ns
@@ -382,6 +383,45 @@ class ClockMapper:
         if off is None:
             raise MavlinkError("clock mapper has no observation yet")
         return local_ns + off
+
+
+class WindowedClock(ClockMapper):
+    """A remote-clock mapper for recorded files, whose two clocks may not run at the same rate (SITL, drift).
+
+    First every :meth:`map` call records ``(arrival, remote - arrival)`` and returns the arrival time; after
+    :meth:`fit`, the offset used for a message is the largest ``remote - arrival`` (the least delayed message)
+    within ``window_s`` of its arrival, so the mapping follows a clock that wanders.
+    """
+
+    def __init__(self, window_s: float = 10.0) -> None:
+        super().__init__()
+        self.window_ns = int(window_s * 1e9)
+        self._samples: list[tuple[int, int]] = []
+        self._bin_start_ns = 0
+        self._bin_offsets: np.ndarray | None = None
+
+    def fit(self) -> None:
+        """Freeze the samples into 1-s bins of the windowed maximum offset."""
+        if not self._samples:
+            return
+        a = np.array(self._samples, dtype=np.int64)
+        self._bin_start_ns = int(a[:, 0].min())
+        idx = (a[:, 0] - self._bin_start_ns) // 1_000_000_000
+        bins = np.full(int(idx.max()) + 1, np.iinfo(np.int64).min, dtype=np.int64)
+        np.maximum.at(bins, idx, a[:, 1])
+        half = max(int(self.window_ns // 1_000_000_000), 0)
+        padded = np.concatenate([np.full(half, bins.min()), bins, np.full(half, bins.min())])
+        windows = np.lib.stride_tricks.sliding_window_view(padded, 2 * half + 1)
+        self._bin_offsets = windows.max(axis=1)
+        self._one_way_ns = int(np.median(a[:, 1]))
+
+    def map(self, remote_ns: int, local_arrival_ns: int) -> int:
+        """Arrival time while collecting; the capture time on our clock once fitted."""
+        if self._bin_offsets is None:
+            self._samples.append((local_arrival_ns, remote_ns - local_arrival_ns))
+            return local_arrival_ns
+        i = min(max((local_arrival_ns - self._bin_start_ns) // 1_000_000_000, 0), len(self._bin_offsets) - 1)
+        return min(remote_ns - int(self._bin_offsets[i]), local_arrival_ns)
 
 
 # --- decoding -------------------------------------------------------------------------------------------------
@@ -515,17 +555,13 @@ class MavlinkDecoder:
     # -- time
 
     def _t_boot_ms(self, time_boot_ms: int, now_ns: int) -> int:
-        remote_ns = int(time_boot_ms) * 1_000_000
-        self.clock_boot.observe_one_way(remote_ns, now_ns)
-        return min(self.clock_boot.to_local(remote_ns), now_ns)
+        return self.clock_boot.map(int(time_boot_ms) * 1_000_000, now_ns)
 
     def _t_usec(self, time_usec: int, now_ns: int) -> int:
         if time_usec <= 0:
             return now_ns
         clock = self.clock_unix if time_usec > UNIX_EPOCH_THRESHOLD_US else self.clock_boot
-        remote_ns = int(time_usec) * 1000
-        clock.observe_one_way(remote_ns, now_ns)
-        return min(clock.to_local(remote_ns), now_ns)
+        return clock.map(int(time_usec) * 1000, now_ns)
 
     def _feeds(self, sensor: Sensor, kind: str) -> bool:
         """Whether message type ``kind`` is the one feeding ``sensor`` (the first candidate seen wins)."""
@@ -961,7 +997,7 @@ class MavlinkLogReader:
     """Replay of a MAVLink telemetry log (``.tlog``) as a :class:`~fgslam.drivers.base.Driver`.
 
     Measurements are stamped on the log's clock (UNIX ns at which the ground station logged each message); the
-    messages' own ``time_boot_ms``/``time_usec`` are mapped to it with a :class:`ClockMapper` trained on a first
+    messages' own ``time_boot_ms``/``time_usec`` are mapped to it with a :class:`WindowedClock` fitted on a first
     pass over the whole file, so the stamps are capture times, not reception times. ``strict=True`` raises the
     first bad record or message; otherwise they are counted in :meth:`summary` and :attr:`problems`.
     """
@@ -1002,15 +1038,17 @@ class MavlinkLogReader:
         assert self._data is not None
         if self._measurements is not None and self._decoder is not None:
             return self._measurements, self._decoder
-        # first pass: train the clock mappers
-        trainer = MavlinkDecoder()
+        # first pass: collect (arrival, remote) pairs of both remote clocks
+        clock_boot, clock_unix = WindowedClock(), WindowedClock()
+        trainer = MavlinkDecoder(clock_boot=clock_boot, clock_unix=clock_unix)
         for t_us, frame in iter_tlog(self._data, lambda e: None):
             msg = trainer.decode_frame(frame)
             if msg is not None:
                 trainer.convert_safe(msg, t_us * 1000)
-        trainer.clock_boot.locked = trainer.clock_unix.locked = True
-        # second pass: convert on the trained clocks
-        dec = MavlinkDecoder(strict=self.strict, clock_boot=trainer.clock_boot, clock_unix=trainer.clock_unix)
+        clock_boot.fit()
+        clock_unix.fit()
+        # second pass: convert on the fitted clocks
+        dec = MavlinkDecoder(strict=self.strict, clock_boot=clock_boot, clock_unix=clock_unix)
         out: list[Measurement] = []
         records: list[tuple[int, str]] = []
         for t_us, frame in iter_tlog(self._data, dec._error):
@@ -1086,6 +1124,7 @@ def open_mavlink(connection: str = "udpin:0.0.0.0:14550", **kwargs: Any) -> Mavl
 
 __all__ = [
     "DEFAULT_RATES_HZ", "R_ENU_NED", "R_FLU_FRD", "ClockMapper", "MavlinkDecoder", "MavlinkDriver",
+    "WindowedClock",
     "MavlinkLogReader", "OdometryFields", "body_velocity_from_flow", "covariance_from_urt21", "distance_cm_to_m",
     "enu_to_ned", "euler_enu_flu_from_ned_frd", "euler_ned_frd_from_enu_flu", "flow_from_body_velocity",
     "flu_to_frd", "frame_length", "frd_to_flu", "iter_tlog", "ned_to_enu", "odometry_fields", "open_mavlink",
