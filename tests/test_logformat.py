@@ -167,3 +167,8 @@ def test_writer_refuses_non_increasing_time_and_existing_log(tmp_path: Path, sma
     with pytest.raises(LogFormatError, match="already exists"):
         LogWriter(small_log, LogMeta())
     shutil.rmtree(tmp_path / "w")
+
+
+def test_guess_driver_knows_tlog(datasets_dir: Path):
+    tlogs = sorted((datasets_dir / "mavlink_tlog_sitl_vtol").glob("*.tlog"))
+    assert tlogs and guess_driver(tlogs[0]) == "mavlink"

@@ -373,9 +373,12 @@ class Isam2Fusion:
         odo = self._integrate(prev.t_ns, t_ns)
         st.raw_translation_m = odo.raw_translation_m()
         st.interval_s = odo.duration_s
-        T_prev = self._estimate.atPose3(X(prev.index))
+        T_init = self._estimate.atPose3(X(prev.index)).compose(odo.delta())
+        pose = getattr(frame, "pose", None) if frame is not None else None
+        if pose is not None and np.linalg.norm(pose.T_world_body[:3, 3] - T_init.translation()) < 0.5:
+            T_init = gtsam.Pose3(pose.T_world_body)  # the visual pose agrees with the map its landmarks came from
         values = gtsam.Values()
-        values.insert(X(st.index), T_prev.compose(odo.delta()))
+        values.insert(X(st.index), T_init)
         self._pending.add(odo.factor(X(prev.index), X(st.index)))
         self.states.append(st)
         self._state_times.append(t_ns)
@@ -468,17 +471,12 @@ class Isam2Fusion:
         if abs(X4[3]) > 1e-12:
             candidates.append(X4[:3] / X4[3])
         for p in candidates:
-            ok = True
-            for T, u in zip(T_cams, uv, strict=True):
-                pc = inv_T(T)[:3, :3] @ p + inv_T(T)[:3, 3]
-                if pc[2] <= 0.05:
-                    ok = False
-                    break
-                proj = Kmat @ pc
-                if np.linalg.norm(proj[:2] / proj[2] - u) > self.config.max_landmark_reproj_px:
-                    ok = False
-                    break
-            if ok:
+            # in front of every camera, and where the oldest (best estimated) view saw it
+            pcs = [inv_T(T)[:3, :3] @ p + inv_T(T)[:3, 3] for T in T_cams]
+            if min(pc[2] for pc in pcs) <= 0.05:
+                continue
+            proj = Kmat @ pcs[0]
+            if np.linalg.norm(proj[:2] / proj[2] - uv[0]) <= self.config.max_landmark_reproj_px:
                 return np.asarray(p, dtype=float)
         return None
 

@@ -46,12 +46,14 @@ def open_driver(name: str, *args: Any, **kwargs: Any) -> Driver:
 
 
 def guess_driver(path: str | Path) -> str:
-    """Name of the reader for a path on disk (an fgslam log folder for now)."""
+    """Name of the reader for a recording on disk: an fgslam log folder, or a MAVLink ``.tlog``."""
     p = Path(path)
     if (p / "meta.yaml").is_file():
         return "log"
-    raise FgslamError(f"{p}: cannot tell what kind of recording this is (no meta.yaml; known drivers: "
-                      f"{', '.join(sorted(DRIVERS))})")
+    if p.is_file() and p.suffix.lower() == ".tlog":
+        return "mavlink"
+    raise FgslamError(f"{p}: cannot tell what kind of recording this is (neither a log folder with meta.yaml "
+                      f"nor a .tlog; known drivers: {', '.join(sorted(DRIVERS))})")
 
 
 __all__ = ["DRIVERS", "Driver", "guess_driver", "open_driver"]
