@@ -24,6 +24,7 @@ import yaml
 
 from fgslam.errors import ConfigError
 from fgslam.frontend.config import FrontendConfig
+from fgslam.frontend.vo2016 import Vo2016Config
 from fgslam.sim.render import RenderConfig
 from fgslam.sim.sensors import SensorModelConfig
 
@@ -72,6 +73,7 @@ class Config:
 
     sim: SimConfig = field(default_factory=SimConfig)
     frontend: FrontendConfig = field(default_factory=FrontendConfig)
+    vo: Vo2016Config = field(default_factory=Vo2016Config)
 
 
 def _type_name(tp: Any) -> str:

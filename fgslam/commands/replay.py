@@ -1,9 +1,123 @@
-"""CLI commands of the replay part (registered by fgslam.cli)."""
+"""CLI commands of the replay part (registered by fgslam.cli): ``fgslam replay`` and ``fgslam eval``."""
 
 from __future__ import annotations
+
+import json
+from enum import StrEnum
+from pathlib import Path
+from typing import Annotated, Any
 
 import typer
 
 
+class Alignment(StrEnum):
+    none = "none"
+    se3 = "se3"
+    sim3 = "sim3"
+
+
+class TrajectoryFormat(StrEnum):
+    tum = "tum"
+    kitti = "kitti"
+    euroc = "euroc"
+
+
+def _print_metrics(title: str, metrics: dict[str, Any]) -> None:
+    from rich.console import Console
+    from rich.table import Table
+
+    table = Table(title=title)
+    table.add_column("metric")
+    table.add_column("value", justify="right")
+    for k, v in metrics.items():
+        if isinstance(v, float):
+            text = f"{v:.6g}"
+        else:
+            text = str(v)
+        table.add_row(k, text)
+    Console().print(table)
+
+
 def register(app: typer.Typer) -> None:
-    """Add this part's commands to the fgslam app."""
+    """Add ``replay`` and ``eval`` to the fgslam app."""
+    from fgslam.cli import known_errors
+
+    @app.command()
+    @known_errors
+    def replay(
+        log: Annotated[Path, typer.Argument(help="A log folder (fgslam simulate output or a recording).")],
+        out: Annotated[Path, typer.Option("--out", "-o", help="RUN folder to write.")],
+        method: Annotated[str, typer.Option("--method", "-m", help="Method to run (vo).")] = "vo",
+        config: Annotated[
+            Path | None, typer.Option("--config", "-c", help="YAML config (see 'fgslam config dump').")
+        ] = None,
+        as_json: Annotated[bool, typer.Option("--json", help="Print metrics.json instead of a table.")] = False,
+        quiet: Annotated[bool, typer.Option("--quiet", "-q", help="Print nothing.")] = False,
+    ) -> None:
+        """Run a method on a log; write RUN/trajectory.tum, RUN/metrics.json and RUN/config.yaml.
+
+        Examples:
+
+          fgslam replay runs/ty2 --method vo --out runs/ty2-vo
+
+          fgslam replay runs/ty2 --method vo --out runs/ty2-sift --config sift.yaml
+        """
+        from fgslam.backend.run import replay as run_replay
+        from fgslam.config import load_config
+
+        res = run_replay(log, method, out, load_config(config))
+        if quiet:
+            return
+        if as_json:
+            typer.echo(json.dumps(res.metrics, indent=2))
+            return
+        _print_metrics(f"{method} on {log}", res.metrics)
+        typer.echo(f"wrote {res.path}/trajectory.tum, metrics.json, config.yaml")
+
+    @app.command("eval")
+    @known_errors
+    def eval_(
+        gt: Annotated[Path, typer.Argument(help="Ground truth: a TUM/KITTI/EuRoC file or a log folder.")],
+        est: Annotated[Path, typer.Argument(help="Estimate: a TUM/KITTI/EuRoC file or a RUN folder.")],
+        align: Annotated[Alignment, typer.Option("--align", help="Alignment of the APE: none, se3, sim3.")] = (
+            Alignment.se3),
+        fmt: Annotated[
+            TrajectoryFormat | None, typer.Option("--format", "-f", help="File format (guessed when omitted).")
+        ] = None,
+        max_diff_s: Annotated[
+            float | None,
+            typer.Option("--t-max-diff", help="Associate by nearest stamp within this many s (default: "
+                                              "interpolate the ground truth at the estimate's stamps)."),
+        ] = None,
+        lenient: Annotated[bool, typer.Option("--lenient", help="Skip bad rows instead of failing.")] = False,
+        as_json: Annotated[bool, typer.Option("--json", help="Print JSON instead of a table.")] = False,
+    ) -> None:
+        """Compare an estimate with ground truth: evo's APE (with --align) and fgslam's anchored metrics.
+
+        Examples:
+
+          fgslam eval KITTI_00_gt.txt KITTI_00_ORB.txt --align se3
+
+          fgslam eval runs/ty2 runs/ty2-vo --json
+        """
+        from fgslam.errors import TrajectoryError
+        from fgslam.eval.metrics import ape_statistics, associate, trajectory_metrics
+        from fgslam.io.tum import read_trajectory
+
+        problems: list[TrajectoryError] = []
+        f = fmt.value if fmt is not None else None
+        est_path = est / "trajectory.tum" if est.is_dir() and (est / "trajectory.tum").is_file() else est
+        gt_traj = read_trajectory(gt, None if gt.is_dir() else f, strict=not lenient, problems=problems)
+        est_traj = read_trajectory(est_path, f, strict=not lenient, problems=problems)
+        e, g = associate(est_traj, gt_traj, max_diff_s)
+        result: dict[str, Any] = {"gt": str(gt), "est": str(est_path), "align": align.value}
+        result.update({f"ape_{k}" if k in ("scale", "degenerate") else f"ape_{k}_m": v
+                       for k, v in ape_statistics(e, g, align.value).items()})
+        result.update(trajectory_metrics(est_traj, gt_traj, max_diff_s))
+        result["skipped_rows"] = [str(p) for p in problems]
+        if as_json:
+            typer.echo(json.dumps(result, indent=2))
+            return
+        _print_metrics(f"{est_path} vs {gt}", {k: v for k, v in result.items() if k != "skipped_rows"})
+        for p in problems:
+            typer.echo(f"skipped: {p}", err=True)

@@ -8,7 +8,7 @@ matching within ``max_diff_s``). Then :func:`trajectory_metrics` gives
   put on the ground truth's first pose; no fitting), the figure a pilot sees;
 * ``ate_rmse_se3_m``: position RMSE after an SE(3) Umeyama alignment (evo);
 * ``final_position_error_m``, ``path_length_m`` (of the ground truth), ``drift_percent`` (final error
-  over path length, x 100);
+  over path length, x 100), and their horizontal parts ``final_position_error_xy_m``, ``drift_xy_percent``;
 * ``max_jump_m``: the largest ``|Δest - Δgt|`` between consecutive outputs (sawtooth of a fusion);
 * ``rpe_trans_rmse_m``: evo's RPE, translation part, between consecutive outputs, unaligned.
 """
@@ -184,6 +184,10 @@ def trajectory_metrics(est: Trajectory, gt: Trajectory, max_diff_s: float | None
     path = float(np.linalg.norm(np.diff(g_path, axis=0), axis=1).sum())
     out["path_length_m"] = path
     out["drift_percent"] = float(100.0 * err[-1] / path) if path > 0 else None
+    # horizontal part (x, y): what the 2016 thesis measured on its rolling table
+    err_xy = float(np.linalg.norm(p_e[-1, :2] - g.positions_m[-1, :2]))
+    out["final_position_error_xy_m"] = err_xy
+    out["drift_xy_percent"] = float(100.0 * err_xy / path) if path > 0 else None
     if n >= 2:
         jumps = np.linalg.norm(np.diff(p_e, axis=0) - np.diff(g.positions_m, axis=0), axis=1)
         out["max_jump_m"] = float(jumps.max())

@@ -1,0 +1,89 @@
+"""The replay runner: read a log, run one method on it, write the RUN folder.
+
+``RUN/trajectory.tum`` (the method's poses, TUM, so ``evo_ape tum gt.tum RUN/trajectory.tum`` works),
+``RUN/metrics.json`` (the method's own stats plus, when the log has ground truth,
+:func:`~fgslam.eval.metrics.trajectory_metrics`) and ``RUN/config.yaml`` (the resolved configuration).
+
+Methods are plain functions ``(reader, config) -> MethodOutput`` in :data:`METHODS`; a part adds its own
+method by adding an entry.
+"""
+
+from __future__ import annotations
+
+import json
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from fgslam.config import Config, dump_config
+from fgslam.errors import FgslamError
+from fgslam.io.logformat import LogReader
+from fgslam.types import Trajectory
+
+
+@dataclass
+class MethodOutput:
+    """What a method returns: its trajectory (``T_world_body``) and its own figures for ``metrics.json``."""
+
+    trajectory: Trajectory
+    stats: dict[str, Any] = field(default_factory=dict)
+
+
+@dataclass
+class RunResult:
+    """A finished replay: where it was written, the trajectory and every figure of ``metrics.json``."""
+
+    path: Path
+    trajectory: Trajectory
+    metrics: dict[str, Any]
+
+
+def _run_vo(reader: LogReader, config: Config) -> MethodOutput:
+    from fgslam.frontend.vo2016 import run_vo2016
+    from fgslam.io.tum import trajectory_from_poses
+
+    run = run_vo2016(reader, config.vo)
+    traj = trajectory_from_poses([p.t_ns for p in run.poses], [p.T_world_body for p in run.poses], name="vo")
+    stats = dict(run.stats)
+    span_s = (run.frames[-1].t_ns - run.frames[0].t_ns) / 1e9 if len(run.frames) > 1 else 0.0
+    stats["visual_rate_hz"] = len(run.poses) / span_s if span_s > 0 else None
+    stats["method_wall_s"] = run.wall_s
+    return MethodOutput(traj, stats)
+
+
+METHODS: dict[str, Callable[[LogReader, Config], MethodOutput]] = {"vo": _run_vo}
+
+
+def replay(log: str | Path, method: str, out: str | Path, config: Config | None = None,
+           overwrite: bool = True) -> RunResult:
+    """Run ``method`` on the log at ``log`` and write the RUN folder ``out``; returns what was written."""
+    if method not in METHODS:
+        raise FgslamError(f"unknown method {method!r} (known: {', '.join(sorted(METHODS))})")
+    config = config or Config()
+    out_dir = Path(out)
+    if out_dir.exists() and not out_dir.is_dir():
+        raise FgslamError(f"{out_dir}: exists and is not a folder")
+    if not overwrite and (out_dir / "trajectory.tum").exists():
+        raise FgslamError(f"{out_dir}: a run already exists here")
+    reader = LogReader(log)
+    t0 = time.perf_counter()
+    result = METHODS[method](reader, config)
+    wall_s = time.perf_counter() - t0
+    metrics: dict[str, Any] = {"log": str(Path(log)), "method": method, "wall_s": wall_s, **result.stats}
+    gt = reader.ground_truth()
+    if gt is not None and len(result.trajectory) > 0:
+        from fgslam.eval.metrics import trajectory_metrics
+
+        metrics.update(trajectory_metrics(result.trajectory, gt))
+    from fgslam.io.tum import write_tum
+
+    out_dir.mkdir(parents=True, exist_ok=True)
+    write_tum(out_dir / "trajectory.tum", result.trajectory)
+    (out_dir / "metrics.json").write_text(json.dumps(metrics, indent=2) + "\n")
+    dump_config(config, out_dir / "config.yaml")
+    return RunResult(out_dir, result.trajectory, metrics)
+
+
+__all__ = ["METHODS", "MethodOutput", "RunResult", "replay"]
