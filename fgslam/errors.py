@@ -94,3 +94,15 @@ class MavlinkConnectionError(MavlinkError):
 
 class CameraSourceError(FgslamError):
     """A camera source (device, video file, RTSP stream, log) cannot be opened or read."""
+
+
+class DatasetError(FgslamError):
+    """A dataset file (EuRoC/TUM/KITTI folder, ROS bag, ULog, .mat) is missing, truncated or malformed.
+
+    ``path`` names the file, ``reason`` says what is wrong with it.
+    """
+
+    def __init__(self, path: str | Path, message: str) -> None:
+        self.path = Path(path)
+        self.reason = message
+        super().__init__(f"{self.path}: {message}")
