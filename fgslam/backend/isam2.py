@@ -53,6 +53,7 @@ class Isam2Config:
     sonar_kernel: str = "huber"
     sonar_k: float = 1.5
     sonar_max_dt_s: float = 0.06
+    sonar_gate_m: float = 0.12
     attitude_sigma_rad: float = 0.006
     attitude_max_dt_s: float = 0.03
     pixel_sigma_px: float = 1.0
@@ -63,6 +64,8 @@ class Isam2Config:
     landmark_floor_kernel: str = "cauchy"
     landmark_floor_k: float = 1.0
     floor_z_m: float = 0.0
+    floor_gate_m: float = 0.05
+    min_triangulation_deg: float = 3.0
     same_state_tolerance_s: float = 0.003
     max_landmark_reproj_px: float = 4.0
     prior_position_sigma_m: float = 0.001
@@ -323,7 +326,7 @@ class Isam2Fusion:
     def _attitude_at(self, t_ns: int) -> np.ndarray | None:
         return self._nearest(self._att, t_ns, self.config.attitude_max_dt_s)
 
-    def _attach_altitude(self, st: _State) -> None:
+    def _attach_altitude(self, st: _State, z_pred_m: float | None = None) -> None:
         z = self._nearest(self._alt, st.t_ns, self.config.sonar_max_dt_s)
         if z is None:
             return
@@ -332,6 +335,13 @@ class Isam2Fusion:
             rpy = self._nav_rpy_at(st.t_ns)
         h = sonar_height_m(z, rpy[0], rpy[1]) if rpy is not None else z
         cfg = self.config
+        if z_pred_m is None and self._estimate.exists(X(st.index)):
+            z_pred_m = float(self._estimate.atPose3(X(st.index)).translation()[2])
+        if z_pred_m is not None and abs(h - z_pred_m) > cfg.sonar_gate_m:
+            # the sonar sees something other than the floor (a box top) or an echo: not the height above the floor
+            self._skip("altitude-gate", f"sonar height {h:.3f} m vs predicted {z_pred_m:.3f} m at t_ns={st.t_ns}")
+            st.has_altitude = True
+            return
         self._pending.add(altitude_factor(X(st.index), h, cfg.sonar_sigma_m, cfg.sonar_kernel, cfg.sonar_k))
         st.has_altitude = True
 
@@ -382,7 +392,7 @@ class Isam2Fusion:
         self._pending.add(odo.factor(X(prev.index), X(st.index)))
         self.states.append(st)
         self._state_times.append(t_ns)
-        self._attach_altitude(st)
+        self._attach_altitude(st, float(values.atPose3(X(st.index)).translation()[2]))
         self._attach_attitude(st)
         if frame is not None and self.config.use_vision and self.K is not None:
             self._add_observations(st, frame, values)
@@ -431,7 +441,7 @@ class Isam2Fusion:
             if p is None:
                 continue
             values.insert(L(j), gtsam.Point3(p))
-            if cfg.landmark_floor_sigma_m > 0:
+            if cfg.landmark_floor_sigma_m > 0 and abs(p[2] - cfg.floor_z_m) <= cfg.floor_gate_m:
                 self._pending.add(self._floor_prior(j))
             for idx, uv_k in obs:
                 self._pending.add(self._proj(idx, j, uv_k))
@@ -464,12 +474,15 @@ class Isam2Fusion:
         uv = np.array([u for _, u in obs])
         Kmat = self.K.K()
         candidates = []
-        if j in self._landmark_init:
-            candidates.append(self._landmark_init[j])
         P = [Kmat @ inv_T(T)[:3] for T in (T_cams[0], T_cams[-1])]
         X4 = cv2.triangulatePoints(P[0], P[1], uv[0].reshape(2, 1), uv[-1].reshape(2, 1)).ravel()
-        if abs(X4[3]) > 1e-12:
-            candidates.append(X4[:3] / X4[3])
+        tri = X4[:3] / X4[3] if abs(X4[3]) > 1e-12 else None
+        if tri is not None and _ray_angle_deg(T_cams[0], T_cams[-1], tri) >= self.config.min_triangulation_deg:
+            candidates.append(tri)  # enough parallax: our own triangulation from the smoothed poses
+        if j in self._landmark_init:
+            candidates.append(self._landmark_init[j])
+        if tri is not None:
+            candidates.append(tri)
         for p in candidates:
             # in front of every camera, and where the oldest (best estimated) view saw it
             pcs = [inv_T(T)[:3, :3] @ p + inv_T(T)[:3, 3] for T in T_cams]
@@ -520,6 +533,14 @@ class Isam2Fusion:
         self._pred_anchor = self._estimate.atPose3(X(st.index)).matrix()
         last = self._nav[-1].t_ns if self._nav else st.t_ns
         self._pred = self._integrate(st.t_ns, max(last, st.t_ns))
+
+
+def _ray_angle_deg(T_world_cam1: np.ndarray, T_world_cam2: np.ndarray, p_world_m: np.ndarray) -> float:
+    """Angle between the rays from two camera centres to a point."""
+    a = p_world_m - T_world_cam1[:3, 3]
+    b = p_world_m - T_world_cam2[:3, 3]
+    c = float(a @ b / (np.linalg.norm(a) * np.linalg.norm(b) + 1e-12))
+    return math.degrees(math.acos(max(-1.0, min(1.0, c))))
 
 
 def _insert_copy(dst: gtsam.Values, src: gtsam.Values, key: int) -> None:

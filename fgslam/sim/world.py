@@ -108,6 +108,8 @@ class WorldSpec:
     boxes: tuple[BoxSpec, ...] = ()
     random_boxes: int = 0
     random_box_region_m: tuple[float, float, float, float] = (-1.5, 1.5, -1.0, 3.0)
+    # (x, y, radius): no random box within this distance of the take-off point
+    box_keepout_m: tuple[float, float, float] = (0.0, 0.0, 0.0)
     untextured_patches: tuple[tuple[float, float, float, float], ...] = ()
     target: TargetSpec | None = None
     extra: dict[str, float] = field(default_factory=dict)
@@ -431,6 +433,9 @@ class World:
                 continue
             x = rng.uniform(bxmin + radius, bxmax - radius)
             y = rng.uniform(bymin + radius, bymax - radius)
+            kx, ky, kr = self.spec.box_keepout_m
+            if kr > 0 and math.hypot(x - kx, y - ky) < kr + radius:
+                continue
             if all(
                 math.hypot(x - b.x_m, y - b.y_m) > radius + 0.5 * math.hypot(b.length_m, b.width_m) + 0.05
                 for b in specs
