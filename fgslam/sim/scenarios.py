@@ -117,7 +117,8 @@ SCENARIOS: dict[str, Scenario] = {
                  _line_duration(6.0), _line((0.0, 2.0, DEFAULT_HEIGHT_M), move_s=6.0, name="translate-y-2m"),
                  WorldSpec(posters_per_m2=1.0)),
         Scenario("cluttered-y-2m",
-                 "5.1.3: 2.00 m along +y at 1.1 m over 12 random boxes (0.1-0.45 m tall, none at take-off), sparse posters",
+                 "5.1.3: 2.00 m along +y at 1.1 m over 12 random boxes (0.1-0.45 m tall, none at take-off), "
+                 "sparse posters",
                  _line_duration(6.0),
                  _line((0.0, 2.0, 1.1), height_m=1.1, move_s=6.0, name="cluttered-y-2m"),
                  WorldSpec(posters_per_m2=0.1, random_boxes=12, random_box_region_m=(-1.0, 1.0, -0.6, 2.6),
