@@ -22,6 +22,7 @@ from typing import Any, TypeVar
 
 import yaml
 
+from fgslam.backend.config import Isam2Config
 from fgslam.errors import ConfigError
 from fgslam.frontend.config import FrontendConfig
 from fgslam.frontend.vo2016 import Vo2016Config
@@ -74,6 +75,7 @@ class Config:
     sim: SimConfig = field(default_factory=SimConfig)
     frontend: FrontendConfig = field(default_factory=FrontendConfig)
     vo: Vo2016Config = field(default_factory=Vo2016Config)
+    backend: Isam2Config = field(default_factory=Isam2Config)
 
 
 def _type_name(tp: Any) -> str:
@@ -208,7 +210,7 @@ def to_dict(obj: Any) -> Any:
 
 def dump_config(config: Any, path: str | Path | None = None) -> str:
     """YAML text of a config (a whole :class:`Config` or one section); written to ``path`` if given."""
-    text = yaml.safe_dump(to_dict(config), sort_keys=False, default_flow_style=None)
+    text = yaml.safe_dump(to_dict(config), sort_keys=False, default_flow_style=False)
     if path is not None:
         Path(path).write_text(text)
     return text

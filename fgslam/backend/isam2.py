@@ -25,68 +25,24 @@ import logging
 import math
 import time
 from collections import deque
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from typing import Any
 
 import cv2
 import gtsam
 import numpy as np
 
+from fgslam.backend.config import Isam2Config
 from fgslam.factors.altitude import altitude_factor, sonar_height_m
 from fgslam.factors.attitude import attitude_factor
 from fgslam.factors.keys import L, X
-from fgslam.factors.navdata import NavdataIntegrator, NavdataNoiseConfig
+from fgslam.factors.navdata import NavdataIntegrator
 from fgslam.factors.noise import diagonal, pose_sigmas, robust
 from fgslam.factors.projection import calibration, projection_factor
 from fgslam.geometry import inv_T, rot_from_euler
 from fgslam.types import Measurement, PoseEstimate, Sensor, Trajectory
 
 log = logging.getLogger(__name__)
-
-
-@dataclass(frozen=True)
-class Isam2Config:
-    """Settings of the iSAM2 smoother (the ``backend`` section); sigmas in SI units, pixels undistorted."""
-
-    navdata: NavdataNoiseConfig = field(default_factory=NavdataNoiseConfig)
-    sonar_sigma_m: float = 0.02
-    sonar_kernel: str = "huber"
-    sonar_k: float = 1.5
-    sonar_max_dt_s: float = 0.06
-    sonar_gate_m: float = 0.12
-    attitude_sigma_rad: float = 0.006
-    attitude_max_dt_s: float = 0.03
-    pixel_sigma_px: float = 1.0
-    pixel_kernel: str = "huber"
-    pixel_k: float = 2.0
-    min_landmark_observations: int = 2
-    landmark_floor_sigma_m: float = 0.02
-    landmark_floor_kernel: str = "cauchy"
-    landmark_floor_k: float = 1.0
-    floor_z_m: float = 0.0
-    floor_gate_m: float = 0.05
-    min_triangulation_deg: float = 3.0
-    same_state_tolerance_s: float = 0.003
-    max_landmark_reproj_px: float = 4.0
-    prior_position_sigma_m: float = 0.001
-    prior_rotation_sigma_rad: float = 0.001
-    sensor_state_interval_s: float = 0.25
-    relinearize_threshold: float = 0.01
-    relinearize_skip: int = 1
-    factorization: str = "CHOLESKY"
-    navdata_buffer_s: float = 5.0
-    use_vision: bool = True
-    bias_window_s: float = 3.0
-    estimate_velocity_bias: bool = True
-
-    def __post_init__(self) -> None:
-        from fgslam.errors import ConfigError
-
-        if self.factorization not in ("CHOLESKY", "QR"):
-            raise ConfigError(f"backend.factorization: must be CHOLESKY or QR, got {self.factorization!r}")
-        for name in ("sonar_sigma_m", "attitude_sigma_rad", "pixel_sigma_px", "sensor_state_interval_s"):
-            if not getattr(self, name) > 0:
-                raise ConfigError(f"backend.{name}: must be positive, got {getattr(self, name)}")
 
 
 @dataclass
@@ -138,7 +94,7 @@ class Isam2Fusion:
         self._landmark_init: dict[int, np.ndarray] = {}
         self._landmark_obs: dict[int, list[tuple[int, np.ndarray]]] = {}
         self._landmarks_in_graph: set[int] = set()
-        self._camera_seen = False
+        self._last_frame_t: int | None = None
         self._last_nav_t: int | None = None
         self._pred = NavdataIntegrator(cfg.navdata)
         self._pred_anchor = np.eye(4)
@@ -164,10 +120,12 @@ class Isam2Fusion:
         return None
 
     def predict(self, t_ns: int) -> np.ndarray | None:
-        """The current best pose at ``t_ns`` (last output held), or ``None`` before initialisation."""
+        """The fused pose output at (or just before) ``t_ns`` — a late image gets the pose of its capture time;
+        ``None`` before initialisation."""
         if not self._outputs_T:
             return None
-        return self._outputs_T[-1]
+        i = bisect.bisect_right(self._outputs_t, int(t_ns)) - 1
+        return self._outputs_T[max(i, 0)]
 
     def trajectory(self) -> Trajectory:
         """The high-rate fused output, one pose per navdata sample."""
@@ -227,6 +185,9 @@ class Isam2Fusion:
             kind = "duplicate" if m.t_ns == self._last_nav_t else "out-of-order"
             self._skip("navdata", f"{kind} timestamp {m.t_ns}")
             return None
+        if self._last_nav_t is not None and m.t_ns - self._last_nav_t > self.config.navdata.max_gap_s * 1e9:
+            log.warning("navdata gap of %.3f s before t_ns=%d: velocity held for %.2f s only",
+                        (m.t_ns - self._last_nav_t) / 1e9, m.t_ns, self.config.navdata.max_gap_s)
         self._last_nav_t = m.t_ns
         s = _NavSample(int(m.t_ns), np.array(vals[:3]), np.array(vals[3:6]), float(d.altitude_m))
         self._nav.append(s)
@@ -237,7 +198,10 @@ class Isam2Fusion:
             while len(self._nav) > 2 and self._nav[0].t_ns < self.states[-1].t_ns and \
                     (s.t_ns - self._nav[0].t_ns) > self.config.navdata_buffer_s * 1e9:
                 self._nav.popleft()
-            if not self._camera_seen and (s.t_ns - self.states[-1].t_ns) >= self.config.sensor_state_interval_s * 1e9:
+            no_camera = self.K is None or not self.config.use_vision or (
+                s.t_ns - (self._last_frame_t if self._last_frame_t is not None else self.states[0].t_ns)
+                > self.config.camera_timeout_s * 1e9)
+            if no_camera and (s.t_ns - self.states[-1].t_ns) >= self.config.sensor_state_interval_s * 1e9:
                 self._add_state(s.t_ns, frame=None)
         T = self._pred_anchor @ self._pred.delta().matrix()
         self._outputs_t.append(s.t_ns)
@@ -270,7 +234,7 @@ class Isam2Fusion:
     def _on_frame(self, m: Measurement) -> None:
         fr = m.data
         self.frames += 1
-        self._camera_seen = True
+        self._last_frame_t = int(m.t_ns) if self._last_frame_t is None else max(self._last_frame_t, int(m.t_ns))
         for lm in (*fr.new_landmarks, *fr.updated_landmarks):
             if lm.landmark_id not in self._landmarks_in_graph:
                 self._landmark_init[lm.landmark_id] = np.asarray(lm.p_world_m, dtype=float)
@@ -501,14 +465,21 @@ class Isam2Fusion:
         try:
             self.isam.update(graph, values)
             self._estimate = self.isam.calculateEstimate()
+            for i in range(graph.size()):
+                self._all_factors.add(graph.at(i))
         except RuntimeError as exc:
-            log.warning("iSAM2 update failed (%s); re-solving the whole graph", str(exc).splitlines()[0])
-            self._recover(graph, values)
-        for i in range(graph.size()):
-            self._all_factors.add(graph.at(i))
+            log.warning("iSAM2 update failed (%s); rebuilding", " ".join(str(exc).split())[:160])
+            self._recover(graph, values, str(exc))
         self.update_ms.append(1e3 * (time.perf_counter() - t0))
 
-    def _recover(self, graph: gtsam.NonlinearFactorGraph, values: gtsam.Values) -> None:
+    def _recover(self, graph: gtsam.NonlinearFactorGraph, values: gtsam.Values, message: str) -> None:
+        """Rebuild after a failed update (the failed iSAM2 is half-modified and is dropped).
+
+        Every factor so far plus the new ones go into a new iSAM2. A landmark that GTSAM names in its
+        indeterminant-system message leaves the graph (its factors and value), and the rebuild is tried again;
+        if the culprit is not a landmark, the whole graph is solved with Levenberg-Marquardt (damped, so it
+        copes) and iSAM2 restarts from that solution with QR factorization.
+        """
         self.recoveries += 1
         full = gtsam.NonlinearFactorGraph(self._all_factors)
         for i in range(graph.size()):
@@ -517,15 +488,32 @@ class Isam2Fusion:
         for key in values.keys():
             if not init.exists(key):
                 _insert_copy(init, values, key)
-        params = gtsam.LevenbergMarquardtParams()
-        result = gtsam.LevenbergMarquardtOptimizer(full, init, params).optimize()
+        for _ in range(20):
+            culprit = _culprit_landmark(message)
+            if culprit is None:
+                break
+            full, init = _without_key(full, init, L(culprit))
+            self._landmarks_in_graph.discard(culprit)
+            self._skip("landmark", f"landmark {culprit} left the graph: indeterminant system")
+            try:
+                self.isam = gtsam.ISAM2(self._params)
+                self.isam.update(full, init)
+                self._estimate = self.isam.calculateEstimate()
+                self._all_factors = full
+                return
+            except RuntimeError as exc:
+                message = str(exc)
+        log.warning("iSAM2 rebuild failed; batch Levenberg-Marquardt, then iSAM2 with QR")
+        result = gtsam.LevenbergMarquardtOptimizer(full, init, gtsam.LevenbergMarquardtParams()).optimize()
         qr = gtsam.ISAM2Params()
         qr.setRelinearizeThreshold(self.config.relinearize_threshold)
         qr.relinearizeSkip = self.config.relinearize_skip
         qr.setFactorization("QR")
+        self._params = qr
         self.isam = gtsam.ISAM2(qr)
         self.isam.update(full, result)
         self._estimate = self.isam.calculateEstimate()
+        self._all_factors = full
 
     def _reanchor(self) -> None:
         """Restart the high-rate prediction from the latest optimized state and re-integrate navdata since."""
@@ -535,12 +523,35 @@ class Isam2Fusion:
         self._pred = self._integrate(st.t_ns, max(last, st.t_ns))
 
 
+def _culprit_landmark(message: str) -> int | None:
+    """The landmark index named in a GTSAM indeterminant-system message ("... (Symbol: l17)"), if any."""
+    import re
+
+    m = re.search(r"Symbol: l(\d+)", message)
+    return int(m.group(1)) if m else None
+
+
 def _ray_angle_deg(T_world_cam1: np.ndarray, T_world_cam2: np.ndarray, p_world_m: np.ndarray) -> float:
     """Angle between the rays from two camera centres to a point."""
     a = p_world_m - T_world_cam1[:3, 3]
     b = p_world_m - T_world_cam2[:3, 3]
     c = float(a @ b / (np.linalg.norm(a) * np.linalg.norm(b) + 1e-12))
     return math.degrees(math.acos(max(-1.0, min(1.0, c))))
+
+
+def _without_key(graph: gtsam.NonlinearFactorGraph, values: gtsam.Values,
+                 key: int) -> tuple[gtsam.NonlinearFactorGraph, gtsam.Values]:
+    """Copies of ``graph`` and ``values`` without ``key`` and without every factor on it."""
+    g = gtsam.NonlinearFactorGraph()
+    for i in range(graph.size()):
+        f = graph.at(i)
+        if f is not None and key not in f.keys():
+            g.add(f)
+    v = gtsam.Values()
+    for k in values.keys():
+        if k != key:
+            _insert_copy(v, values, k)
+    return g, v
 
 
 def _insert_copy(dst: gtsam.Values, src: gtsam.Values, key: int) -> None:

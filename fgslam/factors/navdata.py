@@ -14,29 +14,13 @@ yaw is used), times its interval. The relative rotation is ``R_i^T R_j`` from th
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
 
 import gtsam
 import numpy as np
 
+from fgslam.backend.config import NavdataNoiseConfig
 from fgslam.factors.noise import diagonal, pose_sigmas, robust
 from fgslam.geometry import rot_from_euler
-
-
-@dataclass(frozen=True)
-class NavdataNoiseConfig:
-    """Noise of navdata odometry, SI units (see the module docstring for how each enters)."""
-
-    vel_noise_density_m2ps: float = 0.025**2 * 0.15
-    vel_bias_x_mps: float = 0.01
-    vel_bias_y_mps: float = 0.06
-    vel_bias_z_mps: float = 0.02
-    yaw_rate_sigma_radps: float = 0.01
-    tilt_sigma_rad: float = 0.01
-    min_sigma_m: float = 1e-3
-    min_sigma_rad: float = 1e-4
-    robust_kernel: str = "none"
-    robust_k: float = 3.0
 
 
 class NavdataIntegrator:
@@ -86,7 +70,8 @@ class NavdataIntegrator:
         t_ns = int(t_ns)
         if t_ns <= self._t_last_ns:
             raise ValueError(f"navdata time {t_ns} does not increase (last {self._t_last_ns})")
-        dt = (t_ns - self._t_last_ns) / 1e9
+        # across a gap in the stream (a sensor that stopped) the velocity is held for at most max_gap_s
+        dt = min((t_ns - self._t_last_ns) / 1e9, self.noise.max_gap_s)
         R_k = rot_from_euler(roll_rad, pitch_rad, yaw_rad)
         R_ik = self._R_i.T @ R_k
         v = np.array([vx_mps, vy_mps, vz_mps])

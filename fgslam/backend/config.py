@@ -1,0 +1,71 @@
+"""Settings of the fusion back-end (the ``backend`` section of :class:`fgslam.config.Config`).
+
+Kept free of heavy imports (no gtsam) so that loading a configuration stays cheap.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+
+@dataclass(frozen=True)
+class NavdataNoiseConfig:
+    """Noise of navdata odometry, SI units (how each enters: :mod:`fgslam.factors.navdata`)."""
+
+    vel_noise_density_m2ps: float = 0.025**2 * 0.15
+    vel_bias_x_mps: float = 0.01
+    vel_bias_y_mps: float = 0.06
+    vel_bias_z_mps: float = 0.02
+    yaw_rate_sigma_radps: float = 0.01
+    tilt_sigma_rad: float = 0.01
+    min_sigma_m: float = 1e-3
+    min_sigma_rad: float = 1e-4
+    robust_kernel: str = "none"
+    robust_k: float = 3.0
+    max_gap_s: float = 0.1
+
+
+@dataclass(frozen=True)
+class Isam2Config:
+    """Settings of the iSAM2 smoother (the ``backend`` section); sigmas in SI units, pixels undistorted."""
+
+    navdata: NavdataNoiseConfig = field(default_factory=NavdataNoiseConfig)
+    sonar_sigma_m: float = 0.02
+    sonar_kernel: str = "huber"
+    sonar_k: float = 1.5
+    sonar_max_dt_s: float = 0.06
+    sonar_gate_m: float = 0.12
+    attitude_sigma_rad: float = 0.006
+    attitude_max_dt_s: float = 0.03
+    pixel_sigma_px: float = 1.0
+    pixel_kernel: str = "huber"
+    pixel_k: float = 2.0
+    min_landmark_observations: int = 2
+    landmark_floor_sigma_m: float = 0.02
+    landmark_floor_kernel: str = "cauchy"
+    landmark_floor_k: float = 1.0
+    floor_z_m: float = 0.0
+    floor_gate_m: float = 0.05
+    min_triangulation_deg: float = 3.0
+    same_state_tolerance_s: float = 0.003
+    max_landmark_reproj_px: float = 4.0
+    prior_position_sigma_m: float = 0.001
+    prior_rotation_sigma_rad: float = 0.001
+    sensor_state_interval_s: float = 0.25
+    camera_timeout_s: float = 1.0
+    relinearize_threshold: float = 0.01
+    relinearize_skip: int = 1
+    factorization: str = "CHOLESKY"
+    navdata_buffer_s: float = 5.0
+    use_vision: bool = True
+    bias_window_s: float = 3.0
+    estimate_velocity_bias: bool = True
+
+    def __post_init__(self) -> None:
+        from fgslam.errors import ConfigError
+
+        if self.factorization not in ("CHOLESKY", "QR"):
+            raise ConfigError(f"backend.factorization: must be CHOLESKY or QR, got {self.factorization!r}")
+        for name in ("sonar_sigma_m", "attitude_sigma_rad", "pixel_sigma_px", "sensor_state_interval_s"):
+            if not getattr(self, name) > 0:
+                raise ConfigError(f"backend.{name}: must be positive, got {getattr(self, name)}")

@@ -1,0 +1,116 @@
+"""The iSAM2 smoother: accuracy on a simulated flight, delayed images, bad input, agreement with batch LM."""
+
+from __future__ import annotations
+
+import math
+
+import gtsam
+import numpy as np
+import pytest
+
+from fgslam.backend.config import Isam2Config
+from fgslam.backend.estimator import run_estimator
+from fgslam.backend.isam2 import Isam2Fusion, _culprit_landmark
+from fgslam.eval.metrics import trajectory_metrics
+from fgslam.io.logformat import LogReader
+from fgslam.types import Measurement, Navdata, Sensor, SonarAltitude
+
+
+@pytest.fixture(scope="module")
+def ty2_run(simulated_log):
+    reader = LogReader(simulated_log("translate-y-2m"))
+    est, _ = run_estimator(reader)
+    return reader, est
+
+
+def test_fuses_vision_sonar_navdata_on_translate_y(ty2_run):
+    reader, est = ty2_run
+    gt = reader.ground_truth()
+    fused = trajectory_metrics(est.fusion.trajectory(), gt)
+    kfs = trajectory_metrics(est.fusion.keyframes(), gt)
+    # navdata alone drifts tens of cm here; the graph stays within a few mm per metre
+    assert fused["drift_percent"] < 1.0 and kfs["ate_rmse_m"] < 0.01
+    # output at every navdata sample
+    assert len(est.fusion.trajectory()) == len(reader.times(Sensor.NAVDATA))
+    assert est.fusion.stats()["landmarks"] > 100
+    cov = est.fusion.marginal_covariance()
+    assert cov is not None and cov.shape == (6, 6) and np.all(np.linalg.eigvalsh(cov) > 0)
+
+
+def test_isam2_agrees_with_batch_levenberg_marquardt(ty2_run):
+    _, est = ty2_run
+    graph, values = est.fusion.factor_graph()
+    batch = gtsam.LevenbergMarquardtOptimizer(graph, values, gtsam.LevenbergMarquardtParams()).optimize()
+    kf = est.fusion.keyframes()
+    from fgslam.factors.keys import X
+
+    for s in est.fusion.states[:: max(1, len(est.fusion.states) // 6)]:
+        d = np.linalg.norm(batch.atPose3(X(s.index)).translation() - values.atPose3(X(s.index)).translation())
+        assert d < 0.005
+    assert len(kf) == len(est.fusion.states)
+
+
+def test_late_images_land_on_their_capture_time(simulated_log):
+    """Images delivered 300 ms late (after newer navdata) give the same keyframe estimates as on time."""
+    reader = LogReader(simulated_log("translate-y-2m"))
+    on_time, _ = run_estimator(reader)
+
+    class Delayed:
+        meta = reader.meta
+        streams = reader.streams
+
+        def stream(self, sensors=None):
+            held: list[Measurement] = []
+            for m in reader.stream():
+                if m.sensor is Sensor.CAMERA:
+                    held.append(m)
+                    continue
+                while held and held[0].t_ns <= m.t_ns - 300_000_000:
+                    yield held.pop(0)
+                yield m
+            yield from held
+
+    late, _ = run_estimator(Delayed())
+    a, b = on_time.fusion.keyframes(), late.fusion.keyframes()
+    assert len(a) == len(b)
+    np.testing.assert_allclose(a.t_ns, b.t_ns)
+    assert np.max(np.linalg.norm(a.positions_m - b.positions_m, axis=1)) < 0.003
+
+
+def _nav(t_ns: int, vx: float = 0.1, alt: float = 1.0) -> Measurement:
+    return Measurement(t_ns, Sensor.NAVDATA, Navdata(vx, 0.0, 0.0, 0.0, 0.0, 0.0, alt))
+
+
+def test_bad_input_is_logged_skipped_and_the_estimator_keeps_running():
+    fu = Isam2Fusion(None, None, Isam2Config(sensor_state_interval_s=0.1))
+    out = []
+    t = 0
+    for k in range(400):
+        t = k * 5_000_000
+        out.append(fu.process(_nav(t)))
+        if k % 8 == 0:
+            z = 1.0 if not 100 <= k < 140 else 0.3  # a burst of outlier sonar echoes
+            fu.process(Measurement(t + 1, Sensor.ALTITUDE, SonarAltitude(z)))
+        if k == 50:
+            out.append(fu.process(_nav(t)))  # duplicate
+            out.append(fu.process(_nav(t - 10_000_000)))  # out of order
+            out.append(fu.process(Measurement(t + 2, Sensor.NAVDATA, Navdata(math.nan, 0, 0, 0, 0, 0, 1.0))))
+            fu.process(Measurement(t + 3, Sensor.ALTITUDE, SonarAltitude(math.inf)))
+    # the navdata stops for 2 s, then resumes
+    for k in range(400, 500):
+        t = 2_000_000_000 + k * 5_000_000
+        out.append(fu.process(_nav(t)))
+    skipped = fu.stats()["skipped"]
+    assert skipped["navdata"] == 3 and skipped["altitude"] == 1 and skipped.get("altitude-gate", 0) >= 2
+    poses = [p for p in out if p is not None]
+    assert len(poses) == 500
+    z = fu.keyframes().positions_m[:, 2]
+    assert np.all(np.abs(z - 1.0) < 0.03)  # the outlier burst did not pull the height
+    # constant 0.1 m/s forward for 2.0 s, across the 2 s gap for max_gap_s (0.1 s) only, then 0.5 s
+    assert poses[-1].T_world_body[0, 3] == pytest.approx(0.1 * (1.995 + 0.1 + 0.495), abs=0.01)
+
+
+def test_culprit_landmark_is_read_from_gtsam_message():
+    msg = "Indeterminate linear system detected while working near variable\n7782 (Symbol: l17)."
+    assert _culprit_landmark(msg) == 17
+    assert _culprit_landmark("near variable 8646 (Symbol: x3)") is None
