@@ -17,6 +17,8 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+import numpy as np
+
 from fgslam.config import Config, dump_config
 from fgslam.errors import FgslamError
 from fgslam.io.logformat import LogReader
@@ -29,6 +31,8 @@ class MethodOutput:
 
     trajectory: Trajectory
     stats: dict[str, Any] = field(default_factory=dict)
+    # more trajectories written beside trajectory.tum as <name>.tum (e.g. keyframes) and scored under <name>
+    extra: dict[str, Trajectory] = field(default_factory=dict)
 
 
 @dataclass
@@ -53,7 +57,42 @@ def _run_vo(reader: LogReader, config: Config) -> MethodOutput:
     return MethodOutput(traj, stats)
 
 
-METHODS: dict[str, Callable[[LogReader, Config], MethodOutput]] = {"vo": _run_vo}
+def _run_isam2(reader: LogReader, config: Config) -> MethodOutput:
+    from fgslam.backend.estimator import run_estimator
+
+    est, wall_s = run_estimator(reader, config.backend, config.frontend)
+    stats = est.stats()
+    stats["method_wall_s"] = wall_s
+    traj = est.fusion.trajectory()
+    if len(traj) > 1:
+        stats["output_rate_hz"] = (len(traj) - 1) / ((traj.t_ns[-1] - traj.t_ns[0]) / 1e9)
+        stats["output_us_per_sample"] = 1e6 * wall_s / len(traj)
+    return MethodOutput(traj, stats, {"keyframes": est.fusion.keyframes()})
+
+
+def _run_navdata(reader: LogReader, config: Config) -> MethodOutput:
+    from fgslam.backend.navdata import integrate_navdata
+    from fgslam.geometry import rot_from_euler
+    from fgslam.io.tum import trajectory_from_poses
+    from fgslam.types import Sensor
+
+    t = reader.times(Sensor.NAVDATA)
+    nav = reader.values(Sensor.NAVDATA)
+    if len(t) == 0:
+        raise FgslamError(f"{reader.path}: the navdata method needs a navdata stream")
+    p = integrate_navdata(t, nav)
+    R = rot_from_euler(nav[:, 3], nav[:, 4], nav[:, 5])
+    T = np.repeat(np.eye(4)[None], len(t), axis=0)
+    T[:, :3, :3] = R
+    T[:, :3, 3] = p
+    return MethodOutput(trajectory_from_poses(t.tolist(), list(T), name="navdata"), {"frames": 0})
+
+
+METHODS: dict[str, Callable[[LogReader, Config], MethodOutput]] = {
+    "vo": _run_vo,
+    "isam2": _run_isam2,
+    "navdata": _run_navdata,
+}
 
 
 def replay(log: str | Path, method: str, out: str | Path, config: Config | None = None,
@@ -77,10 +116,15 @@ def replay(log: str | Path, method: str, out: str | Path, config: Config | None 
         from fgslam.eval.metrics import trajectory_metrics
 
         metrics.update(trajectory_metrics(result.trajectory, gt))
+        for name, traj in result.extra.items():
+            if len(traj) > 1:
+                metrics[name] = trajectory_metrics(traj, gt)
     from fgslam.io.tum import write_tum
 
     out_dir.mkdir(parents=True, exist_ok=True)
     write_tum(out_dir / "trajectory.tum", result.trajectory)
+    for name, traj in result.extra.items():
+        write_tum(out_dir / f"{name}.tum", traj)
     (out_dir / "metrics.json").write_text(json.dumps(metrics, indent=2) + "\n")
     dump_config(config, out_dir / "config.yaml")
     return RunResult(out_dir, result.trajectory, metrics)

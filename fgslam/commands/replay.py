@@ -47,7 +47,7 @@ def register(app: typer.Typer) -> None:
     def replay(
         log: Annotated[Path, typer.Argument(help="A log folder (fgslam simulate output or a recording).")],
         out: Annotated[Path, typer.Option("--out", "-o", help="RUN folder to write.")],
-        method: Annotated[str, typer.Option("--method", "-m", help="Method to run (vo).")] = "vo",
+        method: Annotated[str, typer.Option("--method", "-m", help="Method: vo, isam2, navdata.")] = "vo",
         config: Annotated[
             Path | None, typer.Option("--config", "-c", help="YAML config (see 'fgslam config dump').")
         ] = None,
