@@ -11,4 +11,5 @@ COMMAND_MODULES: tuple[str, ...] = (
     "fgslam.commands.replay",
     "fgslam.commands.ardrone",
     "fgslam.commands.mavlink",
+    "fgslam.commands.datasets",
 )
