@@ -103,6 +103,10 @@ def simulate(
     overwrite: Annotated[bool, typer.Option("--overwrite", help="Replace an existing log in --out.")] = False,
     list_: Annotated[bool, typer.Option("--list", help="List the scenarios and exit.")] = False,
     quiet: Annotated[bool, typer.Option("--quiet", "-q", help="No progress bar or summary.")] = False,
+    augment: Annotated[
+        Path | None, typer.Option("--augment", help="Render a camera along this real log's ground truth instead, "
+                                                    "keeping its real navdata, IMU, sonar and attitude.")
+    ] = None,
 ) -> None:
     """Fly a simulated drone over a textured world and write a log with ground truth.
 
@@ -115,6 +119,8 @@ def simulate(
       fgslam simulate --scenario cluttered-y-2m --camera front --distortion --out runs/front
 
       fgslam simulate --trajectory my_flight.tum --out runs/mine
+
+      fgslam simulate --augment runs/tud --out runs/tud-cam
     """
     from fgslam.sim.scenarios import SCENARIOS, get_scenario, scenario_from_trajectory_file
 
@@ -125,6 +131,12 @@ def simulate(
         return
     if out is None:
         raise FgslamError("--out is required (the folder to write the log to)")
+    if augment is not None:
+        from fgslam.sim.augment import augment_command
+
+        augment_command(augment, out, seed=seed, config_path=config, camera=camera.value if camera else None,
+                        distortion=distortion, overwrite=overwrite, quiet=quiet)
+        return
     if (scenario is None) == (trajectory is None):
         raise FgslamError("give exactly one of --scenario NAME or --trajectory FILE")
     sc = get_scenario(scenario) if scenario is not None else scenario_from_trajectory_file(trajectory)  # type: ignore[arg-type]
