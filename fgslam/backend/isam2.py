@@ -164,6 +164,26 @@ class Isam2Fusion:
                 "update_ms_p50": float(np.percentile(ms, 50)), "update_ms_p99": float(np.percentile(ms, 99)),
                 "recoveries": self.recoveries, "skipped": dict(self.skipped)}
 
+    def batch_optimize(self, max_iterations: int = 50) -> tuple[Trajectory, dict[int, np.ndarray], dict[str, Any]]:
+        """Bundle adjustment at the end of a run: Levenberg-Marquardt over every keyframe, landmark and factor,
+        started from the iSAM2 estimate. Returns the keyframe trajectory, the landmarks and the solver's figures
+        (the online estimate is left as it is)."""
+        graph, init = self.factor_graph()
+        params = gtsam.LevenbergMarquardtParams()
+        params.setMaxIterations(max_iterations)
+        t0 = time.perf_counter()
+        opt = gtsam.LevenbergMarquardtOptimizer(graph, init, params)
+        result = opt.optimize()
+        stats = {"ba_wall_s": time.perf_counter() - t0, "ba_iterations": int(opt.iterations()),
+                 "ba_error_before": float(graph.error(init)), "ba_error_after": float(graph.error(result))}
+        ts, Ts = [], []
+        for st in self.states:
+            if result.exists(X(st.index)):
+                ts.append(st.t_ns)
+                Ts.append(result.atPose3(X(st.index)).matrix())
+        points = {j: result.atPoint3(L(j)) for j in self._landmarks_in_graph if result.exists(L(j))}
+        return _to_trajectory(ts, Ts, "isam2-ba"), points, stats
+
     def finish(self) -> None:
         """Flush factors still pending (sonar/attitude that arrived after the last state)."""
         if self._pending.size():

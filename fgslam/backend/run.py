@@ -67,7 +67,9 @@ def _run_isam2(reader: LogReader, config: Config) -> MethodOutput:
     if len(traj) > 1:
         stats["output_rate_hz"] = (len(traj) - 1) / ((traj.t_ns[-1] - traj.t_ns[0]) / 1e9)
         stats["output_us_per_sample"] = 1e6 * wall_s / len(traj)
-    return MethodOutput(traj, stats, {"keyframes": est.fusion.keyframes()})
+    ba_traj, _, ba_stats = est.fusion.batch_optimize()
+    stats.update(ba_stats)
+    return MethodOutput(traj, stats, {"keyframes": est.fusion.keyframes(), "keyframes_ba": ba_traj})
 
 
 def _run_navdata(reader: LogReader, config: Config) -> MethodOutput:
