@@ -228,11 +228,16 @@ class RosbagReader(RecordingReader):
 
     def _on_raw(self, topic: str, msgtype: str, t_bag_ns: int, raw: Any,
                 deserialize: Callable[[Any, str], Any]) -> None:
-        """Account one message; images are kept raw and decoded when streamed."""
+        """Account one message; images of the camera topic are turned into pixels only when streamed."""
         if msgtype in IMAGE_TYPES:
             if topic == self.camera_topic:
-                msg = deserialize(raw, msgtype)
-                self._acc.setdefault(topic, []).append((_stamp_ns(msg, t_bag_ns), (bytes(raw), msgtype, deserialize)))
+                try:
+                    msg = deserialize(raw, msgtype)
+                except Exception as exc:
+                    self._problem(DatasetError(self.path, f"{topic}: image message at {t_bag_ns} ns cannot be "
+                                                          f"decoded ({type(exc).__name__})"))
+                    return
+                self._acc.setdefault(topic, []).append((_stamp_ns(msg, t_bag_ns), msg))
             else:
                 self._acc.setdefault(topic, []).append((t_bag_ns, None))
             return
@@ -253,8 +258,9 @@ class RosbagReader(RecordingReader):
         K = np.asarray(msg.k, dtype=float).reshape(3, 3)
         d = [float(v) for v in np.asarray(msg.d, dtype=float)[:5]] + [0.0] * 5
         try:
-            self._camera_infos[ns] = CameraIntrinsics(int(msg.width), int(msg.height), K[0, 0], K[1, 1], K[0, 2],
-                                                      K[1, 2], tuple(d[:5]))  # type: ignore[arg-type]
+            fx, fy, cx, cy = (float(v) for v in (K[0, 0], K[1, 1], K[0, 2], K[1, 2]))
+            self._camera_infos[ns] = CameraIntrinsics(int(msg.width), int(msg.height), fx, fy, cx, cy,
+                                                      tuple(d[:5]))  # type: ignore[arg-type]
         except ValueError as exc:
             self._problem(DatasetError(self.path, f"{topic}: unusable camera_info ({exc})"))
 
@@ -372,16 +378,11 @@ class RosbagReader(RecordingReader):
             (self._loader(topic, raw), f"{self.path.name}:{topic}@{t}") for t, raw in msgs]
         self._set_stream(Sensor.CAMERA, [t for t, _ in msgs], loaders)
 
-    def _decode(self, topic: str, raw_type: tuple[bytes, str, Callable[[Any, str], Any]]) -> np.ndarray:
-        raw, msgtype, deserialize = raw_type
-        try:
-            msg = deserialize(raw, msgtype)
-        except Exception as exc:
-            raise DatasetError(self.path, f"{topic}: image message cannot be decoded ({type(exc).__name__})") from exc
+    def _decode(self, topic: str, msg: Any) -> np.ndarray:
         return decode_image(msg, self.path, topic)
 
-    def _loader(self, topic: str, raw_type: tuple[bytes, str, Callable[[Any, str], Any]]) -> ImageLoader:
-        return lambda: self._decode(topic, raw_type)
+    def _loader(self, topic: str, msg: Any) -> ImageLoader:
+        return lambda: self._decode(topic, msg)
 
     def _trajectory(self, topic: str, msgs: list[tuple[int, Any]], is_gt: bool) -> None:
         t = np.array([tt for tt, _ in msgs], dtype=np.int64)

@@ -106,7 +106,7 @@ def augment(source: str | Path, out: str | Path, *, seed: int = 0, config: SimCo
     frame_t, T_wb = frame_t[ok], T_wb[ok]
 
     rates = {**src_rates, Sensor.CAMERA.value: cfg.camera.rate_hz}
-    meta = LogMeta(camera=camera, T_body_cam=T_body_cam, rates_hz=rates,
+    meta = LogMeta(camera=camera, T_body_cam=T_body_cam, rates_hz=rates, streams=(),
                    source=f"fgslam simulate --augment {__version__} (seed {seed}) of: {src_text}",
                    scenario=f"augment:{Path(source).name}",
                    extra={"seed": seed, "augmented_from": str(source), "augmented_reader": name,
