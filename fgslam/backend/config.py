@@ -41,6 +41,7 @@ class Isam2Config:
     pixel_kernel: str = "huber"
     pixel_k: float = 2.0
     min_landmark_observations: int = 2
+    max_observations_per_keyframe: int = 100
     landmark_floor_sigma_m: float = 0.02
     landmark_floor_kernel: str = "cauchy"
     landmark_floor_k: float = 1.0

@@ -33,6 +33,7 @@ import gtsam
 import numpy as np
 
 from fgslam.backend.config import Isam2Config
+from fgslam.errors import FgslamError
 from fgslam.factors.altitude import altitude_factor, sonar_height_m
 from fgslam.factors.attitude import attitude_factor
 from fgslam.factors.keys import L, X
@@ -411,9 +412,33 @@ class Isam2Fusion:
             bias = num / den
             self.vel_bias_mps = np.array([bias[0], bias[1], 0.0])
 
+    def _select_observations(self, ids: np.ndarray, uv: np.ndarray) -> np.ndarray:
+        """Indices of at most ``max_observations_per_keyframe`` observations: landmarks already in the graph
+        first, then ones seen before, then new ones; within each class spread over an 8x5 image grid."""
+        cap = self.config.max_observations_per_keyframe
+        if cap <= 0 or len(ids) <= cap:
+            return np.arange(len(ids))
+        cls = np.array([0 if j in self._landmarks_in_graph else 1 if j in self._landmark_obs else 2
+                        for j in ids.tolist()])
+        w = max(float(uv[:, 0].max()), 1.0) + 1.0
+        h = max(float(uv[:, 1].max()), 1.0) + 1.0
+        cell = (np.clip(uv[:, 0] / w * 8, 0, 7).astype(int) * 5 + np.clip(uv[:, 1] / h * 5, 0, 4).astype(int))
+        rank = np.zeros(len(ids))
+        for c in range(3):
+            idx = np.flatnonzero(cls == c)
+            seen: dict[int, int] = {}
+            for i in idx:
+                n = seen.get(int(cell[i]), 0)
+                seen[int(cell[i])] = n + 1
+                rank[i] = c * 1e6 + n * 100 + cell[i] * 1e-3
+        return np.argsort(rank, kind="stable")[:cap]
+
     def _add_observations(self, st: _State, fr: Any, values: gtsam.Values) -> None:
         cfg = self.config
-        for j, uv in zip(fr.obs_ids.tolist(), np.asarray(fr.obs_uv_px, dtype=float), strict=True):
+        ids_all = np.asarray(fr.obs_ids)
+        uv_all = np.asarray(fr.obs_uv_px, dtype=float).reshape(-1, 2)
+        keep = self._select_observations(ids_all, uv_all) if len(ids_all) else np.zeros(0, int)
+        for j, uv in zip(ids_all[keep].tolist(), uv_all[keep], strict=True):
             if j in self._landmarks_in_graph:
                 self._pending.add(self._proj(st.index, j, uv))
                 continue
@@ -424,8 +449,16 @@ class Isam2Fusion:
             p = self._initial_landmark(j, obs, values)
             if p is None:
                 continue
+            on_floor = cfg.landmark_floor_sigma_m > 0 and abs(p[2] - cfg.floor_z_m) <= cfg.floor_gate_m
+            if not on_floor:
+                # off the floor, depth comes from parallax alone: wait until the rays spread enough
+                T_a = self._pose_of(obs[0][0], values) @ self.T_body_cam
+                T_b = self._pose_of(obs[-1][0], values) @ self.T_body_cam
+                if _ray_angle_deg(T_a, T_b, p) < cfg.min_triangulation_deg:
+                    del obs[1:-1]  # keep the first and the latest view
+                    continue
             values.insert(L(j), gtsam.Point3(p))
-            if cfg.landmark_floor_sigma_m > 0 and abs(p[2] - cfg.floor_z_m) <= cfg.floor_gate_m:
+            if on_floor:
                 self._pending.add(self._floor_prior(j))
             for idx, uv_k in obs:
                 self._pending.add(self._proj(idx, j, uv_k))
@@ -496,9 +529,9 @@ class Isam2Fusion:
         """Rebuild after a failed update (the failed iSAM2 is half-modified and is dropped).
 
         Every factor so far plus the new ones go into a new iSAM2. A landmark that GTSAM names in its
-        indeterminant-system message leaves the graph (its factors and value), and the rebuild is tried again;
-        if the culprit is not a landmark, the whole graph is solved with Levenberg-Marquardt (damped, so it
-        copes) and iSAM2 restarts from that solution with QR factorization.
+        indeterminant-system message leaves the graph (its factors and value) and the rebuild is tried again;
+        a pose named there switches the smoother to QR factorization, started from a Levenberg-Marquardt
+        solution of the whole graph (damped, so it copes with what Cholesky cannot).
         """
         self.recoveries += 1
         full = gtsam.NonlinearFactorGraph(self._all_factors)
@@ -508,13 +541,25 @@ class Isam2Fusion:
         for key in values.keys():
             if not init.exists(key):
                 _insert_copy(init, values, key)
-        for _ in range(20):
+        for _ in range(40):
             culprit = _culprit_landmark(message)
-            if culprit is None:
+            if culprit is not None:
+                full, init = _without_key(full, init, L(culprit))
+                self._landmarks_in_graph.discard(culprit)
+                self._skip("landmark", f"landmark {culprit} left the graph: indeterminant system")
+            elif self._params.getFactorization() == "CHOLESKY":
+                log.warning("switching iSAM2 to QR factorization after: %s", " ".join(message.split())[:120])
+                qr = gtsam.ISAM2Params()
+                qr.setRelinearizeThreshold(self.config.relinearize_threshold)
+                qr.relinearizeSkip = self.config.relinearize_skip
+                qr.setFactorization("QR")
+                self._params = qr
+                try:
+                    init = gtsam.LevenbergMarquardtOptimizer(full, init, gtsam.LevenbergMarquardtParams()).optimize()
+                except RuntimeError as exc:
+                    log.warning("batch Levenberg-Marquardt failed too: %s", " ".join(str(exc).split())[:120])
+            else:
                 break
-            full, init = _without_key(full, init, L(culprit))
-            self._landmarks_in_graph.discard(culprit)
-            self._skip("landmark", f"landmark {culprit} left the graph: indeterminant system")
             try:
                 self.isam = gtsam.ISAM2(self._params)
                 self.isam.update(full, init)
@@ -523,17 +568,7 @@ class Isam2Fusion:
                 return
             except RuntimeError as exc:
                 message = str(exc)
-        log.warning("iSAM2 rebuild failed; batch Levenberg-Marquardt, then iSAM2 with QR")
-        result = gtsam.LevenbergMarquardtOptimizer(full, init, gtsam.LevenbergMarquardtParams()).optimize()
-        qr = gtsam.ISAM2Params()
-        qr.setRelinearizeThreshold(self.config.relinearize_threshold)
-        qr.relinearizeSkip = self.config.relinearize_skip
-        qr.setFactorization("QR")
-        self._params = qr
-        self.isam = gtsam.ISAM2(qr)
-        self.isam.update(full, result)
-        self._estimate = self.isam.calculateEstimate()
-        self._all_factors = full
+        raise FgslamError(f"the factor graph cannot be solved even after recovery: {' '.join(message.split())[:200]}")
 
     def _reanchor(self) -> None:
         """Restart the high-rate prediction from the latest optimized state and re-integrate navdata since."""

@@ -90,10 +90,24 @@ def _run_navdata(reader: LogReader, config: Config) -> MethodOutput:
     return MethodOutput(trajectory_from_poses(t.tolist(), list(T), name="navdata"), {"frames": 0})
 
 
+def _run_replace(reader: LogReader, config: Config) -> MethodOutput:
+    from fgslam.backend.replace import run_replace
+
+    return run_replace(reader, config)
+
+
+def _run_ekf(reader: LogReader, config: Config) -> MethodOutput:
+    from fgslam.backend.ekf import run_ekf
+
+    return run_ekf(reader, config)
+
+
 METHODS: dict[str, Callable[[LogReader, Config], MethodOutput]] = {
     "vo": _run_vo,
     "isam2": _run_isam2,
     "navdata": _run_navdata,
+    "replace": _run_replace,
+    "ekf": _run_ekf,
 }
 
 

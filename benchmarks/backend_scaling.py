@@ -1,0 +1,127 @@
+"""Cost of the iSAM2 back-end as the graph grows (synthetic, seeded; no images).
+
+    python benchmarks/backend_scaling.py --keyframes 2000 --json results/backend_scaling.json
+
+A drone flies a Lissajous path at 1 m over a floor strewn with landmarks (density ``--landmarks-per-m2``);
+every ``--keyframe-interval-s`` a keyframe observes the landmarks in the bottom camera's view (pixel noise
+0.5 px). Navdata (200 Hz, biased), sonar (25 Hz) and attitude (50 Hz) come with it. The real
+:class:`~fgslam.backend.isam2.Isam2Fusion` consumes it all; the script reports ``update_ms_p50``,
+``update_ms_p99`` (update + estimate, per keyframe, over the last 100 keyframes before each checkpoint) and
+the process's resident memory at each checkpoint.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import resource
+import sys
+import time
+from pathlib import Path
+from types import SimpleNamespace
+
+import numpy as np
+
+from fgslam.backend.config import Isam2Config
+from fgslam.backend.isam2 import Isam2Fusion
+from fgslam.geometry import T_BODY_CAM_BOTTOM, inv_T
+from fgslam.types import UCL_DRONE_BOTTOM, Attitude, Measurement, Navdata, Sensor, SonarAltitude
+
+
+def rss_mb() -> float:
+    """Resident set size of this process (MB), from /proc (falls back to the peak)."""
+    try:
+        for line in Path("/proc/self/status").read_text().splitlines():
+            if line.startswith("VmRSS:"):
+                return int(line.split()[1]) / 1024.0
+    except OSError:
+        pass
+    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
+
+
+def path_at(t_s: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Position and velocity of the synthetic Lissajous flight at 1 m (yaw 0)."""
+    ax, ay, wx, wy = 8.0, 5.0, 0.03, 0.047
+    p = np.column_stack([ax * np.sin(wx * t_s), ay * np.sin(wy * t_s), 1.0 + 0.1 * np.sin(0.2 * t_s)])
+    v = np.column_stack([ax * wx * np.cos(wx * t_s), ay * wy * np.cos(wy * t_s), 0.02 * np.cos(0.2 * t_s)])
+    return p, v
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--keyframes", type=int, default=2000)
+    ap.add_argument("--keyframe-interval-s", type=float, default=0.25)
+    ap.add_argument("--landmarks-per-m2", type=float, default=250.0)
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--json", type=Path, default=None)
+    args = ap.parse_args()
+    rng = np.random.default_rng(args.seed)
+    cam = UCL_DRONE_BOTTOM
+    K = cam.K
+    area = (-10.0, 10.0, -7.0, 7.0)
+    n_lm = int(args.landmarks_per_m2 * (area[1] - area[0]) * (area[3] - area[2]))
+    lms = np.column_stack([rng.uniform(area[0], area[1], n_lm), rng.uniform(area[2], area[3], n_lm), np.zeros(n_lm)])
+    fusion = Isam2Fusion(K, T_BODY_CAM_BOTTOM, Isam2Config())
+    duration_s = args.keyframes * args.keyframe_interval_s
+    nav_dt = 0.005
+    bias = np.array([0.01, 0.06, 0.0])
+    checkpoints = sorted({c for c in (500, 1000, 2000, args.keyframes) if c <= args.keyframes})
+    results: dict[str, object] = {"keyframes": args.keyframes, "landmarks_total": n_lm, "checkpoints": {}}
+    next_kf_t = 0.0
+    kf_count = 0
+    n_obs: list[int] = []
+    t0 = time.perf_counter()
+    for k in range(int(duration_s / nav_dt) + 1):
+        t = k * nav_dt
+        t_ns = int(round(t * 1e9))
+        p, v = path_at(np.array([t]))
+        p, v = p[0], v[0]
+        vel = v + bias + rng.normal(0, 0.02, 3)
+        fusion.process(Measurement(t_ns, Sensor.NAVDATA, Navdata(*vel, 0.0, 0.0, 0.0, p[2])))
+        if k % 8 == 0:
+            fusion.process(Measurement(t_ns, Sensor.ALTITUDE, SonarAltitude(p[2] + rng.normal(0, 0.01))))
+        if k % 4 == 0:
+            fusion.process(Measurement(t_ns, Sensor.ATTITUDE, Attitude(*rng.normal(0, 0.002, 2), 0.0)))
+        if t + 1e-9 >= next_kf_t:
+            next_kf_t += args.keyframe_interval_s
+            T_wb = np.eye(4)
+            T_wb[:3, 3] = p
+            T_cw = inv_T(T_wb @ T_BODY_CAM_BOTTOM)
+            near = np.flatnonzero((np.abs(lms[:, 0] - p[0]) < 1.0) & (np.abs(lms[:, 1] - p[1]) < 1.0))
+            pc = lms[near] @ T_cw[:3, :3].T + T_cw[:3, 3]
+            uv = pc @ K.T
+            uv = uv[:, :2] / uv[:, 2:]
+            vis = (pc[:, 2] > 0.1) & (uv[:, 0] >= 0) & (uv[:, 0] < cam.width) & (uv[:, 1] >= 0)
+            vis &= uv[:, 1] < cam.height
+            ids = near[vis]
+            obs = uv[vis] + rng.normal(0, 0.5, (int(vis.sum()), 2))
+            new = [SimpleNamespace(landmark_id=int(j), p_world_m=lms[j] + rng.normal(0, 0.02, 3)) for j in ids]
+            fr = SimpleNamespace(t_ns=t_ns, is_keyframe=True, obs_ids=ids, obs_uv_px=obs, new_landmarks=new,
+                                 updated_landmarks=[], pose=None)
+            fusion.process(Measurement(t_ns, Sensor.CAMERA, fr))
+            kf_count += 1
+            n_obs.append(len(ids))
+            if kf_count in checkpoints:
+                ms = np.asarray(fusion.update_ms[-100:])
+                cp = {"update_ms_p50": float(np.percentile(ms, 50)), "update_ms_p99": float(np.percentile(ms, 99)),
+                      "rss_mb": rss_mb(), "landmarks_in_graph": len(fusion.landmarks()),
+                      "obs_per_keyframe": float(np.mean(n_obs[-100:])), "wall_s": time.perf_counter() - t0,
+                      "recoveries": fusion.recoveries}
+                results["checkpoints"][str(kf_count)] = cp  # type: ignore[index]
+                print(f"{kf_count:5d} keyframes: update p50 {cp['update_ms_p50']:.1f} ms, p99 "
+                      f"{cp['update_ms_p99']:.1f} ms, RSS {cp['rss_mb']:.0f} MB, {cp['landmarks_in_graph']} "
+                      f"landmarks, {cp['obs_per_keyframe']:.0f} obs/keyframe, {cp['wall_s']:.0f} s", flush=True)
+            if kf_count >= args.keyframes:
+                break
+    gt_final, _ = path_at(np.array([t]))
+    est_final = fusion.keyframes().positions_m[-1]
+    results["final_position_error_m"] = float(np.linalg.norm(est_final - gt_final[0]))
+    print(f"final keyframe position error {results['final_position_error_m'] * 100:.1f} cm")
+    if args.json:
+        args.json.parent.mkdir(parents=True, exist_ok=True)
+        args.json.write_text(json.dumps(results, indent=2))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
