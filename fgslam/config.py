@@ -23,6 +23,8 @@ from typing import Any, TypeVar
 import yaml
 
 from fgslam.backend.config import Isam2Config
+from fgslam.backend.ekf import EkfConfig
+from fgslam.backend.replace import ReplaceConfig
 from fgslam.errors import ConfigError
 from fgslam.frontend.config import FrontendConfig
 from fgslam.frontend.vo2016 import Vo2016Config
@@ -76,6 +78,8 @@ class Config:
     frontend: FrontendConfig = field(default_factory=FrontendConfig)
     vo: Vo2016Config = field(default_factory=Vo2016Config)
     backend: Isam2Config = field(default_factory=Isam2Config)
+    replace: ReplaceConfig = field(default_factory=ReplaceConfig)
+    ekf: EkfConfig = field(default_factory=EkfConfig)
 
 
 def _type_name(tp: Any) -> str:

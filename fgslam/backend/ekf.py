@@ -142,6 +142,13 @@ class Event(NamedTuple):
         return (self.t_ns, _PRIORITY[type(self.data)])
 
 
+def _rot_y_x(roll_rad: float, pitch_rad: float) -> np.ndarray:
+    """``Ry(pitch) Rx(roll)``."""
+    cr, sr = math.cos(roll_rad), math.sin(roll_rad)
+    cp, sp = math.cos(pitch_rad), math.sin(pitch_rad)
+    return np.array([[cp, sp * sr, sp * cr], [0.0, cr, -sr], [-sp, cp * sr, cp * cr]])
+
+
 class Ekf:
     """The filter itself, events in time order (no history). ``None`` state until the first navdata."""
 
@@ -230,12 +237,11 @@ class Ekf:
         if dt <= 0:
             return
         c = self.config
-        yaw = self.x[IX_YAW]
-        R = rot_from_euler(self.roll_rad, self.pitch_rad, yaw)
+        yaw = float(self.x[IX_YAW])
         cy, sy = math.cos(yaw), math.sin(yaw)
-        dRz = np.array([[-sy, -cy, 0.0], [cy, -sy, 0.0], [0.0, 0.0, 0.0]])
-        Rz = np.array([[cy, -sy, 0.0], [sy, cy, 0.0], [0.0, 0.0, 1.0]])
-        dR = dRz @ Rz.T @ R  # d R / d yaw
+        Ryz = _rot_y_x(self.roll_rad, self.pitch_rad)
+        R = np.array([[cy, -sy, 0.0], [sy, cy, 0.0], [0.0, 0.0, 1.0]]) @ Ryz
+        dR = np.array([[-sy, -cy, 0.0], [cy, -sy, 0.0], [0.0, 0.0, 0.0]]) @ Ryz  # d R / d yaw
         v = self.v_body_mps - self.x[IX_BV]
         self.x[IX_P] += R @ v * dt
         self.x[IX_YAW] = float(wrap_angle(yaw + (self.wz_radps - self.x[IX_BWZ]) * dt))
