@@ -9,6 +9,7 @@ from __future__ import annotations
 COMMAND_MODULES: tuple[str, ...] = (
     "fgslam.commands.frontend",
     "fgslam.commands.replay",
+    "fgslam.commands.compare",
     "fgslam.commands.ardrone",
     "fgslam.commands.mavlink",
     "fgslam.commands.datasets",

@@ -1,0 +1,67 @@
+"""CLI command of the compare part (registered by fgslam.cli): ``fgslam compare``."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+from typing import Annotated
+
+import typer
+
+
+def register(app: typer.Typer) -> None:
+    """Add ``compare`` to the fgslam app."""
+    from fgslam.cli import known_errors
+
+    @app.command()
+    @known_errors
+    def compare(
+        log: Annotated[Path, typer.Argument(help="A log folder (fgslam simulate output or a recording).")],
+        out: Annotated[Path, typer.Option("--out", "-o", help="Folder to write (one sub-folder per method).")],
+        method: Annotated[
+            list[str] | None,
+            typer.Option("--method", "-m", help="A method to run (repeat): isam2, replace, ekf, vo, navdata, ... "
+                                                "Default: isam2, replace, ekf, vo, navdata."),
+        ] = None,
+        config: Annotated[
+            Path | None, typer.Option("--config", "-c", help="YAML config (see 'fgslam config dump').")
+        ] = None,
+        plots: Annotated[bool, typer.Option("--plots/--no-plots", help="Draw the PNG plots.")] = True,
+        as_json: Annotated[bool, typer.Option("--json", help="Print compare.json instead of a table.")] = False,
+    ) -> None:
+        """Run several fusion methods on the same log; write OUT/<method>/trajectory.tum + metrics.json,
+        OUT/compare.json and PNG plots, and print a table.
+
+        The 2016 visual poses are computed once and shared by vo, replace and ekf.
+
+        Examples:
+
+          fgslam compare runs/bf --out runs/bf-compare
+
+          fgslam compare runs/bf -m isam2 -m replace -m ekf --out runs/bf-compare --json
+        """
+        from rich.console import Console
+        from rich.table import Table
+
+        from fgslam.config import load_config
+        from fgslam.eval.compare import DEFAULT_METHODS, TABLE_COLUMNS, TABLE_HEADERS, table_rows
+        from fgslam.eval.compare import compare as run_compare
+
+        console = Console(stderr=True, quiet=as_json)
+        cfg = load_config(config)
+        with console.status("comparing") as status:
+            res = run_compare(log, method or list(DEFAULT_METHODS), out, cfg, plots=plots,
+                              progress=lambda msg: status.update(f"running {msg}"))
+        if as_json:
+            typer.echo(json.dumps(res.to_json(), indent=2))
+            return
+        table = Table(title=f"fusion methods on {log}", caption=", ".join(
+            f"{TABLE_HEADERS[c]} = {c}" for c in TABLE_COLUMNS))
+        table.add_column("method")
+        for c in TABLE_COLUMNS:
+            table.add_column(TABLE_HEADERS[c], justify="right", no_wrap=True)
+        for row in table_rows(res.metrics):
+            table.add_row(*row)
+        Console().print(table)
+        typer.echo(f"wrote {res.path}/compare.json, <method>/trajectory.tum + metrics.json"
+                   + (f", {len(res.plots)} plots (*.png)" if res.plots else ""))

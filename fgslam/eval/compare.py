@@ -1,0 +1,169 @@
+"""Compare fusion methods on one log: the same visual front-end output, several fusions, one table.
+
+:func:`compare` runs each method of ``methods`` on the log and writes
+
+* ``OUT/<method>/trajectory.tum`` and ``OUT/<method>/metrics.json`` (the figures of ``fgslam replay``'s
+  ``metrics.json``: the method's stats plus, with ground truth, :func:`~fgslam.eval.metrics.trajectory_metrics`);
+* ``OUT/compare.json`` = ``{"log": ..., "methods": {NAME: metrics}}`` and ``OUT/config.yaml``;
+* the PNG plots of :mod:`fgslam.eval.plots` (top view, x/y/z/yaw over time per method, error over time, ATE bars).
+
+The 2016 visual poses (the ``vo`` method) are computed once and shared by ``vo``, ``replace`` and ``ekf``, so
+that those differ only in their fusion; other methods (``isam2``, ``navdata``, ...) run through
+:data:`fgslam.backend.run.METHODS`. ``wall_s`` of a method that uses the shared visual poses includes the time
+they took (what the method would cost alone); ``fusion_wall_s`` is its own part.
+"""
+
+from __future__ import annotations
+
+import json
+import time
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from fgslam.config import Config, dump_config
+from fgslam.errors import FgslamError
+from fgslam.types import Trajectory
+
+DEFAULT_METHODS: tuple[str, ...] = ("isam2", "replace", "ekf", "vo", "navdata")
+# methods that consume the shared 2016 visual poses
+VISUAL_METHODS: tuple[str, ...] = ("vo", "replace", "ekf")
+# the columns of the comparison table, in order
+TABLE_COLUMNS: tuple[str, ...] = ("ate_rmse_m", "ate_rmse_se3_m", "final_position_error_m", "drift_percent",
+                                  "max_jump_m", "rpe_trans_rmse_m", "wall_s")
+# short headers of those columns (the table's caption names them in full)
+TABLE_HEADERS: dict[str, str] = {
+    "ate_rmse_m": "ATE [m]", "ate_rmse_se3_m": "ATE SE3 [m]", "final_position_error_m": "final [m]",
+    "drift_percent": "drift [%]", "max_jump_m": "max jump [m]", "rpe_trans_rmse_m": "RPE [m]", "wall_s": "wall [s]",
+}
+
+
+@dataclass
+class CompareResult:
+    """A finished comparison: where it was written, each method's metrics and trajectory, the plots."""
+
+    path: Path
+    log: str
+    metrics: dict[str, dict[str, Any]]
+    trajectories: dict[str, Trajectory]
+    ground_truth: Trajectory | None
+    plots: list[Path] = field(default_factory=list)
+
+    def to_json(self) -> dict[str, Any]:
+        """The content of ``compare.json``."""
+        return {"log": self.log, "methods": self.metrics}
+
+
+def _check_methods(methods: Sequence[str]) -> list[str]:
+    from fgslam.backend.run import METHODS
+
+    if not methods:
+        raise FgslamError("compare needs at least one method")
+    unknown = [m for m in methods if m not in METHODS]
+    if unknown:
+        raise FgslamError(f"unknown method {unknown[0]!r} (known: {', '.join(sorted(METHODS))})")
+    return list(dict.fromkeys(methods))
+
+
+def compare(log: str | Path, methods: Sequence[str] = DEFAULT_METHODS, out: str | Path = "compare",
+            config: Config | None = None, plots: bool = True,
+            progress: Callable[[str], None] | None = None) -> CompareResult:
+    """Run ``methods`` on the log at ``log``, write ``out`` (see the module doc) and return the result."""
+    from fgslam.backend.ekf import run_ekf
+    from fgslam.backend.replace import run_replace
+    from fgslam.backend.run import METHODS, MethodOutput
+    from fgslam.eval.metrics import trajectory_metrics
+    from fgslam.frontend.vo2016 import run_vo2016
+    from fgslam.io.logformat import LogReader
+    from fgslam.io.tum import trajectory_from_poses, write_tum
+
+    names = _check_methods(methods)
+    config = config or Config()
+    out_dir = Path(out)
+    if out_dir.exists() and not out_dir.is_dir():
+        raise FgslamError(f"{out_dir}: exists and is not a folder")
+    reader = LogReader(log)
+    gt = reader.ground_truth()
+    say = progress or (lambda _msg: None)
+
+    # 1. the shared front-end output, once
+    vo_run = None
+    vo_wall_s = 0.0
+    if any(n in VISUAL_METHODS for n in names):
+        say("vo: the 2016 visual poses (shared by vo, replace, ekf)")
+        t0 = time.perf_counter()
+        vo_run = run_vo2016(reader, config.vo)
+        vo_wall_s = time.perf_counter() - t0
+
+    # 2. each method
+    metrics: dict[str, dict[str, Any]] = {}
+    trajectories: dict[str, Trajectory] = {}
+    out_dir.mkdir(parents=True, exist_ok=True)
+    for name in names:
+        say(name)
+        t0 = time.perf_counter()
+        if name == "vo" and vo_run is not None:
+            poses = vo_run.poses
+            res = MethodOutput(trajectory_from_poses([p.t_ns for p in poses], [p.T_world_body for p in poses],
+                                                     name="vo"), dict(vo_run.stats))
+        elif name == "replace" and vo_run is not None:
+            res = run_replace(reader, config, vo_run.poses)
+        elif name == "ekf" and vo_run is not None:
+            res = run_ekf(reader, config, vo_run.poses)
+        else:
+            res = METHODS[name](reader, config)
+        own_s = time.perf_counter() - t0
+        shared_s = vo_wall_s if name in VISUAL_METHODS else 0.0
+        m: dict[str, Any] = {"log": str(Path(log)), "method": name, "wall_s": own_s + shared_s, **res.stats}
+        if name in VISUAL_METHODS:
+            m["fusion_wall_s"] = own_s if name != "vo" else 0.0
+            m["frontend_wall_s"] = shared_s
+        if gt is not None and len(res.trajectory) > 0:
+            m.update(trajectory_metrics(res.trajectory, gt))
+            for extra, traj in res.extra.items():
+                if len(traj) > 1:
+                    m[extra] = trajectory_metrics(traj, gt)
+        run_dir = out_dir / name
+        run_dir.mkdir(parents=True, exist_ok=True)
+        write_tum(run_dir / "trajectory.tum", res.trajectory)
+        for extra, traj in res.extra.items():
+            write_tum(run_dir / f"{extra}.tum", traj)
+        (run_dir / "metrics.json").write_text(json.dumps(m, indent=2) + "\n")
+        metrics[name] = m
+        trajectories[name] = res.trajectory
+
+    result = CompareResult(out_dir, str(Path(log)), metrics, trajectories, gt)
+    (out_dir / "compare.json").write_text(json.dumps(result.to_json(), indent=2) + "\n")
+    dump_config(config, out_dir / "config.yaml")
+
+    # 3. plots (navdata dead reckoning and the visual poses are drawn with each fused method)
+    if plots:
+        from fgslam.eval.plots import write_plots
+
+        say("plots")
+        navdata = trajectories.get("navdata")
+        if navdata is None and "navdata" in METHODS:
+            navdata = METHODS["navdata"](reader, config).trajectory
+        visual = trajectories.get("vo")
+        if visual is None and vo_run is not None:
+            visual = trajectory_from_poses([p.t_ns for p in vo_run.poses], [p.T_world_body for p in vo_run.poses],
+                                           name="vo")
+        result.plots = write_plots(out_dir, trajectories, gt, metrics, navdata=navdata, visual=visual)
+    return result
+
+
+def table_rows(metrics: dict[str, dict[str, Any]], columns: Sequence[str] = TABLE_COLUMNS) -> list[list[str]]:
+    """The comparison table as text cells: one row per method, ``columns`` formatted (``-`` when missing)."""
+    rows = []
+    for name, m in metrics.items():
+        cells = [name]
+        for c in columns:
+            v = m.get(c)
+            cells.append("-" if v is None else f"{v:.4f}" if isinstance(v, float) else str(v))
+        rows.append(cells)
+    return rows
+
+
+__all__ = ["DEFAULT_METHODS", "TABLE_COLUMNS", "TABLE_HEADERS", "VISUAL_METHODS", "CompareResult", "compare",
+           "table_rows"]
