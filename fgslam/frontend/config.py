@@ -32,7 +32,7 @@ class FrontendConfig:
     fb_max_px: float = 1.0
     kf_min_tracked_ratio: float = 0.6
     kf_parallax_px: float = 40.0
-    kf_max_interval_s: float = 1.0
+    kf_max_interval_s: float = 0.5
     kf_min_interval_s: float = 0.1
     min_parallax_deg: float = 5.0
     max_reproj_triangulation_px: float = 2.0
