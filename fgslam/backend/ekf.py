@@ -58,19 +58,23 @@ class EkfConfig:
     ``visual_sigma_z_m``, ``visual_sigma_yaw_rad`` (gate ``visual_gate_chi2``, 4 dof; 0 = no gate).
     ``visual_delay_s`` / ``visual_rate_hz``: as for ``replace`` (the same visual poses, as late);
     ``history_s``: how far back the state history reaches (older measurements are dropped).
+
+    The defaults are the best of a 54-setting grid (velocity noise 0.02/0.05/0.1 m/s, visual sigma 1/2/5 cm,
+    bias random walk 0.001/0.003/0.01, yaw-rate noise 0.002/0.01) on ``square-loop-4m`` seed 0, kept fixed
+    for every other log (``benchmarks/compare.py --tune-ekf`` reruns the grid).
     """
 
-    velocity_noise_mps: float = 0.05
+    velocity_noise_mps: float = 0.02
     vz_noise_mps: float = 0.05
-    yaw_rate_noise_radps: float = 0.005
-    velocity_bias_rw_mps_per_sqrt_s: float = 0.003
+    yaw_rate_noise_radps: float = 0.002
+    velocity_bias_rw_mps_per_sqrt_s: float = 0.01
     yaw_rate_bias_rw_radps_per_sqrt_s: float = 0.0005
     velocity_bias0_mps: float = 0.06
     yaw_rate_bias0_radps: float = 0.01
     sonar_sigma_m: float = 0.03
     sonar_gate_chi2: float = 9.0
     use_sonar: bool = True
-    visual_sigma_xy_m: float = 0.02
+    visual_sigma_xy_m: float = 0.01
     visual_sigma_z_m: float = 0.05
     visual_sigma_yaw_rad: float = 0.01
     visual_gate_chi2: float = 0.0

@@ -57,11 +57,14 @@ def register(app: typer.Typer) -> None:
             return
         table = Table(title=f"fusion methods on {log}", caption=", ".join(
             f"{TABLE_HEADERS[c]} = {c}" for c in TABLE_COLUMNS))
-        table.add_column("method")
+        table.add_column("method", no_wrap=True)
         for c in TABLE_COLUMNS:
             table.add_column(TABLE_HEADERS[c], justify="right", no_wrap=True)
         for row in table_rows(res.metrics):
             table.add_row(*row)
-        Console().print(table)
+        out_console = Console()
+        if out_console.width < 110:  # the table needs about 110 columns: let it overflow rather than truncate
+            out_console = Console(width=120)
+        out_console.print(table)
         typer.echo(f"wrote {res.path}/compare.json, <method>/trajectory.tum + metrics.json"
                    + (f", {len(res.plots)} plots (*.png)" if res.plots else ""))

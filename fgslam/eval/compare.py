@@ -34,8 +34,8 @@ TABLE_COLUMNS: tuple[str, ...] = ("ate_rmse_m", "ate_rmse_se3_m", "final_positio
                                   "max_jump_m", "rpe_trans_rmse_m", "wall_s")
 # short headers of those columns (the table's caption names them in full)
 TABLE_HEADERS: dict[str, str] = {
-    "ate_rmse_m": "ATE [m]", "ate_rmse_se3_m": "ATE SE3 [m]", "final_position_error_m": "final [m]",
-    "drift_percent": "drift [%]", "max_jump_m": "max jump [m]", "rpe_trans_rmse_m": "RPE [m]", "wall_s": "wall [s]",
+    "ate_rmse_m": "ATE (m)", "ate_rmse_se3_m": "ATE SE3 (m)", "final_position_error_m": "final (m)",
+    "drift_percent": "drift (%)", "max_jump_m": "max jump (m)", "rpe_trans_rmse_m": "RPE (m)", "wall_s": "wall (s)",
 }
 
 
