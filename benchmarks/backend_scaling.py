@@ -54,6 +54,7 @@ def main() -> int:
     ap.add_argument("--landmarks-per-m2", type=float, default=250.0)
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--json", type=Path, default=None)
+    ap.add_argument("--backend", default="{}", help='backend settings as JSON, e.g. \'{"relinearize_skip": 10}\'')
     args = ap.parse_args()
     rng = np.random.default_rng(args.seed)
     cam = UCL_DRONE_BOTTOM
@@ -61,11 +62,11 @@ def main() -> int:
     area = (-10.0, 10.0, -7.0, 7.0)
     n_lm = int(args.landmarks_per_m2 * (area[1] - area[0]) * (area[3] - area[2]))
     lms = np.column_stack([rng.uniform(area[0], area[1], n_lm), rng.uniform(area[2], area[3], n_lm), np.zeros(n_lm)])
-    fusion = Isam2Fusion(K, T_BODY_CAM_BOTTOM, Isam2Config())
+    fusion = Isam2Fusion(K, T_BODY_CAM_BOTTOM, Isam2Config(**json.loads(args.backend)))
     duration_s = args.keyframes * args.keyframe_interval_s
     nav_dt = 0.005
     bias = np.array([0.01, 0.06, 0.0])
-    checkpoints = sorted({c for c in (500, 1000, 2000, args.keyframes) if c <= args.keyframes})
+    checkpoints = sorted({c for c in (250, 500, 1000, 2000, args.keyframes) if c <= args.keyframes})
     results: dict[str, object] = {"keyframes": args.keyframes, "landmarks_total": n_lm, "checkpoints": {}}
     next_kf_t = 0.0
     kf_count = 0

@@ -145,3 +145,35 @@ def test_unknown_kernel_is_a_config_error():
 
     with pytest.raises(ConfigError, match="kernel"):
         robust(gtsam.noiseModel.Isotropic.Sigma(1, 1.0), "welsh2", 1.0)
+
+
+def test_imu_preintegration_predicts_a_simulated_flight():
+    from fgslam.factors.imu import imu_factor, preintegrate, preintegration_params
+    from fgslam.factors.keys import B, V
+    from fgslam.sim.scenarios import get_scenario
+    from fgslam.sim.sensors import SensorModelConfig, simulate_sensors
+
+    traj = get_scenario("square-loop-4m").trajectory(0)
+    cfg = SensorModelConfig(imu_enabled=True, imu_gyro_noise_density_radps_per_sqrt_hz=0.0,
+                            imu_accel_noise_density_mps2_per_sqrt_hz=0.0, imu_gyro_bias_std_radps=0.0,
+                            imu_accel_bias_std_mps2=0.0, imu_gyro_bias_random_walk_radps2_per_sqrt_hz=0.0,
+                            imu_accel_bias_random_walk_mps3_per_sqrt_hz=0.0)
+    streams = simulate_sensors(traj, lambda x, y: np.zeros_like(x), cfg, np.random.default_rng(0))
+    t0, t1 = 3.0, 4.0
+    pim = preintegrate(streams.imu_t_ns, streams.imu, int(t0 * 1e9), int(t1 * 1e9), preintegration_params())
+    Ti, Tj = gtsam.Pose3(traj.pose(t0)), gtsam.Pose3(traj.pose(t1))
+    vi = traj.velocity_world(np.array([t0]))[0]
+    vj = traj.velocity_world(np.array([t1]))[0]
+    pred = pim.predict(gtsam.NavState(Ti, vi), gtsam.imuBias.ConstantBias())
+    assert np.linalg.norm(pred.pose().translation() - Tj.translation()) < 0.01
+    f = imu_factor(pim, X(0), V(0), X(1), V(1), B(0), B(1))
+    v = gtsam.Values()
+    v.insert(X(0), Ti)
+    v.insert(X(1), Tj)
+    v.insert(V(0), vi)
+    v.insert(V(1), vj)
+    v.insert(B(0), gtsam.imuBias.ConstantBias())
+    v.insert(B(1), gtsam.imuBias.ConstantBias())
+    e_true = f.error(v)
+    v.update(X(1), Tj.compose(gtsam.Pose3(gtsam.Rot3(), np.array([0.1, 0.0, 0.0]))))
+    assert e_true < 20.0 and f.error(v) > 100 * e_true  # zero-order-hold discretisation only, vs a 10 cm error
