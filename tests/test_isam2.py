@@ -12,6 +12,7 @@ from fgslam.backend.config import Isam2Config
 from fgslam.backend.estimator import run_estimator
 from fgslam.backend.isam2 import Isam2Fusion, _culprit_landmark
 from fgslam.eval.metrics import trajectory_metrics
+from fgslam.factors.keys import X
 from fgslam.io.logformat import LogReader
 from fgslam.types import Measurement, Navdata, Sensor, SonarAltitude
 
@@ -42,7 +43,6 @@ def test_isam2_agrees_with_batch_levenberg_marquardt(ty2_run):
     graph, values = est.fusion.factor_graph()
     batch = gtsam.LevenbergMarquardtOptimizer(graph, values, gtsam.LevenbergMarquardtParams()).optimize()
     kf = est.fusion.keyframes()
-    from fgslam.factors.keys import X
 
     for s in est.fusion.states[:: max(1, len(est.fusion.states) // 6)]:
         d = np.linalg.norm(batch.atPose3(X(s.index)).translation() - values.atPose3(X(s.index)).translation())
@@ -114,3 +114,17 @@ def test_culprit_landmark_is_read_from_gtsam_message():
     msg = "Indeterminate linear system detected while working near variable\n7782 (Symbol: l17)."
     assert _culprit_landmark(msg) == 17
     assert _culprit_landmark("near variable 8646 (Symbol: x3)") is None
+
+
+def test_fixed_lag_bounds_the_graph_and_keeps_the_trajectory(simulated_log):
+    reader = LogReader(simulated_log("translate-y-2m"))
+    est, _ = run_estimator(reader, Isam2Config(window_s=4.0, window_rebase_every=8))
+    fu = est.fusion
+    assert fu.name == "fixed-lag" and fu.rebases >= 2
+    in_window = [s for s in fu.states if fu._estimate.exists(X(s.index))]
+    assert len(in_window) < len(fu.states)
+    assert (fu.states[-1].t_ns - in_window[0].t_ns) / 1e9 <= 4.0 + 8 * 0.5 + 0.1
+    kf = fu.keyframes()
+    assert len(kf) == len(fu.states)
+    m = trajectory_metrics(fu.trajectory(), reader.ground_truth())
+    assert m["drift_percent"] < 1.0

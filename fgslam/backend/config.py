@@ -59,6 +59,10 @@ class Isam2Config:
     factorization: str = "CHOLESKY"
     navdata_buffer_s: float = 5.0
     use_vision: bool = True
+    # fixed-lag variant: keep only the last window_s of states (0 = full smoother); restart iSAM2 on the window
+    # every window_rebase_every states
+    window_s: float = 0.0
+    window_rebase_every: int = 20
     bias_window_s: float = 3.0
     estimate_velocity_bias: bool = True
 

@@ -103,6 +103,12 @@ class Isam2Fusion:
         self._outputs_t: list[int] = []
         self._outputs_T: list[np.ndarray] = []
         self.update_ms: list[float] = []
+        self._frozen_poses: dict[int, np.ndarray] = {}
+        self._frozen_landmarks: dict[int, np.ndarray] = {}
+        self._window_start = 0
+        self.rebases = 0
+        if cfg.window_s > 0:
+            self.name = "fixed-lag"
         self.skipped: dict[str, int] = {}
         self.recoveries = 0
         self.frames = 0
@@ -130,20 +136,27 @@ class Isam2Fusion:
 
     def trajectory(self) -> Trajectory:
         """The high-rate fused output, one pose per navdata sample."""
-        return _to_trajectory(self._outputs_t, self._outputs_T, "isam2")
+        return _to_trajectory(self._outputs_t, self._outputs_T, self.name)
 
     def keyframes(self) -> Trajectory:
-        """The smoothed states (latest estimate of every state)."""
+        """The smoothed states: the latest estimate of every state (for the fixed-lag variant, states that left
+        the window keep their last estimate)."""
         ts, Ts = [], []
         for s in self.states:
             if self._estimate.exists(X(s.index)):
                 ts.append(s.t_ns)
                 Ts.append(self._estimate.atPose3(X(s.index)).matrix())
-        return _to_trajectory(ts, Ts, "isam2-keyframes")
+            elif s.index in self._frozen_poses:
+                ts.append(s.t_ns)
+                Ts.append(self._frozen_poses[s.index])
+        return _to_trajectory(ts, Ts, f"{self.name}-keyframes")
 
     def landmarks(self) -> dict[int, np.ndarray]:
-        """Landmark positions as currently estimated, by front-end id."""
-        return {j: self._estimate.atPoint3(L(j)) for j in self._landmarks_in_graph if self._estimate.exists(L(j))}
+        """Landmark positions as currently estimated (plus, for fixed-lag, those that left the window)."""
+        out = dict(self._frozen_landmarks)
+        out.update({j: self._estimate.atPoint3(L(j)) for j in self._landmarks_in_graph
+                    if self._estimate.exists(L(j))})
+        return out
 
     def marginal_covariance(self) -> np.ndarray | None:
         """6x6 marginal covariance ``[rot, trans]`` of the latest state."""
@@ -163,7 +176,7 @@ class Isam2Fusion:
         ms = np.asarray(self.update_ms) if self.update_ms else np.zeros(1)
         return {"frames": self.frames, "keyframes": len(self.states), "landmarks": len(self._landmarks_in_graph),
                 "update_ms_p50": float(np.percentile(ms, 50)), "update_ms_p99": float(np.percentile(ms, 99)),
-                "recoveries": self.recoveries, "skipped": dict(self.skipped)}
+                "recoveries": self.recoveries, "rebases": self.rebases, "skipped": dict(self.skipped)}
 
     def batch_optimize(self, max_iterations: int = 50) -> tuple[Trajectory, dict[int, np.ndarray], dict[str, Any]]:
         """Bundle adjustment at the end of a run: Levenberg-Marquardt over every keyframe, landmark and factor,
@@ -385,7 +398,89 @@ class Isam2Fusion:
         self._update(values)
         if self.config.estimate_velocity_bias:
             self._estimate_velocity_bias()
+        if self.config.window_s > 0 and st.index - self._window_start >= self.config.window_rebase_every:
+            self._rebase()
         self._reanchor()
+
+    def _rebase(self) -> None:
+        """Fixed-lag: restart iSAM2 on the last ``window_s`` of states (memory and time stay bounded).
+
+        States older than the window and landmarks seen only from them leave the graph and keep their last
+        estimate. The oldest kept state gets a prior with its marginal covariance, and every kept landmark that
+        was also seen from a dropped state gets a prior with its own marginal: the information of the dropped
+        part is summarised on the boundary (its cross-correlations are not kept).
+        """
+        t_new = self.states[-1].t_ns - int(self.config.window_s * 1e9)
+        keep_states = [s for s in self.states if s.t_ns >= t_new and self._estimate.exists(X(s.index))]
+        if len(keep_states) < 2 or keep_states[0].index <= self._window_start:
+            return
+        first = keep_states[0].index
+        kept = {X(s.index) for s in keep_states}
+        old = self._all_factors
+        # landmarks with an observation from a kept state stay
+        lm_keep: set[int] = set()
+        boundary: set[int] = set()
+        for i in range(old.size()):
+            f = old.at(i)
+            if f is None:
+                continue
+            keys = list(f.keys())
+            lms = [k for k in keys if gtsam.Symbol(k).chr() == ord("l")]
+            poses = [k for k in keys if gtsam.Symbol(k).chr() == ord("x")]
+            for lk in lms:
+                j = gtsam.Symbol(lk).index()
+                if all(pk in kept for pk in poses) and poses:
+                    lm_keep.add(j)
+                elif poses:
+                    boundary.add(j)
+        boundary &= lm_keep
+        graph = gtsam.NonlinearFactorGraph()
+        for i in range(old.size()):
+            f = old.at(i)
+            if f is None:
+                continue
+            keys = list(f.keys())
+            ok = all(k in kept or (gtsam.Symbol(k).chr() == ord("l") and gtsam.Symbol(k).index() in lm_keep)
+                     for k in keys)
+            if ok and not (len(keys) == 1 and keys[0] == X(0) and first != 0):
+                graph.add(f)
+        try:
+            cov = self.isam.marginalCovariance(X(first))
+            graph.add(gtsam.PriorFactorPose3(X(first), self._estimate.atPose3(X(first)),
+                                             gtsam.noiseModel.Gaussian.Covariance(cov)))
+            for j in boundary:
+                cj = self.isam.marginalCovariance(L(j))
+                graph.add(gtsam.PriorFactorPoint3(L(j), self._estimate.atPoint3(L(j)),
+                                                  gtsam.noiseModel.Gaussian.Covariance(cj)))
+        except RuntimeError as exc:
+            log.warning("fixed-lag rebase skipped (marginals unavailable: %s)", " ".join(str(exc).split())[:100])
+            return
+        values = gtsam.Values()
+        for s in self.states:
+            if s.index < first and self._estimate.exists(X(s.index)):
+                self._frozen_poses[s.index] = self._estimate.atPose3(X(s.index)).matrix()
+        for j in list(self._landmarks_in_graph):
+            if j not in lm_keep:
+                if self._estimate.exists(L(j)):
+                    self._frozen_landmarks[j] = self._estimate.atPoint3(L(j))
+                self._landmarks_in_graph.discard(j)
+        for s in keep_states:
+            values.insert(X(s.index), self._estimate.atPose3(X(s.index)))
+        for j in lm_keep:
+            if self._estimate.exists(L(j)):
+                values.insert(L(j), self._estimate.atPoint3(L(j)))
+        for j in list(self._landmark_obs):
+            obs = [o for o in self._landmark_obs[j] if o[0] >= first]
+            if obs:
+                self._landmark_obs[j] = obs
+            else:
+                del self._landmark_obs[j]
+        self.isam = gtsam.ISAM2(self._params)
+        self.isam.update(graph, values)
+        self._estimate = self.isam.calculateEstimate()
+        self._all_factors = graph
+        self._window_start = first
+        self.rebases += 1
 
     def _estimate_velocity_bias(self) -> None:
         """Navdata velocity bias (body x, y) from the smoothed states of the last ``bias_window_s``.

@@ -57,19 +57,37 @@ def _run_vo(reader: LogReader, config: Config) -> MethodOutput:
     return MethodOutput(traj, stats)
 
 
-def _run_isam2(reader: LogReader, config: Config) -> MethodOutput:
+def _run_isam2(reader: LogReader, config: Config, fixed_lag: bool = False) -> MethodOutput:
+    import dataclasses
+
     from fgslam.backend.estimator import run_estimator
 
-    est, wall_s = run_estimator(reader, config.backend, config.frontend)
+    backend = config.backend
+    if fixed_lag and backend.window_s <= 0:
+        backend = dataclasses.replace(backend, window_s=FIXED_LAG_DEFAULT_WINDOW_S)
+    if not fixed_lag and backend.window_s > 0:
+        backend = dataclasses.replace(backend, window_s=0.0)
+    est, wall_s = run_estimator(reader, backend, config.frontend)
     stats = est.stats()
     stats["method_wall_s"] = wall_s
     traj = est.fusion.trajectory()
     if len(traj) > 1:
         stats["output_rate_hz"] = (len(traj) - 1) / ((traj.t_ns[-1] - traj.t_ns[0]) / 1e9)
         stats["output_us_per_sample"] = 1e6 * wall_s / len(traj)
-    ba_traj, _, ba_stats = est.fusion.batch_optimize()
-    stats.update(ba_stats)
-    return MethodOutput(traj, stats, {"keyframes": est.fusion.keyframes(), "keyframes_ba": ba_traj})
+    extra = {"keyframes": est.fusion.keyframes()}
+    if not fixed_lag:
+        ba_traj, _, ba_stats = est.fusion.batch_optimize()
+        stats.update(ba_stats)
+        extra["keyframes_ba"] = ba_traj
+    return MethodOutput(traj, stats, extra)
+
+
+# the window of the fixed-lag method when the config leaves backend.window_s at 0
+FIXED_LAG_DEFAULT_WINDOW_S = 10.0
+
+
+def _run_fixed_lag(reader: LogReader, config: Config) -> MethodOutput:
+    return _run_isam2(reader, config, fixed_lag=True)
 
 
 def _run_navdata(reader: LogReader, config: Config) -> MethodOutput:
@@ -105,6 +123,7 @@ def _run_ekf(reader: LogReader, config: Config) -> MethodOutput:
 METHODS: dict[str, Callable[[LogReader, Config], MethodOutput]] = {
     "vo": _run_vo,
     "isam2": _run_isam2,
+    "fixed-lag": _run_fixed_lag,
     "navdata": _run_navdata,
     "replace": _run_replace,
     "ekf": _run_ekf,
