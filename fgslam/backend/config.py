@@ -35,6 +35,7 @@ class Isam2Config:
     sonar_k: float = 1.5
     sonar_max_dt_s: float = 0.06
     sonar_gate_m: float = 0.12
+    sonar_reaccept_s: float = 2.0
     attitude_sigma_rad: float = 0.006
     attitude_max_dt_s: float = 0.03
     pixel_sigma_px: float = 1.0
@@ -42,9 +43,9 @@ class Isam2Config:
     pixel_k: float = 2.0
     min_landmark_observations: int = 2
     max_observations_per_keyframe: int = 100
-    landmark_floor_sigma_m: float = 0.02
-    landmark_floor_kernel: str = "cauchy"
-    landmark_floor_k: float = 1.0
+    landmark_floor_sigma_m: float = 0.01
+    landmark_floor_kernel: str = "huber"
+    landmark_floor_k: float = 1.345
     floor_z_m: float = 0.0
     floor_gate_m: float = 0.05
     min_triangulation_deg: float = 3.0

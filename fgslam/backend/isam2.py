@@ -104,6 +104,8 @@ class Isam2Fusion:
         self._outputs_T: list[np.ndarray] = []
         self.update_ms: list[float] = []
         self._frozen_poses: dict[int, np.ndarray] = {}
+        self._sonar_ref: tuple[int, float] | None = None
+        self._sonar_rejected_since: int | None = None
         self._frozen_landmarks: dict[int, np.ndarray] = {}
         self._window_start = 0
         self.rebases = 0
@@ -333,15 +335,52 @@ class Isam2Fusion:
             rpy = self._nav_rpy_at(st.t_ns)
         h = sonar_height_m(z, rpy[0], rpy[1]) if rpy is not None else z
         cfg = self.config
-        if z_pred_m is None and self._estimate.exists(X(st.index)):
-            z_pred_m = float(self._estimate.atPose3(X(st.index)).translation()[2])
-        if z_pred_m is not None and abs(h - z_pred_m) > cfg.sonar_gate_m:
-            # the sonar sees something other than the floor (a box top) or an echo: not the height above the floor
-            self._skip("altitude-gate", f"sonar height {h:.3f} m vs predicted {z_pred_m:.3f} m at t_ns={st.t_ns}")
-            st.has_altitude = True
+        st.has_altitude = True
+        if not self._sonar_plausible(st.t_ns, h):
             return
         self._pending.add(altitude_factor(X(st.index), h, cfg.sonar_sigma_m, cfg.sonar_kernel, cfg.sonar_k))
-        st.has_altitude = True
+
+    def _sonar_plausible(self, t_ns: int, h_m: float) -> bool:
+        """Is this sonar height the floor's? It must continue the last accepted one, moved by the navdata's own
+        vertical motion since (a box top or a spurious echo is a step the navdata did not see). After
+        ``sonar_reaccept_s`` of rejections the reference is reset, so a real change of floor level is taken."""
+        cfg = self.config
+        ref = self._sonar_ref
+        if ref is None:
+            self._sonar_ref = (t_ns, h_m)
+            return True
+        t_ref, h_ref = ref
+        dz = self._navdata_climb_m(t_ref, t_ns)
+        if abs(h_m - (h_ref + dz)) <= cfg.sonar_gate_m:
+            self._sonar_ref = (t_ns, h_m)
+            self._sonar_rejected_since = None
+            return True
+        if self._sonar_rejected_since is None:
+            self._sonar_rejected_since = t_ns
+        if t_ns - self._sonar_rejected_since > cfg.sonar_reaccept_s * 1e9:
+            log.warning("sonar reads %.3f m for %.1f s against %.3f m expected: taking it as the new floor level",
+                        h_m, (t_ns - self._sonar_rejected_since) / 1e9, h_ref + dz)
+            self._sonar_ref = (t_ns, h_m)
+            self._sonar_rejected_since = None
+            return True
+        self._skip("altitude-gate", f"sonar height {h_m:.3f} m vs {h_ref + dz:.3f} m expected at t_ns={t_ns}")
+        return False
+
+    def _navdata_climb_m(self, t_from: int, t_to: int) -> float:
+        """Vertical displacement (world z) integrated from navdata velocities over (t_from, t_to]."""
+        dz = 0.0
+        prev_t = None
+        for s in self._nav:
+            if s.t_ns <= t_from:
+                prev_t = s.t_ns
+                continue
+            if s.t_ns > t_to:
+                break
+            if prev_t is not None:
+                R = rot_from_euler(*s.rpy)
+                dz += float(R[2] @ s.v) * min((s.t_ns - prev_t) / 1e9, self.config.navdata.max_gap_s)
+            prev_t = s.t_ns
+        return dz
 
     def _attach_attitude(self, st: _State) -> None:
         rpy = self._attitude_at(st.t_ns)
@@ -390,7 +429,7 @@ class Isam2Fusion:
         self._pending.add(odo.factor(X(prev.index), X(st.index)))
         self.states.append(st)
         self._state_times.append(t_ns)
-        self._attach_altitude(st, float(values.atPose3(X(st.index)).translation()[2]))
+        self._attach_altitude(st)
         self._attach_attitude(st)
         if frame is not None and self.config.use_vision and self.K is not None:
             self._add_observations(st, frame, values)
@@ -566,7 +605,8 @@ class Isam2Fusion:
                                  cfg.pixel_kernel, cfg.pixel_k)
 
     def _floor_prior(self, j: int) -> gtsam.NonlinearFactor:
-        """Landmarks lie on the floor (z = ``floor_z_m``), robustly: features on boxes are outliers of it.
+        """Landmarks lie on the floor (z = ``floor_z_m``), robustly (Huber): features on boxes are outliers of it.
+        (A Cauchy kernel let the whole structure float by centimetres during height changes.)
 
         This is what makes metric scale observable from the sonar for a downward camera at constant height:
         the sonar fixes the camera's height above the floor, the floor fixes the landmarks' depth.
