@@ -22,7 +22,6 @@ ROS bags, PX4 ULogs and the TU Delft AR.Drone ``.mat`` live in :mod:`fgslam.io.r
 from __future__ import annotations
 
 import csv
-import heapq
 import re
 from collections.abc import Callable, Iterator, Sequence
 from pathlib import Path
@@ -31,6 +30,7 @@ from typing import Any
 import cv2
 import numpy as np
 
+from fgslam.drivers.base import FileReplay
 from fgslam.errors import DatasetError, FgslamError, LogFormatError, TrajectoryError
 from fgslam.frontend.camera import CameraModel
 from fgslam.geometry import R_BODY_CAM_FRONT, make_T, quat_wxyz_from_rot, rot_from_quat_wxyz
@@ -187,9 +187,6 @@ class KittiOdometryReader(_ImageDriver):
 ImageLoader = Callable[[], np.ndarray]
 """Loads one image on demand (8-bit gray or BGR); raises a :class:`~fgslam.errors.FgslamError` if it cannot."""
 
-# Order of streams at equal timestamps (as in the log reader).
-_STREAM_ORDER = {s: i for i, s in enumerate(
-    (Sensor.GROUND_TRUTH, Sensor.IMU, Sensor.NAVDATA, Sensor.ATTITUDE, Sensor.ALTITUDE, Sensor.CAMERA))}
 
 # Fixed re-labellings of sensor axes into body FLU (columns: the sensor axes expressed in FLU).
 # Optical camera (x right, y down, z forward) -> FLU, the camera itself being the body (KITTI, TUM).
@@ -224,7 +221,7 @@ def _stats(t_ns: np.ndarray) -> dict[str, Any]:
             "rate_hz": (n - 1) / span if span > 0 else None}
 
 
-class RecordingReader:
+class RecordingReader(FileReplay):
     """Base of the dataset readers: per-stream time-sorted samples held in memory, replayed as a Driver.
 
     Subclasses fill streams with :meth:`_set_stream` (camera samples are ``(loader, path)`` pairs so that images
@@ -272,26 +269,7 @@ class RecordingReader:
     def _count_messages(self, topic: str, t_ns: Sequence[int] | np.ndarray) -> None:
         self._messages[topic] = np.sort(np.asarray(t_ns, dtype=np.int64).reshape(-1))
 
-    # -- Driver protocol ---------------------------------------------------------------------------------------
-    def open(self) -> None:
-        """Nothing to open: the data were read when the reader was made."""
-
-    def close(self) -> None:
-        """Nothing to release."""
-
-    def __enter__(self) -> RecordingReader:
-        self.open()
-        return self
-
-    def __exit__(self, *exc: object) -> None:
-        self.close()
-
-    def stream(self, sensors: tuple[Sensor, ...] | None = None) -> Iterator[Measurement]:
-        """Measurements of the chosen streams (default: all but ground truth), merged in time order."""
-        chosen = sensors if sensors is not None else tuple(s for s in self.streams if s is not Sensor.GROUND_TRUTH)
-        iters = [self._iter_stream(s) for s in chosen if s in self._data]
-        yield from heapq.merge(*iters, key=lambda m: (m.t_ns, _STREAM_ORDER[m.sensor]))
-
+    # -- Driver protocol (open/close/stream: FileReplay) ------------------------------------------------
     def ground_truth(self) -> Trajectory | None:
         """Ground truth ``T_world_body`` if the recording has it."""
         if Sensor.GROUND_TRUTH not in self._data:
@@ -303,10 +281,6 @@ class RecordingReader:
     def reference(self) -> Trajectory | None:
         """A trajectory estimated on board (a driver's odometry, an autopilot's estimate), if the data has one."""
         return self._reference
-
-    def send_pose(self, *args: object, **kwargs: object) -> None:
-        """A recording has nobody to send a pose to."""
-        return None
 
     # -- access ------------------------------------------------------------------------------------------------
     @property

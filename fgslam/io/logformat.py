@@ -20,7 +20,6 @@ and recorded in :attr:`LogReader.problems` so nothing good is lost.
 from __future__ import annotations
 
 import csv
-import heapq
 import math
 from collections.abc import Iterator
 from dataclasses import dataclass, field
@@ -31,6 +30,7 @@ import cv2
 import numpy as np
 import yaml
 
+from fgslam.drivers.base import FileReplay
 from fgslam.errors import LogFormatError
 from fgslam.types import (
     Attitude,
@@ -69,9 +69,6 @@ TARGET_FILE = "target.csv"
 TARGET_COLUMNS = ("x_m", "y_m", "yaw_rad")
 # Streams a log has when meta.yaml does not list its streams.
 DEFAULT_STREAMS = (Sensor.CAMERA, Sensor.NAVDATA, Sensor.ALTITUDE, Sensor.ATTITUDE)
-# Order of streams at equal timestamps (sensors before the image that they precede in a real driver).
-_STREAM_ORDER = {s: i for i, s in enumerate(
-    (Sensor.GROUND_TRUTH, Sensor.IMU, Sensor.NAVDATA, Sensor.ATTITUDE, Sensor.ALTITUDE, Sensor.CAMERA))}
 
 
 @dataclass
@@ -368,7 +365,7 @@ _RECORD = {
 }
 
 
-class LogReader:
+class LogReader(FileReplay):
     """Read a log folder; replay it as a :class:`~fgslam.drivers.base.Driver`.
 
     ``strict=True`` (default) raises :class:`LogFormatError` on the first bad row, file or image;
@@ -397,36 +394,13 @@ class LogReader:
         for sensor in self.meta.streams:
             self._arrays[sensor] = self._load_stream(sensor)
 
-    # -- Driver protocol -------------------------------------------------------------------------------
-    def open(self) -> None:
-        """Nothing to open: the files were validated when the reader was made."""
-
-    def close(self) -> None:
-        """Nothing to release."""
-
-    def __enter__(self) -> LogReader:
-        self.open()
-        return self
-
-    def __exit__(self, *exc: object) -> None:
-        self.close()
-
-    def stream(self, sensors: tuple[Sensor, ...] | None = None) -> Iterator[Measurement]:
-        """Every measurement of the chosen streams (default: all but ground truth), merged in time order."""
-        chosen = sensors if sensors is not None else tuple(s for s in self.streams if s is not Sensor.GROUND_TRUTH)
-        iters = [self._iter_stream(s) for s in chosen if s in self._arrays]
-        yield from heapq.merge(*iters, key=lambda m: (m.t_ns, _STREAM_ORDER[m.sensor]))
-
+    # -- Driver protocol (open/close/stream: FileReplay) ---------------------------------------------
     def ground_truth(self) -> Trajectory | None:
         """The ground-truth trajectory ``T_world_body`` or ``None`` if the log has none."""
         if Sensor.GROUND_TRUTH not in self._arrays:
             return None
         t, v = self._arrays[Sensor.GROUND_TRUTH]
         return Trajectory(t, v[:, :3], v[:, 3:7], name="groundtruth")
-
-    def send_pose(self, *args: object, **kwargs: object) -> None:
-        """A log has nobody to send a pose to."""
-        return None
 
     # -- access ------------------------------------------------------------------------------------------
     @property
