@@ -47,12 +47,17 @@ class Isam2Config:
     landmark_floor_kernel: str = "huber"
     landmark_floor_k: float = 1.345
     floor_z_m: float = 0.0
+    # a weak prior around each landmark's initial position (0 = none): keeps a landmark whose rays degenerate
+    # from making the system indeterminate
+    landmark_prior_sigma_m: float = 0.0
     floor_gate_m: float = 0.05
     min_triangulation_deg: float = 3.0
     same_state_tolerance_s: float = 0.003
     max_landmark_reproj_px: float = 4.0
     prior_position_sigma_m: float = 0.001
     prior_rotation_sigma_rad: float = 0.001
+    # roll/pitch of the first state: the AHRS's (biased) tilt is only a loose start, vision + floor refine it
+    prior_tilt_sigma_rad: float = 0.001
     sensor_state_interval_s: float = 0.25
     camera_timeout_s: float = 1.0
     relinearize_threshold: float = 0.01

@@ -304,7 +304,8 @@ class Isam2Fusion:
         self._state_times.append(s.t_ns)
         cfg = self.config
         prior = gtsam.PriorFactorPose3(X(0), gtsam.Pose3(T0), diagonal(pose_sigmas(
-            cfg.prior_rotation_sigma_rad, cfg.prior_position_sigma_m)))
+            np.array([cfg.prior_tilt_sigma_rad, cfg.prior_tilt_sigma_rad, cfg.prior_rotation_sigma_rad]),
+            cfg.prior_position_sigma_m)))
         values = gtsam.Values()
         values.insert(X(0), gtsam.Pose3(T0))
         self._pending.add(prior)
@@ -592,6 +593,9 @@ class Isam2Fusion:
                     del obs[1:-1]  # keep the first and the latest view
                     continue
             values.insert(L(j), gtsam.Point3(p))
+            if cfg.landmark_prior_sigma_m > 0:
+                self._pending.add(gtsam.PriorFactorPoint3(L(j), gtsam.Point3(p), gtsam.noiseModel.Isotropic.Sigma(
+                    3, cfg.landmark_prior_sigma_m)))
             if on_floor:
                 self._pending.add(self._floor_prior(j))
             for idx, uv_k in obs:
