@@ -36,6 +36,8 @@ class Isam2Config:
     sonar_max_dt_s: float = 0.06
     sonar_gate_m: float = 0.12
     sonar_reaccept_s: float = 2.0
+    sonar_max_climb_mps: float = 0.7
+    sonar_min_range_m: float = 0.1
     attitude_sigma_rad: float = 0.006
     attitude_max_dt_s: float = 0.03
     pixel_sigma_px: float = 1.0

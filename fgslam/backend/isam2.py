@@ -249,7 +249,16 @@ class Isam2Fusion:
         if not math.isfinite(z):
             self._skip("altitude", f"non-finite value at t_ns={m.t_ns}")
             return
-        self._alt.append((int(m.t_ns), float(z)))
+        if z < self.config.sonar_min_range_m:
+            self._skip("altitude-range", f"sonar {z:.3f} m below its minimum range (on the ground?) at t_ns={m.t_ns}")
+            return
+        rpy = self._attitude_at(int(m.t_ns))
+        if rpy is None:
+            rpy = self._nav_rpy_at(int(m.t_ns))
+        h = sonar_height_m(float(z), rpy[0], rpy[1]) if rpy is not None else float(z)
+        if not self._sonar_plausible(int(m.t_ns), h):
+            return
+        self._alt.append((int(m.t_ns), h))
         # a sonar sample that arrives after its state was made is attached late
         if self.states:
             st = self.states[-1]
@@ -327,23 +336,19 @@ class Isam2Fusion:
     def _attitude_at(self, t_ns: int) -> np.ndarray | None:
         return self._nearest(self._att, t_ns, self.config.attitude_max_dt_s)
 
-    def _attach_altitude(self, st: _State, z_pred_m: float | None = None) -> None:
-        z = self._nearest(self._alt, st.t_ns, self.config.sonar_max_dt_s)
-        if z is None:
+    def _attach_altitude(self, st: _State) -> None:
+        """Sonar factor from the plausible sonar height nearest the state's time (if close enough)."""
+        h = self._nearest(self._alt, st.t_ns, self.config.sonar_max_dt_s)
+        if h is None:
             return
-        rpy = self._attitude_at(st.t_ns)
-        if rpy is None:
-            rpy = self._nav_rpy_at(st.t_ns)
-        h = sonar_height_m(z, rpy[0], rpy[1]) if rpy is not None else z
         cfg = self.config
         st.has_altitude = True
-        if not self._sonar_plausible(st.t_ns, h):
-            return
         self._pending.add(altitude_factor(X(st.index), h, cfg.sonar_sigma_m, cfg.sonar_kernel, cfg.sonar_k))
 
     def _sonar_plausible(self, t_ns: int, h_m: float) -> bool:
         """Is this sonar height the floor's? It must continue the last accepted one, moved by the navdata's own
-        vertical motion since (a box top or a spurious echo is a step the navdata did not see). After
+        vertical motion since, within ``sonar_gate_m`` plus what ``sonar_max_climb_mps`` allows in the time
+        between (a box top or a spurious echo is a step from one reading to the next). After
         ``sonar_reaccept_s`` of rejections the reference is reset, so a real change of floor level is taken."""
         cfg = self.config
         ref = self._sonar_ref
@@ -352,7 +357,9 @@ class Isam2Fusion:
             return True
         t_ref, h_ref = ref
         dz = self._navdata_climb_m(t_ref, t_ns)
-        if abs(h_m - (h_ref + dz)) <= cfg.sonar_gate_m:
+        # navdata vz is often reported as 0 (real AR.Drone logs): allow the drone's own climb rate too
+        tolerance = cfg.sonar_gate_m + cfg.sonar_max_climb_mps * max(t_ns - t_ref, 0) / 1e9
+        if abs(h_m - (h_ref + dz)) <= tolerance:
             self._sonar_ref = (t_ns, h_m)
             self._sonar_rejected_since = None
             return True

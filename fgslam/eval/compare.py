@@ -24,7 +24,7 @@ from typing import Any
 
 from fgslam.config import Config, dump_config
 from fgslam.errors import FgslamError
-from fgslam.types import Trajectory
+from fgslam.types import Sensor, Trajectory
 
 DEFAULT_METHODS: tuple[str, ...] = ("isam2", "replace", "ekf", "vo", "navdata")
 # methods that consume the shared 2016 visual poses
@@ -90,7 +90,13 @@ def compare(log: str | Path, methods: Sequence[str] = DEFAULT_METHODS, out: str 
     # 1. the shared front-end output, once
     vo_run = None
     vo_wall_s = 0.0
-    if any(n in VISUAL_METHODS for n in names):
+    has_camera = reader.meta.camera is not None and Sensor.CAMERA in reader.streams
+    if not has_camera:
+        if "vo" in names:
+            say("vo: skipped (the log has no camera)")
+            names = [n for n in names if n != "vo"]
+        # without a camera, replace and ekf run on their other sensors alone (no visual poses)
+    elif any(n in VISUAL_METHODS for n in names):
         say("vo: the 2016 visual poses (shared by vo, replace, ekf)")
         t0 = time.perf_counter()
         vo_run = run_vo2016(reader, config.vo)
@@ -107,10 +113,10 @@ def compare(log: str | Path, methods: Sequence[str] = DEFAULT_METHODS, out: str 
             poses = vo_run.poses
             res = MethodOutput(trajectory_from_poses([p.t_ns for p in poses], [p.T_world_body for p in poses],
                                                      name="vo"), dict(vo_run.stats))
-        elif name == "replace" and vo_run is not None:
-            res = run_replace(reader, config, vo_run.poses)
-        elif name == "ekf" and vo_run is not None:
-            res = run_ekf(reader, config, vo_run.poses)
+        elif name == "replace" and (vo_run is not None or not has_camera):
+            res = run_replace(reader, config, vo_run.poses if vo_run is not None else [])
+        elif name == "ekf" and (vo_run is not None or not has_camera):
+            res = run_ekf(reader, config, vo_run.poses if vo_run is not None else [])
         else:
             res = METHODS[name](reader, config)
         own_s = time.perf_counter() - t0
