@@ -67,6 +67,7 @@ class Isam2Config:
     factorization: str = "CHOLESKY"
     navdata_buffer_s: float = 5.0
     use_vision: bool = True
+    min_vision_height_m: float = 0.25
     # fixed-lag variant: keep only the last window_s of states (0 = full smoother); restart iSAM2 on the window
     # every window_rebase_every states
     window_s: float = 0.0

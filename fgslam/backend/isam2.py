@@ -439,9 +439,15 @@ class Isam2Fusion:
         self._state_times.append(t_ns)
         self._attach_altitude(st)
         self._attach_attitude(st)
+        z_init = float(values.atPose3(X(st.index)).translation()[2])
         if frame is not None and self.config.use_vision and self.K is not None:
-            self._add_observations(st, frame, values)
-            st.has_vision = len(frame.obs_ids) >= 10
+            if z_init >= self.config.min_vision_height_m:
+                self._add_observations(st, frame, values)
+                st.has_vision = len(frame.obs_ids) >= 10
+            else:
+                # on (or just above) the ground the floor is centimetres from the camera: projections become
+                # so stiff against the other factors that the linear system turns indeterminate
+                self._skip("vision-low", f"no landmark factors at {z_init:.2f} m above the floor (t_ns={t_ns})")
         self._update(values)
         if self.config.estimate_velocity_bias:
             self._estimate_velocity_bias()
@@ -714,7 +720,29 @@ class Isam2Fusion:
                 return
             except RuntimeError as exc:
                 message = str(exc)
-        raise FgslamError(f"the factor graph cannot be solved even after recovery: {' '.join(message.split())[:200]}")
+        # last resort: keep the graph as it was before this update plus the new update's non-visual factors
+        # (odometry, sonar, attitude) and its new poses; the new landmark observations are dropped
+        log.warning("dropping this update's visual factors: %s", " ".join(message.split())[:120])
+        self._skip("visual-update", "the update's landmark observations could not be solved and were dropped")
+        base = gtsam.NonlinearFactorGraph(self._all_factors)
+        init = gtsam.Values(self._estimate)
+        for i in range(graph.size()):
+            f = graph.at(i)
+            if f is not None and not any(gtsam.Symbol(k).chr() == ord("l") for k in f.keys()):
+                base.add(f)
+        for key in values.keys():
+            if gtsam.Symbol(key).chr() != ord("l") and not init.exists(key):
+                _insert_copy(init, values, key)
+            elif gtsam.Symbol(key).chr() == ord("l"):
+                self._landmarks_in_graph.discard(gtsam.Symbol(key).index())
+        try:
+            self.isam = gtsam.ISAM2(self._params)
+            self.isam.update(base, init)
+            self._estimate = self.isam.calculateEstimate()
+            self._all_factors = base
+        except RuntimeError as exc:
+            raise FgslamError("the factor graph cannot be solved even after recovery: "
+                              f"{' '.join(str(exc).split())[:200]}") from exc
 
     def _reanchor(self) -> None:
         """Restart the high-rate prediction from the latest optimized state and re-integrate navdata since."""
