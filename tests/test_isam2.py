@@ -128,3 +128,19 @@ def test_fixed_lag_bounds_the_graph_and_keeps_the_trajectory(simulated_log):
     assert len(kf) == len(fu.states)
     m = trajectory_metrics(fu.trajectory(), reader.ground_truth())
     assert m["drift_percent"] < 1.0
+
+
+def test_map_of_a_run_round_trips_through_the_map_folder(ty2_run, tmp_path):
+    from fgslam.io.mapformat import read_map, write_map
+
+    _, est = ty2_run
+    kf, points, stats = est.fusion.batch_optimize()
+    assert stats["ba_error_after"] <= stats["ba_error_before"]
+    m = est.fusion.map_data(kf, points, source="test")
+    assert len(m.landmark_ids) == len(points) > 100 and m.landmark_n_obs.min() >= 2
+    back = read_map(write_map(tmp_path / "map", m))
+    np.testing.assert_array_equal(back.keyframe_t_ns, m.keyframe_t_ns)
+    np.testing.assert_allclose(back.landmark_xyz_m, m.landmark_xyz_m)
+    np.testing.assert_allclose(back.observations, m.observations)
+    # landmarks lie on the simulated floor
+    assert np.median(np.abs(back.landmark_xyz_m[:, 2])) < 0.01

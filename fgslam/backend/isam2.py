@@ -200,6 +200,35 @@ class Isam2Fusion:
         points = {j: result.atPoint3(L(j)) for j in self._landmarks_in_graph if result.exists(L(j))}
         return _to_trajectory(ts, Ts, "isam2-ba"), points, stats
 
+    def map_data(self, keyframes: Trajectory, landmarks: dict[int, np.ndarray], source: str = "") -> Any:
+        """The map of this run (keyframes, landmarks with observation counts, observations) as
+        :class:`~fgslam.io.mapformat.MapData`, with the given (e.g. bundle-adjusted) keyframes and landmarks."""
+        from fgslam.io.mapformat import MapData
+
+        t_to_index = {s.t_ns: s.index for s in self.states}
+        idx = np.array([t_to_index.get(int(t), -1) for t in keyframes.t_ns], dtype=np.int64)
+        obs = []
+        for i in range(self._all_factors.size()):
+            f = self._all_factors.at(i)
+            if isinstance(f, gtsam.GenericProjectionFactorCal3_S2):
+                kx, kl = f.keys()
+                j = gtsam.Symbol(kl).index()
+                if j in landmarks:
+                    u, v = f.measured()
+                    obs.append((j, gtsam.Symbol(kx).index(), u, v))
+        obs_arr = np.asarray(obs, dtype=float).reshape(-1, 4)
+        ids = np.array(sorted(landmarks), dtype=np.int64)
+        counts = {int(j): 0 for j in ids.tolist()}
+        for j in obs_arr[:, 0].astype(int).tolist():
+            counts[j] = counts.get(j, 0) + 1
+        K = self.K.K() if self.K is not None else np.eye(3)
+        camera = {"fx": float(K[0, 0]), "fy": float(K[1, 1]), "cx": float(K[0, 2]), "cy": float(K[1, 2])}
+        poses = np.column_stack([keyframes.positions_m, keyframes.quats_wxyz]) if len(keyframes) else np.zeros((0, 7))
+        return MapData(idx, keyframes.t_ns.copy(), poses, ids,
+                       np.asarray([landmarks[j] for j in ids.tolist()], dtype=float).reshape(-1, 3),
+                       np.asarray([counts[j] for j in ids.tolist()], dtype=np.int64), obs_arr, camera,
+                       self.T_body_cam.copy(), source)
+
     def finish(self) -> None:
         """Flush factors still pending (sonar/attitude that arrived after the last state)."""
         if self._pending.size():

@@ -33,6 +33,8 @@ class MethodOutput:
     stats: dict[str, Any] = field(default_factory=dict)
     # more trajectories written beside trajectory.tum as <name>.tum (e.g. keyframes) and scored under <name>
     extra: dict[str, Trajectory] = field(default_factory=dict)
+    # the optimized map (fgslam.io.mapformat.MapData), written to RUN/map/ when present
+    map_data: Any = None
 
 
 @dataclass
@@ -75,11 +77,16 @@ def _run_isam2(reader: LogReader, config: Config, fixed_lag: bool = False) -> Me
         stats["output_rate_hz"] = (len(traj) - 1) / ((traj.t_ns[-1] - traj.t_ns[0]) / 1e9)
         stats["output_us_per_sample"] = 1e6 * wall_s / len(traj)
     extra = {"keyframes": est.fusion.keyframes()}
+    map_data = None
     if not fixed_lag:
-        ba_traj, _, ba_stats = est.fusion.batch_optimize()
+        ba_traj, ba_points, ba_stats = est.fusion.batch_optimize()
         stats.update(ba_stats)
         extra["keyframes_ba"] = ba_traj
-    return MethodOutput(traj, stats, extra)
+        map_data = est.fusion.map_data(ba_traj, ba_points, source=str(reader.path))
+        if reader.meta.camera is not None:
+            c = reader.meta.camera
+            map_data.camera.update({"width": c.width, "height": c.height})
+    return MethodOutput(traj, stats, extra, map_data)
 
 
 # the window of the fixed-lag method when the config leaves backend.window_s at 0
@@ -160,6 +167,11 @@ def replay(log: str | Path, method: str, out: str | Path, config: Config | None 
     write_tum(out_dir / "trajectory.tum", result.trajectory)
     for name, traj in result.extra.items():
         write_tum(out_dir / f"{name}.tum", traj)
+    if result.map_data is not None:
+        from fgslam.io.mapformat import write_map
+
+        write_map(out_dir / "map", result.map_data)
+        metrics["map_landmarks"] = int(len(result.map_data.landmark_ids))
     (out_dir / "metrics.json").write_text(json.dumps(metrics, indent=2) + "\n")
     dump_config(config, out_dir / "config.yaml")
     return RunResult(out_dir, result.trajectory, metrics)
