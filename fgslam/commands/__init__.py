@@ -13,4 +13,5 @@ COMMAND_MODULES: tuple[str, ...] = (
     "fgslam.commands.ardrone",
     "fgslam.commands.mavlink",
     "fgslam.commands.datasets",
+    "fgslam.commands.export",
 )
