@@ -185,3 +185,11 @@ def test_cli(run_with_log: Path, tmp_path: Path) -> None:
     assert r.exit_code == 1 and "error" in r.output and "Traceback" not in r.output
     r = runner.invoke(app, ["export", str(run_with_log), "--format", "obj", "--out", str(tmp_path / "x")])
     assert r.exit_code == 1 and "unknown export format" in r.output
+
+
+def test_colmap_model_loads_in_pycolmap(run_with_log: Path, tmp_path: Path) -> None:
+    pycolmap = pytest.importorskip("pycolmap")
+    m = load_run_map(run_with_log)
+    export_map(run_with_log, "colmap", tmp_path / "colmap")
+    r = pycolmap.Reconstruction(str(tmp_path / "colmap"))
+    assert r.num_images() == N_KF and r.num_points3D() == len(m.landmark_ids)
