@@ -14,4 +14,5 @@ COMMAND_MODULES: tuple[str, ...] = (
     "fgslam.commands.mavlink",
     "fgslam.commands.datasets",
     "fgslam.commands.export",
+    "fgslam.commands.run",
 )

@@ -1,0 +1,83 @@
+"""CLI command ``fgslam run``: the real-time pipeline on a live (or fake, or recorded) driver.
+
+Only typer and the standard library are imported here; the pipeline loads inside the command.
+"""
+
+from __future__ import annotations
+
+import json
+import signal
+import sys
+from pathlib import Path
+from typing import Annotated, Any
+
+import typer
+
+from fgslam.cli import known_errors
+
+
+def register(app: typer.Typer) -> None:
+    """Add the ``run`` command to the fgslam app."""
+
+    @app.command("run", context_settings={"allow_extra_args": True, "ignore_unknown_options": True})
+    @known_errors
+    def run(
+        ctx: typer.Context,
+        driver: Annotated[str, typer.Option("--driver", "-d", help="A registered driver: ardrone, mavlink, log.")],
+        out: Annotated[Path, typer.Option("--out", "-o", help="RUN folder to write.")] = Path("runs/online"),
+        duration: Annotated[float | None, typer.Option("--duration", help="Stop after this many seconds.")] = None,
+        config: Annotated[Path | None, typer.Option("--config", "-c", help="YAML configuration file.")] = None,
+        speed: Annotated[float | None, typer.Option("--speed", help="Pace a recorded stream (1 = real time); "
+                                                    "default: as fast as it is read.")] = None,
+        overwrite: Annotated[bool, typer.Option("--overwrite", help="Replace an existing RUN folder.")] = False,
+        max_idle: Annotated[float, typer.Option("--max-idle", help="Stop after this many seconds without data.")
+                            ] = 10.0,
+        quiet: Annotated[bool, typer.Option("--quiet", "-q", help="No status line, no summary.")] = False,
+    ) -> None:
+        """Run the estimator online: record RUN/log, fuse, send poses back, write the RUN folder at the end.
+
+        Any other option goes to the driver as a keyword (``--host 127.0.0.1`` -> host="127.0.0.1"); the log
+        driver takes the log folder as ``--path``. Ctrl-C or SIGTERM stops cleanly (log flushed, map written).
+
+        Examples:
+
+          fgslam run --driver ardrone --host 192.168.1.1 --out runs/flight1
+
+          fgslam run --driver ardrone --host 127.0.0.1 --port-base 47554 --duration 20 --out runs/fake
+
+          fgslam run --driver mavlink --connection udpin:0.0.0.0:14550 --out runs/px4
+
+          fgslam run --driver log --path runs/ty2 --speed 1 --out runs/ty2-online
+        """
+        from fgslam.commands.ardrone import parse_driver_options
+        from fgslam.config import Config, load_config
+        from fgslam.drivers import open_driver
+        from fgslam.pipeline import Pipeline
+
+        options: dict[str, Any] = parse_driver_options(list(ctx.args))
+        cfg = load_config(config) if config is not None else Config()
+        drv = open_driver(driver, **options)
+
+        def status(line: str) -> None:
+            if not quiet:
+                sys.stderr.write(line + "\n")
+                sys.stderr.flush()
+
+        pipeline = Pipeline(drv, cfg, out, status=status, replay_speed=speed, overwrite=overwrite,
+                            max_idle_s=max_idle)
+
+        def on_signal(signum: int, frame: object) -> None:
+            status(f"run: {signal.Signals(signum).name}, stopping")
+            pipeline.stop()
+
+        previous = {s: signal.signal(s, on_signal) for s in (signal.SIGINT, signal.SIGTERM)}
+        try:
+            metrics = pipeline.run(duration_s=duration)
+        finally:
+            for s, handler in previous.items():
+                signal.signal(s, handler)
+        if not quiet:
+            keys = ("end_reason", "wall_s", "outputs", "output_rate_hz", "frames_received", "frames_processed",
+                    "frames_dropped", "latency_ms_p50", "latency_ms_p95", "keyframes", "landmarks",
+                    "ate_rmse_m", "ate_rmse_se3_m")
+            typer.echo(json.dumps({k: metrics[k] for k in keys if k in metrics}, indent=2))

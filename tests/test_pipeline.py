@@ -1,0 +1,129 @@
+"""The real-time pipeline: on a simulated log, against the fake AR.Drone on 127.0.0.1, and through the CLI."""
+
+from __future__ import annotations
+
+import json
+import socket
+from pathlib import Path
+
+import numpy as np
+import pytest
+from typer.testing import CliRunner
+
+from fgslam.cli import app
+from fgslam.config import Config
+from fgslam.drivers import open_driver
+from fgslam.drivers.ardrone.fake import FakeDrone, FakeDroneConfig, flight_from_scenario
+from fgslam.io.logformat import LogReader
+from fgslam.io.tum import read_tum
+from fgslam.pipeline import Pipeline
+from fgslam.sim.scenarios import scenario_from_trajectory_file
+from fgslam.sim.simulate import simulate
+from fgslam.types import PoseEstimate, Sensor
+
+RUN_FILES = ("trajectory.tum", "keyframes.tum", "metrics.json", "config.yaml", "map/meta.yaml", "log/meta.yaml")
+
+
+def _write_tum(path: Path, duration_s: float = 2.0) -> Path:
+    t = np.linspace(0.0, duration_s, 41)
+    y = 0.3 * (1 - np.cos(np.pi * t / duration_s)) / 2
+    lines = ["# t x y z qx qy qz qw"]
+    for tk, yk in zip(t, y, strict=True):
+        lines.append(f"{tk:.3f} 0.0 {yk:.6f} 1.0 0 0 0 1")
+    path.write_text("\n".join(lines) + "\n")
+    return path
+
+
+@pytest.fixture(scope="module")
+def sim_log(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    root = tmp_path_factory.mktemp("pipeline")
+    out = root / "sim"
+    simulate(scenario_from_trajectory_file(_write_tum(root / "t.tum")), out, seed=0)
+    return out
+
+
+class _CountingSink:
+    def __init__(self) -> None:
+        self.poses: list[PoseEstimate] = []
+        self.closed = False
+
+    def write(self, pose: PoseEstimate) -> None:
+        self.poses.append(pose)
+
+    def close(self) -> None:
+        self.closed = True
+
+
+def test_pipeline_on_log_writes_the_run(sim_log: Path, tmp_path: Path) -> None:
+    sink = _CountingSink()
+    reader = LogReader(sim_log)
+    n_nav = len(reader.times(Sensor.NAVDATA))
+    metrics = Pipeline(open_driver("log", sim_log), Config(), tmp_path / "run", sinks=[sink]).run()
+    run = tmp_path / "run"
+    for name in RUN_FILES:
+        assert (run / name).is_file(), name
+    assert metrics["outputs"] == n_nav == len(sink.poses) and sink.closed
+    assert len(read_tum(run / "trajectory.tum")) == n_nav
+    on_disk = json.loads((run / "metrics.json").read_text())
+    for key in ("frames", "keyframes", "landmarks", "update_ms_p50", "update_ms_p99", "latency_ms_p50",
+                "latency_ms_p95", "frames_dropped", "output_rate_hz", "wall_s", "ate_rmse_m"):
+        assert key in on_disk, key
+    assert metrics["keyframes"] >= 2 and metrics["ate_rmse_m"] < 0.1
+    # the recorded log replays: same streams, same counts, the camera meta kept
+    rec = LogReader(run / "log")
+    assert rec.meta.camera == reader.meta.camera
+    for s in (Sensor.NAVDATA, Sensor.ALTITUDE, Sensor.ATTITUDE):
+        assert np.array_equal(rec.times(s), reader.times(s))
+    assert sum(1 for m in rec.stream() if m.sensor is Sensor.CAMERA) == metrics["frames_received"]
+
+
+def test_pipeline_refuses_to_overwrite(sim_log: Path, tmp_path: Path) -> None:
+    (tmp_path / "run").mkdir()
+    (tmp_path / "run" / "trajectory.tum").write_text("")
+    from fgslam.errors import FgslamError
+
+    with pytest.raises(FgslamError, match="already exists"):
+        Pipeline(open_driver("log", sim_log), Config(), tmp_path / "run")
+
+
+def _free_ports() -> tuple[int, int, int]:
+    socks = []
+    for kind in (socket.SOCK_DGRAM, socket.SOCK_STREAM, socket.SOCK_DGRAM):
+        s = socket.socket(socket.AF_INET, kind)
+        s.bind(("127.0.0.1", 0))
+        socks.append(s)
+    ports = tuple(s.getsockname()[1] for s in socks)
+    for s in socks:
+        s.close()
+    return ports  # type: ignore[return-value]
+
+
+def test_pipeline_against_fake_drone(tmp_path: Path) -> None:
+    nav, video, at = _free_ports()
+    fake = FakeDrone(flight_from_scenario("translate-y-2m"),
+                     FakeDroneConfig(navdata_port=nav, video_port=video, at_port=at))
+    lines: list[str] = []
+    with fake:
+        drv = open_driver("ardrone", host="127.0.0.1", navdata_port=nav, video_port=video, at_port=at,
+                          connect_timeout_s=3.0)
+        metrics = Pipeline(drv, Config(), tmp_path / "run", status=lines.append).run(duration_s=3.0)
+    assert metrics["end_reason"] == "duration"
+    assert metrics["counts"]["navdata"] > 400 and metrics["frames_received"] > 50
+    assert metrics["outputs"] == metrics["counts"]["navdata"]
+    assert metrics["output_rate_hz"] == pytest.approx(200, rel=0.1)
+    assert metrics["latency_ms_p50"] is not None and 0 < metrics["latency_ms_p50"] <= metrics["latency_ms_p95"]
+    assert metrics["frames_processed"] + metrics["frames_dropped"] == metrics["frames_received"]
+    assert len(lines) >= 2 and "tracking" in lines[0]
+    for name in RUN_FILES:
+        assert (tmp_path / "run" / name).is_file(), name
+    assert LogReader(tmp_path / "run" / "log").meta.camera is not None
+
+
+def test_cli_run_on_log(sim_log: Path, tmp_path: Path) -> None:
+    out = tmp_path / "run"
+    res = CliRunner().invoke(app, ["run", "--driver", "log", "--path", str(sim_log), "--out", str(out), "--quiet"])
+    assert res.exit_code == 0, res.output
+    assert json.loads((out / "metrics.json").read_text())["outputs"] > 0
+    bad = CliRunner().invoke(app, ["run", "--driver", "log", "--path", str(tmp_path / "nope"), "--out",
+                                   str(tmp_path / "r2"), "--quiet"])
+    assert bad.exit_code == 1 and "error" in bad.output
