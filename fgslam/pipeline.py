@@ -104,17 +104,18 @@ def _percentile(values: Sequence[float], q: float) -> float | None:
 class Pipeline:
     """Run an :class:`~fgslam.backend.estimator.Estimator` online on a driver and write the RUN folder ``out``.
 
-    ``camera`` overrides the intrinsics; by default they come from the driver's ``meta`` (a log), else for the
-    AR.Drone the ardrone_autonomy bottom calibration (as ``fgslam record`` assumes), else there is no camera.
+    ``camera`` (and ``T_body_cam``, default the bottom mount) override the intrinsics; by default they come from
+    the driver's ``meta`` (a log), else for the AR.Drone the ardrone_autonomy bottom calibration (as
+    ``fgslam record`` assumes), else there is no camera.
     ``status`` receives a one-line status every second (the default ignores it). ``replay_speed`` paces a
     recorded stream (1.0 = real time); ``None`` reads as fast as the driver gives. A run also ends after
     ``max_idle_s`` without any measurement (a live vehicle that went silent).
     """
 
     def __init__(self, driver: Any, config: Config | None, out: str | Path, sinks: Sequence[PoseSink] | None = None,
-                 camera: CameraIntrinsics | None = None, status: Callable[[str], None] | None = None,
-                 replay_speed: float | None = None, overwrite: bool = False, max_idle_s: float | None = 10.0
-                 ) -> None:
+                 camera: CameraIntrinsics | None = None, T_body_cam: np.ndarray | None = None,
+                 status: Callable[[str], None] | None = None, replay_speed: float | None = None,
+                 overwrite: bool = False, max_idle_s: float | None = 10.0) -> None:
         self.driver = driver
         self.config = config or Config()
         self.out = Path(out)
@@ -128,9 +129,10 @@ class Pipeline:
         self.overwrite = overwrite
         self.max_idle_s = max_idle_s
         self._last_arrival = time.perf_counter()
-        self.camera, self.T_body_cam = self._camera_setup(camera)
+        self.camera, self.T_body_cam = self._camera_setup(camera, T_body_cam)
         self.estimator: Estimator | None = None
         self._stop = threading.Event()
+        self._stop_reason: str | None = None
         self._driver_done = threading.Event()
         self._wake = threading.Event()
         self._sensor_q: queue.Queue[Measurement] = queue.Queue(SENSOR_QUEUE_SIZE)
@@ -146,13 +148,14 @@ class Pipeline:
         self._first_output_wall: float | None = None
         self._last_output_wall: float | None = None
 
-    def _camera_setup(self, camera: CameraIntrinsics | None) -> tuple[CameraIntrinsics | None, np.ndarray | None]:
+    def _camera_setup(self, camera: CameraIntrinsics | None, T_body_cam: np.ndarray | None
+                      ) -> tuple[CameraIntrinsics | None, np.ndarray | None]:
         from fgslam.geometry import T_BODY_CAM_BOTTOM
         from fgslam.types import ARDRONE_BOTTOM_CALIB
 
         meta = getattr(self.driver, "meta", None)
         if camera is not None:
-            T = meta.T_body_cam if meta is not None else T_BODY_CAM_BOTTOM
+            T = T_body_cam if T_body_cam is not None else T_BODY_CAM_BOTTOM
             return camera, np.asarray(T, dtype=float)
         if meta is not None and meta.camera is not None:
             return meta.camera, np.asarray(meta.T_body_cam, dtype=float)
@@ -160,8 +163,10 @@ class Pipeline:
             return ARDRONE_BOTTOM_CALIB, T_BODY_CAM_BOTTOM.copy()
         return None, None
 
-    def stop(self) -> None:
-        """Ask the run to end cleanly (safe from a signal handler)."""
+    def stop(self, reason: str = "stopped") -> None:
+        """Ask the run to end cleanly, for ``reason`` (the first one given is kept; safe from a signal handler)."""
+        if self._stop_reason is None:
+            self._stop_reason = reason
         self._stop.set()
         self._wake.set()
 
@@ -185,7 +190,6 @@ class Pipeline:
         driver_thread = threading.Thread(target=self._driver_loop, args=(writer,), name="pipeline-driver",
                                          daemon=True)
         est_thread = threading.Thread(target=self._estimator_loop, name="pipeline-estimator", daemon=True)
-        end_reason = "stream ended"
         try:
             driver_thread.start()
             est_thread.start()
@@ -193,15 +197,11 @@ class Pipeline:
             while est_thread.is_alive():
                 est_thread.join(timeout=0.05)
                 now = time.perf_counter()
-                if duration_s is not None and now - t_start >= duration_s and not self._stop.is_set():
-                    end_reason = "duration"
-                    self.stop()
+                if duration_s is not None and now - t_start >= duration_s:
+                    self.stop("duration")
                 idle_s = now - max(self._last_arrival, t_start)
-                if self.max_idle_s is not None and idle_s > self.max_idle_s and not self._stop.is_set():
-                    end_reason = f"no data for {self.max_idle_s:g} s"
-                    self.stop()
-                if self._stop.is_set() and end_reason == "stream ended" and not self._driver_done.is_set():
-                    end_reason = "stopped"
+                if self.max_idle_s is not None and idle_s > self.max_idle_s:
+                    self.stop(f"no data for {self.max_idle_s:g} s")
                 if self._stop.is_set():
                     # ends a live stream that is waiting for data; the estimator drains what was queued
                     self.driver.close()
@@ -209,7 +209,7 @@ class Pipeline:
                     self.status(self._status_line(now - t_start))
                     next_status += 1.0
         finally:
-            self.stop()
+            self.stop("stream ended")
             self.driver.close()
             driver_thread.join()
             est_thread.join()
@@ -220,7 +220,7 @@ class Pipeline:
             for sink in self.sinks:
                 sink.close()
         wall_s = time.perf_counter() - t_start
-        metrics = self._finish(wall_s, end_reason)
+        metrics = self._finish(wall_s, self._stop_reason or "stream ended")
         if self._errors:
             exc = self._errors[0]
             if isinstance(exc, FgslamError):
@@ -265,6 +265,7 @@ class Pipeline:
                 self._wake.set()
         except BaseException as exc:  # handed to run(), which raises it after the clean stop
             self._errors.append(exc)
+            self.stop(f"driver error: {exc}")
         finally:
             self._driver_done.set()
             self._wake.set()
@@ -306,7 +307,7 @@ class Pipeline:
                 self._wake.wait(0.1)
         except BaseException as exc:
             self._errors.append(exc)
-            self.stop()
+            self.stop(f"estimator error: {exc}")
 
     def _output(self, pose: PoseEstimate, waiting_latency: list[float]) -> None:
         now = time.perf_counter()

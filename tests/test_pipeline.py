@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import socket
+import threading
 from pathlib import Path
 
 import numpy as np
@@ -77,6 +78,22 @@ def test_pipeline_on_log_writes_the_run(sim_log: Path, tmp_path: Path) -> None:
     assert sum(1 for m in rec.stream() if m.sensor is Sensor.CAMERA) == metrics["frames_received"]
 
 
+def test_pipeline_stop_is_clean(sim_log: Path, tmp_path: Path) -> None:
+    pipe = Pipeline(open_driver("log", sim_log), Config(), tmp_path / "run", replay_speed=1.0)
+    timer = threading.Timer(0.8, pipe.stop, args=("SIGTERM",))
+    timer.start()
+    try:
+        metrics = pipe.run()
+    finally:
+        timer.cancel()
+        timer.join()
+    assert metrics["end_reason"] == "SIGTERM"
+    assert 0 < metrics["outputs"] < len(LogReader(sim_log).times(Sensor.NAVDATA))
+    for name in RUN_FILES:
+        assert (tmp_path / "run" / name).is_file(), name
+    assert len(LogReader(tmp_path / "run" / "log").times(Sensor.NAVDATA)) == metrics["counts"]["navdata"]
+
+
 def test_pipeline_refuses_to_overwrite(sim_log: Path, tmp_path: Path) -> None:
     (tmp_path / "run").mkdir()
     (tmp_path / "run" / "trajectory.tum").write_text("")
@@ -121,7 +138,8 @@ def test_pipeline_against_fake_drone(tmp_path: Path) -> None:
 
 def test_cli_run_on_log(sim_log: Path, tmp_path: Path) -> None:
     out = tmp_path / "run"
-    res = CliRunner().invoke(app, ["run", "--driver", "log", "--path", str(sim_log), "--out", str(out), "--quiet"])
+    res = CliRunner().invoke(app, ["run", "--driver", "log", "--path", str(sim_log), "--out", str(out), "--quiet",
+                                   "--camera-from", str(sim_log)])
     assert res.exit_code == 0, res.output
     assert json.loads((out / "metrics.json").read_text())["outputs"] > 0
     bad = CliRunner().invoke(app, ["run", "--driver", "log", "--path", str(tmp_path / "nope"), "--out",

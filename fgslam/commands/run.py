@@ -29,6 +29,8 @@ def register(app: typer.Typer) -> None:
         config: Annotated[Path | None, typer.Option("--config", "-c", help="YAML configuration file.")] = None,
         speed: Annotated[float | None, typer.Option("--speed", help="Pace a recorded stream (1 = real time); "
                                                     "default: as fast as it is read.")] = None,
+        camera_from: Annotated[Path | None, typer.Option("--camera-from", help="Take the camera intrinsics and "
+                                                         "T_body_cam from this log's meta.yaml.")] = None,
         overwrite: Annotated[bool, typer.Option("--overwrite", help="Replace an existing RUN folder.")] = False,
         max_idle: Annotated[float, typer.Option("--max-idle", help="Stop after this many seconds without data.")
                             ] = 10.0,
@@ -44,6 +46,8 @@ def register(app: typer.Typer) -> None:
           fgslam run --driver ardrone --host 192.168.1.1 --out runs/flight1
 
           fgslam run --driver ardrone --host 127.0.0.1 --port-base 47554 --duration 20 --out runs/fake
+
+          fgslam run --driver ardrone --host 127.0.0.1 --port-base 47554 --camera-from runs/sim --out runs/fake
 
           fgslam run --driver mavlink --connection udpin:0.0.0.0:14550 --out runs/px4
 
@@ -63,12 +67,22 @@ def register(app: typer.Typer) -> None:
                 sys.stderr.write(line + "\n")
                 sys.stderr.flush()
 
-        pipeline = Pipeline(drv, cfg, out, status=status, replay_speed=speed, overwrite=overwrite,
-                            max_idle_s=max_idle)
+        camera, T_body_cam = None, None
+        if camera_from is not None:
+            from fgslam.errors import FgslamError
+            from fgslam.io.logformat import LogReader
+
+            cam_meta = LogReader(camera_from, load_images=False).meta
+            if cam_meta.camera is None:
+                raise FgslamError(f"{camera_from}: the log has no camera")
+            camera, T_body_cam = cam_meta.camera, cam_meta.T_body_cam
+        pipeline = Pipeline(drv, cfg, out, camera=camera, T_body_cam=T_body_cam, status=status, replay_speed=speed,
+                            overwrite=overwrite, max_idle_s=max_idle)
 
         def on_signal(signum: int, frame: object) -> None:
-            status(f"run: {signal.Signals(signum).name}, stopping")
-            pipeline.stop()
+            name = signal.Signals(signum).name
+            status(f"run: {name}, stopping")
+            pipeline.stop(name)
 
         previous = {s: signal.signal(s, on_signal) for s in (signal.SIGINT, signal.SIGTERM)}
         try:
