@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import json
-import socket
 import threading
 from pathlib import Path
 
@@ -22,24 +21,17 @@ from fgslam.sim.scenarios import scenario_from_trajectory_file
 from fgslam.sim.simulate import simulate
 from fgslam.types import PoseEstimate, Sensor
 
+from .test_ardrone_loopback import _free_ports
+from .test_simulate import write_tum
+
 RUN_FILES = ("trajectory.tum", "keyframes.tum", "metrics.json", "config.yaml", "map/meta.yaml", "log/meta.yaml")
-
-
-def _write_tum(path: Path, duration_s: float = 2.0) -> Path:
-    t = np.linspace(0.0, duration_s, 41)
-    y = 0.3 * (1 - np.cos(np.pi * t / duration_s)) / 2
-    lines = ["# t x y z qx qy qz qw"]
-    for tk, yk in zip(t, y, strict=True):
-        lines.append(f"{tk:.3f} 0.0 {yk:.6f} 1.0 0 0 0 1")
-    path.write_text("\n".join(lines) + "\n")
-    return path
 
 
 @pytest.fixture(scope="module")
 def sim_log(tmp_path_factory: pytest.TempPathFactory) -> Path:
     root = tmp_path_factory.mktemp("pipeline")
     out = root / "sim"
-    simulate(scenario_from_trajectory_file(_write_tum(root / "t.tum")), out, seed=0)
+    simulate(scenario_from_trajectory_file(write_tum(root / "t.tum")), out, seed=0)
     return out
 
 
@@ -101,18 +93,6 @@ def test_pipeline_refuses_to_overwrite(sim_log: Path, tmp_path: Path) -> None:
 
     with pytest.raises(FgslamError, match="already exists"):
         Pipeline(open_driver("log", sim_log), Config(), tmp_path / "run")
-
-
-def _free_ports() -> tuple[int, int, int]:
-    socks = []
-    for kind in (socket.SOCK_DGRAM, socket.SOCK_STREAM, socket.SOCK_DGRAM):
-        s = socket.socket(socket.AF_INET, kind)
-        s.bind(("127.0.0.1", 0))
-        socks.append(s)
-    ports = tuple(s.getsockname()[1] for s in socks)
-    for s in socks:
-        s.close()
-    return ports  # type: ignore[return-value]
 
 
 def test_pipeline_against_fake_drone(tmp_path: Path) -> None:
