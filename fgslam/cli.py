@@ -70,19 +70,6 @@ class CameraChoice(StrEnum):
     front = "front"
 
 
-def _user_sim_overrides(config_path: Path | None) -> dict[str, Any]:
-    """The ``sim`` keys a user's YAML sets (the whole file is validated first)."""
-    import yaml
-
-    from fgslam.config import load_config
-
-    if config_path is None:
-        return {}
-    load_config(config_path)  # validates every key, names the bad one
-    raw = yaml.safe_load(config_path.read_text()) or {}
-    return dict(raw.get("sim") or {})
-
-
 @app.command()
 @known_errors
 def simulate(
@@ -141,30 +128,20 @@ def simulate(
         raise FgslamError("give exactly one of --scenario NAME or --trajectory FILE")
     sc = get_scenario(scenario) if scenario is not None else scenario_from_trajectory_file(trajectory)  # type: ignore[arg-type]
 
-    from fgslam.config import SimConfig, merge
+    from fgslam.config import SimConfig, merge, user_section
+    from fgslam.progress import progress_bar
     from fgslam.sim.simulate import resolve_sim_config
     from fgslam.sim.simulate import simulate as run_simulation
 
-    user = _user_sim_overrides(config)
+    user = user_section(config, "sim")
     cfg = resolve_sim_config(sc, SimConfig(), user, camera.value if camera else None)
     if distortion:
         cfg = merge(cfg, {"camera": {"distortion": True}}, "sim")
     if imu:
         cfg = merge(cfg, {"sensors": {"imu_enabled": True}}, "sim")
 
-    if quiet:
-        res = run_simulation(sc, out, seed=seed, config=cfg, overwrite=overwrite)
-    else:
-        from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeRemainingColumn
-
-        with Progress(TextColumn("[bold]simulate[/] {task.description}"), BarColumn(), MofNCompleteColumn(),
-                      TimeRemainingColumn(), transient=True) as bar:
-            task = bar.add_task(sc.name, total=None)
-
-            def progress(done: int, total: int) -> None:
-                bar.update(task, completed=done, total=total)
-
-            res = run_simulation(sc, out, seed=seed, config=cfg, progress=progress, overwrite=overwrite)
+    with progress_bar("simulate", sc.name, quiet) as progress:
+        res = run_simulation(sc, out, seed=seed, config=cfg, progress=progress, overwrite=overwrite)
     from fgslam.config import Config, dump_config
 
     dump_config(Config(sim=cfg), Path(out) / "config.yaml")

@@ -218,3 +218,12 @@ def dump_config(config: Any, path: str | Path | None = None) -> str:
     if path is not None:
         Path(path).write_text(text)
     return text
+
+
+def user_section(path: str | Path | None, section: str) -> dict[str, Any]:
+    """The keys a user's YAML sets in one section (the whole file is validated first, naming a bad key)."""
+    if path is None:
+        return {}
+    load_config(path)
+    raw = yaml.safe_load(Path(path).read_text()) or {}
+    return dict(raw.get(section) or {})

@@ -136,29 +136,17 @@ def augment_command(source: Path, out: Path, *, seed: int, config_path: Path | N
                     distortion: bool, overwrite: bool, quiet: bool) -> AugmentResult:
     """What ``fgslam simulate --augment`` runs: the user's ``sim`` config and flags, a progress bar, a summary."""
     import typer
-    import yaml
 
-    from fgslam.config import Config, dump_config, load_config, merge
+    from fgslam.config import Config, dump_config, merge, user_section
+    from fgslam.progress import progress_bar
 
-    cfg = SimConfig()
-    if config_path is not None:
-        load_config(config_path)
-        raw = yaml.safe_load(config_path.read_text()) or {}
-        cfg = merge(cfg, dict(raw.get("sim") or {}), "sim")
+    cfg = merge(SimConfig(), user_section(config_path, "sim"), "sim")
     if camera is not None:
         cfg = merge(cfg, {"camera": {"model": camera}}, "sim")
     if distortion:
         cfg = merge(cfg, {"camera": {"distortion": True}}, "sim")
-    if quiet:
-        res = augment(source, out, seed=seed, config=cfg, overwrite=overwrite)
-    else:
-        from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeRemainingColumn
-
-        with Progress(TextColumn("[bold]augment[/] {task.description}"), BarColumn(), MofNCompleteColumn(),
-                      TimeRemainingColumn(), transient=True) as bar:
-            task = bar.add_task(Path(source).name, total=None)
-            res = augment(source, out, seed=seed, config=cfg, overwrite=overwrite,
-                          progress=lambda done, total: bar.update(task, completed=done, total=total))
+    with progress_bar("augment", Path(source).name, quiet) as progress:
+        res = augment(source, out, seed=seed, config=cfg, overwrite=overwrite, progress=progress)
     dump_config(Config(sim=cfg), Path(out) / "config.yaml")
     if not quiet:
         counts = ", ".join(f"{k} {v}" for k, v in res.counts.items())
