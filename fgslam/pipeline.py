@@ -40,6 +40,8 @@ log = logging.getLogger(__name__)
 FRAME_QUEUE_SIZE = 2
 # navdata / IMU / altitude / attitude waiting for the estimator; the driver thread blocks when it is full
 SENSOR_QUEUE_SIZE = 100_000
+# this many estimator errors in a row (not one bad sample: a broken state) stop the run with the error
+MAX_CONSECUTIVE_ERRORS = 200
 
 
 class PoseSink(Protocol):
@@ -142,6 +144,8 @@ class Pipeline:
         self._first_t: dict[str, int] = {}
         self._last_t: dict[str, int] = {}
         self.skipped_non_increasing = 0
+        self.estimator_errors = 0
+        self._consecutive_errors = 0
         self.outputs = 0
         self.frames_processed = 0
         self.latency_ms: list[float] = []
@@ -288,14 +292,14 @@ class Pipeline:
                         held = None
                 if held is not None and (frame is None or held.t_ns <= frame[0].t_ns):
                     m, held = held, None
-                    pose = est.process(m)
+                    pose = self._process(m)
                     if pose is not None:
                         self._output(pose, waiting_latency)
                     continue
                 if frame is not None:
                     m, arrival = self._frame_q.pop()
                     n_before = len(est.frame_results)
-                    est.process(m)
+                    self._process(m)
                     if len(est.frame_results) > n_before:
                         self.frames_processed += 1
                         waiting_latency.append(arrival)
@@ -308,6 +312,28 @@ class Pipeline:
         except BaseException as exc:
             self._errors.append(exc)
             self.stop(f"estimator error: {exc}")
+
+    def _process(self, m: Measurement) -> PoseEstimate | None:
+        """One measurement through the estimator; an error on it is logged and the measurement skipped.
+
+        The estimator already skips bad samples itself; this is the last line, so that one unexpected failure
+        (a bug, a degenerate image) costs one measurement, not the flight. ``MAX_CONSECUTIVE_ERRORS`` in a row
+        stop the run with the error.
+        """
+        assert self.estimator is not None
+        try:
+            pose = self.estimator.process(m)
+        except Exception as exc:  # noqa: BLE001 - logged, counted, skipped; re-raised when it persists
+            self.estimator_errors += 1
+            self._consecutive_errors += 1
+            if self.estimator_errors <= 5:
+                log.warning("%s measurement at t_ns=%d skipped: %s: %s", m.sensor.value, m.t_ns,
+                            type(exc).__name__, exc)
+            if self._consecutive_errors >= MAX_CONSECUTIVE_ERRORS:
+                raise
+            return None
+        self._consecutive_errors = 0
+        return pose
 
     def _output(self, pose: PoseEstimate, waiting_latency: list[float]) -> None:
         now = time.perf_counter()
@@ -359,7 +385,7 @@ class Pipeline:
         metrics.update({
             "counts": dict(self.counts), "outputs": self.outputs, "frames_received": self.counts.get("cam0", 0),
             "frames_processed": self.frames_processed, "frames_dropped": self._frame_q.dropped,
-            "skipped_non_increasing": self.skipped_non_increasing, "output_rate_hz": self._output_rate_hz(),
+            "skipped_non_increasing": self.skipped_non_increasing, "estimator_errors": self.estimator_errors, "output_rate_hz": self._output_rate_hz(),
             "latency_ms_p50": _percentile(self.latency_ms, 50), "latency_ms_p95": _percentile(self.latency_ms, 95),
             "latency_samples": len(self.latency_ms),
         })

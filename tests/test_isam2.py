@@ -77,6 +77,33 @@ def test_late_images_land_on_their_capture_time(simulated_log):
     assert np.max(np.linalg.norm(a.positions_m - b.positions_m, axis=1)) < 0.003
 
 
+def test_early_images_wait_for_navdata_up_to_their_capture_time(simulated_log):
+    """Images delivered 100 ms early (before the navdata of their capture time, as a live camera clock ahead of
+    the navdata link gives): their keyframes wait for navdata, the estimator keeps running, same estimates."""
+    reader = LogReader(simulated_log("translate-y-2m"))
+    on_time, _ = run_estimator(reader)
+
+    class Early:
+        meta = reader.meta
+        streams = reader.streams
+
+        def stream(self, sensors=None):
+            items = list(reader.stream())
+            shifted = [(m.t_ns - (100_000_000 if m.sensor is Sensor.CAMERA else 0), i, m) for i, m in enumerate(items)]
+            for _, _, m in sorted(shifted, key=lambda x: (x[0], x[1])):
+                yield m
+
+    early, _ = run_estimator(Early())
+    # the first image comes before any navdata: it is skipped and the map starts on the next one
+    assert early.stats()["frames_before_navdata"] >= 1
+    assert early.fusion.skipped.get("keyframe", 0) == 0
+    gt = reader.ground_truth()
+    ate_on_time = trajectory_metrics(on_time.fusion.keyframes(), gt)["ate_rmse_m"]
+    ate_early = trajectory_metrics(early.fusion.keyframes(), gt)["ate_rmse_m"]
+    assert ate_early < ate_on_time + 0.003
+    assert len(early.fusion.trajectory()) == len(reader.times(Sensor.NAVDATA))
+
+
 def _nav(t_ns: int, vx: float = 0.1, alt: float = 1.0) -> Measurement:
     return Measurement(t_ns, Sensor.NAVDATA, Navdata(vx, 0.0, 0.0, 0.0, 0.0, 0.0, alt))
 

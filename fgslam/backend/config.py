@@ -55,6 +55,8 @@ class Isam2Config:
     floor_gate_m: float = 0.05
     min_triangulation_deg: float = 3.0
     same_state_tolerance_s: float = 0.003
+    # a keyframe stamped up to this far after the newest navdata sample waits for navdata to reach its time
+    keyframe_wait_s: float = 0.2
     max_landmark_reproj_px: float = 4.0
     prior_position_sigma_m: float = 0.001
     prior_rotation_sigma_rad: float = 0.001

@@ -39,6 +39,7 @@ class Estimator:
         self.frame_results: list[FrameResult] = []
         self.frontend_ms: list[float] = []
         self.frames_rejected = 0
+        self.frames_before_navdata = 0
 
     def process(self, m: Measurement) -> PoseEstimate | None:
         """Consume one measurement; returns the fused pose for navdata samples."""
@@ -46,6 +47,12 @@ class Estimator:
             if self.frontend is None or m.data.image is None:
                 return None
             pred = self.fusion.predict(m.t_ns)
+            if pred is None:
+                # no navdata yet: the map would start without a pose or a height; start it on the next frame
+                self.frames_before_navdata += 1
+                if self.frames_before_navdata == 1:
+                    log.warning("frame at t_ns=%d skipped: no navdata yet to place it", m.t_ns)
+                return None
             try:
                 fr = self.frontend.track(m.t_ns, m.data.image, pred, None if pred is None else float(pred[2, 3]))
             except FrontendError as exc:
@@ -63,6 +70,7 @@ class Estimator:
             s["frontend_ms_p50"] = float(np.percentile(self.frontend_ms, 50))
             s["frontend_ms_p95"] = float(np.percentile(self.frontend_ms, 95))
         s["frames_rejected"] = self.frames_rejected
+        s["frames_before_navdata"] = self.frames_before_navdata
         return s
 
 

@@ -114,6 +114,9 @@ class Isam2Fusion:
         self.skipped: dict[str, int] = {}
         self.recoveries = 0
         self.frames = 0
+        # keyframes stamped after the newest navdata sample (a live camera clock ahead of the navdata link)
+        # wait here until navdata covers their capture time, so their state's odometry is integrated, not held
+        self._waiting_keyframes: deque[Any] = deque()
 
     # -- public API --------------------------------------------------------------------------------------
     def process(self, m: Measurement) -> PoseEstimate | None:
@@ -130,11 +133,17 @@ class Isam2Fusion:
 
     def predict(self, t_ns: int) -> np.ndarray | None:
         """The fused pose output at (or just before) ``t_ns`` — a late image gets the pose of its capture time;
-        ``None`` before initialisation."""
+        an image newer than the newest navdata gets the last output moved on by the last navdata velocity (for at
+        most ``keyframe_wait_s``); ``None`` before initialisation."""
         if not self._outputs_T:
             return None
         i = bisect.bisect_right(self._outputs_t, int(t_ns)) - 1
-        return self._outputs_T[max(i, 0)]
+        T = self._outputs_T[max(i, 0)]
+        ahead_s = min((int(t_ns) - self._outputs_t[-1]) / 1e9, self.config.keyframe_wait_s)
+        if i == len(self._outputs_t) - 1 and ahead_s > 0 and self._nav:
+            T = T.copy()
+            T[:3, 3] += T[:3, :3] @ (self._nav[-1].v - self.vel_bias_mps) * ahead_s
+        return T
 
     def trajectory(self) -> Trajectory:
         """The high-rate fused output, one pose per navdata sample."""
@@ -230,7 +239,9 @@ class Isam2Fusion:
                        self.T_body_cam.copy(), source)
 
     def finish(self) -> None:
-        """Flush factors still pending (sonar/attitude that arrived after the last state)."""
+        """Flush keyframes still waiting for navdata (velocity held) and factors still pending."""
+        while self._waiting_keyframes:
+            self._keyframe(self._waiting_keyframes.popleft())
         if self._pending.size():
             self._update(gtsam.Values())
 
@@ -259,7 +270,10 @@ class Isam2Fusion:
         if not self.states:
             self._initialise(s)
         else:
-            self._pred.add(s.t_ns, *s.v, *s.rpy)
+            if self._pred.started and s.t_ns > self._pred.t_last_ns:
+                self._pred.add(s.t_ns, *s.v, *s.rpy)
+            while self._waiting_keyframes and self._waiting_keyframes[0].t_ns <= s.t_ns:
+                self._keyframe(self._waiting_keyframes.popleft())
             while len(self._nav) > 2 and self._nav[0].t_ns < self.states[-1].t_ns and \
                     (s.t_ns - self._nav[0].t_ns) > self.config.navdata_buffer_s * 1e9:
                 self._nav.popleft()
@@ -321,11 +335,17 @@ class Isam2Fusion:
                 self._add_observations(self.states[-1], fr, values)
                 self._update(values)
             return
+        if self._last_nav_t is None or fr.t_ns > self._last_nav_t + int(self.config.keyframe_wait_s * 1e9):
+            self._skip("keyframe", f"keyframe at {fr.t_ns} has no navdata up to its time")
+            return
+        if fr.t_ns > self._last_nav_t or self._waiting_keyframes:
+            self._waiting_keyframes.append(fr)
+            return
+        self._keyframe(fr)
+
+    def _keyframe(self, fr: Any) -> None:
         if fr.t_ns <= self.states[-1].t_ns:
             self._skip("keyframe", f"keyframe at {fr.t_ns} is not after the last state ({self.states[-1].t_ns})")
-            return
-        if self._last_nav_t is None or fr.t_ns > self._last_nav_t + int(0.2e9):
-            self._skip("keyframe", f"keyframe at {fr.t_ns} has no navdata up to its time")
             return
         self._add_state(int(fr.t_ns), frame=fr)
 

@@ -57,6 +57,11 @@ class NavdataIntegrator:
         return self._t0_ns is not None
 
     @property
+    def t_last_ns(self) -> int:
+        """Time of the newest sample (or of the last :meth:`extend_to`); -1 before :meth:`reset`."""
+        return -1 if self._t_last_ns is None else self._t_last_ns
+
+    @property
     def duration_s(self) -> float:
         if self._t0_ns is None or self._t_last_ns is None:
             return 0.0
