@@ -385,7 +385,8 @@ class Pipeline:
         metrics.update({
             "counts": dict(self.counts), "outputs": self.outputs, "frames_received": self.counts.get("cam0", 0),
             "frames_processed": self.frames_processed, "frames_dropped": self._frame_q.dropped,
-            "skipped_non_increasing": self.skipped_non_increasing, "estimator_errors": self.estimator_errors, "output_rate_hz": self._output_rate_hz(),
+            "skipped_non_increasing": self.skipped_non_increasing,
+            "estimator_errors": self.estimator_errors, "output_rate_hz": self._output_rate_hz(),
             "latency_ms_p50": _percentile(self.latency_ms, 50), "latency_ms_p95": _percentile(self.latency_ms, 95),
             "latency_samples": len(self.latency_ms),
         })
