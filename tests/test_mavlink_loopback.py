@@ -123,16 +123,20 @@ def test_flow_distance_and_imu_conversions_match_the_simulation(session: tuple[A
     def sim_t(m: Measurement) -> float:
         return (driver.decoder.clock_boot.to_remote(m.t_ns) - boot) / 1e9
 
+    def nearest_in_window(t: float, times_ns: np.ndarray, rows: np.ndarray, value: np.ndarray) -> float:
+        # the conversion is checked against the simulated samples within +-0.1 s of the mapped time (the time
+        # mapping itself is checked by the odometry test; on a loaded machine it is off by the receive latency)
+        near = np.abs(times_ns / 1e9 - t) <= 0.1
+        assert near.any()
+        return float(np.min(np.max(np.abs(rows[near] - value), axis=1)))
+
     nav = [m for m in received if m.sensor is Sensor.NAVDATA][-20:]
     for m in nav:
-        t = sim_t(m)
-        vx = np.interp(t, s.navdata_t_ns / 1e9, s.navdata[:, 0])
-        vy = np.interp(t, s.navdata_t_ns / 1e9, s.navdata[:, 1])
-        assert (m.data.vx_mps, m.data.vy_mps) == pytest.approx((vx, vy), abs=0.01)
+        got = np.array([m.data.vx_mps, m.data.vy_mps])
+        assert nearest_in_window(sim_t(m), s.navdata_t_ns, s.navdata[:, :2], got) < 0.005
     imu = [m for m in received if m.sensor is Sensor.IMU][-20:]
     for m in imu:
-        row = [np.interp(sim_t(m), s.imu_t_ns / 1e9, s.imu[:, j]) for j in range(6)]
-        assert tuple(m.data) == pytest.approx(tuple(row), abs=0.05)
+        assert nearest_in_window(sim_t(m), s.imu_t_ns, s.imu[:, :6], np.array(tuple(m.data))) < 0.01
     assert np.mean([m.data.az_mps2 for m in imu]) == pytest.approx(9.81, abs=0.5)
     alt = [m.data.altitude_m for m in received if m.sensor is Sensor.ALTITUDE]
     assert np.median(alt) == pytest.approx(1.0, abs=0.05)
