@@ -1,0 +1,227 @@
+"""iSAM2 with smart projection factors instead of explicit landmarks (the measured alternative of issue #4).
+
+:class:`SmartIsam2Fusion` takes exactly the inputs of :class:`~fgslam.backend.isam2.Isam2Fusion` (navdata
+odometry, sonar, attitude, the front-end's landmark observations) and differs only in the visual factors: each
+landmark is one ``SmartProjectionPoseFactorCal3_S2`` (``body_P_sensor = T_body_cam``) over the poses that saw it;
+the landmark is triangulated inside the factor and eliminated (Schur complement), so it is never a variable.
+
+* A landmark's factor is created once it has ``min_landmark_observations`` views, and *grown in place* with each
+  later view; iSAM2 is told which factor gained which key through ``ISAM2UpdateParams.newAffectedKeys`` and
+  ``ISAM2Params.cacheLinearizedFactors`` is off (with the cache on, a grown factor keeps its stale
+  linearization: GTSAM_NOTES.md, pitfall 4).
+* **No robust kernel**: GTSAM's smart factors take a plain Gaussian noise model only. The nearest thing is
+  ``SmartProjectionParams.setDynamicOutlierRejectionThreshold`` (a landmark whose triangulation reprojects
+  worse than it is dropped whole: ``smart_outlier_px``).
+* **No floor prior**: the landmark is not a variable, so the explicit back-end's robust ``z = floor`` prior has
+  nothing to act on; metric scale comes from the sonar and navdata only.
+* The fixed-lag variant (``window_s > 0``) is not supported (its rebase would have to cut smart factors).
+"""
+
+from __future__ import annotations
+
+import logging
+import time
+from typing import Any
+
+import gtsam
+import numpy as np
+
+from fgslam.backend.config import Isam2Config
+from fgslam.backend.isam2 import Isam2Fusion, _State
+from fgslam.errors import ConfigError
+from fgslam.factors.keys import X
+
+log = logging.getLogger(__name__)
+
+LINEARIZATION_MODES = {"hessian": gtsam.LinearizationMode.HESSIAN,
+                       "implicit_schur": gtsam.LinearizationMode.IMPLICIT_SCHUR,
+                       "jacobian_q": gtsam.LinearizationMode.JACOBIAN_Q,
+                       "jacobian_svd": gtsam.LinearizationMode.JACOBIAN_SVD}
+DEGENERACY_MODES = {"ignore": gtsam.DegeneracyMode.IGNORE_DEGENERACY,
+                    "zero": gtsam.DegeneracyMode.ZERO_ON_DEGENERACY,
+                    "infinity": gtsam.DegeneracyMode.HANDLE_INFINITY}
+
+
+def smart_params(linearization: str = "hessian", degeneracy: str = "zero", outlier_px: float = 10.0,
+                 landmark_distance_m: float = 20.0, rank_tolerance: float = 1.0) -> gtsam.SmartProjectionParams:
+    """``SmartProjectionParams`` by name (``linearization`` in :data:`LINEARIZATION_MODES`, ``degeneracy`` in
+    :data:`DEGENERACY_MODES`); ``outlier_px`` <= 0 turns the dynamic outlier rejection off."""
+    if linearization not in LINEARIZATION_MODES:
+        raise ConfigError(f"smart linearization: must be one of {', '.join(LINEARIZATION_MODES)}, "
+                          f"got {linearization!r}")
+    if degeneracy not in DEGENERACY_MODES:
+        raise ConfigError(f"smart degeneracy: must be one of {', '.join(DEGENERACY_MODES)}, got {degeneracy!r}")
+    p = gtsam.SmartProjectionParams()
+    p.setLinearizationMode(LINEARIZATION_MODES[linearization])
+    p.setDegeneracyMode(DEGENERACY_MODES[degeneracy])
+    p.setRankTolerance(rank_tolerance)
+    p.setLandmarkDistanceThreshold(landmark_distance_m)
+    if outlier_px > 0:
+        p.setDynamicOutlierRejectionThreshold(outlier_px)
+    return p
+
+
+def smart_factor(K: gtsam.Cal3_S2, T_body_cam: np.ndarray, sigma_px: float,
+                 params: gtsam.SmartProjectionParams) -> gtsam.SmartProjectionPoseFactorCal3_S2:
+    """An empty smart projection factor of the body-mounted camera (add views with ``f.add(uv, pose_key)``)."""
+    return gtsam.SmartProjectionPoseFactorCal3_S2(gtsam.noiseModel.Isotropic.Sigma(2, sigma_px), K,
+                                                  gtsam.Pose3(np.asarray(T_body_cam, dtype=float)), params)
+
+
+class SmartIsam2Fusion(Isam2Fusion):
+    """:class:`Isam2Fusion` with one smart projection factor per landmark (see the module docstring)."""
+
+    name = "isam2-smart"
+
+    def __init__(self, K_px: np.ndarray | None, T_body_cam: np.ndarray | None, config: Isam2Config | None = None,
+                 T_world_body0: np.ndarray | None = None, linearization: str = "hessian",
+                 degeneracy: str = "zero", outlier_px: float = 10.0) -> None:
+        if config is not None and config.window_s > 0:
+            raise ConfigError("backend.window_s: the smart-factor back-end has no fixed-lag variant (use 0)")
+        super().__init__(K_px, T_body_cam, config, T_world_body0)
+        self.name = "isam2-smart"
+        self._params.cacheLinearizedFactors = False
+        self.isam = gtsam.ISAM2(self._params)
+        self._smart_params = smart_params(linearization, degeneracy, outlier_px)
+        self._smart: dict[int, gtsam.SmartProjectionPoseFactorCal3_S2] = {}
+        self._smart_index: dict[int, int] = {}  # landmark id -> factor index in iSAM2
+        self._new_smart: list[int] = []  # landmark ids whose factor is in self._pending
+        self._grown: dict[int, set[int]] = {}  # landmark id -> pose keys added this update
+        self.smart_views = 0
+
+    # -- visual factors ----------------------------------------------------------------------------------
+    def _add_observations(self, st: _State, fr: Any, values: gtsam.Values) -> None:
+        cfg = self.config
+        ids_all = np.asarray(fr.obs_ids)
+        uv_all = np.asarray(fr.obs_uv_px, dtype=float).reshape(-1, 2)
+        keep = self._select_observations(ids_all, uv_all) if len(ids_all) else np.zeros(0, int)
+        for j, uv in zip(ids_all[keep].tolist(), uv_all[keep], strict=True):
+            f = self._smart.get(j)
+            if f is not None:
+                if X(st.index) in f.keys():
+                    continue
+                f.add(gtsam.Point2(*uv), X(st.index))
+                self.smart_views += 1
+                if j in self._smart_index:
+                    self._grown.setdefault(j, set()).add(X(st.index))
+                continue
+            obs = self._landmark_obs.setdefault(j, [])
+            if any(i == st.index for i, _ in obs):
+                continue
+            obs.append((st.index, uv))
+            if len(obs) < cfg.min_landmark_observations:
+                continue
+            f = smart_factor(self.K, self.T_body_cam, cfg.pixel_sigma_px, self._smart_params)
+            for idx, uv_k in obs:
+                f.add(gtsam.Point2(*uv_k), X(idx))
+            self.smart_views += len(obs)
+            self._smart[j] = f
+            self._pending.add(f)
+            self._new_smart.append(j)
+            self._landmarks_in_graph.add(j)
+            del self._landmark_obs[j]
+
+    # -- solving -----------------------------------------------------------------------------------------
+    def _update(self, values: gtsam.Values) -> None:
+        graph = self._pending
+        self._pending = gtsam.NonlinearFactorGraph()
+        new_smart, self._new_smart = self._new_smart, []
+        grown, self._grown = self._grown, {}
+        t0 = time.perf_counter()
+        up = gtsam.ISAM2UpdateParams()
+        if grown:
+            up.newAffectedKeys = {self._smart_index[j]: keys for j, keys in grown.items()}
+        try:
+            result = self.isam.update(graph, values, up)
+            self._estimate = self.isam.calculateEstimate()
+            for i in range(graph.size()):
+                self._all_factors.add(graph.at(i))
+            if new_smart:
+                idx = list(result.getNewFactorsIndices())
+                # new factors get indices in the order of ``graph``; the smart ones are found by identity
+                pos = {id(graph.at(i)): i for i in range(graph.size())}
+                for j in new_smart:
+                    k = pos.get(id(self._smart[j]))
+                    if k is None:
+                        self._reindex()
+                        break
+                    self._smart_index[j] = int(idx[k])
+        except RuntimeError as exc:
+            log.warning("iSAM2 update failed (%s); rebuilding", " ".join(str(exc).split())[:160])
+            self._recover(graph, values, str(exc))
+            if self._params.cacheLinearizedFactors:
+                # the recovery may have switched to fresh (QR) parameters: the cache must stay off
+                self._params.cacheLinearizedFactors = False
+                self.isam = gtsam.ISAM2(self._params)
+                self.isam.update(self._all_factors, gtsam.Values(self._estimate))
+                self._estimate = self.isam.calculateEstimate()
+            self._reindex()
+        self.update_ms.append(1e3 * (time.perf_counter() - t0))
+
+    def _reindex(self) -> None:
+        """Factor index of every smart factor, from iSAM2's own factor list (after a rebuild)."""
+        by_sig: dict[tuple[Any, ...], int] = {}
+        factors = self.isam.getFactorsUnsafe()
+        for i in range(factors.size()):
+            f = factors.at(i)
+            if isinstance(f, gtsam.SmartProjectionPoseFactorCal3_S2):
+                by_sig[tuple(f.keys())[:2] + (i,)] = i
+        self._smart_index = {}
+        lookup: dict[tuple[int, ...], list[int]] = {}
+        for sig, i in by_sig.items():
+            lookup.setdefault(sig[:-1], []).append(i)
+        for j, f in self._smart.items():
+            cands = lookup.get(tuple(f.keys())[:2], [])
+            for i in cands:
+                g = factors.at(i)
+                if tuple(g.keys()) == tuple(f.keys()) and g.equals(f, 1e-9):
+                    self._smart_index[j] = i
+                    cands.remove(i)
+                    break
+            else:
+                # not in iSAM2 any more (dropped by a recovery): stop growing it
+                self._landmarks_in_graph.discard(j)
+        self._smart = {j: f for j, f in self._smart.items() if j in self._smart_index}
+
+    def stats(self) -> dict[str, Any]:
+        s = super().stats()
+        s["smart_factors"] = len(self._smart)
+        s["smart_views"] = self.smart_views
+        return s
+
+    def landmarks(self) -> dict[int, np.ndarray]:
+        """Landmark positions triangulated by their smart factors at the current estimate."""
+        out: dict[int, np.ndarray] = {}
+        for j, f in self._smart.items():
+            res = f.point(self._estimate)
+            if res.valid():
+                out[j] = np.asarray(res.get(), dtype=float)
+        return out
+
+
+def run_estimator_with(reader: Any, fusion_factory: Any, backend: Isam2Config | None = None,
+                       frontend: Any = None, use_camera: bool = True) -> tuple[Any, float]:
+    """:func:`~fgslam.backend.estimator.run_estimator` with another fusion class:
+    ``fusion_factory(K_px, T_body_cam, backend)`` builds it (e.g. ``SmartIsam2Fusion``)."""
+    from fgslam.backend.estimator import Estimator
+    from fgslam.frontend.camera import CameraModel
+    from fgslam.types import Sensor
+
+    meta = getattr(reader, "meta", None)
+    camera = CameraModel.from_intrinsics(meta.camera) if use_camera and meta is not None and meta.camera else None
+    T_body_cam = meta.T_body_cam if meta is not None else None
+    target = None
+    if camera is not None and getattr(meta, "scenario", "") == "moving-target":
+        from fgslam.frontend.pipeline import target_image_for
+
+        target = target_image_for(reader)
+    est = Estimator(camera, T_body_cam, backend, frontend, target_image=target)
+    est.fusion = fusion_factory(camera.K if camera is not None else None, T_body_cam, backend)
+    t0 = time.perf_counter()
+    sensors = None if camera is not None else tuple(s for s in reader.streams
+                                                    if s not in (Sensor.CAMERA, Sensor.GROUND_TRUTH))
+    stream = reader.stream() if sensors is None else reader.stream(sensors=sensors)
+    for m in stream:
+        est.process(m)
+    est.fusion.finish()
+    return est, time.perf_counter() - t0
