@@ -8,6 +8,8 @@ from typing import Annotated
 
 import typer
 
+from fgslam.viz import RerunMode
+
 
 def register(app: typer.Typer) -> None:
     """Add ``compare`` to the fgslam app."""
@@ -28,6 +30,9 @@ def register(app: typer.Typer) -> None:
         ] = None,
         plots: Annotated[bool, typer.Option("--plots/--no-plots", help="Draw the PNG plots.")] = True,
         as_json: Annotated[bool, typer.Option("--json", help="Print compare.json instead of a table.")] = False,
+        rerun: Annotated[RerunMode | None, typer.Option(
+            "--rerun", help="Every method's trajectory and the ground truth in one rerun recording: save "
+                            "(DIR/recording.rrd), spawn (a viewer), serve (gRPC + web viewer).")] = None,
     ) -> None:
         """Run several fusion methods on the same log; write OUT/<method>/trajectory.tum + metrics.json,
         OUT/compare.json and PNG plots, and print a table.
@@ -39,6 +44,8 @@ def register(app: typer.Typer) -> None:
           fgslam compare runs/bf --out runs/bf-compare
 
           fgslam compare runs/bf -m isam2 -m replace -m ekf --out runs/bf-compare --json
+
+          fgslam compare runs/bf --out runs/bf-compare --rerun save
         """
         from rich.console import Console
         from rich.table import Table
@@ -52,6 +59,16 @@ def register(app: typer.Typer) -> None:
         with console.status("comparing") as status:
             res = run_compare(log, method or list(DEFAULT_METHODS), out, cfg, plots=plots,
                               progress=lambda msg: status.update(f"running {msg}"))
+        if rerun is not None:
+            from fgslam.viz.rerun_view import log_compare, open_view, serve_until_interrupted
+
+            view = open_view(rerun.value, out)
+            try:
+                log_compare(view, res.trajectories, res.ground_truth)
+            finally:
+                view.close()
+            console.print(f"rerun: {view.path or view.url or 'viewer'} ({rerun.value})")
+            serve_until_interrupted(view, console.print)
         if as_json:
             typer.echo(json.dumps(res.to_json(), indent=2))
             return
