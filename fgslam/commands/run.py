@@ -35,6 +35,8 @@ def register(app: typer.Typer) -> None:
         max_idle: Annotated[float, typer.Option("--max-idle", help="Stop after this many seconds without data.")
                             ] = 10.0,
         quiet: Annotated[bool, typer.Option("--quiet", "-q", help="No status line, no summary.")] = False,
+        rerun: Annotated[str | None, typer.Option("--rerun", help="Live rerun view: save (RUN/recording.rrd), "
+                                                  "spawn (start a viewer), serve (gRPC + web viewer).")] = None,
     ) -> None:
         """Run the estimator online: record RUN/log, fuse, send poses back, write the RUN folder at the end.
 
@@ -78,6 +80,12 @@ def register(app: typer.Typer) -> None:
             camera, T_body_cam = cam_meta.camera, cam_meta.T_body_cam
         pipeline = Pipeline(drv, cfg, out, camera=camera, T_body_cam=T_body_cam, status=status, replay_speed=speed,
                             overwrite=overwrite, max_idle_s=max_idle)
+        view = None
+        if rerun is not None:  # the live view is one more sink (fgslam.viz.rerun_view)
+            from fgslam.viz.rerun_view import open_view
+
+            view = open_view(rerun, out)
+            pipeline.sinks.append(view)
 
         def on_signal(signum: int, frame: object) -> None:
             name = signal.Signals(signum).name
@@ -95,3 +103,8 @@ def register(app: typer.Typer) -> None:
                     "frames_dropped", "latency_ms_p50", "latency_ms_p95", "keyframes", "landmarks",
                     "ate_rmse_m", "ate_rmse_se3_m")
             typer.echo(json.dumps({k: metrics[k] for k in keys if k in metrics}, indent=2))
+        if view is not None:
+            from fgslam.viz.rerun_view import serve_until_interrupted
+
+            status(f"rerun: {view.path or view.url or 'viewer'} ({rerun}); view cost {view.stats()}")
+            serve_until_interrupted(view, status)
