@@ -333,6 +333,10 @@ class Pipeline:
                 raise
             return None
         self._consecutive_errors = 0
+        for sink in self.sinks:  # optional hook of sinks that show more than poses (fgslam.viz.rerun_view)
+            hook = getattr(sink, "on_measurement", None)
+            if hook is not None:
+                hook(m, pose, self.estimator)
         return pose
 
     def _output(self, pose: PoseEstimate, waiting_latency: list[float]) -> None:
