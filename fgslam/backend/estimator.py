@@ -75,8 +75,9 @@ class Estimator:
 
 
 def run_estimator(reader: Any, backend: Isam2Config | None = None, frontend: FrontendConfig | None = None,
-                  use_camera: bool = True) -> tuple[Estimator, float]:
-    """Replay a log (any Driver with ``meta``) through an :class:`Estimator`; returns it and the wall time (s)."""
+                  use_camera: bool = True, observer: Any = None) -> tuple[Estimator, float]:
+    """Replay a log (any Driver with ``meta``) through an :class:`Estimator`; returns it and the wall time (s).
+    ``observer(m, estimator, pose)`` is called after every measurement (``pose``: the fused pose it gave, or None)."""
     meta = getattr(reader, "meta", None)
     camera = CameraModel.from_intrinsics(meta.camera) if use_camera and meta is not None and meta.camera else None
     T_body_cam = meta.T_body_cam if meta is not None else None
@@ -91,6 +92,8 @@ def run_estimator(reader: Any, backend: Isam2Config | None = None, frontend: Fro
                                                     if s not in (Sensor.CAMERA, Sensor.GROUND_TRUTH))
     stream = reader.stream() if sensors is None else reader.stream(sensors=sensors)
     for m in stream:
-        est.process(m)
+        pose = est.process(m)
+        if observer is not None:
+            observer(m, est, pose)
     est.fusion.finish()
     return est, time.perf_counter() - t0

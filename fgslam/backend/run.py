@@ -59,7 +59,7 @@ def _run_vo(reader: LogReader, config: Config) -> MethodOutput:
     return MethodOutput(traj, stats)
 
 
-def _run_isam2(reader: LogReader, config: Config, fixed_lag: bool = False) -> MethodOutput:
+def _run_isam2(reader: LogReader, config: Config, fixed_lag: bool = False, observer: Any = None) -> MethodOutput:
     import dataclasses
 
     from fgslam.backend.estimator import run_estimator
@@ -69,7 +69,7 @@ def _run_isam2(reader: LogReader, config: Config, fixed_lag: bool = False) -> Me
         backend = dataclasses.replace(backend, window_s=FIXED_LAG_DEFAULT_WINDOW_S)
     if not fixed_lag and backend.window_s > 0:
         backend = dataclasses.replace(backend, window_s=0.0)
-    est, wall_s = run_estimator(reader, backend, config.frontend)
+    est, wall_s = run_estimator(reader, backend, config.frontend, observer=observer)
     stats = est.stats()
     stats["method_wall_s"] = wall_s
     traj = est.fusion.trajectory()
@@ -138,8 +138,10 @@ METHODS: dict[str, Callable[[LogReader, Config], MethodOutput]] = {
 
 
 def replay(log: str | Path, method: str, out: str | Path, config: Config | None = None,
-           overwrite: bool = True) -> RunResult:
-    """Run ``method`` on the log at ``log`` and write the RUN folder ``out``; returns what was written."""
+           overwrite: bool = True, observer: Any = None) -> RunResult:
+    """Run ``method`` on the log at ``log`` and write the RUN folder ``out``; returns what was written.
+
+    ``observer(m, estimator, pose)`` sees every measurement of the isam2 / fixed-lag methods (the rerun view)."""
     if method not in METHODS:
         raise FgslamError(f"unknown method {method!r} (known: {', '.join(sorted(METHODS))})")
     config = config or Config()
@@ -150,7 +152,10 @@ def replay(log: str | Path, method: str, out: str | Path, config: Config | None 
         raise FgslamError(f"{out_dir}: a run already exists here")
     reader = LogReader(log)
     t0 = time.perf_counter()
-    result = METHODS[method](reader, config)
+    if observer is not None and method in ("isam2", "fixed-lag"):
+        result = _run_isam2(reader, config, fixed_lag=method == "fixed-lag", observer=observer)
+    else:
+        result = METHODS[method](reader, config)
     wall_s = time.perf_counter() - t0
     metrics: dict[str, Any] = {"log": str(Path(log)), "method": method, "wall_s": wall_s, **result.stats}
     gt = reader.ground_truth()

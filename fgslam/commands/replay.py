@@ -9,6 +9,9 @@ from typing import Annotated, Any
 
 import typer
 
+from fgslam.viz import RerunMode
+
+RERUN_HELP = "Rerun view: save (RUN/recording.rrd), spawn (start a viewer), serve (gRPC + web viewer)."
 
 class Alignment(StrEnum):
     none = "none"
@@ -53,19 +56,40 @@ def register(app: typer.Typer) -> None:
         ] = None,
         as_json: Annotated[bool, typer.Option("--json", help="Print metrics.json instead of a table.")] = False,
         quiet: Annotated[bool, typer.Option("--quiet", "-q", help="Print nothing.")] = False,
+        rerun: Annotated[RerunMode | None, typer.Option("--rerun", help=RERUN_HELP)] = None,
     ) -> None:
         """Run a method on a log; write RUN/trajectory.tum, RUN/metrics.json and RUN/config.yaml.
+
+        With --rerun, isam2 and fixed-lag are shown live (camera image with tracks, fused / navdata / visual
+        paths, landmarks, keyframes, covariance); the other methods' trajectories are logged when they end.
 
         Examples:
 
           fgslam replay runs/ty2 --method vo --out runs/ty2-vo
 
           fgslam replay runs/ty2 --method vo --out runs/ty2-sift --config sift.yaml
+
+          fgslam replay runs/ty2 --method isam2 --out runs/ty2-isam2 --rerun save
         """
         from fgslam.backend.run import replay as run_replay
         from fgslam.config import load_config
 
-        res = run_replay(log, method, out, load_config(config))
+        cfg = load_config(config)
+        if rerun is None:
+            res = run_replay(log, method, out, cfg)
+        else:
+            from fgslam.viz.rerun_view import LIVE_METHODS, log_replay, open_view, serve_until_interrupted
+
+            view = open_view(rerun.value, out)
+            try:
+                res = run_replay(log, method, out, cfg, observer=view.observe if method in LIVE_METHODS else None)
+                log_replay(view, log, method, res.trajectory)
+            finally:
+                view.close()
+            res.metrics.update({k: v for k, v in view.stats().items() if v is not None})
+            if not quiet:
+                typer.echo(f"rerun: {view.path or view.url or 'viewer'} ({rerun.value})", err=True)
+            serve_until_interrupted(view, lambda line: typer.echo(line, err=True))
         if quiet:
             return
         if as_json:
