@@ -92,7 +92,7 @@ class _Path:
         rr, rec = view.rr, view.rec
         pts = np.asarray(self.p, dtype=np.float32)
         strip = pts if self.last is None else np.vstack([self.last[None].astype(np.float32), pts])
-        rec.set_time(TIMELINE, duration=_ns(self.t[0]))
+        rec.set_time(TIMELINE, duration=_ns(self.t[-1]))  # when the segment is complete: causal in the viewer
         if len(strip) >= 2:
             rec.log(f"{self.entity}/{self.k}", rr.LineStrips3D([strip], colors=[self.colour], radii=0.005))
         else:
@@ -478,5 +478,36 @@ def read_recording(path: str | Path) -> dict[str, dict[str, Any]]:
     return out
 
 
+def recording_rows(path: str | Path, prefix: str = "") -> dict[str, list[tuple[int | None, dict[str, Any]]]]:
+    """Every logged row of the entities under ``prefix`` read back from an ``.rrd``: ``{entity: [(t_ns or None
+    for static data, {component: python value}), ...]}`` in time order (components as ``Archetype:field``)."""
+    _import_rerun()
+    import pyarrow as pa
+    from rerun.chunk import RrdReader
+
+    p = Path(path)
+    if not p.is_file():
+        raise ViewerError(f"{p}: no such recording")
+    out: dict[str, list[tuple[int | None, dict[str, Any]]]] = {}
+    try:
+        for ch in RrdReader(p).store().stream():
+            entity = str(ch.entity_path)
+            if not entity.startswith(prefix):
+                continue
+            rb = ch.to_record_batch()
+            names = [n for n in rb.schema.names if ":" in n]
+            times = (rb.column(TIMELINE).cast(pa.int64()).to_pylist() if TIMELINE in rb.schema.names
+                     else [None] * rb.num_rows)
+            cols = {n: rb.column(n).to_pylist() for n in names}
+            rows = out.setdefault(entity, [])
+            for i in range(rb.num_rows):
+                rows.append((times[i], {n: cols[n][i] for n in names if cols[n][i] is not None}))
+    except Exception as exc:  # rerun's decoder errors
+        raise ViewerError(f"{p}: not a readable rerun recording ({type(exc).__name__}: {exc})") from exc
+    for rows in out.values():
+        rows.sort(key=lambda r: -1 if r[0] is None else r[0])
+    return out
+
+
 __all__ = ["LIVE_METHODS", "MODES", "TIMELINE", "RerunView", "ViewerError", "covariance_ellipsoid", "log_compare",
-           "log_replay", "open_view", "read_recording", "serve_until_interrupted"]
+           "log_replay", "open_view", "read_recording", "recording_rows", "serve_until_interrupted"]
