@@ -96,6 +96,10 @@ class CameraSourceError(FgslamError):
     """A camera source (device, video file, RTSP stream, log) cannot be opened or read."""
 
 
+class LogWriteError(FgslamError):
+    """A log (or run folder) cannot be written: a full disk, a file-size limit, a read-only folder."""
+
+
 class DatasetError(FgslamError):
     """A dataset file (EuRoC/TUM/KITTI folder, ROS bag, ULog, .mat) is missing, truncated or malformed.
 

@@ -5,7 +5,8 @@ Links (ports configurable; the drone uses 5554 navdata, 5555 video, 5556 AT at 1
 * navdata, UDP: the driver sends ``01 00 00 00`` to the navdata port; the drone answers in bootstrap mode; the
   driver then sends ``AT*CONFIG general:navdata_demo FALSE`` (and the full option mask) and ``AT*CTRL 5`` and
   the drone streams every option at 200 Hz. Datagrams are checksum-verified, stale/duplicate sequence numbers
-  dropped; after ``navdata_timeout_s`` of silence the driver re-sends the trigger (reconnect) and re-configures.
+  dropped; after ``navdata_timeout_s`` of silence the driver re-sends the trigger (reconnect), re-configures and
+  maps the drone clock afresh (a rebooted drone's clock starts again); ``stream()`` goes on across the gap.
 * AT, UDP: a sender thread sends queued commands, repeats the current PCMD and sends COMWDG every
   ``at_period_s`` (30 ms, the SDK's cadence). :meth:`takeoff`, :meth:`land`, :meth:`emergency`,
   :meth:`move`, :meth:`flat_trim`, :meth:`set_camera` queue commands.
@@ -333,10 +334,14 @@ class ArdroneDriver:
             now = time.monotonic()
             if now - last_rx > self.config.navdata_timeout_s and now - last_trigger > self.config.navdata_timeout_s:
                 if connected:
+                    # silent: re-send the trigger and re-configure when it answers; the drone may have rebooted
+                    # (its clock restarted), so the clock map starts again from the first datagram
                     self.stats.reconnects += 1
                     connected = False
                     seq.reset()
                     self._configured.clear()
+                    self._clock.reset()
+                    self._last_nav_raw_ns = self._last_nav_drone_ns = None
                 try:
                     sock.send(NAVDATA_TRIGGER)
                 except OSError:

@@ -96,8 +96,12 @@ class FlightData:
         return Imu(*(float(v) for v in self.imu[self._at(self.imu_t_s, t_s)]))
 
 
-def flight_from_scenario(name: str, seed: int = 0) -> FlightData:
-    """A simulated flight of scenario ``name`` (navdata, sonar, IMU; bottom and front cameras rendered on demand)."""
+def flight_from_scenario(name: Any, seed: int = 0) -> FlightData:
+    """A simulated flight of scenario ``name`` (navdata, sonar, IMU; bottom and front cameras rendered on demand).
+
+    ``name`` may also be a :class:`~fgslam.sim.scenarios.Scenario` (e.g. from
+    :func:`~fgslam.sim.scenarios.scenario_from_trajectory_file`, for a flight of any length).
+    """
     from fgslam.config import SimConfig, merge
     from fgslam.sim.render import Renderer
     from fgslam.sim.scenarios import get_scenario
@@ -105,7 +109,7 @@ def flight_from_scenario(name: str, seed: int = 0) -> FlightData:
     from fgslam.sim.simulate import camera_for, resolve_sim_config, world_extent
     from fgslam.sim.world import World
 
-    sc = get_scenario(name)
+    sc = get_scenario(name) if isinstance(name, str) else name
     cfg = merge(resolve_sim_config(sc, SimConfig(), None, None), {"sensors": {"imu_enabled": True}}, "sim")
     seq = np.random.SeedSequence(seed)
     rng_traj, rng_sensors = (np.random.default_rng(s) for s in seq.spawn(2))
@@ -131,7 +135,7 @@ def flight_from_scenario(name: str, seed: int = 0) -> FlightData:
                       navdata=streams.navdata, sonar_t_s=streams.altitude_t_ns / 1e9, sonar_m=streams.altitude_m,
                       imu_t_s=streams.imu_t_ns / 1e9, imu=streams.imu, render=render,
                       camera_rate_hz=cfg.camera.rate_hz, width=camera.width, height=camera.height, channel=model,
-                      name=name)
+                      name=sc.name)
 
 
 def flight_from_log(path: str | Path) -> FlightData:
@@ -190,6 +194,7 @@ class FakeDroneConfig:
     pave_header_size: int = 64
     airborne: bool = True
     duration_s: float | None = None
+    start_s: float = 0.0  # flight time to start at (a drone restarted mid-flight resumes where it was)
 
     @classmethod
     def with_port_base(cls, port_base: int, **kwargs: Any) -> FakeDroneConfig:
@@ -225,7 +230,8 @@ class FakeDrone:
     def __init__(self, flight: FlightData, config: FakeDroneConfig | None = None) -> None:
         self.flight = flight
         self.config = config or FakeDroneConfig()
-        self.state = _DroneState(ctrl=CTRL_FLYING if self.config.airborne else CTRL_LANDED, channel=flight.channel)
+        self.state = _DroneState(ctrl=CTRL_FLYING if self.config.airborne else CTRL_LANDED, channel=flight.channel,
+                                 flight_t_s=min(max(self.config.start_s, 0.0), flight.duration_s))
         self.received: list[dict[str, Any]] = []
         self.served = _Served()
         self._lock = threading.Lock()
@@ -235,6 +241,19 @@ class FakeDrone:
         self._boot_mono = time.monotonic() - BOOT_OFFSET_S
         self._started_mono = 0.0
         self._last_tick = 0.0
+        self._video_paused = threading.Event()
+        self.video_pauses = 0
+        self.frames_withheld = 0
+
+    def pause_video(self) -> None:
+        """Stop sending video frames (the TCP connection stays open: a stall, not a disconnect)."""
+        if not self._video_paused.is_set():
+            self.video_pauses += 1
+        self._video_paused.set()
+
+    def resume_video(self) -> None:
+        """Send video frames again (the next one is an IDR picture, as after a stall)."""
+        self._video_paused.clear()
 
     # --- lifecycle -------------------------------------------------------------------------------------------
     def start(self) -> None:
@@ -470,6 +489,7 @@ class FakeDrone:
     def _serve_video(self, conn: socket.socket) -> None:
         rate = self.config.video_rate_hz or self.flight.camera_rate_hz
         enc = H264Encoder(self.flight.width, self.flight.height, rate)
+        enc_needs_idr = False
         next_t = time.monotonic()
         while not self._stop.is_set():
             delay = next_t - time.monotonic()
@@ -477,6 +497,14 @@ class FakeDrone:
                 return
             next_t = max(next_t + 1.0 / rate, time.monotonic() - 0.1)
             st = self._advance()
+            if self._video_paused.is_set():
+                self.frames_withheld += 1
+                enc_needs_idr = True
+                continue
+            if enc_needs_idr:
+                # a decoder that lost frames needs a key frame to start again: a fresh encoder starts with one
+                enc = H264Encoder(self.flight.width, self.flight.height, rate)
+                enc_needs_idr = False
             capture_t = self.drone_time_s()
             img = self.flight.render(st.flight_t_s, st.channel)
             if img is None:
@@ -570,6 +598,7 @@ def compare_recording(log_path: str | Path, report: dict[str, Any]) -> dict[str,
         "time_offset_spread_ms": float((offsets_s.max() - offsets_s.min()) * 1e3),
     })
     offset_s = float(np.median(offsets_s))
+    out["time_offset_s"] = offset_s  # recorded t_ns / 1e9 - served drone time, for scoring against the flight
     frames = report["served"]["frame_list"]
     if frames and Sensor.CAMERA in reader.streams:
         by_ts = {int(f["timestamp_ms"]): f for f in frames}
