@@ -5,6 +5,20 @@ fusion's current pose as the prediction and its height as the floor distance), a
 ``FrameResult`` goes to the fusion as ``Measurement(t_ns, Sensor.CAMERA, frame_result)``; every other
 measurement goes to the fusion directly. A frame the front-end rejects (wrong size, corrupt) is logged and
 skipped; the estimator keeps running.
+
+**Relocalising in a saved map** (``prior_map``, a :class:`~fgslam.io.mapformat.MapData` with descriptors, e.g.
+``read_map("RUN/map")``): the front-end is seeded with the map's landmarks (ids, world positions, descriptors).
+Until a frame is relocalised, each frame's fresh features are matched against the whole map (descriptors, then
+PnP-RANSAC with at least ``relocalise_min_inliers`` inliers and a height that agrees with the sonar) and the
+other measurements are held back; nothing new is mapped. At the first relocalised frame (time ``t_r``) the
+fusion starts in the map's frame: its first state (at the first navdata sample ``t_0``) is the relocalised
+body pose moved back by the navdata integrated from ``t_0`` to ``t_r`` (roll and pitch from the AHRS, as
+without a map), the held-back measurements are replayed into it, then the frame is tracked normally. The map's
+landmarks keep their ids: when the fusion adds one to its graph it is initialised at the map's position and gets
+a (Huber) prior there of ``map_landmark_sigma_m``, so the map holds the run in its frame. ``stats()`` reports
+``relocalised_at_s`` (time of the relocalised frame since the first frame). If no frame relocalises within
+``relocalise_timeout_s`` of the first measurement, the run starts without the map (a fresh map in the frame of
+its first pose), with a warning, and ``relocalised_at_s`` is None.
 """
 
 from __future__ import annotations
@@ -17,52 +31,255 @@ import numpy as np
 
 from fgslam.backend.config import Isam2Config
 from fgslam.backend.isam2 import Isam2Fusion
-from fgslam.errors import FrontendError
+from fgslam.errors import FgslamError, FrontendError
 from fgslam.frontend.camera import CameraModel
 from fgslam.frontend.config import FrontendConfig
-from fgslam.frontend.frontend import FrameResult, Frontend
+from fgslam.frontend.frontend import FrameResult, Frontend, NewLandmark, PnpPose
+from fgslam.geometry import euler_from_rot, inv_T, rot_from_euler
 from fgslam.types import CameraFrame, Measurement, PoseEstimate, Sensor
 
 log = logging.getLogger(__name__)
 
+# relocalisation in a prior map: PnP inliers needed, how long to try, how far the PnP height may be from the sonar
+RELOCALISE_MIN_INLIERS = 25
+RELOCALISE_TIMEOUT_S = 10.0
+RELOCALISE_MAX_HEIGHT_ERROR_M = 0.3
+# prior on the map's landmarks in the fusion (the map's bundle adjustment is good to a few mm)
+MAP_LANDMARK_SIGMA_M = 0.02
+# first state's prior when the run starts from a relocalised pose: loose, the map's landmarks place it
+RELOCALISED_PRIOR_POSITION_SIGMA_M = 0.05
+RELOCALISED_PRIOR_YAW_SIGMA_RAD = 0.05
+
 
 class Estimator:
-    """Front-end + iSAM2 fusion behind one ``process`` call."""
+    """Front-end + iSAM2 fusion behind one ``process`` call (optionally relocalising in a saved map first)."""
 
     def __init__(self, camera: CameraModel | None, T_body_cam: np.ndarray | None,
                  backend: Isam2Config | None = None, frontend: FrontendConfig | None = None,
-                 target_image: np.ndarray | None = None, T_world_body0: np.ndarray | None = None) -> None:
+                 target_image: np.ndarray | None = None, T_world_body0: np.ndarray | None = None,
+                 prior_map: Any = None, relocalise_min_inliers: int = RELOCALISE_MIN_INLIERS,
+                 relocalise_timeout_s: float = RELOCALISE_TIMEOUT_S,
+                 map_landmark_sigma_m: float = MAP_LANDMARK_SIGMA_M) -> None:
         self.camera = camera
-        self.frontend = (Frontend(camera, T_body_cam, frontend, target_image=target_image)
+        self.T_body_cam = T_body_cam
+        self.backend_config = backend or Isam2Config()
+        self.frontend_config = frontend or FrontendConfig()
+        self._target_image = target_image
+        self._T_world_body0 = T_world_body0
+        self.frontend = (Frontend(camera, T_body_cam, self.frontend_config, target_image=target_image)
                          if camera is not None and T_body_cam is not None else None)
-        self.fusion = Isam2Fusion(camera.K if camera is not None else None, T_body_cam, backend, T_world_body0)
+        self.fusion = Isam2Fusion(camera.K if camera is not None else None, T_body_cam, self.backend_config,
+                                  T_world_body0)
         self.frame_results: list[FrameResult] = []
         self.frontend_ms: list[float] = []
         self.frames_rejected = 0
         self.frames_before_navdata = 0
+        # relocalisation in a prior map
+        self.prior_map = prior_map
+        self.relocalise_min_inliers = int(relocalise_min_inliers)
+        self.relocalise_timeout_s = float(relocalise_timeout_s)
+        self.map_landmark_sigma_m = float(map_landmark_sigma_m)
+        self.relocalised_at_s: float | None = None
+        self.relocalise_pose: PnpPose | None = None
+        self.relocalise_attempts = 0
+        self._relocalising = prior_map is not None
+        self._held: list[Measurement] = []
+        self._t_first_ns: int | None = None
+        self._t_first_frame_ns: int | None = None
+        self._held_nav_t_ns: int | None = None  # the first held navdata sample's time
+        self._map_pos: dict[int, np.ndarray] = {}
+        self._map_announced: set[int] = set()
+        self._map_anchored: set[int] = set()
+        if prior_map is not None:
+            self._seed(prior_map)
 
+    # -- prior map ---------------------------------------------------------------------------------------
+    def _seed(self, m: Any) -> None:
+        src = m.source or "the prior map"
+        if self.frontend is None:
+            raise FgslamError("relocalising in a map needs a camera (the log has none)")
+        if m.descriptors is None:
+            raise FgslamError(f"map of {src} has no landmark descriptors (map format version {m.version}): "
+                              "it cannot be relocalised in; re-create it with this fgslam "
+                              "(fgslam replay LOG --method isam2)")
+        if m.features != self.frontend.feature_type:
+            raise FgslamError(f"map of {src} holds {m.features} descriptors but the front-end uses "
+                              f"{self.frontend.feature_type} (set frontend.features: {m.features})")
+        if len(m.landmark_ids) < self.relocalise_min_inliers:
+            raise FgslamError(f"map of {src} has {len(m.landmark_ids)} landmarks, fewer than the "
+                              f"{self.relocalise_min_inliers} a relocalisation needs")
+        if not np.allclose(np.asarray(m.T_body_cam, dtype=float), np.asarray(self.T_body_cam, dtype=float),
+                           atol=1e-6):
+            log.warning("the map's T_body_cam differs from this log's; landmarks are in the world frame, going on")
+        self.frontend.seed_map(m.landmark_ids, m.landmark_xyz_m, m.descriptors)
+        self._map_pos = {int(j): np.asarray(p, dtype=float) for j, p in
+                         zip(m.landmark_ids.tolist(), m.landmark_xyz_m, strict=True)}
+
+    @property
+    def relocalising(self) -> bool:
+        """True while a prior map is given and no frame has been placed in it yet."""
+        return self._relocalising
+
+    def _hold_or_relocalise(self, m: Measurement) -> PoseEstimate | None:
+        if self._t_first_ns is None:
+            self._t_first_ns = int(m.t_ns)
+        if not (m.sensor is Sensor.CAMERA and isinstance(m.data, CameraFrame)):
+            self._held.append(m)
+            if m.sensor is Sensor.NAVDATA and self._held_nav_t_ns is None:
+                self._held_nav_t_ns = int(m.t_ns)
+            if (m.t_ns - self._t_first_ns) / 1e9 > self.relocalise_timeout_s:
+                self._give_up()
+            return None
+        if m.data.image is None:
+            return None
+        if self._t_first_frame_ns is None:
+            self._t_first_frame_ns = int(m.t_ns)
+        if self._held_nav_t_ns is None or self._held_nav_t_ns > m.t_ns:
+            self.frames_before_navdata += 1
+            return None
+        self.relocalise_attempts += 1
+        try:
+            pose = self.frontend.relocalise_in_map(m.t_ns, m.data.image, self.relocalise_min_inliers)
+        except FrontendError as exc:
+            self.frames_rejected += 1
+            log.warning("frame at t_ns=%d skipped: %s", m.t_ns, exc)
+            return None
+        if pose is not None and not self._height_agrees(pose, m.t_ns):
+            self.frontend.drop_tracks()
+            pose = None
+        if pose is None:
+            if (m.t_ns - self._t_first_ns) / 1e9 > self.relocalise_timeout_s:
+                self._give_up()
+                return self.process(m)
+            return None
+        self.relocalised_at_s = (int(m.t_ns) - self._t_first_frame_ns) / 1e9
+        self.relocalise_pose = pose
+        log.info("relocalised in the map at %.3f s after the first frame (%d PnP inliers, %.2f px)",
+                 self.relocalised_at_s, pose.n_inliers, pose.rms_px)
+        self._start(self._first_pose(pose.T_world_body, int(m.t_ns)), relocalised=True)
+        return self._track(m)
+
+    def _height_agrees(self, pose: PnpPose, t_ns: int) -> bool:
+        """The PnP body height above the map's floor against the newest navdata altitude (a wrong match is far)."""
+        nav = [h for h in self._held if h.sensor is Sensor.NAVDATA and h.t_ns <= t_ns]
+        alt = float(nav[-1].data.altitude_m) if nav else float("nan")
+        if not np.isfinite(alt) or alt <= 0.0:
+            return True
+        z_floor = self.backend_config.floor_z_m
+        return abs(float(pose.T_world_body[2, 3]) - z_floor - alt) <= RELOCALISE_MAX_HEIGHT_ERROR_M
+
+    def _first_pose(self, T_world_body_r: np.ndarray, t_r_ns: int) -> np.ndarray:
+        """Pose at the first navdata sample: the relocalised pose moved back by the navdata integrated since."""
+        from fgslam.factors.navdata import NavdataIntegrator
+
+        nav = [h for h in self._held if h.sensor is Sensor.NAVDATA]
+        first = nav[0].data
+        integ = NavdataIntegrator(self.backend_config.navdata)
+        integ.reset(nav[0].t_ns, first.roll_rad, first.pitch_rad, first.yaw_rad)
+        for h in nav[1:]:
+            if h.t_ns > t_r_ns:
+                break
+            if h.t_ns > integ.t_last_ns:
+                d = h.data
+                integ.add(h.t_ns, d.vx_mps, d.vy_mps, d.vz_mps, d.roll_rad, d.pitch_rad, d.yaw_rad)
+        integ.extend_to(t_r_ns)
+        T0 = T_world_body_r @ inv_T(integ.delta().matrix())
+        yaw0 = float(euler_from_rot(T0[:3, :3])[2])
+        T0[:3, :3] = rot_from_euler(first.roll_rad, first.pitch_rad, yaw0)
+        return T0
+
+    def _start(self, T_world_body0: np.ndarray | None, relocalised: bool) -> None:
+        """Create the fusion (in the map's frame when relocalised) and replay the held-back measurements."""
+        cfg = self.backend_config
+        if relocalised:
+            import dataclasses
+
+            cfg = dataclasses.replace(
+                cfg, prior_position_sigma_m=max(cfg.prior_position_sigma_m, RELOCALISED_PRIOR_POSITION_SIGMA_M),
+                prior_rotation_sigma_rad=max(cfg.prior_rotation_sigma_rad, RELOCALISED_PRIOR_YAW_SIGMA_RAD))
+        assert self.camera is not None
+        self.fusion = Isam2Fusion(self.camera.K, self.T_body_cam, cfg, T_world_body0)
+        self._relocalising = False
+        held, self._held = self._held, []
+        for h in held:
+            self.fusion.process(h)
+
+    def _give_up(self) -> None:
+        log.warning("no frame relocalised in the map within %.1f s: starting without it (a new map in the frame "
+                    "of the first pose)", self.relocalise_timeout_s)
+        assert self.camera is not None and self.T_body_cam is not None
+        self.frontend = Frontend(self.camera, self.T_body_cam, self.frontend_config, target_image=self._target_image)
+        self._map_pos = {}
+        self._start(self._T_world_body0, relocalised=False)
+
+    def _announce_map_landmarks(self, fr: FrameResult) -> None:
+        """Tell the fusion the map position of each map landmark seen for the first time (its initial value)."""
+        if not self._map_pos:
+            return
+        new = [NewLandmark(j, self._map_pos[j], "map") for j in fr.obs_ids.tolist()
+               if j in self._map_pos and j not in self._map_announced]
+        if new:
+            fr.new_landmarks = [*fr.new_landmarks, *new]
+            self._map_announced.update(lm.landmark_id for lm in new)
+
+    def _anchor_map_landmarks(self, fr: FrameResult) -> None:
+        """A prior at the map's position on each map landmark the fusion has just added to its graph.
+
+        Isam2Fusion has no public hook for this yet: the prior goes into its pending factors (added with the
+        next update, kept by the batch adjustment). Without those attributes, the map only initialises them.
+        """
+        in_graph = getattr(self.fusion, "_landmarks_in_graph", None)
+        pending = getattr(self.fusion, "_pending", None)
+        if not self._map_pos or in_graph is None or pending is None or self.map_landmark_sigma_m <= 0:
+            return
+        import gtsam
+
+        from fgslam.factors.keys import L
+        from fgslam.factors.noise import robust
+
+        model = robust(gtsam.noiseModel.Isotropic.Sigma(3, self.map_landmark_sigma_m), "huber", 1.345)
+        for j in fr.obs_ids.tolist():
+            if j in self._map_pos and j not in self._map_anchored and j in in_graph:
+                pending.add(gtsam.PriorFactorPoint3(L(j), gtsam.Point3(self._map_pos[j]), model))
+                self._map_anchored.add(j)
+
+    # -- measurements ------------------------------------------------------------------------------------
     def process(self, m: Measurement) -> PoseEstimate | None:
         """Consume one measurement; returns the fused pose for navdata samples."""
+        if self._relocalising:
+            return self._hold_or_relocalise(m)
         if m.sensor is Sensor.CAMERA and isinstance(m.data, CameraFrame):
-            if self.frontend is None or m.data.image is None:
-                return None
-            pred = self.fusion.predict(m.t_ns)
-            if pred is None:
-                # no navdata yet: the map would start without a pose or a height; start it on the next frame
-                self.frames_before_navdata += 1
-                if self.frames_before_navdata == 1:
-                    log.warning("frame at t_ns=%d skipped: no navdata yet to place it", m.t_ns)
-                return None
-            try:
-                fr = self.frontend.track(m.t_ns, m.data.image, pred, None if pred is None else float(pred[2, 3]))
-            except FrontendError as exc:
-                self.frames_rejected += 1
-                log.warning("frame at t_ns=%d skipped: %s", m.t_ns, exc)
-                return None
-            self.frontend_ms.append(fr.ms)
-            self.frame_results.append(fr)
-            return self.fusion.process(Measurement(m.t_ns, Sensor.CAMERA, fr))
+            return self._track(m)
         return self.fusion.process(m)
+
+    def _track(self, m: Measurement) -> PoseEstimate | None:
+        if self.frontend is None or m.data.image is None:
+            return None
+        pred = self.fusion.predict(m.t_ns)
+        if pred is None:
+            # no navdata yet: the map would start without a pose or a height; start it on the next frame
+            self.frames_before_navdata += 1
+            if self.frames_before_navdata == 1:
+                log.warning("frame at t_ns=%d skipped: no navdata yet to place it", m.t_ns)
+            return None
+        try:
+            fr = self.frontend.track(m.t_ns, m.data.image, pred, float(pred[2, 3]))
+        except FrontendError as exc:
+            self.frames_rejected += 1
+            log.warning("frame at t_ns=%d skipped: %s", m.t_ns, exc)
+            return None
+        self.frontend_ms.append(fr.ms)
+        self.frame_results.append(fr)
+        self._announce_map_landmarks(fr)
+        out = self.fusion.process(Measurement(m.t_ns, Sensor.CAMERA, fr))
+        self._anchor_map_landmarks(fr)
+        return out
+
+    def finish(self) -> None:
+        """End of the stream: a run still relocalising starts without the map; the fusion flushes."""
+        if self._relocalising:
+            self._give_up()
+        self.fusion.finish()
 
     def stats(self) -> dict[str, Any]:
         s = self.fusion.stats()
@@ -71,22 +288,53 @@ class Estimator:
             s["frontend_ms_p95"] = float(np.percentile(self.frontend_ms, 95))
         s["frames_rejected"] = self.frames_rejected
         s["frames_before_navdata"] = self.frames_before_navdata
+        if self.prior_map is not None:
+            s["prior_map"] = self.prior_map.source
+            s["prior_map_landmarks"] = int(len(self.prior_map.landmark_ids))
+            s["relocalised"] = self.relocalised_at_s is not None
+            s["relocalised_at_s"] = self.relocalised_at_s
+            s["relocalise_attempts"] = self.relocalise_attempts
+            if self.relocalise_pose is not None:
+                s["relocalise_inliers"] = self.relocalise_pose.n_inliers
+                s["relocalise_rms_px"] = self.relocalise_pose.rms_px
+            s["map_landmarks_seen"] = len(self._map_announced)
+            s["map_landmarks_anchored"] = len(self._map_anchored)
         return s
+
+    def map_data(self, keyframes: Any, landmarks: dict[int, np.ndarray], source: str = "") -> Any:
+        """The run's map (:class:`~fgslam.io.mapformat.MapData`, see ``Isam2Fusion.map_data``) with each landmark's
+        front-end descriptor, so that a later run can relocalise in it; landmarks without one are left out."""
+        m = self.fusion.map_data(keyframes, landmarks, source=source)
+        if self.frontend is None or len(m.landmark_ids) == 0:
+            return m
+        known = self.frontend.landmarks
+        keep = np.array([int(j) in known for j in m.landmark_ids.tolist()], bool)
+        if not keep.all():
+            kept_ids = set(m.landmark_ids[keep].tolist())
+            m.landmark_ids, m.landmark_xyz_m, m.landmark_n_obs = (m.landmark_ids[keep], m.landmark_xyz_m[keep],
+                                                                  m.landmark_n_obs[keep])
+            m.observations = m.observations[np.isin(m.observations[:, 0].astype(np.int64), list(kept_ids))]
+        m.descriptors = self.frontend.landmark_descriptors(m.landmark_ids)
+        m.features = self.frontend.feature_type
+        return m
 
 
 def run_estimator(reader: Any, backend: Isam2Config | None = None, frontend: FrontendConfig | None = None,
-                  use_camera: bool = True, observer: Any = None) -> tuple[Estimator, float]:
+                  use_camera: bool = True, prior_map: Any = None, observer: Any = None) -> tuple[Estimator, float]:
     """Replay a log (any Driver with ``meta``) through an :class:`Estimator`; returns it and the wall time (s).
-    ``observer(m, estimator, pose)`` is called after every measurement (``pose``: the fused pose it gave, or None)."""
+    ``prior_map`` (MapData): relocalise in that map first (see the module docstring). ``observer(m, estimator,
+    pose)`` is called after every measurement (``pose``: the fused pose it gave, or None)."""
     meta = getattr(reader, "meta", None)
     camera = CameraModel.from_intrinsics(meta.camera) if use_camera and meta is not None and meta.camera else None
+    if prior_map is not None and camera is None:
+        raise FgslamError(f"{getattr(reader, 'path', 'the log')}: relocalising in a map needs a camera stream")
     T_body_cam = meta.T_body_cam if meta is not None else None
     target = None
     if camera is not None and getattr(meta, "scenario", "") == "moving-target":
         from fgslam.frontend.pipeline import target_image_for
 
         target = target_image_for(reader)
-    est = Estimator(camera, T_body_cam, backend, frontend, target_image=target)
+    est = Estimator(camera, T_body_cam, backend, frontend, target_image=target, prior_map=prior_map)
     t0 = time.perf_counter()
     sensors = None if camera is not None else tuple(s for s in reader.streams
                                                     if s not in (Sensor.CAMERA, Sensor.GROUND_TRUTH))
@@ -95,5 +343,5 @@ def run_estimator(reader: Any, backend: Isam2Config | None = None, frontend: Fro
         pose = est.process(m)
         if observer is not None:
             observer(m, est, pose)
-    est.fusion.finish()
+    est.finish()
     return est, time.perf_counter() - t0

@@ -59,7 +59,8 @@ def _run_vo(reader: LogReader, config: Config) -> MethodOutput:
     return MethodOutput(traj, stats)
 
 
-def _run_isam2(reader: LogReader, config: Config, fixed_lag: bool = False, observer: Any = None) -> MethodOutput:
+def _run_isam2(reader: LogReader, config: Config, fixed_lag: bool = False, observer: Any = None,
+               prior_map: Any = None) -> MethodOutput:
     import dataclasses
 
     from fgslam.backend.estimator import run_estimator
@@ -69,7 +70,7 @@ def _run_isam2(reader: LogReader, config: Config, fixed_lag: bool = False, obser
         backend = dataclasses.replace(backend, window_s=FIXED_LAG_DEFAULT_WINDOW_S)
     if not fixed_lag and backend.window_s > 0:
         backend = dataclasses.replace(backend, window_s=0.0)
-    est, wall_s = run_estimator(reader, backend, config.frontend, observer=observer)
+    est, wall_s = run_estimator(reader, backend, config.frontend, observer=observer, prior_map=prior_map)
     stats = est.stats()
     stats["method_wall_s"] = wall_s
     traj = est.fusion.trajectory()
@@ -82,7 +83,7 @@ def _run_isam2(reader: LogReader, config: Config, fixed_lag: bool = False, obser
         ba_traj, ba_points, ba_stats = est.fusion.batch_optimize()
         stats.update(ba_stats)
         extra["keyframes_ba"] = ba_traj
-        map_data = est.fusion.map_data(ba_traj, ba_points, source=str(reader.path))
+        map_data = est.map_data(ba_traj, ba_points, source=str(reader.path))
         if reader.meta.camera is not None:
             c = reader.meta.camera
             map_data.camera.update({"width": c.width, "height": c.height})
@@ -138,12 +139,20 @@ METHODS: dict[str, Callable[[LogReader, Config], MethodOutput]] = {
 
 
 def replay(log: str | Path, method: str, out: str | Path, config: Config | None = None,
-           overwrite: bool = True, observer: Any = None) -> RunResult:
+           overwrite: bool = True, observer: Any = None, prior_map: str | Path | None = None) -> RunResult:
     """Run ``method`` on the log at ``log`` and write the RUN folder ``out``; returns what was written.
 
-    ``observer(m, estimator, pose)`` sees every measurement of the isam2 / fixed-lag methods (the rerun view)."""
+    ``observer(m, estimator, pose)`` sees every measurement of the isam2 / fixed-lag methods (the rerun view).
+    ``prior_map``: a map folder (``RUN/map``) to relocalise in first (isam2 and fixed-lag only)."""
     if method not in METHODS:
         raise FgslamError(f"unknown method {method!r} (known: {', '.join(sorted(METHODS))})")
+    map_data = None
+    if prior_map is not None:
+        if method not in ("isam2", "fixed-lag"):
+            raise FgslamError(f"--map works with the isam2 and fixed-lag methods, not {method}")
+        from fgslam.io.mapformat import read_map
+
+        map_data = read_map(prior_map)
     config = config or Config()
     out_dir = Path(out)
     if out_dir.exists() and not out_dir.is_dir():
@@ -152,8 +161,8 @@ def replay(log: str | Path, method: str, out: str | Path, config: Config | None 
         raise FgslamError(f"{out_dir}: a run already exists here")
     reader = LogReader(log)
     t0 = time.perf_counter()
-    if observer is not None and method in ("isam2", "fixed-lag"):
-        result = _run_isam2(reader, config, fixed_lag=method == "fixed-lag", observer=observer)
+    if (observer is not None or map_data is not None) and method in ("isam2", "fixed-lag"):
+        result = _run_isam2(reader, config, fixed_lag=method == "fixed-lag", observer=observer, prior_map=map_data)
     else:
         result = METHODS[method](reader, config)
     wall_s = time.perf_counter() - t0

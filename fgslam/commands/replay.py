@@ -56,6 +56,10 @@ def register(app: typer.Typer) -> None:
         ] = None,
         as_json: Annotated[bool, typer.Option("--json", help="Print metrics.json instead of a table.")] = False,
         quiet: Annotated[bool, typer.Option("--quiet", "-q", help="Print nothing.")] = False,
+        prior_map: Annotated[
+            Path | None, typer.Option("--map", help="Relocalise in this saved map (a RUN/map folder) first "
+                                                    "and estimate in its frame (isam2, fixed-lag).")
+        ] = None,
         rerun: Annotated[RerunMode | None, typer.Option("--rerun", help=RERUN_HELP)] = None,
     ) -> None:
         """Run a method on a log; write RUN/trajectory.tum, RUN/metrics.json and RUN/config.yaml.
@@ -69,6 +73,8 @@ def register(app: typer.Typer) -> None:
 
           fgslam replay runs/ty2 --method vo --out runs/ty2-sift --config sift.yaml
 
+          fgslam replay runs/bf --method isam2 --map runs/ty2-isam2/map --out runs/bf-in-map
+
           fgslam replay runs/ty2 --method isam2 --out runs/ty2-isam2 --rerun save
         """
         from fgslam.backend.run import replay as run_replay
@@ -76,13 +82,14 @@ def register(app: typer.Typer) -> None:
 
         cfg = load_config(config)
         if rerun is None:
-            res = run_replay(log, method, out, cfg)
+            res = run_replay(log, method, out, cfg, prior_map=prior_map)
         else:
             from fgslam.viz.rerun_view import LIVE_METHODS, log_replay, open_view, serve_until_interrupted
 
             view = open_view(rerun.value, out)
             try:
-                res = run_replay(log, method, out, cfg, observer=view.observe if method in LIVE_METHODS else None)
+                res = run_replay(log, method, out, cfg, prior_map=prior_map,
+                                 observer=view.observe if method in LIVE_METHODS else None)
                 log_replay(view, log, method, res.trajectory)
             finally:
                 view.close()

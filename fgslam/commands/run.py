@@ -37,6 +37,8 @@ def register(app: typer.Typer) -> None:
         quiet: Annotated[bool, typer.Option("--quiet", "-q", help="No status line, no summary.")] = False,
         rerun: Annotated[str | None, typer.Option("--rerun", help="Live rerun view: save (RUN/recording.rrd), "
                                                   "spawn (start a viewer), serve (gRPC + web viewer).")] = None,
+        prior_map: Annotated[Path | None, typer.Option("--map", help="Relocalise in this saved map (a RUN/map "
+                                                       "folder) first and estimate in its frame.")] = None,
     ) -> None:
         """Run the estimator online: record RUN/log, fuse, send poses back, write the RUN folder at the end.
 
@@ -54,6 +56,8 @@ def register(app: typer.Typer) -> None:
           fgslam run --driver mavlink --connection udpin:0.0.0.0:14550 --out runs/px4
 
           fgslam run --driver log --path runs/ty2 --speed 1 --out runs/ty2-online
+
+          fgslam run --driver log --path runs/bf --map runs/ty2-online/map --out runs/bf-in-map
         """
         from fgslam.commands.ardrone import parse_driver_options
         from fgslam.config import Config, load_config
@@ -78,8 +82,13 @@ def register(app: typer.Typer) -> None:
             if cam_meta.camera is None:
                 raise FgslamError(f"{camera_from}: the log has no camera")
             camera, T_body_cam = cam_meta.camera, cam_meta.T_body_cam
+        map_data = None
+        if prior_map is not None:
+            from fgslam.io.mapformat import read_map
+
+            map_data = read_map(prior_map)
         pipeline = Pipeline(drv, cfg, out, camera=camera, T_body_cam=T_body_cam, status=status, replay_speed=speed,
-                            overwrite=overwrite, max_idle_s=max_idle)
+                            overwrite=overwrite, max_idle_s=max_idle, prior_map=map_data)
         view = None
         if rerun is not None:  # the live view is one more sink (fgslam.viz.rerun_view)
             from fgslam.viz.rerun_view import open_view
@@ -101,7 +110,7 @@ def register(app: typer.Typer) -> None:
         if not quiet:
             keys = ("end_reason", "wall_s", "outputs", "output_rate_hz", "frames_received", "frames_processed",
                     "frames_dropped", "latency_ms_p50", "latency_ms_p95", "keyframes", "landmarks",
-                    "ate_rmse_m", "ate_rmse_se3_m")
+                    "ate_rmse_m", "ate_rmse_se3_m", "relocalised_at_s")
             typer.echo(json.dumps({k: metrics[k] for k in keys if k in metrics}, indent=2))
         if view is not None:
             from fgslam.viz.rerun_view import serve_until_interrupted

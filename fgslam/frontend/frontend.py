@@ -184,6 +184,50 @@ class Frontend:
         """Every keyframe so far (oldest first)."""
         return list(self._keyframes)
 
+    @property
+    def feature_type(self) -> str:
+        """``orb`` or ``sift``: the type of the landmarks' descriptors."""
+        return self.config.features
+
+    def landmark_descriptors(self, ids: np.ndarray) -> np.ndarray:
+        """The descriptor of each landmark of ``ids`` (rows in that order; an unknown id raises KeyError)."""
+        rows = [self._landmarks[int(i)].descriptor for i in np.asarray(ids).tolist()]
+        return np.stack(rows) if rows else self._desc[:0].copy()
+
+    def seed_map(self, ids: np.ndarray, positions_m: np.ndarray, descriptors: np.ndarray) -> None:
+        """Start from a prior map (a saved run's landmarks): each landmark keeps its id, world position (never
+        refined here) and descriptor; new landmarks get ids above the map's. Before any frame only."""
+        ids = np.asarray(ids, dtype=np.int64).reshape(-1)
+        pos = np.asarray(positions_m, dtype=float).reshape(-1, 3)
+        desc = np.asarray(descriptors)
+        if self._frames or self._landmarks:
+            raise FrontendError("seed_map: the front-end has already started")
+        if len(pos) != len(ids) or len(desc) != len(ids) or desc.ndim != 2 or desc.shape[1] != self._desc.shape[1]:
+            raise FrontendError(f"seed_map: {len(ids)} ids need {len(ids)} positions and {self._desc.shape[1]}-long "
+                                f"{self.config.features} descriptors, got {pos.shape} and {desc.shape}")
+        for j, p, d in zip(ids.tolist(), pos, desc, strict=True):
+            self._landmarks[j] = _Landmark(p.copy(), d.astype(self._desc_dtype), "map", [], [])
+        self._next_id = int(ids.max()) + 1 if len(ids) else 0
+
+    def drop_tracks(self) -> None:
+        """Forget every active track (e.g. after a relocalisation the caller rejects)."""
+        self._keep(np.zeros(len(self._ids), bool))
+
+    def relocalise_in_map(self, t_ns: int, image: np.ndarray, min_inliers: int) -> PnpPose | None:
+        """Match a frame's fresh features against every landmark (descriptors), then PnP-RANSAC: the camera pose
+        in the map's frame, or None (fewer than ``min_inliers`` inliers). On success the inliers become tracks
+        (with their landmark ids) for the next :meth:`track` call, which should be given the same image."""
+        gray = self._check_image(image)
+        self._frames += 1
+        if float(gray.std()) < _BLANK_STD_DN or not self._landmarks:
+            return None
+        feats = self.extractor.detect(gray, 2 * self.config.max_features)
+        pose = self._relocalise(feats, None)
+        if pose is not None and pose.n_inliers < min_inliers:
+            self.drop_tracks()
+            return None
+        return pose
+
     def track(self, t_ns: int, image: np.ndarray, T_world_body_pred: np.ndarray | None = None,
               altitude_m: float | None = None) -> FrameResult:
         """Process one image (8-bit gray or BGR of the camera's size) captured at ``t_ns``.
