@@ -6,7 +6,7 @@ at the time ``--time`` (default: the end):
 - a top view (x-y): the fused, navdata-only and visual paths logged up to then, the recorded trajectories
   (ground truth, compare methods), the landmarks, the keyframe camera frusta (footprint of the image plane) and
   the latest position covariance (3-sigma ellipse, its x-y projection);
-- the camera image with the tracks, as logged (``world/camera/image``);
+- the camera image with the tracks and their motion and the target outline, as logged (``world/camera/*``);
 - y(t) of every path (the thesis's translation axis), with the chosen instant marked.
 
     python benchmarks/render_rrd_snapshot.py RUN/recording.rrd --out snapshot.png [--time 4.0] [--json]
@@ -89,6 +89,24 @@ def snapshot(rows: Rows, t_ns: int) -> dict[str, Any]:
     image = None
     if blob:
         image = cv2.imdecode(np.asarray(blob[0], dtype=np.uint8), cv2.IMREAD_COLOR)
+    # the tracks logged with that image (points and their motion), and the target outline when shown
+    t_img_ns = t_img if t_img is not None else t_ns
+    tracks = None
+    t_tr, uv = _latest(rows.get("/world/camera/tracks", []), t_img_ns, "Points2D:positions")
+    if uv is not None and t_tr == t_img:
+        colours = _latest(rows.get("/world/camera/tracks", []), t_img_ns, "Points2D:colors")[1]
+        tracks = {"uv": np.asarray(uv, dtype=float).reshape(-1, 2),
+                  "colours": [_rgb(c) for c in colours] if colours and len(colours) == len(uv) else None}
+        t_m, origins = _latest(rows.get("/world/camera/motion", []), t_img_ns, "Arrows2D:origins")
+        vectors = _latest(rows.get("/world/camera/motion", []), t_img_ns, "Arrows2D:vectors")[1]
+        if t_m == t_img and origins:
+            tracks["motion"] = (np.asarray(origins, dtype=float), np.asarray(vectors, dtype=float))
+    target = None
+    rs = rows.get("/world/camera/target", [])
+    if rs:
+        last = [r for r in rs if r[0] is not None and r[0] <= t_img_ns]
+        if last and "LineStrips2D:strips" in last[-1][1]:
+            target = np.asarray(last[-1][1]["LineStrips2D:strips"][0], dtype=float)
     series: dict[str, tuple[np.ndarray, np.ndarray]] = {}
     for entity, rs in rows.items():
         if entity.startswith("/plots/y/"):
@@ -97,6 +115,7 @@ def snapshot(rows: Rows, t_ns: int) -> dict[str, Any]:
             series[entity.split("/")[-1]] = (ts, ys)
     return {"paths": paths, "landmarks": None if landmarks is None else np.asarray(landmarks, dtype=float),
             "keyframes": keyframes, "K": K, "covariance": cov, "image": image, "image_t_ns": t_img,
+            "tracks": tracks, "target": target,
             "series": series}
 
 
@@ -158,8 +177,21 @@ def render(snap: dict[str, Any], t_ns: int, out: Path, title: str = "") -> None:
     axi = fig.add_subplot(gs[0, 1])
     if snap["image"] is not None:
         axi.imshow(snap["image"][:, :, ::-1])
-        axi.set_title(f"world/camera/image (t = {snap['image_t_ns'] / 1e9:.2f} s): tracks green = landmarks, "
-                      "yellow = not yet mapped", fontsize=9)
+        tr = snap["tracks"]
+        n_tracks = 0
+        if tr is not None:
+            n_tracks = len(tr["uv"])
+            if "motion" in tr:
+                o, v = tr["motion"]
+                axi.quiver(o[:, 0], o[:, 1], v[:, 0], v[:, 1], angles="xy", scale_units="xy", scale=1.0,
+                           color=(0.0, 0.47, 1.0), width=0.002)
+            axi.scatter(tr["uv"][:, 0], tr["uv"][:, 1], s=6, c=tr["colours"] or "lime")
+        if snap["target"] is not None:
+            axi.plot(snap["target"][:, 0], snap["target"][:, 1], "-", color="m", lw=2)
+        axi.set_xlim(0, snap["image"].shape[1])
+        axi.set_ylim(snap["image"].shape[0], 0)
+        axi.set_title(f"world/camera (t = {snap['image_t_ns'] / 1e9:.2f} s): {n_tracks} tracks, green = landmarks, "
+                      "yellow = not yet mapped, blue = motion since the previous frame", fontsize=9)
     else:
         axi.text(0.5, 0.5, "no image logged", ha="center")
     axi.axis("off")
@@ -207,7 +239,9 @@ def main(argv: list[str] | None = None) -> int:
                "paths": {n: len(d["xyz"]) for n, d in snap["paths"].items()},
                "landmarks": 0 if snap["landmarks"] is None else len(snap["landmarks"]),
                "keyframes": len(snap["keyframes"]), "covariance": snap["covariance"] is not None,
-               "image": None if snap["image"] is None else list(snap["image"].shape)}
+               "image": None if snap["image"] is None else list(snap["image"].shape),
+               "tracks": 0 if snap["tracks"] is None else len(snap["tracks"]["uv"]),
+               "target": snap["target"] is not None}
     print(json.dumps(summary, indent=2) if a.json else f"wrote {out}: {summary}")
     return 0
 

@@ -69,6 +69,9 @@ def test_live_view_writes_a_readable_recording(live: dict[str, Any]) -> None:
     assert summary["/world/camera"]["rows"] >= frames  # one camera pose per frame (+ the static pinhole)
     assert summary["/world/camera/image"]["rows"] == (frames + 1) // 2  # every 2nd frame's image
     assert summary["/plots/frontend/tracks"]["rows"] == frames
+    assert summary["/world/camera/tracks"]["rows"] == summary["/world/camera/motion"]["rows"] == frames
+    _, tr = rows["/world/camera/tracks"][-1]
+    assert len(tr["Points2D:positions"]) == len(est.frame_results[-1].track_ids)
     t_all = [t for rs in rows.values() for t, _ in rs if t is not None]
     assert 0 <= min(t_all) and max(t_all) <= T_END_NS  # the measurement-time timeline, ns
     # the image is the frame with its tracks drawn (a 640x360 JPEG)

@@ -4,8 +4,11 @@
 seconds):
 
 - ``world/camera``: the camera at each frame (fused pose at capture x ``T_body_cam``, a ``Pinhole``) with
-  ``world/camera/image`` = the frame with the front-end's tracks, target outline and tracking state drawn by
-  :func:`fgslam.frontend.overlay.draw_tracks` (JPEG);
+  ``world/camera/image`` (JPEG, every ``image_every``-th frame), ``world/camera/tracks`` (the front-end's
+  tracks, green = landmarks, yellow = not yet mapped, raw pixels), ``world/camera/motion`` (each track's motion
+  since the previous frame) and ``world/camera/target`` (the moving target's outline when detected); with
+  ``overlay=True`` the image has them drawn in by :func:`fgslam.frontend.overlay.draw_tracks` instead;
+  ``log/tracking``: the tracking state when it changes;
 - ``world/body``: the fused pose; ``world/fused/path/<k>``, ``world/navdata/path/<k>``: the fused path and the
   navdata-only dead reckoning, in segments of ``path_segment_s`` (each segment logged once, so the recording
   grows linearly); ``world/visual/<k>``: the front-end's PnP body positions;
@@ -155,11 +158,14 @@ def covariance_ellipsoid(R_world_body: np.ndarray, cov6: np.ndarray, n_sigma: fl
 class RerunView:
     """A rerun recording of a run (see the module docstring). ``mode`` is ``save`` (``path`` required),
     ``spawn`` or ``serve``; ``image_every`` logs every n-th frame's image (the tracks and poses of every frame
-    are logged); ``jpeg_quality`` of the logged images."""
+    are logged); ``jpeg_quality`` of the logged images; ``overlay`` draws the tracks into the image
+    (:func:`~fgslam.frontend.overlay.draw_tracks`, about 10 ms a frame) instead of logging them as points.
+    The covariance costs one iSAM2 marginal (tens of ms), hence ``covariance_every_s``."""
 
     def __init__(self, mode: str, path: str | Path | None = None, *, application_id: str = "fgslam",
-                 image_every: int = 2, jpeg_quality: int = 75, landmarks_every_s: float = 1.0,
-                 covariance_every_s: float = 1.0, path_segment_s: float = 0.5, pose_every_s: float = 1 / 30,
+                 image_every: int = 2, jpeg_quality: int = 75, overlay: bool = False,
+                 landmarks_every_s: float = 1.0, covariance_every_s: float = 2.0, path_segment_s: float = 0.5,
+                 pose_every_s: float = 1 / 30,
                  grpc_port: int | None = None, web: bool = True) -> None:
         if mode not in MODES:
             raise ViewerError(f"unknown rerun mode {mode!r} (known: {', '.join(MODES)})")
@@ -171,6 +177,7 @@ class RerunView:
         self.url: str | None = None
         self.image_every = image_every
         self.jpeg_quality = int(jpeg_quality)
+        self.overlay = overlay
         self.landmarks_every_ns = int(landmarks_every_s * 1e9)
         self.covariance_every_ns = int(covariance_every_s * 1e9)
         self.pose_every_ns = int(pose_every_s * 1e9)
@@ -182,7 +189,10 @@ class RerunView:
         self._visual = _Path("visual", COLOURS["visual"], path_segment_s, "world/visual")
         self._dead_reckoning = _NavdataDeadReckoning()
         self._camera_logged = False
-        self._previous_tracks: dict[int, np.ndarray] = {}
+        self._prev_ids = np.zeros(0, dtype=np.int64)
+        self._prev_uv = np.zeros((0, 2), dtype=np.float32)
+        self._target_shown = False
+        self._state: Any = None
         self._frames_seen = 0
         self._last_frame_t: int | None = None
         self._last_pose_t: int | None = None
@@ -194,6 +204,7 @@ class RerunView:
         # cost of the view itself (wall time inside its calls)
         self.frame_ms: list[float] = []
         self.total_s = 0.0
+        self.cpu_s = 0.0  # CPU time of the calling thread (not inflated by other processes on a loaded machine)
         self.calls = 0
 
     # -- sinks -------------------------------------------------------------------------------------------
@@ -229,20 +240,20 @@ class RerunView:
     # -- the live part -----------------------------------------------------------------------------------
     def write(self, pose: PoseEstimate) -> None:
         """A fused pose (one per navdata sample): the path, and the body transform at ``pose_every_s``."""
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.thread_time()
         T = np.asarray(pose.T_world_body, dtype=float)
         self._fused.add(self, pose.t_ns, T[:3, 3])
         if self._last_pose_t is None or pose.t_ns - self._last_pose_t >= self.pose_every_ns:
             self._last_pose_t = pose.t_ns
             self.rec.set_time(TIMELINE, duration=_ns(pose.t_ns))
             self.rec.log("world/body", self.rr.Transform3D(translation=T[:3, 3], mat3x3=T[:3, :3]))
-        self._spent(t0)
+        self._spent(t0, c0)
 
     def on_measurement(self, m: Measurement, pose: PoseEstimate | None, estimator: Any) -> None:
         """The pipeline's hook, after ``estimator.process(m)``: navdata feeds the navdata-only path; a camera
         frame the front-end processed logs the image, tracks, visual pose, and at keyframes the frustum,
         landmarks and covariance."""
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.thread_time()
         if m.sensor is Sensor.NAVDATA:
             p = self._dead_reckoning.add(m.t_ns, m.data)
             if p is not None:
@@ -253,7 +264,7 @@ class RerunView:
                 self._last_frame_t = m.t_ns
                 self._on_frame(m, results[-1], estimator)
                 self.frame_ms.append(1e3 * (time.perf_counter() - t0))
-        self._spent(t0)
+        self._spent(t0, c0)
 
     def observe(self, m: Measurement, estimator: Any, pose: PoseEstimate | None) -> None:
         """``run_estimator``'s observer: :meth:`on_measurement` and, for a fused pose, :meth:`write`."""
@@ -261,15 +272,53 @@ class RerunView:
         if pose is not None:
             self.write(pose)
 
-    def _spent(self, t0: float) -> None:
+    def _spent(self, t0: float, c0: float) -> None:
         self.total_s += time.perf_counter() - t0
+        self.cpu_s += time.thread_time() - c0
         self.calls += 1
 
-    def _on_frame(self, m: Measurement, fr: Any, estimator: Any) -> None:
+    def _log_image(self, image: np.ndarray, fr: Any) -> None:
+        """The frame as a JPEG: raw (the tracks are logged as points over it) or, with ``overlay``, with the
+        tracks, target and state drawn in by :func:`fgslam.frontend.overlay.draw_tracks`."""
         import cv2
 
-        from fgslam.frontend.overlay import draw_tracks
+        if self.overlay:
+            from fgslam.frontend.overlay import draw_tracks
 
+            prev = {int(i): uv for i, uv in zip(self._prev_ids, self._prev_uv, strict=True)}
+            image = draw_tracks(image, fr, prev)
+        ok, jpg = cv2.imencode(".jpg", image, [cv2.IMWRITE_JPEG_QUALITY, self.jpeg_quality])
+        if ok:  # a numpy buffer: rerun copies it ~100x faster than bytes
+            self.rec.log("world/camera/image", self.rr.EncodedImage(contents=jpg.reshape(-1), media_type="image/jpeg"))
+
+    def _log_tracks(self, fr: Any) -> None:
+        """Every frame: the tracks as points (green: landmarks, yellow: not yet mapped), their motion since the
+        previous frame, the target outline (cleared when it is lost) and the tracking state when it changes."""
+        rr, rec = self.rr, self.rec
+        ids = np.asarray(fr.track_ids, dtype=np.int64)
+        uv = np.asarray(fr.tracks_uv_px, dtype=np.float32).reshape(-1, 2)
+        if not self.overlay:
+            mapped = np.isin(ids, np.asarray(fr.obs_ids, dtype=np.int64))
+            colours = np.where(mapped[:, None], np.array([[0, 220, 0]], np.uint8), np.array([[220, 220, 0]], np.uint8))
+            rec.log("world/camera/tracks", rr.Points2D(uv, colors=colours, radii=2.0))
+            _, i_now, i_prev = np.intersect1d(ids, self._prev_ids, assume_unique=True, return_indices=True)
+            origins = self._prev_uv[i_prev]
+            rec.log("world/camera/motion", rr.Arrows2D(origins=origins, vectors=uv[i_now] - origins,
+                                                       colors=[(0, 120, 255)], radii=0.8))
+            if fr.target is not None:
+                c = np.asarray(fr.target.corners_px, dtype=np.float32)
+                rec.log("world/camera/target", rr.LineStrips2D([np.vstack([c, c[:1]])], colors=[(255, 0, 255)],
+                                                               radii=1.5))
+                self._target_shown = True
+            elif self._target_shown:
+                rec.log("world/camera/target", rr.Clear(recursive=False))
+                self._target_shown = False
+        self._prev_ids, self._prev_uv = ids, uv
+        if fr.state != self._state:
+            self._state = fr.state
+            rec.log("log/tracking", rr.TextLog(f"tracking {fr.state.value}"))
+
+    def _on_frame(self, m: Measurement, fr: Any, estimator: Any) -> None:
         rr, rec = self.rr, self.rec
         fusion = estimator.fusion
         T_bc = np.asarray(fusion.T_body_cam, dtype=float)
@@ -288,15 +337,9 @@ class RerunView:
             rec.log("world/camera", rr.Transform3D(translation=T_wc[:3, 3], mat3x3=T_wc[:3, :3]))
         image = getattr(m.data, "image", None)
         if image is not None and self._frames_seen % self.image_every == 0:
-            overlay = draw_tracks(image, fr, self._previous_tracks)
-            ok, jpg = cv2.imencode(".jpg", overlay, [cv2.IMWRITE_JPEG_QUALITY, self.jpeg_quality])
-            if ok:
-                rec.log("world/camera/image", rr.EncodedImage(contents=jpg.tobytes(), media_type="image/jpeg"))
-        self._previous_tracks = {int(i): uv for i, uv in zip(fr.track_ids, fr.tracks_uv_px, strict=True)}
+            self._log_image(image, fr)
+        self._log_tracks(fr)
         self._frames_seen += 1
-        if fr.target is not None:
-            c = np.asarray(fr.target.corners_px, dtype=np.float32)
-            rec.log("world/camera/target", rr.LineStrips2D([np.vstack([c, c[:1]])], colors=[(255, 0, 255)]))
         rec.log("plots/frontend/tracks", rr.Scalars(float(len(fr.track_ids))))
         rec.log("plots/frontend/observations", rr.Scalars(float(len(fr.obs_ids))))
         if fr.pose is not None:
@@ -375,6 +418,7 @@ class RerunView:
         frames = len(self.frame_ms)
         return {"view_frames": frames, "view_wall_s": self.total_s, "view_calls": self.calls,
                 "view_ms_per_frame": 1e3 * self.total_s / frames if frames else None,
+                "view_cpu_ms_per_frame": 1e3 * self.cpu_s / frames if frames else None,
                 "view_frame_call_ms_p50": float(np.percentile(self.frame_ms, 50)) if frames else None,
                 "view_frame_call_ms_p95": float(np.percentile(self.frame_ms, 95)) if frames else None}
 
