@@ -187,6 +187,7 @@ def test_second_flight_relocalises_in_the_map_frame(flights: dict[str, Path]) ->
     assert metrics["relocalise_inliers"] >= 25 and metrics["map_landmarks_anchored"] > 20
     with_map = _unaligned_ate_m(read_trajectory(out / "trajectory.tum"), flights["second"])
     assert with_map < 0.03, with_map
+    assert metrics["ate_rmse_unaligned_m"] == pytest.approx(with_map, rel=1e-3)
     # the new run's map holds the old landmarks (same ids) plus new ones, with descriptors: reloadable again
     m2 = read_map(out / "map")
     old = set(read_map(flights["map"]).landmark_ids.tolist())

@@ -172,6 +172,10 @@ def replay(log: str | Path, method: str, out: str | Path, config: Config | None 
         from fgslam.eval.metrics import trajectory_metrics
 
         metrics.update(trajectory_metrics(result.trajectory, gt))
+        if map_data is not None:  # in the map's frame: scored as it is, no anchoring, no alignment
+            from fgslam.eval.metrics import ape_statistics, associate
+
+            metrics["ate_rmse_unaligned_m"] = ape_statistics(*associate(result.trajectory, gt), "none")["rmse"]
         for name, traj in result.extra.items():
             if len(traj) > 1:
                 metrics[name] = trajectory_metrics(traj, gt)
