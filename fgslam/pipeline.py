@@ -657,6 +657,8 @@ class Pipeline:
     def _status_line(self, elapsed_s: float) -> str:
         est = self.estimator
         state = est.frame_results[-1].state.value if est is not None and est.frame_results else "no frames"
+        if est is not None and est.relocalising:
+            state = f"relocalising in the map ({est.relocalise_attempts} frames tried)"
         kf = len(est.fusion.states) if est is not None else 0
         rate = self._output_rate_hz()
         c = self.counts
