@@ -18,7 +18,8 @@ landmarks keep their ids: when the fusion adds one to its graph it is initialise
 a (Huber) prior there of ``map_landmark_sigma_m``, so the map holds the run in its frame. ``stats()`` reports
 ``relocalised_at_s`` (time of the relocalised frame since the first frame). If no frame relocalises within
 ``relocalise_timeout_s`` of the first measurement, the run starts without the map (a fresh map in the frame of
-its first pose), with a warning, and ``relocalised_at_s`` is None.
+its first pose), with a warning, and ``relocalised_at_s`` is None; a stream that ends first is fused without
+vision (its frames were all spent on relocalisation attempts).
 """
 
 from __future__ import annotations
@@ -204,9 +205,13 @@ class Estimator:
         for h in held:
             self.fusion.process(h)
 
-    def _give_up(self) -> None:
-        log.warning("no frame relocalised in the map within %.1f s: starting without it (a new map in the frame "
-                    "of the first pose)", self.relocalise_timeout_s)
+    def _give_up(self, at_end: bool = False) -> None:
+        if at_end:
+            log.warning("no frame relocalised in the map by the end of the stream: the held-back sensors are fused "
+                        "without it (no vision, in the frame of the first pose)")
+        else:
+            log.warning("no frame relocalised in the map within %.1f s: starting without it (a new map in the "
+                        "frame of the first pose)", self.relocalise_timeout_s)
         assert self.camera is not None and self.T_body_cam is not None
         self.frontend = Frontend(self.camera, self.T_body_cam, self.frontend_config, target_image=self._target_image)
         self._map_pos = {}
@@ -278,7 +283,7 @@ class Estimator:
     def finish(self) -> None:
         """End of the stream: a run still relocalising starts without the map; the fusion flushes."""
         if self._relocalising:
-            self._give_up()
+            self._give_up(at_end=True)
         self.fusion.finish()
 
     def stats(self) -> dict[str, Any]:
