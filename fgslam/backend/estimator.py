@@ -83,6 +83,7 @@ class Estimator:
         self.relocalised_at_s: float | None = None
         self.relocalise_pose: PnpPose | None = None
         self.relocalise_attempts = 0
+        self.relocalise_ms: list[float] = []
         self._relocalising = prior_map is not None
         self._held: list[Measurement] = []
         self._t_first_ns: int | None = None
@@ -139,12 +140,15 @@ class Estimator:
             self.frames_before_navdata += 1
             return None
         self.relocalise_attempts += 1
+        t0 = time.perf_counter()
         try:
             pose = self.frontend.relocalise_in_map(m.t_ns, m.data.image, self.relocalise_min_inliers)
         except FrontendError as exc:
             self.frames_rejected += 1
             log.warning("frame at t_ns=%d skipped: %s", m.t_ns, exc)
             return None
+        finally:
+            self.relocalise_ms.append(1e3 * (time.perf_counter() - t0))
         if pose is not None and not self._height_agrees(pose, m.t_ns):
             self.frontend.drop_tracks()
             pose = None
@@ -299,6 +303,8 @@ class Estimator:
             s["relocalised"] = self.relocalised_at_s is not None
             s["relocalised_at_s"] = self.relocalised_at_s
             s["relocalise_attempts"] = self.relocalise_attempts
+            if self.relocalise_ms:
+                s["relocalise_ms_p50"] = float(np.percentile(self.relocalise_ms, 50))
             if self.relocalise_pose is not None:
                 s["relocalise_inliers"] = self.relocalise_pose.n_inliers
                 s["relocalise_rms_px"] = self.relocalise_pose.rms_px
