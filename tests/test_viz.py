@@ -189,3 +189,22 @@ def test_view_errors_are_typed_one_liners(tmp_path: Path) -> None:
         read_recording(not_rrd)
     res = CliRunner().invoke(app, ["compare", str(tmp_path), "--out", str(tmp_path / "c"), "--rerun", "show"])
     assert res.exit_code != 0
+
+
+def test_spawn_without_a_display_is_a_typed_error(monkeypatch: pytest.MonkeyPatch) -> None:
+    monkeypatch.delenv("DISPLAY", raising=False)
+    monkeypatch.delenv("WAYLAND_DISPLAY", raising=False)
+    monkeypatch.setattr("sys.platform", "linux")
+    with pytest.raises(ViewerError, match="no display"):
+        RerunView("spawn")
+
+
+def test_serve_gives_a_url() -> None:
+    import socket
+
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    view = RerunView("serve", grpc_port=port, web=False)
+    assert view.url is not None and f":{port}/proxy" in view.url
+    view.close()

@@ -31,6 +31,8 @@ rerun is imported when a view is created, never at module import.
 from __future__ import annotations
 
 import math
+import os
+import sys
 import time
 from pathlib import Path
 from typing import Any
@@ -225,8 +227,12 @@ class RerunView:
                 import shutil
 
                 if shutil.which("rerun") is None:
-                    raise ViewerError("rerun --spawn: no 'rerun' viewer executable on PATH "
+                    raise ViewerError("rerun spawn: no 'rerun' viewer executable on PATH "
                                       "(pip install rerun-sdk, or use --rerun save)")
+                if sys.platform.startswith("linux") and not (os.environ.get("DISPLAY")
+                                                             or os.environ.get("WAYLAND_DISPLAY")):
+                    raise ViewerError("rerun spawn: no display (DISPLAY / WAYLAND_DISPLAY unset) for the viewer; "
+                                      "use --rerun save (then 'rerun RUN/recording.rrd') or --rerun serve")
                 self.rec.spawn()
             else:
                 self.url = self.rec.serve_grpc(grpc_port=grpc_port) if grpc_port else self.rec.serve_grpc()
@@ -486,29 +492,54 @@ def log_compare(view: RerunView, trajectories: dict[str, Trajectory], ground_tru
 
 def serve_until_interrupted(view: RerunView, say: Any = print) -> None:
     """Keep a ``serve`` view's server alive until Ctrl-C (its data lives in this process)."""
+    import signal
+    import threading
+
     if view.mode != "serve":
         return
-    say(f"rerun: serving at {view.url} (open it with: rerun --connect {view.url}); Ctrl-C to stop")
+    say(f"rerun: serving at {view.url} (open it with: rerun --connect {view.url}); Ctrl-C or SIGTERM to stop")
+    stop = threading.Event()
+    previous = None
+    if threading.current_thread() is threading.main_thread():
+        previous = signal.signal(signal.SIGTERM, lambda signum, frame: stop.set())
     try:
-        while True:
-            time.sleep(0.5)
+        while not stop.wait(0.5):
+            pass
     except KeyboardInterrupt:
-        say("rerun: stopped serving")
+        pass
+    finally:
+        if previous is not None:
+            signal.signal(signal.SIGTERM, previous)
+    say("rerun: stopped serving")
+
+
+def _chunks(p: Path) -> Any:
+    """The chunks of an ``.rrd``; one without a footer (a stream cut off, e.g. saved from a server) is scanned."""
+    import warnings
+
+    from rerun.chunk import RrdReader
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        reader = RrdReader(p)
+        try:
+            return reader.store().stream()
+        except RuntimeError as exc:
+            if "footer" not in str(exc):
+                raise
+            return reader.stream().collect().stream()
 
 
 def read_recording(path: str | Path) -> dict[str, dict[str, Any]]:
     """What an ``.rrd`` holds, read back with rerun's chunk reader: ``{entity: {"rows": n, "static": bool,
     "columns": [...], "timelines": [...]}}``; :class:`ViewerError` if it is not a readable recording."""
     _import_rerun()
-    from rerun.chunk import RrdReader
-
     p = Path(path)
     if not p.is_file():
         raise ViewerError(f"{p}: no such recording")
     try:
-        store = RrdReader(p).store()
         out: dict[str, dict[str, Any]] = {}
-        for ch in store.stream():
+        for ch in _chunks(p):
             e = out.setdefault(str(ch.entity_path), {"rows": 0, "static": True, "columns": set(), "timelines": set()})
             e["rows"] += int(ch.num_rows)
             e["static"] = e["static"] and bool(ch.is_static)
@@ -527,14 +558,13 @@ def recording_rows(path: str | Path, prefix: str = "") -> dict[str, list[tuple[i
     for static data, {component: python value}), ...]}`` in time order (components as ``Archetype:field``)."""
     _import_rerun()
     import pyarrow as pa
-    from rerun.chunk import RrdReader
 
     p = Path(path)
     if not p.is_file():
         raise ViewerError(f"{p}: no such recording")
     out: dict[str, list[tuple[int | None, dict[str, Any]]]] = {}
     try:
-        for ch in RrdReader(p).store().stream():
+        for ch in _chunks(p):
             entity = str(ch.entity_path)
             if not entity.startswith(prefix):
                 continue
