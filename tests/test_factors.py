@@ -177,3 +177,136 @@ def test_imu_preintegration_predicts_a_simulated_flight():
     e_true = f.error(v)
     v.update(X(1), Tj.compose(gtsam.Pose3(gtsam.Rot3(), np.array([0.1, 0.0, 0.0]))))
     assert e_true < 20.0 and f.error(v) > 100 * e_true  # zero-order-hold discretisation only, vs a 10 cm error
+
+
+def _retract(values: gtsam.Values, key: int, delta: np.ndarray) -> gtsam.Values:
+    """``values`` with ``key`` moved by ``delta`` in its tangent space (Pose3, Vector3 or ConstantBias)."""
+    out = gtsam.Values(values)
+    sym = gtsam.Symbol(key).chr()
+    if sym == ord("x"):
+        out.update(key, values.atPose3(key).retract(delta))
+    elif sym == ord("b"):
+        b = values.atConstantBias(key)
+        out.update(key, gtsam.imuBias.ConstantBias(b.accelerometer() + delta[:3], b.gyroscope() + delta[3:]))
+    else:
+        out.update(key, values.atVector(key) + delta)
+    return out
+
+
+def _dims(values: gtsam.Values, key: int) -> int:
+    return {ord("x"): 6, ord("b"): 6}.get(gtsam.Symbol(key).chr(), 3)
+
+
+def numerical_jacobian_any(factor: gtsam.NonlinearFactor, values: gtsam.Values, eps: float = 1e-6) -> np.ndarray:
+    """Central differences of the whitened error over every key (Pose3, Vector3, ConstantBias)."""
+    cols = []
+    for key in factor.keys():
+        for d in range(_dims(values, key)):
+            delta = np.zeros(_dims(values, key))
+            delta[d] = eps
+            cols.append((factor.whitenedError(_retract(values, key, delta))
+                         - factor.whitenedError(_retract(values, key, -delta))) / (2 * eps))
+    return np.column_stack(cols)
+
+
+def _imu_problem(seed: int = 5):
+    from fgslam.factors.imu import imu_factor, preintegrate, preintegration_params
+    from fgslam.factors.keys import B, V
+
+    rng = np.random.default_rng(seed)
+    t = np.arange(0, 41) * 5_000_000
+    imu = np.column_stack([rng.normal(0, 0.3, (41, 3)), rng.normal(0, 1.0, (41, 3)) + [0, 0, 9.81]])
+    bias = gtsam.imuBias.ConstantBias(rng.normal(0, 0.05, 3), rng.normal(0, 0.002, 3))
+    pim = preintegrate(t, imu, 0, int(t[-1]), preintegration_params(), bias)
+    Ti = random_pose(rng)
+    vi = rng.normal(0, 0.5, 3)
+    pred = pim.predict(gtsam.NavState(Ti, vi), bias)
+    f = imu_factor(pim, X(0), V(0), X(1), V(1), B(0), B(1))
+    v = gtsam.Values()
+    v.insert(X(0), Ti)
+    v.insert(V(0), vi)
+    v.insert(X(1), pred.pose())
+    v.insert(V(1), np.asarray(pred.velocity()))
+    v.insert(B(0), bias)
+    v.insert(B(1), bias)
+    return f, v, rng
+
+
+def test_combined_imu_factor_zero_at_prediction_and_jacobians():
+    from fgslam.factors.keys import B, V
+
+    f, v, rng = _imu_problem()
+    assert f.error(v) == pytest.approx(0.0, abs=1e-9)
+    # away from the prediction (pose, velocity and bias of state j moved), analytic = numerical Jacobians
+    off = _retract(_retract(_retract(v, X(1), rng.normal(0, 0.02, 6)), V(1), rng.normal(0, 0.05, 3)),
+                   B(1), rng.normal(0, 0.01, 6))
+    assert f.error(off) > 1.0
+    A, _ = f.linearize(off).jacobian()
+    np.testing.assert_allclose(A, numerical_jacobian_any(f, off), atol=1e-4, rtol=1e-4)
+
+
+def test_imu_state_priors_zero_at_truth_and_jacobians():
+    from fgslam.factors.keys import B, V
+
+    _, v, rng = _imu_problem(6)
+    bias = v.atConstantBias(B(0))
+    fb = gtsam.PriorFactorConstantBias(B(0), bias, gtsam.noiseModel.Isotropic.Sigma(6, 0.1))
+    fv = gtsam.PriorFactorVector(V(0), v.atVector(V(0)), gtsam.noiseModel.Isotropic.Sigma(3, 0.05))
+    assert fb.error(v) == pytest.approx(0.0, abs=1e-12) and fv.error(v) == pytest.approx(0.0, abs=1e-12)
+    off = _retract(_retract(v, B(0), rng.normal(0, 0.05, 6)), V(0), rng.normal(0, 0.1, 3))
+    for f in (fb, fv):
+        A, _ = f.linearize(off).jacobian()
+        np.testing.assert_allclose(A, numerical_jacobian_any(f, off), atol=1e-6, rtol=1e-5)
+
+
+def test_smart_factor_zero_at_truth_and_jacobians():
+    """The smart factor's Hessian and gradient are the Schur complement (landmark eliminated) of the numerical
+    Jacobians of its reprojection residuals at the point it triangulates."""
+    from fgslam.backend.smart import smart_factor, smart_params
+    from fgslam.geometry import T_BODY_CAM_BOTTOM
+
+    rng = np.random.default_rng(7)
+    K = gtsam.Cal3_S2(529.1, 529.1, 0.0, 350.6, 182.2)
+    point = np.array([0.1, 0.2, 0.0])
+    sigma = 1.5
+    f = smart_factor(K, T_BODY_CAM_BOTTOM, sigma, smart_params(outlier_px=0.0))
+    v = gtsam.Values()
+    uvs = []
+    for i in range(4):
+        T = np.eye(4)
+        T[:3, :3] = rot_from_euler(*rng.normal(0, 0.03, 3))
+        T[:3, 3] = [0.15 * i, 0.1 * i, 1.0 + rng.normal(0, 0.02)]
+        v.insert(X(i), gtsam.Pose3(T))
+        uvs.append(gtsam.PinholeCameraCal3_S2(gtsam.Pose3(T @ T_BODY_CAM_BOTTOM), K).project(point))
+        f.add(uvs[-1], X(i))
+    assert f.error(v) == pytest.approx(0.0, abs=1e-9)
+    off = gtsam.Values(v)
+    for i in range(1, 4):
+        off.update(X(i), v.atPose3(X(i)).retract(rng.normal(0, 0.003, 6)))
+    assert f.error(off) > 0.5
+    p_star = np.asarray(f.point(off).get())
+    Tbc = gtsam.Pose3(T_BODY_CAM_BOTTOM)
+
+    def residuals(poses: list[gtsam.Pose3], p: np.ndarray) -> np.ndarray:
+        return np.concatenate([(gtsam.PinholeCameraCal3_S2(P.compose(Tbc), K).project(p) - uv) / sigma
+                               for P, uv in zip(poses, uvs, strict=True)])
+
+    poses = [off.atPose3(X(i)) for i in range(4)]
+    r = residuals(poses, p_star)
+    eps = 1e-6
+    Ax = np.zeros((8, 24))
+    for i in range(4):
+        for d in range(6):
+            delta = np.zeros(6)
+            delta[d] = eps
+            pp, pm = list(poses), list(poses)
+            pp[i], pm[i] = poses[i].retract(delta), poses[i].retract(-delta)
+            Ax[:, 6 * i + d] = (residuals(pp, p_star) - residuals(pm, p_star)) / (2 * eps)
+    Ap = np.column_stack([(residuals(poses, p_star + e) - residuals(poses, p_star - e)) / (2 * eps)
+                          for e in np.eye(3) * eps])
+    Pinv = np.linalg.inv(Ap.T @ Ap)
+    G = Ax.T @ Ax - Ax.T @ Ap @ Pinv @ Ap.T @ Ax
+    g = -(Ax.T @ r - Ax.T @ Ap @ Pinv @ Ap.T @ r)
+    lin = f.linearize(off)
+    np.testing.assert_allclose(lin.information(), G, atol=1e-3 * np.abs(G).max(), rtol=1e-4)
+    np.testing.assert_allclose(np.asarray(lin.linearTerm()).ravel(), g, atol=1e-3 * np.abs(g).max(), rtol=1e-4)
