@@ -208,3 +208,22 @@ def test_serve_gives_a_url() -> None:
     view = RerunView("serve", grpc_port=port, web=False)
     assert view.url is not None and f":{port}/proxy" in view.url
     view.close()
+
+
+def test_a_logging_error_never_stops_the_estimator(live: dict[str, Any], tmp_path: Path) -> None:
+    """The view contains its own failures (a broken estimator object here): counted, logged, the run goes on."""
+    from fgslam.types import CameraFrame, Measurement
+
+    view = RerunView("save", tmp_path / "r.rrd")
+    est = live["est"]
+    fr = est.frame_results[-1]
+
+    class Broken:  # an estimator whose fusion is gone
+        frame_results = [fr]
+        camera = est.camera
+        fusion = None
+
+    view.on_measurement(Measurement(fr.t_ns, Sensor.CAMERA, CameraFrame(np.zeros((360, 640), np.uint8))), None,
+                        Broken())
+    view.close()
+    assert view.stats()["view_errors"] == 1

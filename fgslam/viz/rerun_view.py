@@ -30,6 +30,7 @@ rerun is imported when a view is created, never at module import.
 
 from __future__ import annotations
 
+import logging
 import math
 import os
 import sys
@@ -41,6 +42,8 @@ import numpy as np
 
 from fgslam.errors import FgslamError
 from fgslam.types import Measurement, PoseEstimate, Sensor, Trajectory
+
+log = logging.getLogger(__name__)
 
 TIMELINE = "t"
 MODES = ("save", "spawn", "serve")
@@ -208,6 +211,7 @@ class RerunView:
         self.total_s = 0.0
         self.cpu_s = 0.0  # CPU time of the calling thread (not inflated by other processes on a loaded machine)
         self.calls = 0
+        self.errors = 0
 
     # -- sinks -------------------------------------------------------------------------------------------
     def _open(self, mode: str, grpc_port: int | None, web: bool) -> None:
@@ -247,12 +251,15 @@ class RerunView:
     def write(self, pose: PoseEstimate) -> None:
         """A fused pose (one per navdata sample): the path, and the body transform at ``pose_every_s``."""
         t0, c0 = time.perf_counter(), time.thread_time()
-        T = np.asarray(pose.T_world_body, dtype=float)
-        self._fused.add(self, pose.t_ns, T[:3, 3])
-        if self._last_pose_t is None or pose.t_ns - self._last_pose_t >= self.pose_every_ns:
-            self._last_pose_t = pose.t_ns
-            self.rec.set_time(TIMELINE, duration=_ns(pose.t_ns))
-            self.rec.log("world/body", self.rr.Transform3D(translation=T[:3, 3], mat3x3=T[:3, :3]))
+        try:
+            T = np.asarray(pose.T_world_body, dtype=float)
+            self._fused.add(self, pose.t_ns, T[:3, 3])
+            if self._last_pose_t is None or pose.t_ns - self._last_pose_t >= self.pose_every_ns:
+                self._last_pose_t = pose.t_ns
+                self.rec.set_time(TIMELINE, duration=_ns(pose.t_ns))
+                self.rec.log("world/body", self.rr.Transform3D(translation=T[:3, 3], mat3x3=T[:3, :3]))
+        except Exception as exc:  # noqa: BLE001 - the view must never stop the estimator
+            self._failed("pose", exc)
         self._spent(t0, c0)
 
     def on_measurement(self, m: Measurement, pose: PoseEstimate | None, estimator: Any) -> None:
@@ -260,16 +267,19 @@ class RerunView:
         frame the front-end processed logs the image, tracks, visual pose, and at keyframes the frustum,
         landmarks and covariance."""
         t0, c0 = time.perf_counter(), time.thread_time()
-        if m.sensor is Sensor.NAVDATA:
-            p = self._dead_reckoning.add(m.t_ns, m.data)
-            if p is not None:
-                self._navdata.add(self, m.t_ns, p)
-        elif m.sensor is Sensor.CAMERA:
-            results = getattr(estimator, "frame_results", None)
-            if results and results[-1].t_ns == m.t_ns and self._last_frame_t != m.t_ns:
-                self._last_frame_t = m.t_ns
-                self._on_frame(m, results[-1], estimator)
-                self.frame_ms.append(1e3 * (time.perf_counter() - t0))
+        try:
+            if m.sensor is Sensor.NAVDATA:
+                p = self._dead_reckoning.add(m.t_ns, m.data)
+                if p is not None:
+                    self._navdata.add(self, m.t_ns, p)
+            elif m.sensor is Sensor.CAMERA:
+                results = getattr(estimator, "frame_results", None)
+                if results and results[-1].t_ns == m.t_ns and self._last_frame_t != m.t_ns:
+                    self._last_frame_t = m.t_ns
+                    self._on_frame(m, results[-1], estimator)
+                    self.frame_ms.append(1e3 * (time.perf_counter() - t0))
+        except Exception as exc:  # noqa: BLE001 - the view must never stop the estimator
+            self._failed(m.sensor.value, exc)
         self._spent(t0, c0)
 
     def observe(self, m: Measurement, estimator: Any, pose: PoseEstimate | None) -> None:
@@ -277,6 +287,12 @@ class RerunView:
         self.on_measurement(m, pose, estimator)
         if pose is not None:
             self.write(pose)
+
+    def _failed(self, what: str, exc: Exception) -> None:
+        """A logging error: counted, the first few logged; the run goes on without that item."""
+        self.errors += 1
+        if self.errors <= 3:
+            log.warning("rerun view: %s not logged: %s: %s", what, type(exc).__name__, exc)
 
     def _spent(self, t0: float, c0: float) -> None:
         self.total_s += time.perf_counter() - t0
@@ -423,6 +439,7 @@ class RerunView:
         """The view's own cost: wall time in its calls, per processed frame and per call."""
         frames = len(self.frame_ms)
         return {"view_frames": frames, "view_wall_s": self.total_s, "view_calls": self.calls,
+                "view_errors": self.errors,
                 "view_ms_per_frame": 1e3 * self.total_s / frames if frames else None,
                 "view_cpu_ms_per_frame": 1e3 * self.cpu_s / frames if frames else None,
                 "view_frame_call_ms_p50": float(np.percentile(self.frame_ms, 50)) if frames else None,
