@@ -128,6 +128,33 @@ def _run_ekf(reader: LogReader, config: Config) -> MethodOutput:
     return run_ekf(reader, config)
 
 
+def _run_variant(reader: LogReader, config: Config, kind: str) -> MethodOutput:
+    """``isam2-imu`` (fgslam/backend/imu_fusion.py) and ``isam2-smart`` (fgslam/backend/smart.py)."""
+    import dataclasses
+
+    from fgslam.backend.smart import run_estimator_with
+    from fgslam.types import Sensor
+
+    backend = dataclasses.replace(config.backend, window_s=0.0)
+    if kind == "imu":
+        from fgslam.backend.imu_fusion import ImuIsam2Fusion
+
+        if Sensor.IMU not in reader.streams:
+            raise FgslamError(f"{reader.path}: the isam2-imu method needs an IMU stream (imu0)")
+        if Sensor.ALTITUDE not in reader.streams:
+            # no sonar: nothing says the landmarks lie on a floor at z = 0 (EuRoC, MAVLink without rangefinder)
+            backend = dataclasses.replace(backend, landmark_floor_sigma_m=0.0)
+        factory: Any = ImuIsam2Fusion
+    else:
+        from fgslam.backend.smart import SmartIsam2Fusion
+
+        factory = SmartIsam2Fusion
+    est, wall_s = run_estimator_with(reader, factory, backend, config.frontend)
+    stats = est.stats()
+    stats["method_wall_s"] = wall_s
+    return MethodOutput(est.fusion.trajectory(), stats, {"keyframes": est.fusion.keyframes()})
+
+
 METHODS: dict[str, Callable[[LogReader, Config], MethodOutput]] = {
     "vo": _run_vo,
     "isam2": _run_isam2,
@@ -135,6 +162,8 @@ METHODS: dict[str, Callable[[LogReader, Config], MethodOutput]] = {
     "navdata": _run_navdata,
     "replace": _run_replace,
     "ekf": _run_ekf,
+    "isam2-imu": lambda reader, config: _run_variant(reader, config, "imu"),
+    "isam2-smart": lambda reader, config: _run_variant(reader, config, "smart"),
 }
 
 
