@@ -91,7 +91,7 @@ def snapshot(rows: Rows, t_ns: int) -> dict[str, Any]:
         image = cv2.imdecode(np.asarray(blob[0], dtype=np.uint8), cv2.IMREAD_COLOR)
     # the tracks logged with that image (points and their motion), and the target outline when shown
     t_img_ns = t_img if t_img is not None else t_ns
-    tracks = None
+    tracks: dict[str, Any] | None = None
     t_tr, uv = _latest(rows.get("/world/camera/tracks", []), t_img_ns, "Points2D:positions")
     if uv is not None and t_tr == t_img:
         colours = _latest(rows.get("/world/camera/tracks", []), t_img_ns, "Points2D:colors")[1]
@@ -145,11 +145,11 @@ def render(snap: dict[str, Any], t_ns: int, out: Path, title: str = "") -> None:
         ax.scatter(lm[:, 0], lm[:, 1], s=3, c="0.6", label=f"landmarks ({len(lm)})", zorder=1)
     for name, d in snap["paths"].items():
         xyz = d["xyz"]
-        style = {"lw": 2.2} if name == "fused" else {"lw": 1.2}
+        lw = 2.2 if name == "fused" else 1.2
         if name == "visual":
             ax.plot(xyz[:, 0], xyz[:, 1], ".", ms=3, color=d["colour"], label=f"{name} ({len(xyz)})", zorder=3)
         else:
-            ax.plot(xyz[:, 0], xyz[:, 1], "-", color=d["colour"], label=f"{name} ({len(xyz)})", zorder=2, **style)
+            ax.plot(xyz[:, 0], xyz[:, 1], "-", color=d["colour"], label=f"{name} ({len(xyz)})", zorder=2, lw=lw)
     if snap["K"] is not None:
         K, size = snap["K"]
         for i, (c, R) in enumerate(snap["keyframes"]):

@@ -227,3 +227,24 @@ def test_a_logging_error_never_stops_the_estimator(live: dict[str, Any], tmp_pat
                         Broken())
     view.close()
     assert view.stats()["view_errors"] == 1
+
+
+def test_cli_run_rerun_save(tmp_path: Path) -> None:
+    """``fgslam run --rerun save`` on a short simulated log writes RUN/recording.rrd beside the run."""
+    from fgslam.sim.scenarios import scenario_from_trajectory_file
+    from fgslam.sim.simulate import simulate
+
+    from .test_simulate import write_tum
+
+    log = tmp_path / "sim"
+    simulate(scenario_from_trajectory_file(write_tum(tmp_path / "t.tum", duration_s=1.5)), log, seed=0)
+    run = tmp_path / "run"
+    res = CliRunner().invoke(app, ["run", "--driver", "log", "--path", str(log), "--out", str(run), "--quiet",
+                                   "--rerun", "save"])
+    assert res.exit_code == 0, res.output
+    assert (run / "trajectory.tum").is_file()
+    s = read_recording(run / "recording.rrd")
+    assert s["/world/camera/tracks"]["rows"] > 0 and s["/plots/x/fused"]["rows"] > 0
+    bad = CliRunner().invoke(app, ["run", "--driver", "log", "--path", str(log), "--out", str(tmp_path / "r2"),
+                                   "--quiet", "--rerun", "show"])
+    assert bad.exit_code == 1 and "unknown rerun mode" in bad.output
