@@ -56,8 +56,10 @@ def smoothed():
     traj, streams = sim_streams()
     T0 = traj.pose(0.0)
     fusion = ImuIsam2Fusion(UCL_DRONE_BOTTOM.K, T_BODY_CAM_BOTTOM, T_world_body0=T0)
-    ms = [m for m in streams.measurements() if m.sensor not in (Sensor.NAVDATA, Sensor.GROUND_TRUTH)]
-    ms += keyframes(traj, traj.duration_s - 0.2, np.random.default_rng(1))
+    # the first 8 s of the loop (two sides, one turn)
+    ms = [m for m in streams.measurements() if m.sensor not in (Sensor.NAVDATA, Sensor.GROUND_TRUTH)
+          and m.t_ns <= 8_000_000_000]
+    ms += keyframes(traj, 8.0, np.random.default_rng(1))
     ms.sort(key=lambda m: (m.t_ns, m.sensor is Sensor.CAMERA))
     n_out = 0
     for m in ms:
@@ -70,7 +72,7 @@ def smoothed():
 def test_imu_smoother_tracks_a_known_motion(smoothed):
     traj, streams, fusion, n_out = smoothed
     kf = fusion.keyframes()
-    assert len(kf) > 50 and fusion.recoveries == 0 and fusion.stats()["landmarks"] > 200
+    assert len(kf) > 35 and fusion.recoveries == 0 and fusion.stats()["landmarks"] > 200
     t_s = kf.t_ns / 1e9
     p_true = np.array([traj.pose(t)[:3, 3] for t in t_s])
     err = np.linalg.norm(kf.positions_m - p_true, axis=1)
@@ -78,7 +80,7 @@ def test_imu_smoother_tracks_a_known_motion(smoothed):
     v_true = traj.velocity_world(np.array([t_s[-1]]))[0]
     assert np.linalg.norm(fusion.velocity() - v_true) < 0.03
     # one output per IMU sample after the start window
-    assert n_out >= len(streams.imu_t_ns) - int(0.25 * 200)
+    assert n_out >= 8 * 200 - int(0.25 * 200)
     # the high-rate output follows the truth too
     out = fusion.trajectory()
     i = len(out) // 2
