@@ -70,6 +70,10 @@ FRAME_RESULTS_KEPT = 100
 CAMERA_SOURCE_HOLD_S = 0.3
 # stalls listed in the metrics (the count keeps going)
 MAX_STALLS_LISTED = 100
+# measurements waiting for the log writer thread (sensor rows are never dropped: the driver thread waits)
+LOG_QUEUE_SIZE = 100_000
+# frames waiting for the log writer (PNG encoding) of a live run; a frame beyond this is not recorded (counted)
+LOG_FRAMES_PENDING_MAX = 30
 
 
 class PoseSink(Protocol):
@@ -208,7 +212,10 @@ class Pipeline:
         self._stop_reason: str | None = None
         self._driver_done = threading.Event()
         self._camera_done = threading.Event()
-        self._writer_lock = threading.Lock()
+        self._log_q: queue.Queue[Measurement | None] = queue.Queue(LOG_QUEUE_SIZE)
+        self._log_frames_lock = threading.Lock()
+        self._log_frames_pending = 0
+        self.log_frames_dropped = 0
         self._wake = threading.Event()
         self._sensor_q: queue.Queue[tuple[Measurement, float]] = queue.Queue(SENSOR_QUEUE_SIZE)
         self._frame_q = _FrameQueue(FRAME_QUEUE_SIZE)
@@ -218,7 +225,7 @@ class Pipeline:
         self._last_t: dict[str, int] = {}
         self.skipped_non_increasing = 0
         self.estimator_errors = 0
-        self._consecutive_errors = 0
+        self._consecutive_errors: dict[Sensor, int] = {}  # per stream: a stream failing on every sample
         self.outputs = 0
         self.frames_processed = 0
         self.latency_ms = LatencyHistogram()  # frame arrival -> the first pose output after it was processed
@@ -305,7 +312,9 @@ class Pipeline:
         est_thread = threading.Thread(target=self._estimator_loop, name="pipeline-estimator", daemon=True)
         cam_thread = (threading.Thread(target=self._camera_loop, args=(writer,), name="pipeline-camera", daemon=True)
                       if self.camera_source is not None else None)
+        log_thread = threading.Thread(target=self._log_loop, args=(writer,), name="pipeline-log", daemon=True)
         try:
+            log_thread.start()
             driver_thread.start()
             est_thread.start()
             if cam_thread is not None:
@@ -332,6 +341,9 @@ class Pipeline:
             driver_thread.join()
             if cam_thread is not None:
                 cam_thread.join()
+            self._log_q.put(None)  # after everything the driver (and camera) handed over
+            if log_thread.is_alive():
+                log_thread.join()
             est_thread.join()
             self._watch_faults(time.perf_counter(), final=True)
             rates = self._rates()
@@ -408,16 +420,48 @@ class Pipeline:
             self._wake.set()
 
     def _record(self, writer: Any, m: Measurement) -> None:
-        """Append ``m`` to RUN/log; a write failure stops the recording (reported), never the run."""
+        """Hand ``m`` to the log writer thread (PNG encoding and disk writes off the driver thread).
+
+        Sensor rows always go (the caller waits if the queue is full); a frame of a live run is not recorded when
+        :data:`LOG_FRAMES_PENDING_MAX` are already waiting (counted in ``log_frames_dropped``); a recording waits.
+        """
         if self.log_error is not None:
             self.log_rows_lost += 1
             return
-        try:
-            with self._writer_lock:
+        if m.sensor is Sensor.CAMERA:
+            with self._log_frames_lock:
+                if self._log_frames_pending >= LOG_FRAMES_PENDING_MAX and not hasattr(self.driver, "meta"):
+                    self.log_frames_dropped += 1
+                    return
+                self._log_frames_pending += 1
+        while True:
+            try:
+                self._log_q.put(m, timeout=0.1)
+                return
+            except queue.Full:
+                if self.log_error is not None or self._errors:
+                    return
+
+    def _log_loop(self, writer: Any) -> None:
+        """Write what :meth:`_record` queued; a write failure stops the recording (reported), never the run."""
+        while True:
+            m = self._log_q.get()
+            if m is None:
+                return
+            if m.sensor is Sensor.CAMERA:
+                with self._log_frames_lock:
+                    self._log_frames_pending -= 1
+            if self.log_error is not None:
+                self.log_rows_lost += 1
+                continue
+            try:
                 writer.write(m)
-        except (OSError, LogFormatError) as exc:
-            self.log_rows_lost += 1
-            self._log_failed(exc, f"{m.sensor.value} at t_ns={m.t_ns}")
+            except (OSError, LogFormatError) as exc:
+                self.log_rows_lost += 1
+                self._log_failed(exc, f"{m.sensor.value} at t_ns={m.t_ns}")
+            except Exception as exc:  # noqa: BLE001 - a bad record must not stop the recording of the rest
+                self.log_rows_lost += 1
+                log.warning("log: %s at t_ns=%d not recorded: %s", m.sensor.value, m.t_ns, exc)
 
     def _log_failed(self, exc: BaseException, what: str) -> None:
         if self.log_error is not None:
@@ -609,21 +653,21 @@ class Pipeline:
 
         The estimator already skips bad samples itself; this is the last line, so that one unexpected failure
         (a bug, a degenerate image) costs one measurement, not the flight. ``MAX_CONSECUTIVE_ERRORS`` in a row
-        stop the run with the error.
+        on one stream (e.g. every navdata sample, while sonar and attitude still pass) stop the run with the error.
         """
         assert self.estimator is not None
         try:
             pose = self.estimator.process(m)
         except Exception as exc:  # noqa: BLE001 - logged, counted, skipped; re-raised when it persists
             self.estimator_errors += 1
-            self._consecutive_errors += 1
+            n = self._consecutive_errors[m.sensor] = self._consecutive_errors.get(m.sensor, 0) + 1
             if self.estimator_errors <= 5:
                 log.warning("%s measurement at t_ns=%d skipped: %s: %s", m.sensor.value, m.t_ns,
                             type(exc).__name__, exc)
-            if self._consecutive_errors >= MAX_CONSECUTIVE_ERRORS:
+            if n >= MAX_CONSECUTIVE_ERRORS:
                 raise
             return None
-        self._consecutive_errors = 0
+        self._consecutive_errors[m.sensor] = 0
         for sink in self.sinks:  # optional hook of sinks that show more than poses (fgslam.viz.rerun_view)
             hook = getattr(sink, "on_measurement", None)
             if hook is not None:
@@ -673,6 +717,8 @@ class Pipeline:
             line += f" | VIDEO STALLED {now - self._stall['_last']:.1f} s"
         if self.log_error is not None:
             line += f" | LOG FAILED ({self.log_rows_lost} rows lost)"
+        elif self.log_frames_dropped:
+            line += f" | log behind: {self.log_frames_dropped} frames not recorded"
         return line
 
     def _finish(self, wall_s: float, end_reason: str) -> dict[str, Any]:
@@ -699,7 +745,7 @@ class Pipeline:
             "navdata_latency_ms_p95": _percentile(self.nav_latency_ms, 95),
             "navdata_latency_ms_max": self.nav_latency_ms.max_ms if len(self.nav_latency_ms) else None,
             "log_ok": self.log_error is None, "log_error": self.log_error, "log_error_at_s": self.log_error_at_s,
-            "log_rows_lost": self.log_rows_lost,
+            "log_rows_lost": self.log_rows_lost, "log_frames_dropped": self.log_frames_dropped,
             "video_stall_count": self.video_stall_count,
             "video_stalls": [{k: v for k, v in st.items() if not k.startswith("_")} for st in self.video_stalls],
             "navdata_gap_count": self.sensor_gap_count, "navdata_gaps": self.sensor_gaps,
@@ -708,6 +754,8 @@ class Pipeline:
         if drv_stats is not None:
             try:
                 metrics["driver_stats"] = drv_stats() if callable(drv_stats) else drv_stats.to_json()
+                # frames the driver itself dropped because this process read them too slowly (AR.Drone)
+                metrics["frames_dropped_in_driver"] = metrics["driver_stats"].get("video_dropped_behind", 0)
             except Exception as exc:  # noqa: BLE001 - a figure, not worth failing the run's end
                 metrics["driver_stats"] = {"error": str(exc)}
         if self.camera_source is not None:

@@ -253,12 +253,10 @@ def test_file_size_limit_on_the_log_is_reported(sim_log: Path, tmp_path: Path) -
     assert (tmp_path / "run" / "trajectory.tum").is_file() and (tmp_path / "run" / "map" / "meta.yaml").is_file()
 
 
-def test_camera_source_video_file_merged(sim_log: Path, tmp_path: Path) -> None:
-    """``camera_source``: the log's frames written to a video file here, played beside the paced log (whose own
-    frames are ignored), stamped on the log's clock when grabbed, recorded and tracked."""
+def _write_video(sim_log: Path, video: Path) -> int:
+    """The log's frames as an MJPG video file (OpenCV); returns the number of frames."""
     reader = LogReader(sim_log)
     rate = reader.meta.camera.rate_hz if reader.meta.camera is not None else 30.0
-    video = tmp_path / "cam.avi"
     frames = [m.data.image for m in reader.stream() if m.sensor is Sensor.CAMERA]
     h, w = frames[0].shape[:2]
     vw = cv2.VideoWriter(str(video), cv2.VideoWriter_fourcc(*"MJPG"), rate, (w, h), isColor=False)
@@ -266,13 +264,22 @@ def test_camera_source_video_file_merged(sim_log: Path, tmp_path: Path) -> None:
     for img in frames:
         vw.write(img)
     vw.release()
+    return len(frames)
+
+
+def test_camera_source_video_file_merged(sim_log: Path, tmp_path: Path) -> None:
+    """``camera_source``: the log's frames written to a video file here, played beside the paced log (whose own
+    frames are ignored), stamped on the log's clock when grabbed, recorded and tracked."""
+    reader = LogReader(sim_log, load_images=False)
+    video = tmp_path / "cam.avi"
+    n_frames = _write_video(sim_log, video)
     src = CameraSource(video, gray=True)
     pipe = Pipeline(open_driver("log", sim_log), Config(), tmp_path / "run", camera=reader.meta.camera,
                     T_body_cam=reader.meta.T_body_cam, replay_speed=1.0, camera_source=src)
     metrics = pipe.run()
-    assert metrics["driver_frames_ignored"] == len(frames)
+    assert metrics["driver_frames_ignored"] == n_frames
     assert metrics["camera_source_error"] is None
-    assert metrics["frames_received"] > len(frames) // 2
+    assert metrics["frames_received"] > n_frames // 2
     assert metrics["frames_processed"] + metrics["frames_dropped"] == metrics["frames_received"]
     assert metrics["keyframes"] >= 2 and metrics["ate_rmse_m"] < 0.2
     rec = _check_run_folder(tmp_path / "run")
@@ -281,6 +288,25 @@ def test_camera_source_video_file_merged(sim_log: Path, tmp_path: Path) -> None:
     # stamped on the log's clock: within the navdata span, not the file's own 0-based times
     assert nav_t[0] <= cam_t[0] and cam_t[-1] <= nav_t[-1] + int(0.5e9)
     assert rec.meta.extra.get("camera_source") == str(video)
+
+
+def test_cli_run_with_camera(sim_log: Path, tmp_path: Path) -> None:
+    from typer.testing import CliRunner
+
+    from fgslam.cli import app
+
+    video = tmp_path / "cam.avi"
+    _write_video(sim_log, video)
+    out = tmp_path / "run"
+    res = CliRunner().invoke(app, ["run", "--driver", "log", "--path", str(sim_log), "--speed", "1", "--camera",
+                                   str(video), "--camera-from", str(sim_log), "--out", str(out), "--quiet"])
+    assert res.exit_code == 0, res.output
+    m = json.loads((out / "metrics.json").read_text())
+    assert m["camera_source"] == str(video) and m["frames_processed"] > 0 and m["driver_frames_ignored"] > 0
+    bad = CliRunner().invoke(app, ["run", "--driver", "log", "--path", str(sim_log), "--speed", "1", "--camera",
+                                   str(tmp_path / "none.avi"), "--camera-from", str(sim_log), "--out",
+                                   str(tmp_path / "r2"), "--quiet"])
+    assert bad.exit_code == 1 and "no such video file" in bad.output
 
 
 def test_camera_source_needs_a_clock(sim_log: Path, tmp_path: Path) -> None:

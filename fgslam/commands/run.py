@@ -31,6 +31,11 @@ def register(app: typer.Typer) -> None:
                                                     "default: as fast as it is read.")] = None,
         camera_from: Annotated[Path | None, typer.Option("--camera-from", help="Take the camera intrinsics and "
                                                          "T_body_cam from this log's meta.yaml.")] = None,
+        camera_source: Annotated[str | None, typer.Option("--camera", help="Use this camera instead of the "
+                                                          "driver's video: a V4L2 index or /dev/videoN, an "
+                                                          "rtsp/http URL, a video file or a log folder; stamped "
+                                                          "on the driver's clock when grabbed (intrinsics: "
+                                                          "--camera-from).")] = None,
         overwrite: Annotated[bool, typer.Option("--overwrite", help="Replace an existing RUN folder.")] = False,
         max_idle: Annotated[float, typer.Option("--max-idle", help="Stop after this many seconds without data.")
                             ] = 10.0,
@@ -54,6 +59,8 @@ def register(app: typer.Typer) -> None:
           fgslam run --driver ardrone --host 127.0.0.1 --port-base 47554 --camera-from runs/sim --out runs/fake
 
           fgslam run --driver mavlink --connection udpin:0.0.0.0:14550 --out runs/px4
+
+          fgslam run --driver mavlink --connection udpin:0.0.0.0:14550 --camera 0 --camera-from calib_log --out r
 
           fgslam run --driver log --path runs/ty2 --speed 1 --out runs/ty2-online
 
@@ -82,13 +89,21 @@ def register(app: typer.Typer) -> None:
             if cam_meta.camera is None:
                 raise FgslamError(f"{camera_from}: the log has no camera")
             camera, T_body_cam = cam_meta.camera, cam_meta.T_body_cam
+        source = None
+        if camera_source is not None:
+            from fgslam.drivers.camera import CameraSource
+            from fgslam.errors import FgslamError
+
+            if camera is None and driver != "ardrone":
+                raise FgslamError("--camera needs the camera's intrinsics: --camera-from LOG")
+            source = CameraSource(camera_source)
         map_data = None
         if prior_map is not None:
             from fgslam.io.mapformat import read_map
 
             map_data = read_map(prior_map)
         pipeline = Pipeline(drv, cfg, out, camera=camera, T_body_cam=T_body_cam, status=status, replay_speed=speed,
-                            overwrite=overwrite, max_idle_s=max_idle, prior_map=map_data)
+                            overwrite=overwrite, max_idle_s=max_idle, prior_map=map_data, camera_source=source)
         view = None
         if rerun is not None:  # the live view is one more sink (fgslam.viz.rerun_view)
             from fgslam.viz.rerun_view import open_view

@@ -694,7 +694,8 @@ class MavlinkDecoder:
 
 
 class _TimeOrderBuffer:
-    """Re-orders measurements that arrive slightly out of time order; late ones are clamped and counted."""
+    """Re-orders measurements that arrive slightly out of time order; late ones are clamped (1 ns after the last
+    one out, so that the stream stays strictly increasing and a reader keeps them) and counted."""
 
     def __init__(self) -> None:
         self._heap: list[tuple[int, int, Measurement]] = []
@@ -710,9 +711,10 @@ class _TimeOrderBuffer:
         out: list[Measurement] = []
         while self._heap and (until_ns is None or self._heap[0][0] <= until_ns):
             t, _, m = heapq.heappop(self._heap)
-            if self.last_t_ns is not None and t < self.last_t_ns:
-                self.late += 1
-                m = m._replace(t_ns=self.last_t_ns)
+            if self.last_t_ns is not None and t <= self.last_t_ns:
+                if t < self.last_t_ns:
+                    self.late += 1
+                m = m._replace(t_ns=self.last_t_ns + 1)
             self.last_t_ns = m.t_ns
             out.append(m)
         return out

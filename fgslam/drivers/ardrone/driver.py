@@ -10,7 +10,9 @@ Links (ports configurable; the drone uses 5554 navdata, 5555 video, 5556 AT at 1
 * AT, UDP: a sender thread sends queued commands, repeats the current PCMD and sends COMWDG every
   ``at_period_s`` (30 ms, the SDK's cadence). :meth:`takeoff`, :meth:`land`, :meth:`emergency`,
   :meth:`move`, :meth:`flat_trim`, :meth:`set_camera` queue commands.
-* video, TCP: PaVE frames, decoded with PyAV; reconnects on a dropped connection.
+* video, TCP: PaVE frames, decoded with PyAV; reconnects on a dropped connection. At most ``frame_queue_size``
+  decoded frames wait for the reader; when it is behind, the oldest is dropped (``stats.video_dropped_behind``);
+  navdata is never dropped unless its own ``queue_size`` queue is full (``navdata_errors["QueueFull"]``).
 
 Time: navdata times come from the time option (drone clock, unwrapped across its 2048 s wrap) mapped to the host
 clock with a lower-envelope offset (minimum of receive time minus drone time, allowed to grow 100 ppm for clock
@@ -27,7 +29,7 @@ import queue
 import socket
 import threading
 import time
-from collections import Counter
+from collections import Counter, deque
 from collections.abc import Iterator
 from dataclasses import dataclass, field, fields
 from typing import Any
@@ -65,6 +67,7 @@ class ArdroneConfig:
     at_period_s: float = AT_PERIOD_S
     reorder_s: float = 0.15
     queue_size: int = 20000
+    frame_queue_size: int = 4  # decoded frames waiting for the reader; the oldest is dropped beyond this
 
     @classmethod
     def from_kwargs(cls, **kwargs: Any) -> ArdroneConfig:
@@ -81,7 +84,7 @@ class ArdroneConfig:
         if unknown:
             raise DriverError(f"ardrone driver: unknown options {unknown} (known: port_base, {', '.join(known)})")
         try:
-            for k in ("navdata_port", "video_port", "at_port", "queue_size"):
+            for k in ("navdata_port", "video_port", "at_port", "queue_size", "frame_queue_size"):
                 if k in kw:
                     kw[k] = int(kw[k])
             for k in ("connect_timeout_s", "navdata_timeout_s", "at_period_s", "reorder_s"):
@@ -143,6 +146,7 @@ class DriverStats:
     video_pictures: int = 0
     video_undecodable: int = 0
     video_connects: int = 0
+    video_dropped_behind: int = 0  # decoded frames dropped because the reader was behind (oldest first)
     last_drone_state: int = 0
     last_sequence: int = 0
 
@@ -167,6 +171,9 @@ class ArdroneDriver:
         self._host_mono0 = time.monotonic_ns()
         self._host_wall0 = time.time_ns()
         self._queue: queue.Queue[Measurement] = queue.Queue(self.config.queue_size)
+        # frames apart: a reader that falls behind must not pile up decoded images (0.7 MB each) in memory
+        self._frames: deque[Measurement] = deque()
+        self._frames_lock = threading.Lock()
         self._stop = threading.Event()
         self._first_navdata = threading.Event()
         self._configured = threading.Event()
@@ -248,10 +255,15 @@ class ArdroneDriver:
                     heapq.heappush(heap, (m.t_ns, next(tie), m))
             except queue.Empty:
                 pass
+            with self._frames_lock:
+                frames = list(self._frames)
+                self._frames.clear()
+            for m in frames:
+                heapq.heappush(heap, (m.t_ns, next(tie), m))
             horizon = self.host_ns() - delay_ns
             while heap and (stopped or heap[0][0] <= horizon):
                 yield heapq.heappop(heap)[2]
-            if stopped and self._queue.empty():
+            if stopped and self._queue.empty() and not self._frames:
                 return
 
     def ground_truth(self) -> Trajectory | None:
@@ -307,6 +319,13 @@ class ArdroneDriver:
         if last is not None and m.t_ns <= last:
             m = m._replace(t_ns=last + 1)
         self._last_t[m.sensor] = m.t_ns
+        if m.sensor is Sensor.CAMERA:
+            with self._frames_lock:
+                if len(self._frames) >= self.config.frame_queue_size:
+                    self._frames.popleft()
+                    self.stats.video_dropped_behind += 1
+                self._frames.append(m)
+            return
         try:
             self._queue.put(m, timeout=0.5)
         except queue.Full:

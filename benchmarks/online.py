@@ -1,0 +1,312 @@
+"""The online pipeline end to end, as a user runs it, and what the GIL costs it.
+
+    python benchmarks/online.py ardrone --work runs/online-bench      # fgslam run --driver ardrone vs fake-drone
+    python benchmarks/online.py mavlink --work runs/online-bench      # fgslam run --driver mavlink vs fake-autopilot
+    python benchmarks/online.py gil --work runs/online-bench          # front-end in a thread vs alone
+    python benchmarks/online.py all --work runs/online-bench --json results/online.json
+
+``ardrone``: ``fgslam fake-drone --scenario S`` and ``fgslam run --driver ardrone --host 127.0.0.1`` as two
+processes for the whole scenario (the fake flies from the run's first contact until the end plus 1 s; the run stops
+``--max-idle`` s later), ``--camera-from`` a simulated log of the same scenario and seed (the fake renders the
+ucl_drone bottom camera, not the AR.Drone calibration the driver assumes). The ground truth is the simulated
+trajectory put on the run's clock through the fake's report (drone time and flight time of every navdata packet it
+served, matched to the recorded ones). Then ``fgslam replay RUN/log --method isam2`` replays what the run recorded,
+offline, and both are scored against the same ground truth; the offline replay of the simulated log is given too.
+
+``mavlink``: ``fgslam run --driver mavlink --connection udpin:127.0.0.1:P`` then ``fgslam fake-autopilot
+--connection udpout:127.0.0.1:P`` (no camera: optical-flow velocities, sonar, attitude, IMU). The ground truth is
+the autopilot's LOCAL_POSITION_NED (the fake sends the true position), recorded in RUN/log/groundtruth.csv and
+scored by the run itself and by the replay; the fake also scores the ODOMETRY it received.
+
+``gil``: the front-end + iSAM2 on a simulated log alone in the main thread, then the same in a thread while the
+main thread does the driver thread's work at 200 Hz (decode a real navdata datagram, convert it, write its CSV
+row); front-end ms per frame and the lateness of the 200 Hz loop, each alone and together.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import random
+import shutil
+import socket
+import subprocess
+import sys
+import threading
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+FGSLAM = [sys.executable, "-m", "fgslam.cli"]
+KEYS = ("end_reason", "wall_s", "outputs", "output_rate_hz", "counts", "frames_received", "frames_processed",
+        "frames_dropped", "latency_ms_p50", "latency_ms_p95", "latency_ms_max", "navdata_latency_ms_p50",
+        "navdata_latency_ms_p95", "navdata_latency_ms_max", "frontend_ms_p50", "frontend_ms_p95", "update_ms_p50",
+        "update_ms_p99", "keyframes", "landmarks", "estimator_errors", "ate_rmse_m", "ate_rmse_se3_m")
+
+
+def free_port_base(n: int = 3) -> int:
+    """A port p with p .. p+n-1 free for UDP and TCP on 127.0.0.1."""
+    for _ in range(200):
+        base = random.randint(20000, 60000)
+        socks: list[socket.socket] = []
+        try:
+            for i in range(n):
+                for kind in (socket.SOCK_DGRAM, socket.SOCK_STREAM):
+                    s = socket.socket(socket.AF_INET, kind)
+                    socks.append(s)
+                    s.bind(("127.0.0.1", base + i))
+            return base
+        except OSError:
+            continue
+        finally:
+            for s in socks:
+                s.close()
+    raise RuntimeError("no free ports")
+
+
+def _cli(args: list[str], **kwargs: Any) -> subprocess.Popen[str]:
+    return subprocess.Popen([*FGSLAM, *args], text=True, **kwargs)
+
+
+def _run_cli(args: list[str]) -> None:
+    res = subprocess.run([*FGSLAM, *args], capture_output=True, text=True)
+    if res.returncode != 0:
+        raise RuntimeError(f"fgslam {' '.join(args)} failed: {res.stderr[-2000:]}")
+
+
+def host_clock_ground_truth(log_dir: Path, report: dict[str, Any], sim_log: Path) -> Any:
+    """The simulated trajectory on the run's clock: every navdata packet the fake served gives (drone time ->
+    flight time); the recorded navdata give (drone time -> run clock) as a constant offset."""
+    from fgslam.drivers.ardrone.fake import compare_recording
+    from fgslam.io.logformat import LogReader
+    from fgslam.types import Trajectory
+
+    match = compare_recording(log_dir, report)
+    offset_s = match["time_offset_s"]
+    gt = LogReader(sim_log, load_images=False).ground_truth()
+    assert gt is not None
+    served = np.asarray(report["served"]["navdata"], dtype=float)
+    drone_t, flight_t = served[:, 1], served[:, 2]
+    gt_t = gt.t_ns / 1e9
+    pos = np.column_stack([np.interp(flight_t, gt_t, gt.positions_m[:, j]) for j in range(3)])
+    idx = np.clip(np.searchsorted(gt_t, flight_t), 0, len(gt_t) - 1)
+    host_ns = np.round((drone_t + offset_s) * 1e9).astype(np.int64)
+    keep = np.concatenate([[True], np.diff(host_ns) > 0])
+    traj = Trajectory(host_ns[keep], pos[keep], gt.quats_wxyz[idx][keep], name="simulated, on the run clock")
+    return traj, {k: match.get(k) for k in ("matched", "recorded_navdata", "served_navdata", "time_offset_spread_ms",
+                                            "frames_matched_by_timestamp", "recorded_frames")}
+
+
+def _score(traj_file: Path, gt: Any) -> dict[str, Any]:
+    from fgslam.eval.metrics import trajectory_metrics
+    from fgslam.io.tum import read_tum
+
+    m = trajectory_metrics(read_tum(traj_file), gt)
+    return {k: m[k] for k in ("ate_rmse_m", "ate_rmse_se3_m", "final_position_error_m", "poses_compared") if k in m}
+
+
+def bench_ardrone(work: Path, scenario: str, seed: int) -> dict[str, Any]:
+    work.mkdir(parents=True, exist_ok=True)
+    sim = work / f"sim-{scenario}"
+    if not (sim / "meta.yaml").is_file():
+        _run_cli(["simulate", "--scenario", scenario, "--seed", str(seed), "--out", str(sim)])
+    run, replay, sim_replay = work / "ardrone-run", work / "ardrone-replay", work / "sim-replay"
+    base = free_port_base()
+    report = work / "fake-drone.json"
+    fake = _cli(["fake-drone", "--scenario", scenario, "--seed", str(seed), "--port-base", str(base),
+                 "--report", str(report)], stderr=subprocess.DEVNULL)
+    time.sleep(3.0)  # the fake simulates its flight before it binds
+    t0 = time.perf_counter()
+    res = subprocess.run([*FGSLAM, "run", "--driver", "ardrone", "--host", "127.0.0.1", "--port-base", str(base),
+                          "--camera-from", str(sim), "--max-idle", "3", "--out", str(run), "--overwrite"],
+                         capture_output=True, text=True)
+    wall = time.perf_counter() - t0
+    fake.wait(timeout=120)
+    if res.returncode != 0:
+        raise RuntimeError(f"fgslam run failed: {res.stderr[-2000:]}")
+    metrics = json.loads((run / "metrics.json").read_text())
+    gt, match = host_clock_ground_truth(run / "log", json.loads(report.read_text()), sim)
+    shutil.rmtree(replay, ignore_errors=True)
+    _run_cli(["replay", str(run / "log"), "--method", "isam2", "--out", str(replay)])
+    if not (sim_replay / "metrics.json").is_file():
+        _run_cli(["replay", str(sim), "--method", "isam2", "--out", str(sim_replay)])
+    status = [line for line in res.stderr.splitlines() if line.startswith("run")]
+    return {
+        "scenario": scenario, "seed": seed, "command_wall_s": wall,
+        "online": {k: metrics.get(k) for k in KEYS}, "online_vs_truth": _score(run / "trajectory.tum", gt),
+        "online_keyframes_ba_vs_truth": _score(run / "keyframes_ba.tum", gt),
+        "replay_of_run_log_vs_truth": _score(replay / "trajectory.tum", gt),
+        "replay_of_sim_log": {k: json.loads((sim_replay / "metrics.json").read_text()).get(k)
+                              for k in ("ate_rmse_m", "ate_rmse_se3_m", "keyframes")},
+        "clock_match": match, "driver_stats": metrics.get("driver_stats"), "status_last": status[-3:],
+    }
+
+
+def _port_taken_udp(port: int) -> bool:
+    s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    try:
+        s.bind(("127.0.0.1", port))
+        return False
+    except OSError:
+        return True
+    finally:
+        s.close()
+
+
+def bench_mavlink(work: Path, scenario: str, seed: int) -> dict[str, Any]:
+    work.mkdir(parents=True, exist_ok=True)
+    run, replay = work / "mavlink-run", work / "mavlink-replay"
+    port = free_port_base(1)
+    odom = work / "fake-autopilot-odometry.json"
+    t0 = time.perf_counter()
+    runner = _cli(["run", "--driver", "mavlink", "--connection", f"udpin:127.0.0.1:{port}", "--max-idle", "3",
+                   "--heartbeat-timeout-s", "60", "--out", str(run), "--overwrite"],
+                  stdout=subprocess.PIPE, stderr=subprocess.PIPE)
+    deadline = time.monotonic() + 60
+    while not _port_taken_udp(port):
+        if time.monotonic() > deadline or runner.poll() is not None:
+            raise RuntimeError("fgslam run did not start listening")
+        time.sleep(0.05)
+    fake = subprocess.run([*FGSLAM, "fake-autopilot", "--connection", f"udpout:127.0.0.1:{port}", "--scenario",
+                           scenario, "--seed", str(seed), "--record-odometry", str(odom)],
+                          capture_output=True, text=True)
+    out, err = runner.communicate(timeout=120)
+    wall = time.perf_counter() - t0
+    if runner.returncode != 0 or fake.returncode != 0:
+        raise RuntimeError(f"run/fake failed: {err[-2000:]} {fake.stderr[-2000:]}")
+    metrics = json.loads((run / "metrics.json").read_text())
+    shutil.rmtree(replay, ignore_errors=True)
+    _run_cli(["replay", str(run / "log"), "--method", "isam2", "--out", str(replay)])
+    rep = json.loads((replay / "metrics.json").read_text())
+    summary = json.loads(odom.read_text())["summary"]
+    return {
+        "scenario": scenario, "seed": seed, "command_wall_s": wall,
+        "online": {k: metrics.get(k) for k in KEYS},
+        "replay_of_run_log": {k: rep.get(k) for k in ("ate_rmse_m", "ate_rmse_se3_m", "keyframes")},
+        "autopilot_received_odometry": {k: summary.get(k) for k in (
+            "odometry_count", "odometry_rate_hz", "position_error_rms_m", "position_error_max_m")},
+        "driver_stats": {k: (metrics.get("driver_stats") or {}).get(k) for k in (
+            "measurements", "errors", "late_reordered", "poses_sent", "end_reason")},
+    }
+
+
+# --- GIL ------------------------------------------------------------------------------------------------------
+
+def _datagram() -> bytes:
+    """One full navdata datagram (every option), as the fake drone sends it at 200 Hz."""
+    from fgslam.drivers.ardrone.fake import FakeDrone, flight_from_scenario
+
+    fake = FakeDrone(flight_from_scenario("translate-y-2m"))
+    fake.state.demo_mode = False
+    return fake._packet(fake.state)
+
+
+def _driver_work(stop: threading.Event, period_s: float, lateness_ms: list[float], sink: Any,
+                 datagram: bytes) -> None:
+    """The driver thread's Python work per navdata datagram, at its rate: decode and convert it as the driver's
+    navdata thread does, one CSV row per measurement as the pipeline's driver thread does."""
+    import csv
+
+    from fgslam.drivers.ardrone.navdata import decode_navdata, packet_measurements
+
+    writer = csv.writer(sink)
+    next_t = time.perf_counter()
+    while not stop.is_set():
+        next_t += period_s
+        delay = next_t - time.perf_counter()
+        if delay > 0:
+            time.sleep(delay)
+        lateness_ms.append(1e3 * (time.perf_counter() - next_t))
+        pkt = decode_navdata(datagram)
+        for m in packet_measurements(pkt, time.monotonic_ns()):
+            writer.writerow((m.t_ns, *m.data[:7]))
+
+
+def _estimate(sim: Path, max_frames: int) -> dict[str, Any]:
+    from fgslam.backend.estimator import Estimator
+    from fgslam.frontend.camera import CameraModel
+    from fgslam.io.logformat import LogReader
+    from fgslam.types import Sensor
+
+    reader = LogReader(sim)
+    assert reader.meta.camera is not None
+    est = Estimator(CameraModel.from_intrinsics(reader.meta.camera), reader.meta.T_body_cam)
+    frames = 0
+    t0 = time.perf_counter()
+    for m in reader.stream():
+        if m.sensor is Sensor.CAMERA:
+            frames += 1
+            if frames > max_frames:
+                break
+        est.process(m)
+    wall = time.perf_counter() - t0
+    return {"frames": len(est.frontend_ms), "wall_s": wall,
+            "frontend_ms_p50": float(np.percentile(est.frontend_ms, 50)),
+            "frontend_ms_p95": float(np.percentile(est.frontend_ms, 95)),
+            "update_ms_p50": float(np.percentile(est.fusion.update_ms, 50)) if est.fusion.update_ms else None}
+
+
+def _lateness(values: list[float]) -> dict[str, float]:
+    v = np.asarray(values[10:])
+    return {"ticks": len(v), "lateness_ms_p50": float(np.percentile(v, 50)),
+            "lateness_ms_p95": float(np.percentile(v, 95)), "lateness_ms_p99": float(np.percentile(v, 99)),
+            "lateness_ms_max": float(v.max())}
+
+
+def bench_gil(work: Path, scenario: str, seed: int, frames: int = 150, driver_s: float = 5.0) -> dict[str, Any]:
+    import io
+
+    sim = work / f"sim-{scenario}"
+    if not (sim / "meta.yaml").is_file():
+        _run_cli(["simulate", "--scenario", scenario, "--seed", str(seed), "--out", str(sim)])
+    _estimate(sim, 10)  # warm-up: imports, OpenCV, GTSAM
+    alone = _estimate(sim, frames)
+    datagram = _datagram()
+    stop = threading.Event()
+    late_alone: list[float] = []
+    th = threading.Thread(target=_driver_work, args=(stop, 0.005, late_alone, io.StringIO(), datagram), daemon=True)
+    th.start()
+    time.sleep(driver_s)
+    stop.set()
+    th.join()
+    stop = threading.Event()
+    late_with: list[float] = []
+    th = threading.Thread(target=_driver_work, args=(stop, 0.005, late_with, io.StringIO(), datagram), daemon=True)
+    th.start()
+    together = _estimate(sim, frames)
+    stop.set()
+    th.join()
+    return {
+        "frames": frames, "estimator_alone": alone, "estimator_with_driver_thread": together,
+        "frontend_slowdown": together["frontend_ms_p50"] / alone["frontend_ms_p50"],
+        "driver_loop_alone": _lateness(late_alone), "driver_loop_with_estimator_thread": _lateness(late_with),
+    }
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("what", choices=("ardrone", "mavlink", "gil", "all"))
+    ap.add_argument("--work", type=Path, default=Path("runs/online-bench"))
+    ap.add_argument("--scenario", default="back-and-forth-y-2m")
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--json", type=Path, default=None, help="Also write the results here.")
+    args = ap.parse_args(argv)
+    out: dict[str, Any] = {}
+    if args.what in ("ardrone", "all"):
+        out["ardrone"] = bench_ardrone(args.work, args.scenario, args.seed)
+    if args.what in ("mavlink", "all"):
+        out["mavlink"] = bench_mavlink(args.work, args.scenario, args.seed)
+    if args.what in ("gil", "all"):
+        out["gil"] = bench_gil(args.work, args.scenario, args.seed)
+    text = json.dumps(out, indent=2, default=str)
+    print(text)
+    if args.json is not None:
+        args.json.parent.mkdir(parents=True, exist_ok=True)
+        args.json.write_text(text + "\n")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
