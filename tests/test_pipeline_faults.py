@@ -327,3 +327,41 @@ def test_latency_histogram_is_bounded_and_close() -> None:
         assert h.percentile(q) == pytest.approx(np.percentile(values, q), rel=0.01)
     assert h.max_ms == pytest.approx(values.max())
     assert LatencyHistogram().percentile(50) is None
+
+
+def test_ardrone_driver_keeps_few_frames_for_a_slow_reader(flight: FlightData) -> None:
+    """A reader that falls behind must not pile decoded frames up in memory: the driver keeps the newest few."""
+    from fgslam.drivers.ardrone.driver import ArdroneDriver
+
+    ports = _free_ports()
+    with FakeDrone(flight, FakeDroneConfig(navdata_port=ports[0], video_port=ports[1], at_port=ports[2])):
+        drv = ArdroneDriver(host="127.0.0.1", navdata_port=ports[0], video_port=ports[1], at_port=ports[2],
+                            frame_queue_size=3, connect_timeout_s=5.0)
+        with drv:
+            _wait_for(lambda: drv.stats.video_pictures > 10, "decoded frames")  # nobody reads the stream
+            assert len(drv._frames) <= 3 and drv.stats.video_dropped_behind >= drv.stats.video_pictures - 3
+            it = drv.stream()
+            frames = []
+            while len(frames) < 3:
+                m = next(it)
+                if m.sensor is Sensor.CAMERA:
+                    frames.append(m.t_ns)
+    assert frames == sorted(frames)
+
+
+def test_mavlink_late_samples_stay_strictly_increasing() -> None:
+    """A sample later than the re-ordering window is clamped 1 ns after the last one out (a reader that keeps
+    strictly increasing stamps per stream keeps it) and counted."""
+    from fgslam.drivers.mavlink import _TimeOrderBuffer
+    from fgslam.types import Measurement, SonarAltitude
+
+    buf = _TimeOrderBuffer()
+    out = []
+    for t in (100, 300, 200):
+        buf.push(Measurement(t, Sensor.ALTITUDE, SonarAltitude(1.0)))
+    out += buf.pop_ready(250)
+    buf.push(Measurement(150, Sensor.ALTITUDE, SonarAltitude(1.0)))  # late: 200 is out already
+    buf.push(Measurement(200, Sensor.ALTITUDE, SonarAltitude(1.0)))  # the same stamp again (late too)
+    out += buf.pop_ready(None)
+    t = [m.t_ns for m in out]
+    assert t == [100, 200, 201, 202, 300] and buf.late == 2

@@ -125,7 +125,9 @@ def register(app: typer.Typer) -> None:
         if not quiet:
             keys = ("end_reason", "wall_s", "outputs", "output_rate_hz", "frames_received", "frames_processed",
                     "frames_dropped", "latency_ms_p50", "latency_ms_p95", "keyframes", "landmarks",
-                    "ate_rmse_m", "ate_rmse_se3_m", "relocalised_at_s")
+                    "ate_rmse_m", "ate_rmse_se3_m", "relocalised_at_s", "navdata_latency_ms_p50",
+                    "navdata_latency_ms_p95", "frames_dropped_in_driver", "video_stall_count", "navdata_gap_count",
+                    "log_ok", "log_error", "log_frames_dropped")
             typer.echo(json.dumps({k: metrics[k] for k in keys if k in metrics}, indent=2))
         if view is not None:
             from fgslam.viz.rerun_view import serve_until_interrupted
