@@ -68,11 +68,11 @@ def score(est, gt: Trajectory, wall_s: float, t_span: tuple[int, int] | None = N
             "wall_s": wall_s}
 
 
-def run(log: Path, kind: str, backend: Isam2Config | None = None) -> tuple[object, float]:
+def run(log: Path, kind: str, backend: Isam2Config | None = None, init_static_s: float = 0.2) -> tuple[object, float]:
     reader = LogReader(log)
     if kind == "isam2":
         return run_estimator_with(reader, Isam2Fusion, backend)
-    imu = ImuFusionConfig(use_navdata=kind == "isam2-imu+navdata")
+    imu = ImuFusionConfig(use_navdata=kind == "isam2-imu+navdata", init_static_s=init_static_s)
 
     def factory(K, T, b):  # noqa: ANN001, ANN202
         return ImuIsam2Fusion(K, T, b, imu=imu)
@@ -109,7 +109,8 @@ def main() -> int:
         eu: dict[str, object] = {"camera_frames": len(cam_t), "camera_span_s": (cam_t[-1] - cam_t[0]) / 1e9,
                                  "scored_camera_span_s": (span[1] - span[0]) / 1e9}
         for kind in ("isam2-imu", "isam2-imu-novision"):
-            est, wall_s = run(log, kind, backend)
+            # the MAV sits still for the first ~5 s: a 1 s static start (gyro bias, gravity)
+            est, wall_s = run(log, kind, backend, init_static_s=1.0)
             eu[kind] = {"camera_span": score(est, gt, wall_s, span), "whole": score(est, gt, wall_s)}
             print("euroc", kind, json.dumps(eu[kind]), file=sys.stderr, flush=True)
         results["euroc_v101_micro"] = eu

@@ -8,8 +8,9 @@ The log is simulated into ``--logs`` unless already there. The front-end + iSAM2
 landmarks' smoothed positions supports them: >= 12 inliers within 3 px, pose within 0.3 m / 10 deg of the
 prediction) and ``all`` (kept unchecked, which is what the default ``isam2`` method does). For each: ATE of the
 fused output (anchored, SE(3)), final position error, the loop re-observations found and kept, the PnP checks,
-and the fused output's position error just before and just after the first keyframe that kept a loop
-re-observation (the same instants are read from the ``off`` run too). JSON.
+and, at the first keyframe that kept a loop re-observation, the error of that keyframe's initial value (odometry,
+or the front-end's PnP pose) and of its estimate after the closing update, and of the fused output just before
+and just after it (the same instants are read from the ``off`` run too). JSON.
 """
 
 from __future__ import annotations
@@ -82,14 +83,18 @@ def main() -> int:
             "update_ms_p50": st["update_ms_p50"], "update_ms_p99": st["update_ms_p99"],
             "loop_keyframes": st["loop_keyframes"], "loop_reobserved": st["loop_reobserved"],
             "loop_kept": st["loop_kept"], "rekeyed_landmarks": st["loop_rekeyed_landmarks"],
-            "pnp_checks": [e for e in f.loop_events if "verified" in e],
+            "pnp_checks": [{k: v for k, v in e.items() if not k.startswith("T_")} for e in f.loop_events
+                           if "verified" in e],
             "recoveries": st["recoveries"]}
         closures = [e for e in f.loop_events if e["kept"] > 0]
         if closures:
             t_c = int(closures[0]["t_ns"])
             tb, eb = error_at(traj, gt, t_c, after=False)
             ta, ea = error_at(traj, gt, t_c, after=True)
-            res["first_closure"] = {"t_s": (t_c - int(traj.t_ns[0])) / 1e9, "kept": closures[0]["kept"],
+            g = np.array([np.interp(t_c, gt.t_ns, gt.positions_m[:, k]) for k in range(3)])
+            kf_err = {f"keyframe_error_{w}_m": float(np.linalg.norm(closures[0][f"T_{w}"][:3, 3] - g))
+                      for w in ("before", "after") if f"T_{w}" in closures[0]}
+            res["first_closure"] = {"t_s": (t_c - int(traj.t_ns[0])) / 1e9, "kept": closures[0]["kept"], **kf_err,
                                     "error_before_m": eb, "error_after_m": ea,
                                     "off_error_before_m": error_at(off_traj, gt, t_c, after=False)[1],
                                     "off_error_after_m": error_at(off_traj, gt, t_c, after=True)[1],

@@ -9,7 +9,8 @@ and replaces navdata odometry by GTSAM's ``CombinedImuFactor``:
   bias estimate of the first state; the factor includes the bias random walk.
 * **Start**: the first ``init_static_s`` of IMU is averaged (the vehicle is assumed still): roll and pitch from
   gravity in the accelerometer (or the AHRS attitude when the log has one), yaw from the AHRS or 0, height from
-  the sonar or 0, gyroscope bias prior at the mean rate, velocity prior at zero.
+  the sonar or 0, bias prior at the mean gyro rate and at the mean specific force minus gravity (in the start
+  attitude), velocity prior at zero.
 * **Navdata** (AR.Drone) is not used by default; with ``use_navdata`` its odometry ``BetweenFactorPose3`` is added
   beside the IMU factor.
 * **Output**: one pose per IMU sample, the last optimized state propagated by the IMU samples since (with its
@@ -54,6 +55,7 @@ class ImuFusionConfig:
     gyro_bias_prior_sigma_radps: float = 0.01
     use_navdata: bool = False
     imu_buffer_s: float = 5.0
+    static_accel_bias: bool = True
 
     def __post_init__(self) -> None:
         from fgslam.errors import ConfigError
@@ -225,7 +227,11 @@ class ImuIsam2Fusion(Isam2Fusion):
         st = _State(0, t0)
         self.states.append(st)
         self._state_times.append(t0)
-        bias0 = gtsam.imuBias.ConstantBias(np.zeros(3), gyro)
+        # static start: the gyroscope reads its bias; the accelerometer reads gravity rotated into the body plus
+        # its bias (with roll/pitch from the accelerometer itself only the part along gravity, the magnitude error,
+        # is left: the rest went into the tilt)
+        g_body = T0[:3, :3].T @ np.array([0.0, 0.0, icfg.noise.gravity_mps2])
+        bias0 = gtsam.imuBias.ConstantBias(acc - g_body if icfg.static_accel_bias else np.zeros(3), gyro)
         values = gtsam.Values()
         values.insert(X(0), gtsam.Pose3(T0))
         values.insert(V(0), np.zeros(3))

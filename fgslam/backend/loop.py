@@ -17,7 +17,8 @@ that went on). Then, by ``mode``:
 * ``"off"``: every re-observation is re-keyed: the landmark's views from then on go to a fresh landmark id, so
   the graph sees a new point (visual odometry continues, the link to the old map is cut).
 
-``loop_events`` lists, per keyframe with re-observations, its time, how many there were, how many were kept.
+``loop_events`` lists, per keyframe with re-observations, its time, how many there were, how many were kept, and
+the keyframe's initial value (odometry or the front-end's PnP pose, ``T_before``) and after (``T_after``) that update.
 """
 
 from __future__ import annotations
@@ -64,6 +65,7 @@ class LoopIsam2Fusion(Isam2Fusion):
         self._alias: dict[int, int] = {}
         self._next_alias = REKEY_BASE
         self.loop_events: list[dict[str, Any]] = []
+        self._event_open: dict[str, Any] | None = None
 
     def _add_observations(self, st: _State, fr: Any, values: gtsam.Values) -> None:
         ids = np.asarray(fr.obs_ids, dtype=np.int64).copy()
@@ -84,7 +86,11 @@ class LoopIsam2Fusion(Isam2Fusion):
                 self._alias[int(ids[i])] = self._next_alias
                 self._next_alias += 1
             info["kept"] = int(keep.sum())
+            if values.exists(X(st.index)):
+                # the state's initial value: odometry, or the front-end's PnP pose when it agrees with it
+                info["T_before"] = values.atPose3(X(st.index)).matrix()
             self.loop_events.append(info)
+            self._event_open = info
         # views of re-keyed landmarks go to their new id (from the keyframe that re-keyed them on)
         for i, j in enumerate(ids.tolist()):
             if j in self._alias:
@@ -131,6 +137,12 @@ class LoopIsam2Fusion(Isam2Fusion):
         info["verified"] = True
         ok[np.flatnonzero(good)[res.inliers]] = True
         return ok
+
+    def _update(self, values: gtsam.Values) -> None:
+        super()._update(values)
+        info, self._event_open = self._event_open, None
+        if info is not None and self._estimate.exists(X(info["state"])):
+            info["T_after"] = self._estimate.atPose3(X(info["state"])).matrix()  # after the closing update
 
     def stats(self) -> dict[str, Any]:
         s = super().stats()
