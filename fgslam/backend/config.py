@@ -38,7 +38,7 @@ class Isam2Config:
     sonar_reaccept_s: float = 2.0
     sonar_max_climb_mps: float = 0.7
     sonar_min_range_m: float = 0.1
-    attitude_sigma_rad: float = 0.006
+    attitude_sigma_rad: float = 0.01
     attitude_max_dt_s: float = 0.03
     pixel_sigma_px: float = 1.0
     pixel_kernel: str = "huber"
@@ -61,8 +61,20 @@ class Isam2Config:
     prior_position_sigma_m: float = 0.001
     prior_rotation_sigma_rad: float = 0.001
     # roll/pitch of the first state: the AHRS's (biased) tilt is only a loose start, vision + floor refine it
-    prior_tilt_sigma_rad: float = 0.001
+    prior_tilt_sigma_rad: float = 0.02
     sensor_state_interval_s: float = 0.25
+    # tracking frames (not keyframes) become states this often, observing the landmarks already in the graph
+    # (0 = states at keyframes only); they need frame_state_min_observations such landmarks
+    frame_state_interval_s: float = 0.0
+    frame_state_min_observations: int = 20
+    frame_state_max_observations: int = 30
+    # tracking frames: a motion-only refinement against the graph's landmarks re-anchors the high-rate output
+    track_frames: bool = True
+    track_max_observations: int = 60
+    track_max_correction_m: float = 0.1
+    track_min_landmark_observations: int = 6
+    # until the first landmarks are in the graph, a tracking frame becomes a state this often
+    bootstrap_state_interval_s: float = 0.1
     camera_timeout_s: float = 1.0
     relinearize_threshold: float = 0.01
     relinearize_skip: int = 1
@@ -76,6 +88,12 @@ class Isam2Config:
     window_rebase_every: int = 20
     bias_window_s: float = 3.0
     estimate_velocity_bias: bool = True
+    # AHRS roll/pitch bias estimated from the vision states of the last ahrs_bias_window_s (at least
+    # ahrs_bias_min_states of them), clipped to +-ahrs_bias_max_rad
+    estimate_ahrs_bias: bool = False
+    ahrs_bias_window_s: float = 10.0
+    ahrs_bias_min_states: int = 5
+    ahrs_bias_max_rad: float = 0.05
 
     def __post_init__(self) -> None:
         from fgslam.errors import ConfigError

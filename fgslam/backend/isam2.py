@@ -40,7 +40,7 @@ from fgslam.factors.keys import L, X
 from fgslam.factors.navdata import NavdataIntegrator
 from fgslam.factors.noise import diagonal, pose_sigmas, robust
 from fgslam.factors.projection import calibration, projection_factor
-from fgslam.geometry import inv_T, rot_from_euler
+from fgslam.geometry import euler_from_rot, inv_T, rot_from_euler
 from fgslam.types import Measurement, PoseEstimate, Sensor, Trajectory
 
 log = logging.getLogger(__name__)
@@ -57,6 +57,8 @@ class _State:
     raw_translation_m: np.ndarray | None = None
     interval_s: float = 0.0
     has_vision: bool = False
+    # the AHRS roll/pitch at this state as measured (before the bias correction)
+    ahrs_rp_rad: np.ndarray | None = None
 
 
 @dataclass
@@ -100,6 +102,7 @@ class Isam2Fusion:
         self._pred = NavdataIntegrator(cfg.navdata)
         self._pred_anchor = np.eye(4)
         self.vel_bias_mps = np.zeros(3)
+        self.ahrs_bias_rad = np.zeros(2)
         self._outputs_t: list[int] = []
         self._outputs_T: list[np.ndarray] = []
         self.update_ms: list[float] = []
@@ -114,6 +117,9 @@ class Isam2Fusion:
         self.skipped: dict[str, int] = {}
         self.recoveries = 0
         self.frames = 0
+        self.frames_tracked = 0
+        self._lm_nobs: dict[int, int] = {}
+        self._tracking_ready = False
         # keyframes stamped after the newest navdata sample (a live camera clock ahead of the navdata link)
         # wait here until navdata covers their capture time, so their state's odometry is integrated, not held
         self._waiting_keyframes: deque[Any] = deque()
@@ -326,9 +332,10 @@ class Isam2Fusion:
         for lm in (*fr.new_landmarks, *fr.updated_landmarks):
             if lm.landmark_id not in self._landmarks_in_graph:
                 self._landmark_init[lm.landmark_id] = np.asarray(lm.p_world_m, dtype=float)
-        if not fr.is_keyframe or not self.states:
+        if not self.states or not (fr.is_keyframe or self.config.frame_state_interval_s > 0
+                                   or self.config.track_frames or self.config.bootstrap_state_interval_s > 0):
             return
-        if abs(fr.t_ns - self.states[-1].t_ns) <= self.config.same_state_tolerance_s * 1e9:
+        if fr.is_keyframe and abs(fr.t_ns - self.states[-1].t_ns) <= self.config.same_state_tolerance_s * 1e9:
             # a keyframe at the time of an existing state (the first image) observes from that state
             if self.config.use_vision and self.K is not None:
                 values = gtsam.Values()
@@ -344,6 +351,24 @@ class Isam2Fusion:
         self._keyframe(fr)
 
     def _keyframe(self, fr: Any) -> None:
+        cfg = self.config
+        if not self._tracking_ready:
+            self._tracking_ready = sum(1 for n in self._lm_nobs.values()
+                                       if n >= cfg.track_min_landmark_observations) >= cfg.frame_state_min_observations
+        bootstrap = not self._tracking_ready and cfg.bootstrap_state_interval_s > 0
+        if not fr.is_keyframe and cfg.track_frames and not bootstrap:
+            self._track_frame(fr)
+            return
+        if not fr.is_keyframe:
+            # a tracking frame becomes a state (observing landmarks the graph knows only) when the last state is
+            # frame_state_interval_s old (bootstrap_state_interval_s until the first landmarks are in the graph):
+            # vision then bounds the navdata-only stretch of the output
+            interval_s = cfg.bootstrap_state_interval_s if bootstrap else cfg.frame_state_interval_s
+            if interval_s <= 0 or (fr.t_ns - self.states[-1].t_ns) < interval_s * 1e9 or not cfg.use_vision:
+                return
+            if sum(1 for j in np.asarray(fr.obs_ids).tolist() if j in self._landmarks_in_graph or
+                   j in self._landmark_obs) < cfg.frame_state_min_observations:
+                return
         if fr.t_ns <= self.states[-1].t_ns:
             self._skip("keyframe", f"keyframe at {fr.t_ns} is not after the last state ({self.states[-1].t_ns})")
             return
@@ -445,7 +470,9 @@ class Isam2Fusion:
             rpy = self._nav_rpy_at(st.t_ns)
         if rpy is None:
             return
-        self._pending.add(attitude_factor(X(st.index), float(rpy[0]), float(rpy[1]), self.config.attitude_sigma_rad))
+        st.ahrs_rp_rad = np.asarray(rpy[:2], dtype=float)
+        rp = st.ahrs_rp_rad - self.ahrs_bias_rad
+        self._pending.add(attitude_factor(X(st.index), float(rp[0]), float(rp[1]), self.config.attitude_sigma_rad))
         st.has_attitude = True
 
     def _nav_rpy_at(self, t_ns: int) -> np.ndarray | None:
@@ -500,9 +527,71 @@ class Isam2Fusion:
         self._update(values)
         if self.config.estimate_velocity_bias:
             self._estimate_velocity_bias()
+        if self.config.estimate_ahrs_bias:
+            self._estimate_ahrs_bias()
         if self.config.window_s > 0 and st.index - self._window_start >= self.config.window_rebase_every:
             self._rebase()
         self._reanchor()
+
+    def _track_frame(self, fr: Any) -> None:
+        """Motion-only refinement of a tracking frame's pose; the high-rate output re-anchors on it.
+
+        The frame's pose is optimized against the landmarks already in the graph (held at their current
+        estimate) with the navdata prediction since the last state as a prior (its sigmas grow with the time
+        since that state). The graph itself does not change: a tracking frame costs a 6-DoF problem, and the
+        output between keyframes follows vision at the camera rate instead of navdata alone.
+        """
+        cfg = self.config
+        if self.K is None or not cfg.use_vision or fr.t_ns <= self.states[-1].t_ns:
+            return
+        ids_all = np.asarray(fr.obs_ids)
+        if len(ids_all) < cfg.frame_state_min_observations:
+            return
+        uv_all = np.asarray(fr.obs_uv_px, dtype=float).reshape(-1, 2)
+        known = np.array([self._lm_nobs.get(j, 0) >= cfg.track_min_landmark_observations
+                          and self._estimate.exists(L(j)) for j in ids_all.tolist()])
+        if int(known.sum()) < cfg.frame_state_min_observations:
+            return
+        ids, uv = ids_all[known], uv_all[known]
+        keep = self._select_observations(ids, uv, cfg.track_max_observations)
+        st = self.states[-1]
+        odo = self._integrate(st.t_ns, int(fr.t_ns))
+        T_pred = gtsam.Pose3(self._estimate.atPose3(X(st.index)).matrix() @ odo.delta().matrix())
+        if float(T_pred.translation()[2]) < cfg.min_vision_height_m:
+            return
+        key = gtsam.symbol("t", 0)
+        graph = gtsam.NonlinearFactorGraph()
+        values = gtsam.Values()
+        values.insert(key, T_pred)
+        sig = np.maximum(odo.sigmas(), np.array([2e-3] * 3 + [2e-3] * 3))
+        graph.add(gtsam.PriorFactorPose3(key, T_pred, gtsam.noiseModel.Diagonal.Sigmas(sig)))
+        for j, uv_k in zip(ids[keep].tolist(), uv[keep], strict=True):
+            p = self._estimate.atPoint3(L(j))
+            values.insert(L(j), p)
+            graph.add(gtsam.NonlinearEqualityPoint3(L(j), p))
+            graph.add(self._proj_key(key, j, uv_k))
+        try:
+            params = gtsam.LevenbergMarquardtParams()
+            params.setMaxIterations(10)
+            result = gtsam.LevenbergMarquardtOptimizer(graph, values, params).optimize()
+        except RuntimeError as exc:
+            self._skip("track-frame", f"frame at {fr.t_ns}: {' '.join(str(exc).split())[:80]}")
+            return
+        T_f = result.atPose3(key)
+        step = T_pred.between(T_f)
+        if np.linalg.norm(step.translation()) > cfg.track_max_correction_m:
+            self._skip("track-frame", f"frame at {fr.t_ns}: correction {np.linalg.norm(step.translation()):.3f} m "
+                       "too large")
+            return
+        self.frames_tracked += 1
+        self._pred_anchor = T_f.matrix()
+        last = self._nav[-1].t_ns if self._nav else int(fr.t_ns)
+        self._pred = self._integrate(int(fr.t_ns), max(last, int(fr.t_ns)))
+
+    def _proj_key(self, pose_key: int, j: int, uv: np.ndarray) -> gtsam.NonlinearFactor:
+        cfg = self.config
+        return projection_factor(pose_key, L(j), uv, self.K, self.T_body_cam, cfg.pixel_sigma_px,
+                                 cfg.pixel_kernel, cfg.pixel_k)
 
     def _rebase(self) -> None:
         """Fixed-lag: restart iSAM2 on the last ``window_s`` of states (memory and time stay bounded).
@@ -609,10 +698,30 @@ class Isam2Fusion:
             bias = num / den
             self.vel_bias_mps = np.array([bias[0], bias[1], 0.0])
 
-    def _select_observations(self, ids: np.ndarray, uv: np.ndarray) -> np.ndarray:
+    def _estimate_ahrs_bias(self) -> None:
+        """Roll/pitch bias of the AHRS from the smoothed tilt of the states that saw landmarks.
+
+        Over the floor, vision fixes the camera's tilt far better than the AHRS (a constant bias of a few tenths
+        of a degree on the AR.Drone): the bias is the mean of measured minus smoothed roll/pitch over the states
+        with vision of the last ``ahrs_bias_window_s``. Later attitude factors subtract it; the estimate is a
+        fixed point (a state pulled by a biased factor moves the next estimate towards the true bias).
+        """
+        t_end = self.states[-1].t_ns
+        diffs = []
+        for st in reversed(self.states):
+            if (t_end - st.t_ns) > self.config.ahrs_bias_window_s * 1e9:
+                break
+            if not st.has_vision or st.ahrs_rp_rad is None:
+                continue
+            rpy = euler_from_rot(self._estimate.atPose3(X(st.index)).rotation().matrix())
+            diffs.append(st.ahrs_rp_rad - rpy[:2])
+        if len(diffs) >= self.config.ahrs_bias_min_states:
+            limit = self.config.ahrs_bias_max_rad
+            self.ahrs_bias_rad = np.clip(np.mean(diffs, axis=0), -limit, limit)
+
+    def _select_observations(self, ids: np.ndarray, uv: np.ndarray, cap: int) -> np.ndarray:
         """Indices of at most ``max_observations_per_keyframe`` observations: landmarks already in the graph
         first, then ones seen before, then new ones; within each class spread over an 8x5 image grid."""
-        cap = self.config.max_observations_per_keyframe
         if cap <= 0 or len(ids) <= cap:
             return np.arange(len(ids))
         cls = np.array([0 if j in self._landmarks_in_graph else 1 if j in self._landmark_obs else 2
@@ -634,10 +743,15 @@ class Isam2Fusion:
         cfg = self.config
         ids_all = np.asarray(fr.obs_ids)
         uv_all = np.asarray(fr.obs_uv_px, dtype=float).reshape(-1, 2)
-        keep = self._select_observations(ids_all, uv_all) if len(ids_all) else np.zeros(0, int)
+        if not fr.is_keyframe and len(ids_all):
+            known = np.array([j in self._landmarks_in_graph or j in self._landmark_obs for j in ids_all.tolist()])
+            ids_all, uv_all = ids_all[known], uv_all[known]
+        cap = cfg.max_observations_per_keyframe if fr.is_keyframe else cfg.frame_state_max_observations
+        keep = self._select_observations(ids_all, uv_all, cap) if len(ids_all) else np.zeros(0, int)
         for j, uv in zip(ids_all[keep].tolist(), uv_all[keep], strict=True):
             if j in self._landmarks_in_graph:
                 self._pending.add(self._proj(st.index, j, uv))
+                self._lm_nobs[j] = self._lm_nobs.get(j, 0) + 1
                 continue
             obs = self._landmark_obs.setdefault(j, [])
             obs.append((st.index, uv))
@@ -663,6 +777,7 @@ class Isam2Fusion:
             for idx, uv_k in obs:
                 self._pending.add(self._proj(idx, j, uv_k))
             self._landmarks_in_graph.add(j)
+            self._lm_nobs[j] = len(obs)
             del self._landmark_obs[j]
 
     def _proj(self, state_index: int, j: int, uv: np.ndarray) -> gtsam.NonlinearFactor:
