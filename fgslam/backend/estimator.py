@@ -234,22 +234,14 @@ class Estimator:
     def _anchor_map_landmarks(self, fr: FrameResult) -> None:
         """A prior at the map's position on each map landmark the fusion has just added to its graph.
 
-        Isam2Fusion has no public hook for this yet: the prior goes into its pending factors (added with the
-        next update, kept by the batch adjustment). Without those attributes, the map only initialises them.
+        The prior (Huber) goes in with the fusion's next update and is kept by the batch adjustment.
         """
-        in_graph = getattr(self.fusion, "_landmarks_in_graph", None)
-        pending = getattr(self.fusion, "_pending", None)
-        if not self._map_pos or in_graph is None or pending is None or self.map_landmark_sigma_m <= 0:
+        if not self._map_pos or self.map_landmark_sigma_m <= 0:
             return
-        import gtsam
-
-        from fgslam.factors.keys import L
-        from fgslam.factors.noise import robust
-
-        model = robust(gtsam.noiseModel.Isotropic.Sigma(3, self.map_landmark_sigma_m), "huber", 1.345)
+        in_graph = self.fusion.landmarks_in_graph
         for j in fr.obs_ids.tolist():
             if j in self._map_pos and j not in self._map_anchored and j in in_graph:
-                pending.add(gtsam.PriorFactorPoint3(L(j), gtsam.Point3(self._map_pos[j]), model))
+                self.fusion.add_landmark_prior(j, self._map_pos[j], self.map_landmark_sigma_m)
                 self._map_anchored.add(j)
 
     # -- measurements ------------------------------------------------------------------------------------

@@ -175,6 +175,20 @@ class Isam2Fusion:
                     if self._estimate.exists(L(j))})
         return out
 
+    @property
+    def landmarks_in_graph(self) -> frozenset[int]:
+        """Ids of the landmarks that are variables of the graph."""
+        return frozenset(self._landmarks_in_graph)
+
+    def add_landmark_prior(self, landmark_id: int, p_world_m: np.ndarray, sigma_m: float, kernel: str = "huber",
+                           k: float = 1.345) -> None:
+        """A (robust) position prior on a landmark of the graph, added with the next update (e.g. its position
+        in a loaded map)."""
+        if landmark_id not in self._landmarks_in_graph:
+            raise KeyError(f"landmark {landmark_id} is not in the graph")
+        model = robust(gtsam.noiseModel.Isotropic.Sigma(3, sigma_m), kernel, k)
+        self._pending.add(gtsam.PriorFactorPoint3(L(landmark_id), gtsam.Point3(np.asarray(p_world_m, float)), model))
+
     def marginal_covariance(self) -> np.ndarray | None:
         """6x6 marginal covariance ``[rot, trans]`` of the latest state."""
         if not self.states:
