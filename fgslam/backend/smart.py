@@ -14,7 +14,8 @@ the landmark is triangulated inside the factor and eliminated (Schur complement)
   worse than it is dropped whole: ``smart_outlier_px``).
 * **No floor prior**: the landmark is not a variable, so the explicit back-end's robust ``z = floor`` prior has
   nothing to act on; metric scale comes from the sonar and navdata only.
-* The fixed-lag variant (``window_s > 0``) is not supported (its rebase would have to cut smart factors).
+* The fixed-lag variant (``window_s > 0``) is not supported (its rebase would have to cut smart factors), nor is
+  the base class's motion-only refinement of tracking frames (it needs landmark variables).
 """
 
 from __future__ import annotations
@@ -94,7 +95,13 @@ class SmartIsam2Fusion(Isam2Fusion):
         cfg = self.config
         ids_all = np.asarray(fr.obs_ids)
         uv_all = np.asarray(fr.obs_uv_px, dtype=float).reshape(-1, 2)
-        keep = self._select_observations(ids_all, uv_all) if len(ids_all) else np.zeros(0, int)
+        is_keyframe = bool(getattr(fr, "is_keyframe", True))
+        if not is_keyframe and len(ids_all):
+            # a non-keyframe state (the base class's bootstrap states) observes known landmarks only
+            known = np.array([j in self._smart or j in self._landmark_obs for j in ids_all.tolist()])
+            ids_all, uv_all = ids_all[known], uv_all[known]
+        cap = cfg.max_observations_per_keyframe if is_keyframe else cfg.frame_state_max_observations
+        keep = self._select_observations(ids_all, uv_all, cap) if len(ids_all) else np.zeros(0, int)
         for j, uv in zip(ids_all[keep].tolist(), uv_all[keep], strict=True):
             f = self._smart.get(j)
             if f is not None:
@@ -102,6 +109,7 @@ class SmartIsam2Fusion(Isam2Fusion):
                     continue
                 f.add(gtsam.Point2(*uv), X(st.index))
                 self.smart_views += 1
+                self._lm_nobs[j] = self._lm_nobs.get(j, 0) + 1
                 if j in self._smart_index:
                     self._grown.setdefault(j, set()).add(X(st.index))
                 continue
@@ -119,6 +127,7 @@ class SmartIsam2Fusion(Isam2Fusion):
             self._pending.add(f)
             self._new_smart.append(j)
             self._landmarks_in_graph.add(j)
+            self._lm_nobs[j] = len(obs)
             del self._landmark_obs[j]
 
     # -- solving -----------------------------------------------------------------------------------------
