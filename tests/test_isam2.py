@@ -36,6 +36,21 @@ def test_fuses_vision_sonar_navdata_on_translate_y(ty2_run):
     assert est.fusion.stats()["landmarks"] > 100
     cov = est.fusion.marginal_covariance()
     assert cov is not None and cov.shape == (6, 6) and np.all(np.linalg.eigvalsh(cov) > 0)
+    # between keyframes the output follows the tracking frames' refined poses: no sawtooth at keyframes
+    assert est.fusion.stats()["frames_tracked"] > 100
+    assert fused["max_jump_m"] < 0.008
+
+
+def test_without_tracking_frames_the_output_drifts_between_keyframes(ty2_run):
+    reader, est = ty2_run
+    cfg = Isam2Config(track_frames=False, bootstrap_state_interval_s=0.0)
+    keyframes_only, _ = run_estimator(reader, cfg)
+    gt = reader.ground_truth()
+    tracked = trajectory_metrics(est.fusion.trajectory(), gt)
+    untracked = trajectory_metrics(keyframes_only.fusion.trajectory(), gt)
+    assert keyframes_only.fusion.stats()["frames_tracked"] == 0
+    assert tracked["max_jump_m"] < untracked["max_jump_m"]
+    assert tracked["ate_rmse_m"] < untracked["ate_rmse_m"]
 
 
 def test_isam2_agrees_with_batch_levenberg_marquardt(ty2_run):

@@ -207,7 +207,8 @@ class Isam2Fusion:
         ms = np.asarray(self.update_ms) if self.update_ms else np.zeros(1)
         return {"frames": self.frames, "keyframes": len(self.states), "landmarks": len(self._landmarks_in_graph),
                 "update_ms_p50": float(np.percentile(ms, 50)), "update_ms_p99": float(np.percentile(ms, 99)),
-                "recoveries": self.recoveries, "rebases": self.rebases, "skipped": dict(self.skipped)}
+                "recoveries": self.recoveries, "rebases": self.rebases, "skipped": dict(self.skipped),
+                "frames_tracked": self.frames_tracked}
 
     def batch_optimize(self, max_iterations: int = 50) -> tuple[Trajectory, dict[int, np.ndarray], dict[str, Any]]:
         """Bundle adjustment at the end of a run: Levenberg-Marquardt over every keyframe, landmark and factor,
