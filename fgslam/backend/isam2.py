@@ -111,6 +111,8 @@ class Isam2Fusion:
         self._sonar_rejected_since: int | None = None
         self._frozen_landmarks: dict[int, np.ndarray] = {}
         self._window_start = 0
+        self._last_rebase_index = 0
+        self.rebase_ms: list[float] = []
         self.rebases = 0
         if cfg.window_s > 0:
             self.name = "fixed-lag"
@@ -207,7 +209,9 @@ class Isam2Fusion:
         ms = np.asarray(self.update_ms) if self.update_ms else np.zeros(1)
         return {"frames": self.frames, "keyframes": len(self.states), "landmarks": len(self._landmarks_in_graph),
                 "update_ms_p50": float(np.percentile(ms, 50)), "update_ms_p99": float(np.percentile(ms, 99)),
-                "recoveries": self.recoveries, "rebases": self.rebases, "skipped": dict(self.skipped),
+                "recoveries": self.recoveries, "rebases": self.rebases,
+                "rebase_ms_p50": float(np.percentile(self.rebase_ms, 50)) if self.rebase_ms else None,
+                "skipped": dict(self.skipped),
                 "frames_tracked": self.frames_tracked}
 
     def batch_optimize(self, max_iterations: int = 50) -> tuple[Trajectory, dict[int, np.ndarray], dict[str, Any]]:
@@ -544,8 +548,14 @@ class Isam2Fusion:
             self._estimate_velocity_bias()
         if self.config.estimate_ahrs_bias:
             self._estimate_ahrs_bias()
-        if self.config.window_s > 0 and st.index - self._window_start >= self.config.window_rebase_every:
+        if self.config.window_s > 0 and st.index - self._last_rebase_index >= self.config.window_rebase_every:
+            # (counted from the last rebase: the window itself holds more than window_rebase_every states)
+            self._last_rebase_index = st.index
+            t0 = time.perf_counter()
             self._rebase()
+            ms = 1e3 * (time.perf_counter() - t0)
+            self.rebase_ms.append(ms)
+            self.update_ms[-1] += ms  # the update that triggered the rebase pays for it
         self._reanchor()
 
     def _track_frame(self, fr: Any) -> None:
