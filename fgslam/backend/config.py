@@ -86,6 +86,9 @@ class Isam2Config:
     # every window_rebase_every states
     window_s: float = 0.0
     window_rebase_every: int = 20
+    # boundary landmarks of a rebase: a prior at their estimate with this sigma, or (slow) their own marginal
+    window_boundary_sigma_m: float = 0.01
+    window_boundary_marginals: bool = False
     bias_window_s: float = 3.0
     estimate_velocity_bias: bool = True
     # AHRS roll/pitch bias estimated from the vision states of the last ahrs_bias_window_s (at least

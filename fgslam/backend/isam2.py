@@ -623,8 +623,9 @@ class Isam2Fusion:
 
         States older than the window and landmarks seen only from them leave the graph and keep their last
         estimate. The oldest kept state gets a prior with its marginal covariance, and every kept landmark that
-        was also seen from a dropped state gets a prior with its own marginal: the information of the dropped
-        part is summarised on the boundary (its cross-correlations are not kept).
+        was also seen from a dropped state gets a prior at its estimate (sigma ``window_boundary_sigma_m``, or its
+        own marginal with ``window_boundary_marginals``): the information of the dropped part is summarised on
+        the boundary (its cross-correlations are not kept).
         """
         t_new = self.states[-1].t_ns - int(self.config.window_s * 1e9)
         keep_states = [s for s in self.states if s.t_ns >= t_new and self._estimate.exists(X(s.index))]
@@ -664,10 +665,13 @@ class Isam2Fusion:
             cov = self.isam.marginalCovariance(X(first))
             graph.add(gtsam.PriorFactorPose3(X(first), self._estimate.atPose3(X(first)),
                                              gtsam.noiseModel.Gaussian.Covariance(cov)))
+            cheap = gtsam.noiseModel.Isotropic.Sigma(3, self.config.window_boundary_sigma_m)
             for j in boundary:
-                cj = self.isam.marginalCovariance(L(j))
-                graph.add(gtsam.PriorFactorPoint3(L(j), self._estimate.atPoint3(L(j)),
-                                                  gtsam.noiseModel.Gaussian.Covariance(cj)))
+                # one marginal per boundary landmark costs seconds per rebase with hundreds of them (measured);
+                # by default they are held at their estimate with a fixed sigma instead
+                model = (gtsam.noiseModel.Gaussian.Covariance(self.isam.marginalCovariance(L(j)))
+                         if self.config.window_boundary_marginals else cheap)
+                graph.add(gtsam.PriorFactorPoint3(L(j), self._estimate.atPoint3(L(j)), model))
         except RuntimeError as exc:
             log.warning("fixed-lag rebase skipped (marginals unavailable: %s)", " ".join(str(exc).split())[:100])
             return

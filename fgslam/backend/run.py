@@ -76,7 +76,7 @@ def _run_isam2(reader: LogReader, config: Config, fixed_lag: bool = False, obser
     traj = est.fusion.trajectory()
     if len(traj) > 1:
         stats["output_rate_hz"] = (len(traj) - 1) / ((traj.t_ns[-1] - traj.t_ns[0]) / 1e9)
-        stats["output_us_per_sample"] = 1e6 * wall_s / len(traj)
+        stats["wall_us_per_output"] = 1e6 * wall_s / len(traj)  # whole replay (front-end included) per output
     extra = {"keyframes": est.fusion.keyframes()}
     map_data = None
     if not fixed_lag:
