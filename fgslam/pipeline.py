@@ -1,7 +1,9 @@
 """The real-time pipeline: a driver thread, an estimator thread, sinks, and the RUN folder at the end.
 
-``Pipeline(driver, config, out).run(duration_s)`` reads ``driver.stream()`` in a driver thread that records
-every raw measurement to ``RUN/log/`` and hands it on through two bounded queues with an explicit policy:
+``Pipeline(driver, config, out).run(duration_s)`` reads ``driver.stream()`` in a driver thread that hands every
+raw measurement to a log writer thread (``RUN/log/``; of a live run, a frame is not recorded when
+:data:`LOG_FRAMES_PENDING_MAX` already wait for PNG encoding; sensor rows always are) and on to the estimator
+through two bounded queues with an explicit policy:
 
 - navdata, IMU, altitude and attitude go to a large queue and are never dropped (the reader blocks when it
   is full);
@@ -28,8 +30,14 @@ Faults (each reported in the status line and ``metrics.json``, none ends the run
 camera (a V4L2 device, a stream, a video file or an image log); its frames are stamped on the driver's clock when
 they are grabbed (a file or log is played at its own frame times) and merged like the driver's frames.
 
-Memory is bounded: latencies go to fixed-size histograms and only the last :data:`FRAME_RESULTS_KEPT` front-end
-results stay in the estimator; what still grows with the flight is the estimator's own (map, trajectory).
+Memory: the queues are bounded, latencies go to fixed-size histograms and only the last
+:data:`FRAME_RESULTS_KEPT` front-end results stay in the estimator; what still grows with the flight is the
+estimator's own (the front-end's keyframes and landmarks, the fusion's pose per navdata sample and its graph;
+``benchmarks/run_memory.py`` measures it).
+
+The GIL (``benchmarks/online.py gil``): the front-end + iSAM2 in a thread beside a 200 Hz driver loop cost 0-13 %
+more per frame (within the noise of a shared machine) and delay that loop by ~1-2 ms (p50), ~10 ms (p95) and up to
+~25 ms (max); timestamps come from the vehicle's clock, so that costs latency, not accuracy: threads, not processes.
 """
 
 from __future__ import annotations

@@ -361,7 +361,7 @@ def test_mavlink_late_samples_stay_strictly_increasing() -> None:
         buf.push(Measurement(t, Sensor.ALTITUDE, SonarAltitude(1.0)))
     out += buf.pop_ready(250)
     buf.push(Measurement(150, Sensor.ALTITUDE, SonarAltitude(1.0)))  # late: 200 is out already
-    buf.push(Measurement(200, Sensor.ALTITUDE, SonarAltitude(1.0)))  # the same stamp again (late too)
+    buf.push(Measurement(200, Sensor.ALTITUDE, SonarAltitude(1.0)))  # the same stamp again: not late
     out += buf.pop_ready(None)
     t = [m.t_ns for m in out]
-    assert t == [100, 200, 201, 202, 300] and buf.late == 2
+    assert t == [100, 200, 201, 202, 300] and buf.late == 1

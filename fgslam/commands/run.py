@@ -60,7 +60,7 @@ def register(app: typer.Typer) -> None:
 
           fgslam run --driver mavlink --connection udpin:0.0.0.0:14550 --out runs/px4
 
-          fgslam run --driver mavlink --connection udpin:0.0.0.0:14550 --camera 0 --camera-from calib_log --out r
+          fgslam run --driver mavlink --camera /dev/video0 --camera-from runs/calib --out runs/px4-cam
 
           fgslam run --driver log --path runs/ty2 --speed 1 --out runs/ty2-online
 

@@ -701,6 +701,7 @@ class _TimeOrderBuffer:
         self._heap: list[tuple[int, int, Measurement]] = []
         self._seq = 0
         self.last_t_ns: int | None = None
+        self.last_raw_ns: int | None = None
         self.late = 0
 
     def push(self, m: Measurement) -> None:
@@ -711,9 +712,10 @@ class _TimeOrderBuffer:
         out: list[Measurement] = []
         while self._heap and (until_ns is None or self._heap[0][0] <= until_ns):
             t, _, m = heapq.heappop(self._heap)
+            if self.last_raw_ns is not None and t < self.last_raw_ns:
+                self.late += 1  # behind a sample already out (equal stamps are not late, only made distinct)
+            self.last_raw_ns = t if self.last_raw_ns is None else max(self.last_raw_ns, t)
             if self.last_t_ns is not None and t <= self.last_t_ns:
-                if t < self.last_t_ns:
-                    self.late += 1
                 m = m._replace(t_ns=self.last_t_ns + 1)
             self.last_t_ns = m.t_ns
             out.append(m)
