@@ -88,6 +88,7 @@ class Isam2Config:
     window_rebase_every: int = 20
     # boundary landmarks of a rebase: a prior at their estimate with this sigma, or (slow) their own marginal
     window_boundary_sigma_m: float = 0.01
+    window_boundary_sigma_rad: float = 0.002
     window_boundary_marginals: bool = False
     bias_window_s: float = 3.0
     estimate_velocity_bias: bool = True

@@ -622,10 +622,10 @@ class Isam2Fusion:
         """Fixed-lag: restart iSAM2 on the last ``window_s`` of states (memory and time stay bounded).
 
         States older than the window and landmarks seen only from them leave the graph and keep their last
-        estimate. The oldest kept state gets a prior with its marginal covariance, and every kept landmark that
-        was also seen from a dropped state gets a prior at its estimate (sigma ``window_boundary_sigma_m``, or its
-        own marginal with ``window_boundary_marginals``): the information of the dropped part is summarised on
-        the boundary (its cross-correlations are not kept).
+        estimate. The oldest kept state, and every kept landmark that was also seen from a dropped state, get a
+        prior at their estimate (sigmas ``window_boundary_sigma_m`` / ``_rad``; or, with
+        ``window_boundary_marginals``, their own marginal covariances, which cost ~0.4 s per variable on a large
+        tree): the information of the dropped part is summarised on the boundary (no cross-correlations).
         """
         t_new = self.states[-1].t_ns - int(self.config.window_s * 1e9)
         keep_states = [s for s in self.states if s.t_ns >= t_new and self._estimate.exists(X(s.index))]
@@ -662,9 +662,13 @@ class Isam2Fusion:
             if ok and not (len(keys) == 1 and keys[0] == X(0) and first != 0):
                 graph.add(f)
         try:
-            cov = self.isam.marginalCovariance(X(first))
-            graph.add(gtsam.PriorFactorPose3(X(first), self._estimate.atPose3(X(first)),
-                                             gtsam.noiseModel.Gaussian.Covariance(cov)))
+            if self.config.window_boundary_marginals:
+                pose_model = gtsam.noiseModel.Gaussian.Covariance(self.isam.marginalCovariance(X(first)))
+            else:
+                # iSAM2's marginal of one pose costs ~0.4 s on a 2000-landmark tree (measured): a fixed sigma
+                pose_model = gtsam.noiseModel.Diagonal.Sigmas(np.array(
+                    [self.config.window_boundary_sigma_rad] * 3 + [self.config.window_boundary_sigma_m] * 3))
+            graph.add(gtsam.PriorFactorPose3(X(first), self._estimate.atPose3(X(first)), pose_model))
             cheap = gtsam.noiseModel.Isotropic.Sigma(3, self.config.window_boundary_sigma_m)
             for j in boundary:
                 # one marginal per boundary landmark costs seconds per rebase with hundreds of them (measured);
