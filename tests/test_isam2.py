@@ -11,6 +11,7 @@ import pytest
 from fgslam.backend.config import Isam2Config
 from fgslam.backend.estimator import run_estimator
 from fgslam.backend.isam2 import Isam2Fusion, _culprit_landmark
+from fgslam.errors import FgslamError
 from fgslam.eval.metrics import trajectory_metrics
 from fgslam.factors.keys import X
 from fgslam.io.logformat import LogReader
@@ -150,6 +151,48 @@ def test_bad_input_is_logged_skipped_and_the_estimator_keeps_running():
     assert np.all(np.abs(z - 1.0) < 0.03)  # the outlier burst did not pull the height
     # constant 0.1 m/s forward for 2.0 s, across the 2 s gap for max_gap_s (0.1 s) only, then 0.5 s
     assert poses[-1].T_world_body[0, 3] == pytest.approx(0.1 * (1.995 + 0.1 + 0.495), abs=0.01)
+
+
+def test_a_state_whose_update_cannot_be_recovered_is_dropped_and_the_estimator_goes_on(monkeypatch):
+    """When even the rebuild fails (GTSAM gives up on a graph), the smoother returns to the graph before that
+    state, the state is dropped (logged), and later states are added as usual: no missing-key failures after."""
+    fu = Isam2Fusion(None, None, Isam2Config(sensor_state_interval_s=0.1))
+    real_recover = fu._recover
+    calls = {"n": 0}
+
+    def failing_update_once(*args, **kwargs):
+        raise RuntimeError("Indeterminant linear system detected while working near variable 1 (Symbol: x5).")
+
+    for k in range(100):
+        fu.process(_nav(k * 5_000_000))
+    n_states = len(fu.states)
+
+    class Once:
+        def __init__(self, isam):
+            self.isam = isam
+
+        def __getattr__(self, name):
+            return getattr(self.isam, name)
+
+        def update(self, *args):
+            if calls["n"] == 0:
+                calls["n"] += 1
+                failing_update_once()
+            return self.isam.update(*args)
+
+    def recover_fails(graph, values, message):
+        raise FgslamError("the factor graph cannot be solved even after recovery: test")
+
+    fu.isam = Once(fu.isam)
+    monkeypatch.setattr(fu, "_recover", recover_fails)
+    out = [fu.process(_nav(k * 5_000_000)) for k in range(100, 200)]
+    monkeypatch.setattr(fu, "_recover", real_recover)
+    assert fu.stats()["skipped"].get("state") == 1
+    assert all(p is not None for p in out)
+    assert len(fu.states) >= n_states + 3  # the next states went in (one every 0.1 s of the 0.5 s)
+    for st in fu.states:
+        assert fu._estimate.exists(X(st.index))
+    assert fu.keyframes().positions_m[-1, 0] == pytest.approx(0.1 * 199 * 0.005, abs=0.01)
 
 
 def test_culprit_landmark_is_read_from_gtsam_message():

@@ -268,7 +268,10 @@ class Isam2Fusion:
         while self._waiting_keyframes:
             self._keyframe(self._waiting_keyframes.popleft())
         if self._pending.size():
-            self._update(gtsam.Values())
+            try:
+                self._update(gtsam.Values())
+            except FgslamError as exc:
+                self._skip("final-update", f"the last pending factors were dropped: {exc}")
 
     # -- sensors -----------------------------------------------------------------------------------------
     def _skip(self, what: str, msg: str) -> None:
@@ -358,8 +361,13 @@ class Isam2Fusion:
             # a keyframe at the time of an existing state (the first image) observes from that state
             if self.config.use_vision and self.K is not None:
                 values = gtsam.Values()
+                lm_before = set(self._landmarks_in_graph)
                 self._add_observations(self.states[-1], fr, values)
-                self._update(values)
+                try:
+                    self._update(values)
+                except FgslamError as exc:
+                    self._landmarks_in_graph = lm_before
+                    self._skip("visual-update", f"first image's observations dropped: {exc}")
             return
         if self._last_nav_t is None or fr.t_ns > self._last_nav_t + int(self.config.keyframe_wait_s * 1e9):
             self._skip("keyframe", f"keyframe at {fr.t_ns} has no navdata up to its time")
@@ -530,6 +538,7 @@ class Isam2Fusion:
         values = gtsam.Values()
         values.insert(X(st.index), T_init)
         self._pending.add(odo.factor(X(prev.index), X(st.index)))
+        lm_before = set(self._landmarks_in_graph)
         self.states.append(st)
         self._state_times.append(t_ns)
         self._attach_altitude(st)
@@ -543,7 +552,17 @@ class Isam2Fusion:
                 # on (or just above) the ground the floor is centimetres from the camera: projections become
                 # so stiff against the other factors that the linear system turns indeterminate
                 self._skip("vision-low", f"no landmark factors at {z_init:.2f} m above the floor (t_ns={t_ns})")
-        self._update(values)
+        try:
+            self._update(values)
+        except FgslamError as exc:
+            # the smoother is back on the graph before this state (see _update): the state is not added, the
+            # prediction goes on from the previous one and the next keyframe tries again
+            self.states.pop()
+            self._state_times.pop()
+            self._landmarks_in_graph = lm_before
+            self._skip("state", f"state at t_ns={t_ns} dropped: {exc}")
+            self._reanchor()
+            return
         if self.config.estimate_velocity_bias:
             self._estimate_velocity_bias()
         if self.config.estimate_ahrs_bias:
@@ -871,8 +890,25 @@ class Isam2Fusion:
                 self._all_factors.add(graph.at(i))
         except RuntimeError as exc:
             log.warning("iSAM2 update failed (%s); rebuilding", " ".join(str(exc).split())[:160])
-            self._recover(graph, values, str(exc))
+            try:
+                self._recover(graph, values, str(exc))
+            except FgslamError:
+                self._restore()
+                raise
+            finally:
+                self.update_ms.append(1e3 * (time.perf_counter() - t0))
+            return
         self.update_ms.append(1e3 * (time.perf_counter() - t0))
+
+    def _restore(self) -> None:
+        """Rebuild the smoother on the graph and estimate before the failed update (they were solvable)."""
+        self.isam = gtsam.ISAM2(self._params)
+        try:
+            self.isam.update(self._all_factors, self._estimate)
+            self._estimate = self.isam.calculateEstimate()
+        except RuntimeError as exc:
+            raise FgslamError("the factor graph cannot be restored after a failed update: "
+                              f"{' '.join(str(exc).split())[:200]}") from exc
 
     def _recover(self, graph: gtsam.NonlinearFactorGraph, values: gtsam.Values, message: str) -> None:
         """Rebuild after a failed update (the failed iSAM2 is half-modified and is dropped).
