@@ -195,6 +195,50 @@ def test_a_state_whose_update_cannot_be_recovered_is_dropped_and_the_estimator_g
     assert fu.keyframes().positions_m[-1, 0] == pytest.approx(0.1 * 199 * 0.005, abs=0.01)
 
 
+def test_when_the_graph_cannot_be_rebuilt_the_smoother_restarts_at_the_newest_state(monkeypatch):
+    """A graph that iSAM2 solved incrementally can fail as one batch: then the smoother restarts from the newest
+    state (prior at its estimate) instead of failing every later update."""
+    fu = Isam2Fusion(None, None, Isam2Config(sensor_state_interval_s=0.1))
+    for k in range(100):
+        fu.process(_nav(k * 5_000_000))
+    x_before = fu.keyframes().positions_m[-1, 0]
+
+    def recover_fails(graph, values, message):
+        raise FgslamError("the factor graph cannot be solved even after recovery: test")
+
+    real_isam2 = gtsam.ISAM2
+    failures = {"n": 0}
+
+    class FailingTwice:
+        """iSAM2 whose next two updates (the state's, then the rebuild of the graph before it) fail."""
+
+        def __init__(self, params):
+            self.isam = real_isam2(params)
+
+        def __getattr__(self, name):
+            return getattr(self.isam, name)
+
+        def update(self, *args):
+            if failures["n"] < 2:
+                failures["n"] += 1
+                raise RuntimeError("Indeterminant linear system detected near variable 1 (Symbol: x5).")
+            return self.isam.update(*args)
+
+    monkeypatch.setattr(fu, "_recover", recover_fails)
+    fu.isam = FailingTwice(fu._params)
+    monkeypatch.setattr(gtsam, "ISAM2", FailingTwice)
+    out = [fu.process(_nav(k * 5_000_000)) for k in range(100, 200)]
+    monkeypatch.setattr(gtsam, "ISAM2", real_isam2)
+    stats = fu.stats()
+    assert stats["restarts"] == 1 and stats["skipped"]["state"] == 1
+    assert all(p is not None for p in out)
+    for st in fu.states[-3:]:
+        assert fu._estimate.exists(X(st.index))
+    # the motion goes on from where the restart put it
+    assert fu.keyframes().positions_m[-1, 0] > x_before + 0.03
+    assert out[-1].T_world_body[0, 3] == pytest.approx(0.1 * 199 * 0.005, abs=0.01)
+
+
 def test_culprit_landmark_is_read_from_gtsam_message():
     msg = "Indeterminate linear system detected while working near variable\n7782 (Symbol: l17)."
     assert _culprit_landmark(msg) == 17

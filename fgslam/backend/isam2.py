@@ -79,12 +79,9 @@ class Isam2Fusion:
         self.config = cfg = config or Isam2Config()
         self.T_body_cam = np.eye(4) if T_body_cam is None else np.asarray(T_body_cam, dtype=float)
         self.K = None if K_px is None else calibration(K_px[0, 0], K_px[1, 1], K_px[0, 2], K_px[1, 2])
-        params = gtsam.ISAM2Params()
-        params.setRelinearizeThreshold(cfg.relinearize_threshold)
-        params.relinearizeSkip = cfg.relinearize_skip
-        params.setFactorization(cfg.factorization)
-        self._params = params
+        self._params = params = self._make_params()
         self.isam = gtsam.ISAM2(params)
+        self.restarts = 0
         self._T_world_body0 = T_world_body0
         self.states: list[_State] = []
         self._state_times: list[int] = []
@@ -209,7 +206,7 @@ class Isam2Fusion:
         ms = np.asarray(self.update_ms) if self.update_ms else np.zeros(1)
         return {"frames": self.frames, "keyframes": len(self.states), "landmarks": len(self._landmarks_in_graph),
                 "update_ms_p50": float(np.percentile(ms, 50)), "update_ms_p99": float(np.percentile(ms, 99)),
-                "recoveries": self.recoveries, "rebases": self.rebases,
+                "recoveries": self.recoveries, "rebases": self.rebases, "restarts": self.restarts,
                 "rebase_ms_p50": float(np.percentile(self.rebase_ms, 50)) if self.rebase_ms else None,
                 "skipped": dict(self.skipped),
                 "frames_tracked": self.frames_tracked}
@@ -553,7 +550,7 @@ class Isam2Fusion:
                 # so stiff against the other factors that the linear system turns indeterminate
                 self._skip("vision-low", f"no landmark factors at {z_init:.2f} m above the floor (t_ns={t_ns})")
         try:
-            self._update(values)
+            self._update(values, new_state=True)
         except FgslamError as exc:
             # the smoother is back on the graph before this state (see _update): the state is not added, the
             # prediction goes on from the previous one and the next keyframe tries again
@@ -879,7 +876,7 @@ class Isam2Fusion:
         return None
 
     # -- solving -----------------------------------------------------------------------------------------
-    def _update(self, values: gtsam.Values) -> None:
+    def _update(self, values: gtsam.Values, new_state: bool = False) -> None:
         graph = self._pending
         self._pending = gtsam.NonlinearFactorGraph()
         t0 = time.perf_counter()
@@ -893,22 +890,64 @@ class Isam2Fusion:
             try:
                 self._recover(graph, values, str(exc))
             except FgslamError:
-                self._restore()
+                self._restore(new_state)
                 raise
             finally:
                 self.update_ms.append(1e3 * (time.perf_counter() - t0))
             return
         self.update_ms.append(1e3 * (time.perf_counter() - t0))
 
-    def _restore(self) -> None:
-        """Rebuild the smoother on the graph and estimate before the failed update (they were solvable)."""
+    def _make_params(self) -> gtsam.ISAM2Params:
+        params = gtsam.ISAM2Params()
+        params.setRelinearizeThreshold(self.config.relinearize_threshold)
+        params.relinearizeSkip = self.config.relinearize_skip
+        params.setFactorization(self.config.factorization)
+        return params
+
+    def _restore(self, new_state: bool) -> None:
+        """Rebuild the smoother on the graph and estimate before the failed update.
+
+        A graph that iSAM2 solved incrementally can still fail as one batch; then the smoother restarts from
+        the newest state alone (a prior at its estimate), the rest of the map keeps its last estimate, and the
+        flight goes on instead of every later update failing.
+        """
         self.isam = gtsam.ISAM2(self._params)
         try:
             self.isam.update(self._all_factors, self._estimate)
             self._estimate = self.isam.calculateEstimate()
+            return
         except RuntimeError as exc:
-            raise FgslamError("the factor graph cannot be restored after a failed update: "
-                              f"{' '.join(str(exc).split())[:200]}") from exc
+            log.warning("the graph before the failed update cannot be rebuilt either (%s); restarting the smoother "
+                        "at the newest state", " ".join(str(exc).split())[:120])
+        self._restart_at_newest_state(new_state)
+
+    def _restart_at_newest_state(self, new_state: bool) -> None:
+        # with new_state the caller drops the state of the failed update: the newest kept is the one before it
+        keep = self.states[-2] if new_state and len(self.states) >= 2 else self.states[-1]
+        old = self._estimate
+        for st in self.states:
+            if st.index != keep.index and old.exists(X(st.index)):
+                self._frozen_poses[st.index] = old.atPose3(X(st.index)).matrix()
+        for j in list(self._landmarks_in_graph):
+            if old.exists(L(j)):
+                self._frozen_landmarks[j] = old.atPoint3(L(j))
+        self._landmarks_in_graph.clear()
+        self._landmark_obs.clear()
+        graph = gtsam.NonlinearFactorGraph()
+        sig = np.array([self.config.window_boundary_sigma_rad] * 3 + [self.config.window_boundary_sigma_m] * 3)
+        pose = old.atPose3(X(keep.index))
+        graph.add(gtsam.PriorFactorPose3(X(keep.index), pose, gtsam.noiseModel.Diagonal.Sigmas(sig)))
+        values = gtsam.Values()
+        values.insert(X(keep.index), pose)
+        self._params = self._make_params()
+        self.isam = gtsam.ISAM2(self._params)
+        self.isam.update(graph, values)
+        self._estimate = self.isam.calculateEstimate()
+        self._all_factors = graph
+        self._window_start = keep.index
+        self._last_rebase_index = keep.index
+        self.restarts += 1
+        self._skip("restart", f"smoother restarted at state {keep.index} (t_ns={keep.t_ns})")
 
     def _recover(self, graph: gtsam.NonlinearFactorGraph, values: gtsam.Values, message: str) -> None:
         """Rebuild after a failed update (the failed iSAM2 is half-modified and is dropped).
