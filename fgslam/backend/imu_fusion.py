@@ -290,7 +290,7 @@ class ImuIsam2Fusion(Isam2Fusion):
         self._reanchor()
 
     # -- solving -----------------------------------------------------------------------------------------
-    def _update(self, values: gtsam.Values) -> None:
+    def _update(self, values: gtsam.Values, new_state: bool = False) -> None:
         graph = self._pending
         self._pending = gtsam.NonlinearFactorGraph()
         t0 = time.perf_counter()

@@ -138,8 +138,8 @@ class LoopIsam2Fusion(Isam2Fusion):
         ok[np.flatnonzero(good)[res.inliers]] = True
         return ok
 
-    def _update(self, values: gtsam.Values) -> None:
-        super()._update(values)
+    def _update(self, values: gtsam.Values, new_state: bool = False) -> None:
+        super()._update(values, new_state)
         info, self._event_open = self._event_open, None
         if info is not None and self._estimate.exists(X(info["state"])):
             info["T_after"] = self._estimate.atPose3(X(info["state"])).matrix()  # after the closing update

@@ -131,7 +131,7 @@ class SmartIsam2Fusion(Isam2Fusion):
             del self._landmark_obs[j]
 
     # -- solving -----------------------------------------------------------------------------------------
-    def _update(self, values: gtsam.Values) -> None:
+    def _update(self, values: gtsam.Values, new_state: bool = False) -> None:
         graph = self._pending
         self._pending = gtsam.NonlinearFactorGraph()
         new_smart, self._new_smart = self._new_smart, []
