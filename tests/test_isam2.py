@@ -273,3 +273,17 @@ def test_map_of_a_run_round_trips_through_the_map_folder(ty2_run, tmp_path):
     np.testing.assert_allclose(back.observations, m.observations)
     # landmarks lie on the simulated floor
     assert np.median(np.abs(back.landmark_xyz_m[:, 2])) < 0.01
+
+
+def test_front_end_map_window_bounds_the_map_and_keeps_tracking(ty2_run):
+    """With ``map_window_s`` the front-end forgets keyframes and landmarks that left the window (long flights)."""
+    from fgslam.frontend.config import FrontendConfig
+
+    reader, full = ty2_run
+    windowed, _ = run_estimator(reader, None, FrontendConfig(map_window_s=1.5))
+    fe = windowed.frontend
+    assert fe.forgotten_landmarks > 0
+    assert len(fe.landmarks) < len(full.frontend.landmarks)
+    assert all(kf.t_ns >= fe.keyframes[-1].t_ns - 1.5e9 for kf in fe.keyframes[:-2])
+    gt = reader.ground_truth()
+    assert trajectory_metrics(windowed.fusion.keyframes(), gt)["ate_rmse_m"] < 0.01

@@ -24,6 +24,7 @@ vision (its frames were all spent on relocalisation attempts).
 
 from __future__ import annotations
 
+import dataclasses
 import logging
 import time
 from typing import Any
@@ -65,6 +66,11 @@ class Estimator:
         self.T_body_cam = T_body_cam
         self.backend_config = backend or Isam2Config()
         self.frontend_config = frontend or FrontendConfig()
+        if self.backend_config.window_s > 0 and self.frontend_config.map_window_s <= 0:
+            # a fixed-lag back-end forgets what left its window; the front-end's map follows (3 windows: old
+            # landmarks still re-acquire a while after the back-end froze them)
+            self.frontend_config = dataclasses.replace(self.frontend_config,
+                                                       map_window_s=3.0 * self.backend_config.window_s)
         self._target_image = target_image
         self._T_world_body0 = T_world_body0
         self.frontend = (Frontend(camera, T_body_cam, self.frontend_config, target_image=target_image)

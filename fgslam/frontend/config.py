@@ -44,6 +44,9 @@ class FrontendConfig:
     match_ratio: float = 0.8
     reacquire_radius_px: float = 20.0
     loop_min_age_s: float = 5.0
+    # forget keyframes older than this and landmarks not seen by a keyframe for this long (0 = keep the whole
+    # map); bounds memory on long flights (the fixed-lag estimator sets it from its window)
+    map_window_s: float = 0.0
     loop_min_visible: int = 30
     loop_max_candidates: int = 3
     target_min_matches: int = 12

@@ -136,6 +136,7 @@ class _Landmark:
     method: str
     kf_poses: list[np.ndarray]
     kf_xy: list[np.ndarray]
+    last_seen_ns: int = 0
 
 
 class Frontend:
@@ -165,6 +166,8 @@ class Frontend:
         self._prev_gray: np.ndarray | None = None
         self._landmarks: dict[int, _Landmark] = {}
         self._keyframes: list[Keyframe] = []
+        self._kf_count = 0
+        self.forgotten_landmarks = 0
         self._next_id = 0
         self._state = TrackingState.INITIALISING
         self._had_pose = False
@@ -307,10 +310,13 @@ class Frontend:
             if T_cam is not None:
                 new_lms = self._create_landmarks(T_cam, T_pred_cam, alt)
                 updated = self._refine_landmarks(T_cam)
-            kf_index = len(self._keyframes)
+            kf_index = self._kf_count
+            self._kf_count += 1
             self._keyframes.append(Keyframe(kf_index, int(t_ns), None if T_cam is None else T_cam.copy(),
                                             self._ids.copy(), self._uv.copy(),
                                             self.camera.undistort_points(self._uv), self._desc.copy()))
+            if self.config.map_window_s > 0:
+                self._forget_old(int(t_ns))
             if T_cam is not None and pose is not None:
                 loops = self._loop_candidates(t_ns, T_cam)
         self._state = state
@@ -326,6 +332,20 @@ class Frontend:
             prediction_used=pose is None and T_pred_cam is not None, ms=1e3 * (time.perf_counter() - t0))
 
     # -- input checks ------------------------------------------------------------------------------------
+    def _forget_old(self, t_ns: int) -> None:
+        """Drop keyframes older than ``map_window_s`` and landmarks no keyframe saw within it (not tracked)."""
+        horizon = t_ns - int(self.config.map_window_s * NS_PER_S)
+        for j in self._ids.tolist():
+            lm = self._landmarks.get(j)
+            if lm is not None:
+                lm.last_seen_ns = t_ns
+        while len(self._keyframes) > 2 and self._keyframes[0].t_ns < horizon:
+            self._keyframes.pop(0)
+        old = [j for j, lm in self._landmarks.items() if lm.last_seen_ns < horizon and lm.method != "map"]
+        for j in old:
+            del self._landmarks[j]
+        self.forgotten_landmarks += len(old)
+
     def _check_image(self, image: np.ndarray) -> np.ndarray:
         if not isinstance(image, np.ndarray):
             raise FrontendError(f"image must be a numpy array, got {type(image).__name__}")
