@@ -24,6 +24,7 @@ import bisect
 import logging
 import math
 import time
+from array import array
 from collections import deque
 from dataclasses import dataclass
 from typing import Any
@@ -100,8 +101,9 @@ class Isam2Fusion:
         self._pred_anchor = np.eye(4)
         self.vel_bias_mps = np.zeros(3)
         self.ahrs_bias_rad = np.zeros(2)
-        self._outputs_t: list[int] = []
-        self._outputs_T: list[np.ndarray] = []
+        # one output per navdata sample for the whole flight: stored compactly (8 + 96 bytes per sample)
+        self._outputs_t: array[int] = array("q")
+        self._outputs_T = _PoseLog()
         self.update_ms: list[float] = []
         self._frozen_poses: dict[int, np.ndarray] = {}
         self._sonar_ref: tuple[int, float] | None = None
@@ -828,6 +830,7 @@ class Isam2Fusion:
             self._landmarks_in_graph.add(j)
             self._lm_nobs[j] = len(obs)
             del self._landmark_obs[j]
+            self._landmark_init.pop(j, None)  # its value is in the graph now
 
     def _proj(self, state_index: int, j: int, uv: np.ndarray) -> gtsam.NonlinearFactor:
         cfg = self.config
@@ -1068,5 +1071,46 @@ def _to_trajectory(ts: list[int], Ts: list[np.ndarray], name: str) -> Trajectory
 
     if not ts:
         return Trajectory(np.zeros(0, np.int64), np.zeros((0, 3)), np.zeros((0, 4)), name=name)
-    T = np.asarray(Ts)
+    T = Ts.matrices() if isinstance(Ts, _PoseLog) else np.asarray(Ts)
     return Trajectory(np.asarray(ts, np.int64), T[:, :3, 3], quat_wxyz_from_rot(T[:, :3, :3]), name=name)
+
+
+class _PoseLog:
+    """Append-only list of 4x4 rigid transforms kept as chunks of (N, 3, 4) float64 (96 bytes a pose)."""
+
+    CHUNK = 4096
+
+    def __init__(self) -> None:
+        self._chunks: list[np.ndarray] = []
+        self._n = 0
+
+    def append(self, T: np.ndarray) -> None:
+        k = self._n % self.CHUNK
+        if k == 0:
+            self._chunks.append(np.empty((self.CHUNK, 3, 4)))
+        self._chunks[-1][k] = np.asarray(T)[:3, :4]
+        self._n += 1
+
+    def extend(self, Ts: Any) -> None:
+        for T in Ts:
+            self.append(T)
+
+    def __len__(self) -> int:
+        return self._n
+
+    def __getitem__(self, i: int) -> np.ndarray:
+        if i < 0:
+            i += self._n
+        if not 0 <= i < self._n:
+            raise IndexError(i)
+        T = np.eye(4)
+        T[:3] = self._chunks[i // self.CHUNK][i % self.CHUNK]
+        return T
+
+    def matrices(self) -> np.ndarray:
+        """All poses as an (N, 4, 4) array."""
+        out = np.zeros((self._n, 4, 4))
+        out[:, 3, 3] = 1.0
+        if self._n:
+            out[:, :3] = np.concatenate(self._chunks)[: self._n]
+        return out
