@@ -19,6 +19,7 @@ import sys
 import time
 from pathlib import Path
 from types import SimpleNamespace
+from typing import Any
 
 import numpy as np
 
@@ -26,6 +27,21 @@ from fgslam.backend.config import Isam2Config
 from fgslam.backend.isam2 import Isam2Fusion
 from fgslam.geometry import T_BODY_CAM_BOTTOM, inv_T
 from fgslam.types import UCL_DRONE_BOTTOM, Attitude, Measurement, Navdata, Sensor, SonarAltitude
+
+
+def observe(lms: np.ndarray, p: np.ndarray, K: np.ndarray, cam: Any, rng: np.random.Generator
+            ) -> tuple[np.ndarray, np.ndarray]:
+    """Ids and noisy (0.5 px) pixels of the floor landmarks the bottom camera sees from a level body at ``p``."""
+    T_wb = np.eye(4)
+    T_wb[:3, 3] = p
+    T_cw = inv_T(T_wb @ T_BODY_CAM_BOTTOM)
+    near = np.flatnonzero((np.abs(lms[:, 0] - p[0]) < 1.0) & (np.abs(lms[:, 1] - p[1]) < 1.0))
+    pc = lms[near] @ T_cw[:3, :3].T + T_cw[:3, 3]
+    uv = pc @ K.T
+    uv = uv[:, :2] / uv[:, 2:]
+    vis = (pc[:, 2] > 0.1) & (uv[:, 0] >= 0) & (uv[:, 0] < cam.width) & (uv[:, 1] >= 0)
+    vis &= uv[:, 1] < cam.height
+    return near[vis], uv[vis] + rng.normal(0, 0.5, (int(vis.sum()), 2))
 
 
 def rss_mb() -> float:
@@ -85,17 +101,7 @@ def main() -> int:
             fusion.process(Measurement(t_ns, Sensor.ATTITUDE, Attitude(*rng.normal(0, 0.002, 2), 0.0)))
         if t + 1e-9 >= next_kf_t:
             next_kf_t += args.keyframe_interval_s
-            T_wb = np.eye(4)
-            T_wb[:3, 3] = p
-            T_cw = inv_T(T_wb @ T_BODY_CAM_BOTTOM)
-            near = np.flatnonzero((np.abs(lms[:, 0] - p[0]) < 1.0) & (np.abs(lms[:, 1] - p[1]) < 1.0))
-            pc = lms[near] @ T_cw[:3, :3].T + T_cw[:3, 3]
-            uv = pc @ K.T
-            uv = uv[:, :2] / uv[:, 2:]
-            vis = (pc[:, 2] > 0.1) & (uv[:, 0] >= 0) & (uv[:, 0] < cam.width) & (uv[:, 1] >= 0)
-            vis &= uv[:, 1] < cam.height
-            ids = near[vis]
-            obs = uv[vis] + rng.normal(0, 0.5, (int(vis.sum()), 2))
+            ids, obs = observe(lms, p, K, cam, rng)
             new = [SimpleNamespace(landmark_id=int(j), p_world_m=lms[j] + rng.normal(0, 0.02, 3)) for j in ids]
             fr = SimpleNamespace(t_ns=t_ns, is_keyframe=True, obs_ids=ids, obs_uv_px=obs, new_landmarks=new,
                                  updated_landmarks=[], pose=None)

@@ -39,7 +39,7 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
-from backend_scaling import path_at, rss_mb  # noqa: E402
+from backend_scaling import observe, path_at, rss_mb  # noqa: E402
 
 from fgslam.backend.config import Isam2Config  # noqa: E402
 from fgslam.factors.altitude import altitude_factor  # noqa: E402
@@ -48,7 +48,7 @@ from fgslam.factors.keys import L, X  # noqa: E402
 from fgslam.factors.navdata import NavdataIntegrator  # noqa: E402
 from fgslam.factors.noise import diagonal, pose_sigmas, robust  # noqa: E402
 from fgslam.factors.projection import calibration, projection_factor  # noqa: E402
-from fgslam.geometry import T_BODY_CAM_BOTTOM, inv_T  # noqa: E402
+from fgslam.geometry import T_BODY_CAM_BOTTOM  # noqa: E402
 from fgslam.types import UCL_DRONE_BOTTOM  # noqa: E402
 
 # a re-observed, already marginalised landmark j gets the key L(j + generation * REKEY)
@@ -190,17 +190,7 @@ def main() -> int:
         graph.add(altitude_factor(X(kf), float(last_sonar), cfg.sonar_sigma_m, cfg.sonar_kernel, cfg.sonar_k))
         graph.add(attitude_factor(X(kf), float(last_att[0]), float(last_att[1]), cfg.attitude_sigma_rad))
         # observations (as backend_scaling.py draws them)
-        T_wb = np.eye(4)
-        T_wb[:3, 3] = p
-        T_cw = inv_T(T_wb @ T_BODY_CAM_BOTTOM)
-        near = np.flatnonzero((np.abs(lms[:, 0] - p[0]) < 1.0) & (np.abs(lms[:, 1] - p[1]) < 1.0))
-        pc = lms[near] @ T_cw[:3, :3].T + T_cw[:3, 3]
-        uv = pc @ Kmat.T
-        uv = uv[:, :2] / uv[:, 2:]
-        vis = (pc[:, 2] > 0.1) & (uv[:, 0] >= 0) & (uv[:, 0] < cam.width) & (uv[:, 1] >= 0)
-        vis &= uv[:, 1] < cam.height
-        ids = near[vis]
-        obs = uv[vis] + rng.normal(0, 0.5, (int(vis.sum()), 2))
+        ids, obs = observe(lms, p, Kmat, cam, rng)
         init = lms[ids] + rng.normal(0, 0.02, (len(ids), 3))
         # a landmark whose key the smoother has marginalised is gone: a later view needs a new key
         for j in list(live):
