@@ -12,10 +12,11 @@ import pytest
 from fgslam.backend.imu_fusion import ImuFusionConfig, ImuIsam2Fusion
 from fgslam.errors import ConfigError
 from fgslam.factors.keys import B, V, X
-from fgslam.geometry import T_BODY_CAM_BOTTOM, inv_T
+from fgslam.geometry import T_BODY_CAM_BOTTOM
 from fgslam.sim.scenarios import get_scenario
 from fgslam.sim.sensors import SensorModelConfig, simulate_sensors
 from fgslam.types import UCL_DRONE_BOTTOM, Measurement, Sensor
+from tests.synthetic import visible_landmarks
 
 
 def sim_streams(scenario: str = "square-loop-4m", seed: int = 0):
@@ -37,16 +38,10 @@ def keyframes(traj, seconds: float, rng: np.random.Generator, every_s: float = 0
     out = []
     for k in range(int(seconds / every_s) + 1):
         t_ns = int(round(k * every_s * 1e9))
-        T_cw = inv_T(traj.pose(t_ns / 1e9) @ T_BODY_CAM_BOTTOM)
-        pc = lms @ T_cw[:3, :3].T + T_cw[:3, 3]
-        uv = pc @ cam.K.T
-        uv = uv[:, :2] / uv[:, 2:]
-        vis = (pc[:, 2] > 0.1) & (uv[:, 0] >= 0) & (uv[:, 0] < cam.width) & (uv[:, 1] >= 0)
-        vis &= uv[:, 1] < cam.height
-        ids = np.flatnonzero(vis)
+        ids, uv = visible_landmarks(lms, traj.pose(t_ns / 1e9), cam.K, cam.width, cam.height)
         new = [SimpleNamespace(landmark_id=int(j), p_world_m=lms[j]) for j in ids]
         fr = SimpleNamespace(t_ns=t_ns, is_keyframe=True, obs_ids=ids, pose=None, new_landmarks=new,
-                             obs_uv_px=uv[vis] + rng.normal(0, 0.5, (len(ids), 2)), updated_landmarks=[])
+                             obs_uv_px=uv + rng.normal(0, 0.5, (len(ids), 2)), updated_landmarks=[])
         out.append(Measurement(t_ns, Sensor.CAMERA, fr))
     return out
 

@@ -9,8 +9,9 @@ import pytest
 
 from fgslam.backend.loop import REKEY_BASE, LoopIsam2Fusion
 from fgslam.errors import ConfigError
-from fgslam.geometry import T_BODY_CAM_BOTTOM, inv_T
+from fgslam.geometry import T_BODY_CAM_BOTTOM
 from fgslam.types import UCL_DRONE_BOTTOM, Attitude, Measurement, Navdata, Sensor, SonarAltitude
+from tests.synthetic import visible_landmarks
 
 
 def out_and_back(fusion, seed: int = 0) -> None:
@@ -33,16 +34,10 @@ def out_and_back(fusion, seed: int = 0) -> None:
         if k % 50 == 0:
             T_wb = np.eye(4)
             T_wb[:3, 3] = p
-            T_cw = inv_T(T_wb @ T_BODY_CAM_BOTTOM)
-            pc = lms @ T_cw[:3, :3].T + T_cw[:3, 3]
-            uv = pc @ cam.K.T
-            uv = uv[:, :2] / uv[:, 2:]
-            vis = (pc[:, 2] > 0.1) & (uv[:, 0] >= 0) & (uv[:, 0] < cam.width) & (uv[:, 1] >= 0)
-            vis &= uv[:, 1] < cam.height
-            ids = np.flatnonzero(vis)
+            ids, uv = visible_landmarks(lms, T_wb, cam.K, cam.width, cam.height)
             new = [SimpleNamespace(landmark_id=int(j), p_world_m=lms[j]) for j in ids]
             fr = SimpleNamespace(t_ns=t_ns, is_keyframe=True, obs_ids=ids, new_landmarks=new, pose=None,
-                                 obs_uv_px=uv[vis] + rng.normal(0, 0.3, (len(ids), 2)), updated_landmarks=[])
+                                 obs_uv_px=uv + rng.normal(0, 0.3, (len(ids), 2)), updated_landmarks=[])
             fusion.process(Measurement(t_ns, Sensor.CAMERA, fr))
     fusion.finish()
 

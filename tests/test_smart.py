@@ -11,8 +11,9 @@ import pytest
 from fgslam.backend.smart import SmartIsam2Fusion, smart_factor, smart_params
 from fgslam.errors import ConfigError
 from fgslam.factors.keys import X
-from fgslam.geometry import T_BODY_CAM_BOTTOM, inv_T
+from fgslam.geometry import T_BODY_CAM_BOTTOM
 from fgslam.types import UCL_DRONE_BOTTOM, Attitude, Measurement, Navdata, Sensor, SonarAltitude
+from tests.synthetic import visible_landmarks
 
 
 def fly(fusion, seconds: float = 4.0, seed: int = 0, bias=(0.0, 0.0, 0.0)) -> np.ndarray:
@@ -36,15 +37,9 @@ def fly(fusion, seconds: float = 4.0, seed: int = 0, bias=(0.0, 0.0, 0.0)) -> np
         if k % 50 == 0:
             T_wb = np.eye(4)
             T_wb[:3, 3] = p
-            T_cw = inv_T(T_wb @ T_BODY_CAM_BOTTOM)
-            pc = lms @ T_cw[:3, :3].T + T_cw[:3, 3]
-            uv = pc @ K.T
-            uv = uv[:, :2] / uv[:, 2:]
-            vis = (pc[:, 2] > 0.1) & (uv[:, 0] >= 0) & (uv[:, 0] < cam.width) & (uv[:, 1] >= 0)
-            vis &= uv[:, 1] < cam.height
-            ids = np.flatnonzero(vis)
+            ids, uv = visible_landmarks(lms, T_wb, K, cam.width, cam.height)
             new = [SimpleNamespace(landmark_id=int(j), p_world_m=lms[j]) for j in ids]
-            obs = uv[vis] + rng.normal(0, 0.3, (len(ids), 2))
+            obs = uv + rng.normal(0, 0.3, (len(ids), 2))
             fr = SimpleNamespace(t_ns=t_ns, is_keyframe=True, obs_ids=ids, obs_uv_px=obs, new_landmarks=new,
                                  updated_landmarks=[], pose=None)
             fusion.process(Measurement(t_ns, Sensor.CAMERA, fr))
