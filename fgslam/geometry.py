@@ -6,15 +6,37 @@ Euler angles are ZYX (yaw about z, then pitch about y, then roll about x):
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 from scipy.spatial.transform import Rotation
 
 
 def rot_from_euler(roll_rad: float | np.ndarray, pitch_rad: float | np.ndarray,
                    yaw_rad: float | np.ndarray) -> np.ndarray:
-    """``Rz(yaw) Ry(pitch) Rx(roll)`` as a 3x3 matrix, or an (N, 3, 3) stack for arrays of angles."""
-    ypr = np.stack(np.broadcast_arrays(yaw_rad, pitch_rad, roll_rad), axis=-1).astype(float)
-    return Rotation.from_euler("ZYX", ypr).as_matrix()
+    """``Rz(yaw) Ry(pitch) Rx(roll)`` as a 3x3 matrix, or an (N, 3, 3) stack for arrays of angles.
+
+    Written out (it runs for every 200 Hz navdata sample: a few us, against ~60 us through scipy's Rotation)."""
+    if np.ndim(roll_rad) == 0 and np.ndim(pitch_rad) == 0 and np.ndim(yaw_rad) == 0:
+        cr, sr = math.cos(roll_rad), math.sin(roll_rad)
+        cp, sp = math.cos(pitch_rad), math.sin(pitch_rad)
+        cy, sy = math.cos(yaw_rad), math.sin(yaw_rad)
+        return np.array([[cy * cp, cy * sp * sr - sy * cr, cy * sp * cr + sy * sr],
+                         [sy * cp, sy * sp * sr + cy * cr, sy * sp * cr - cy * sr],
+                         [-sp, cp * sr, cp * cr]])
+    r, p, y = np.broadcast_arrays(*(np.asarray(a, dtype=float) for a in (roll_rad, pitch_rad, yaw_rad)))
+    cr, sr, cp, sp, cy, sy = np.cos(r), np.sin(r), np.cos(p), np.sin(p), np.cos(y), np.sin(y)
+    R = np.empty(r.shape + (3, 3))
+    R[..., 0, 0] = cy * cp
+    R[..., 0, 1] = cy * sp * sr - sy * cr
+    R[..., 0, 2] = cy * sp * cr + sy * sr
+    R[..., 1, 0] = sy * cp
+    R[..., 1, 1] = sy * sp * sr + cy * cr
+    R[..., 1, 2] = sy * sp * cr - cy * sr
+    R[..., 2, 0] = -sp
+    R[..., 2, 1] = cp * sr
+    R[..., 2, 2] = cp * cr
+    return R
 
 
 def euler_from_rot(R: np.ndarray) -> np.ndarray:

@@ -2,9 +2,12 @@
 
 from __future__ import annotations
 
+from types import SimpleNamespace
+
 import numpy as np
 
 from fgslam.geometry import T_BODY_CAM_BOTTOM, inv_T
+from fgslam.types import UCL_DRONE_BOTTOM, Attitude, Measurement, Navdata, Sensor, SonarAltitude
 
 
 def visible_landmarks(lms: np.ndarray, T_world_body: np.ndarray, K: np.ndarray, width: int, height: int
@@ -16,3 +19,34 @@ def visible_landmarks(lms: np.ndarray, T_world_body: np.ndarray, K: np.ndarray, 
     uv = uv[:, :2] / uv[:, 2:]
     vis = (pc[:, 2] > 0.1) & (uv[:, 0] >= 0) & (uv[:, 0] < width) & (uv[:, 1] >= 0) & (uv[:, 1] < height)
     return np.flatnonzero(vis), uv[vis]
+
+
+def fly(fusion, seconds: float = 4.0, seed: int = 0, bias=(0.0, 0.0, 0.0)) -> np.ndarray:
+    """A straight flight along +y at 1 m over random floor landmarks; returns the true final position."""
+    rng = np.random.default_rng(seed)
+    cam = UCL_DRONE_BOTTOM
+    K = cam.K
+    lms = np.column_stack([rng.uniform(-1.5, 1.5, 1500), rng.uniform(-1.5, 3.5, 1500), np.zeros(1500)])
+    vel = np.array([0.0, 0.4, 0.0])
+    p = np.array([0.0, 0.0, 1.0])
+    for k in range(int(seconds / 0.005) + 1):
+        t = k * 0.005
+        t_ns = int(round(t * 1e9))
+        p = np.array([0.0, 0.0, 1.0]) + vel * t
+        v_meas = vel + np.asarray(bias) + rng.normal(0, 0.01, 3)
+        fusion.process(Measurement(t_ns, Sensor.NAVDATA, Navdata(*v_meas, 0.0, 0.0, 0.0, 1.0)))
+        if k % 8 == 0:
+            fusion.process(Measurement(t_ns, Sensor.ALTITUDE, SonarAltitude(1.0 + rng.normal(0, 0.005))))
+        if k % 4 == 0:
+            fusion.process(Measurement(t_ns, Sensor.ATTITUDE, Attitude(0.0, 0.0, 0.0)))
+        if k % 50 == 0:
+            T_wb = np.eye(4)
+            T_wb[:3, 3] = p
+            ids, uv = visible_landmarks(lms, T_wb, K, cam.width, cam.height)
+            new = [SimpleNamespace(landmark_id=int(j), p_world_m=lms[j]) for j in ids]
+            obs = uv + rng.normal(0, 0.3, (len(ids), 2))
+            fr = SimpleNamespace(t_ns=t_ns, is_keyframe=True, obs_ids=ids, obs_uv_px=obs, new_landmarks=new,
+                                 updated_landmarks=[], pose=None)
+            fusion.process(Measurement(t_ns, Sensor.CAMERA, fr))
+    fusion.finish()
+    return p

@@ -247,12 +247,13 @@ def test_culprit_landmark_is_read_from_gtsam_message():
 
 def test_fixed_lag_bounds_the_graph_and_keeps_the_trajectory(simulated_log):
     reader = LogReader(simulated_log("translate-y-2m"))
-    est, _ = run_estimator(reader, Isam2Config(window_s=4.0, window_rebase_every=8))
+    est, _ = run_estimator(reader, Isam2Config(window_s=4.0, window_rebase_every=8, window_catchup_steps=2))
     fu = est.fusion
     assert fu.name == "fixed-lag" and fu.rebases >= 2
     in_window = [s for s in fu.states if fu._estimate.exists(X(s.index))]
     assert len(in_window) < len(fu.states)
-    assert (fu.states[-1].t_ns - in_window[0].t_ns) / 1e9 <= 4.0 + 8 * 0.5 + 0.1
+    # the window, plus the states since the last rebase, plus those of a catch-up (2 chunks + the replay)
+    assert (fu.states[-1].t_ns - in_window[0].t_ns) / 1e9 <= 4.0 + (8 + 3) * 0.5 + 0.1
     kf = fu.keyframes()
     assert len(kf) == len(fu.states)
     m = trajectory_metrics(fu.trajectory(), reader.ground_truth())

@@ -34,6 +34,14 @@ import gtsam
 import numpy as np
 
 from fgslam.backend.config import Isam2Config
+from fgslam.backend.window import (
+    FactorIndex,
+    WindowCatchUp,
+    boundary_priors,
+    plan_window,
+    pose_boundary_model,
+    split_window,
+)
 from fgslam.errors import FgslamError
 from fgslam.factors.altitude import altitude_factor, sonar_height_m
 from fgslam.factors.attitude import attitude_factor
@@ -113,6 +121,8 @@ class Isam2Fusion:
         self._last_rebase_index = 0
         self.rebase_ms: list[float] = []
         self.rebases = 0
+        self._factor_index = FactorIndex()
+        self._catch_up: WindowCatchUp | None = None
         if cfg.window_s > 0:
             self.name = "fixed-lag"
         self.skipped: dict[str, int] = {}
@@ -566,14 +576,8 @@ class Isam2Fusion:
             self._estimate_velocity_bias()
         if self.config.estimate_ahrs_bias:
             self._estimate_ahrs_bias()
-        if self.config.window_s > 0 and st.index - self._last_rebase_index >= self.config.window_rebase_every:
-            # (counted from the last rebase: the window itself holds more than window_rebase_every states)
-            self._last_rebase_index = st.index
-            t0 = time.perf_counter()
-            self._rebase()
-            ms = 1e3 * (time.perf_counter() - t0)
-            self.rebase_ms.append(ms)
-            self.update_ms[-1] += ms  # the update that triggered the rebase pays for it
+        if self.config.window_s > 0:
+            self._window_step(st)
         self._reanchor()
 
     def _track_frame(self, fr: Any) -> None:
@@ -636,8 +640,45 @@ class Isam2Fusion:
         return projection_factor(pose_key, L(j), uv, self.K, self.T_body_cam, cfg.pixel_sigma_px,
                                  cfg.pixel_kernel, cfg.pixel_k)
 
-    def _rebase(self) -> None:
-        """Fixed-lag: restart iSAM2 on the last ``window_s`` of states (memory and time stay bounded).
+    def _window_step(self, st: _State) -> None:
+        """Fixed-lag: every ``window_rebase_every`` states move on to a new iSAM2 on the last ``window_s`` of
+        states (fgslam.backend.window): caught up over ``window_catchup_steps`` keyframes, or (0) rebuilt at once.
+        The update of the keyframe that does the work pays for it in ``update_ms``."""
+        cfg = self.config
+        t0 = time.perf_counter()
+        if self._catch_up is not None:
+            self._catch_up_step()
+        elif st.index - self._last_rebase_index >= cfg.window_rebase_every:
+            # (counted from the last rebase: the window itself holds more than window_rebase_every states)
+            self._last_rebase_index = st.index
+            plan = self._window_plan()
+            if plan is None:
+                return
+            if cfg.window_catchup_steps > 0:
+                self._start_catch_up(plan)
+            else:
+                self._rebase(plan)
+        else:
+            return
+        ms = 1e3 * (time.perf_counter() - t0)
+        self.rebase_ms.append(ms)
+        self.update_ms[-1] += ms
+
+    def _window_plan(self) -> Any:
+        t_new = self.states[-1].t_ns - int(self.config.window_s * 1e9)
+        keep_states = [s for s in self.states if s.t_ns >= t_new and self._estimate.exists(X(s.index))]
+        if len(keep_states) < 2 or keep_states[0].index <= self._window_start:
+            return None
+        self._factor_index.sync(self._all_factors)
+        return plan_window(self._factor_index, keep_states[0].index)
+
+    def _boundary_models(self) -> tuple[Any, Any]:
+        cfg = self.config
+        return (pose_boundary_model(cfg.window_boundary_sigma_rad, cfg.window_boundary_sigma_m),
+                gtsam.noiseModel.Isotropic.Sigma(3, cfg.window_boundary_sigma_m))
+
+    def _rebase(self, plan: Any) -> None:
+        """Fixed-lag at once: restart iSAM2 on the window's factors (memory and time stay bounded).
 
         States older than the window and landmarks seen only from them leave the graph and keep their last
         estimate. The oldest kept state, and every kept landmark that was also seen from a dropped state, get a
@@ -645,81 +686,85 @@ class Isam2Fusion:
         ``window_boundary_marginals``, their own marginal covariances, which cost ~0.4 s per variable on a large
         tree): the information of the dropped part is summarised on the boundary (no cross-correlations).
         """
-        t_new = self.states[-1].t_ns - int(self.config.window_s * 1e9)
-        keep_states = [s for s in self.states if s.t_ns >= t_new and self._estimate.exists(X(s.index))]
-        if len(keep_states) < 2 or keep_states[0].index <= self._window_start:
-            return
-        first = keep_states[0].index
-        kept = {X(s.index) for s in keep_states}
         old = self._all_factors
-        # landmarks with an observation from a kept state stay
-        lm_keep: set[int] = set()
-        boundary: set[int] = set()
-        for i in range(old.size()):
-            f = old.at(i)
-            if f is None:
-                continue
-            keys = list(f.keys())
-            lms = [k for k in keys if gtsam.Symbol(k).chr() == ord("l")]
-            poses = [k for k in keys if gtsam.Symbol(k).chr() == ord("x")]
-            for lk in lms:
-                j = gtsam.Symbol(lk).index()
-                if all(pk in kept for pk in poses) and poses:
-                    lm_keep.add(j)
-                elif poses:
-                    boundary.add(j)
-        boundary &= lm_keep
         graph = gtsam.NonlinearFactorGraph()
-        for i in range(old.size()):
-            f = old.at(i)
-            if f is None:
-                continue
-            keys = list(f.keys())
-            ok = all(k in kept or (gtsam.Symbol(k).chr() == ord("l") and gtsam.Symbol(k).index() in lm_keep)
-                     for k in keys)
-            if ok and not (len(keys) == 1 and keys[0] == X(0) and first != 0):
-                graph.add(f)
+        for i in plan.factors:
+            graph.add(old.at(i))
+        pose_model, point_model = self._boundary_models()
         try:
             if self.config.window_boundary_marginals:
-                pose_model = gtsam.noiseModel.Gaussian.Covariance(self.isam.marginalCovariance(X(first)))
-            else:
-                # iSAM2's marginal of one pose costs ~0.4 s on a 2000-landmark tree (measured): a fixed sigma
-                pose_model = gtsam.noiseModel.Diagonal.Sigmas(np.array(
-                    [self.config.window_boundary_sigma_rad] * 3 + [self.config.window_boundary_sigma_m] * 3))
-            graph.add(gtsam.PriorFactorPose3(X(first), self._estimate.atPose3(X(first)), pose_model))
-            cheap = gtsam.noiseModel.Isotropic.Sigma(3, self.config.window_boundary_sigma_m)
-            for j in boundary:
-                # one marginal per boundary landmark costs seconds per rebase with hundreds of them (measured);
-                # by default they are held at their estimate with a fixed sigma instead
-                model = (gtsam.noiseModel.Gaussian.Covariance(self.isam.marginalCovariance(L(j)))
-                         if self.config.window_boundary_marginals else cheap)
-                graph.add(gtsam.PriorFactorPoint3(L(j), self._estimate.atPoint3(L(j)), model))
+                pose_model = gtsam.noiseModel.Gaussian.Covariance(self.isam.marginalCovariance(X(plan.first)))
+            pose_prior, point_priors = boundary_priors(plan, self._estimate, pose_model, point_model)
+            graph.add(pose_prior)
+            for j, prior in point_priors.items():
+                if self.config.window_boundary_marginals:
+                    # one marginal per boundary landmark costs seconds per rebase with hundreds of them (measured)
+                    model = gtsam.noiseModel.Gaussian.Covariance(self.isam.marginalCovariance(L(j)))
+                    prior = gtsam.PriorFactorPoint3(L(j), self._estimate.atPoint3(L(j)), model)
+                graph.add(prior)
         except RuntimeError as exc:
             log.warning("fixed-lag rebase skipped (marginals unavailable: %s)", " ".join(str(exc).split())[:100])
             return
         values = gtsam.Values()
         for s in self.states:
+            if s.index >= plan.first and self._estimate.exists(X(s.index)):
+                values.insert(X(s.index), self._estimate.atPose3(X(s.index)))
+        for j in plan.landmarks:
+            values.insert(L(j), self._estimate.atPoint3(L(j)))
+        isam = gtsam.ISAM2(self._params)
+        isam.update(graph, values)
+        self._enter_window(isam, graph, plan.first, plan.landmarks)
+
+    def _start_catch_up(self, plan: Any) -> None:
+        cfg = self.config
+        chunks = split_window(self._factor_index, plan, self.states[-1].index, cfg.window_catchup_steps,
+                                        cfg.min_landmark_observations)
+        pose_model, point_model = self._boundary_models()
+        pose_prior, point_priors = boundary_priors(plan, self._estimate, pose_model, point_model)
+        self._catch_up = WindowCatchUp(plan, chunks, self._all_factors, self._estimate, pose_prior,
+                                       point_priors, point_model, gtsam.ISAM2(self._params))
+
+    def _catch_up_step(self) -> None:
+        cu = self._catch_up
+        assert cu is not None
+        if cu.source is not self._all_factors:
+            # the current graph was rebuilt (a recovery) since the window was planned: plan again later
+            self._catch_up = None
+            return
+        try:
+            cu.advance(self._estimate)
+        except RuntimeError as exc:
+            log.warning("fixed-lag catch-up failed (%s); rebuilding the window at once",
+                        " ".join(str(exc).split())[:120])
+            self._catch_up = None
+            plan = self._window_plan()
+            if plan is not None:
+                self._rebase(plan)
+            return
+        if cu.done:
+            self._catch_up = None
+            self._enter_window(cu.isam, cu.graph, cu.plan.first, cu.landmarks_in)
+
+    def _enter_window(self, isam: gtsam.ISAM2, graph: gtsam.NonlinearFactorGraph, first: int,
+                      landmarks: set[int]) -> None:
+        """Hand over to the window's iSAM2: states before ``first`` and landmarks not in ``landmarks`` keep their
+        last estimate outside the graph."""
+        for s in self.states:
             if s.index < first and self._estimate.exists(X(s.index)):
                 self._frozen_poses[s.index] = self._estimate.atPose3(X(s.index)).matrix()
         for j in list(self._landmarks_in_graph):
-            if j not in lm_keep:
+            if j not in landmarks:
                 if self._estimate.exists(L(j)):
                     self._frozen_landmarks[j] = self._estimate.atPoint3(L(j))
                 self._landmarks_in_graph.discard(j)
-        for s in keep_states:
-            values.insert(X(s.index), self._estimate.atPose3(X(s.index)))
-        for j in lm_keep:
-            if self._estimate.exists(L(j)):
-                values.insert(L(j), self._estimate.atPoint3(L(j)))
         for j in list(self._landmark_obs):
             obs = [o for o in self._landmark_obs[j] if o[0] >= first]
             if obs:
                 self._landmark_obs[j] = obs
             else:
                 del self._landmark_obs[j]
-        self.isam = gtsam.ISAM2(self._params)
-        self.isam.update(graph, values)
-        self._estimate = self.isam.calculateEstimate()
+        self.isam = isam
+        self._estimate = isam.calculateEstimate()
         self._all_factors = graph
         self._window_start = first
         self.rebases += 1
@@ -736,8 +781,8 @@ class Isam2Fusion:
         num = np.zeros(3)
         den = 0.0
         for a, b in zip(reversed(self.states[:-1]), reversed(self.states[1:]), strict=True):
-            if (t_end - b.t_ns) > self.config.bias_window_s * 1e9:
-                break
+            if (t_end - b.t_ns) > self.config.bias_window_s * 1e9 or not self._estimate.exists(X(a.index)):
+                break  # (a fixed-lag window shorter than bias_window_s has dropped the older states)
             if b.raw_translation_m is None or not (a.has_vision or a.index == 0) or not b.has_vision:
                 continue
             Ta = self._estimate.atPose3(X(a.index))
@@ -760,7 +805,7 @@ class Isam2Fusion:
         t_end = self.states[-1].t_ns
         diffs = []
         for st in reversed(self.states):
-            if (t_end - st.t_ns) > self.config.ahrs_bias_window_s * 1e9:
+            if (t_end - st.t_ns) > self.config.ahrs_bias_window_s * 1e9 or not self._estimate.exists(X(st.index)):
                 break
             if not st.has_vision or st.ahrs_rp_rad is None:
                 continue
@@ -890,6 +935,7 @@ class Isam2Fusion:
                 self._all_factors.add(graph.at(i))
         except RuntimeError as exc:
             log.warning("iSAM2 update failed (%s); rebuilding", " ".join(str(exc).split())[:160])
+            self._catch_up = None  # planned on the graph that is being rebuilt
             try:
                 self._recover(graph, values, str(exc))
             except FgslamError:
@@ -898,6 +944,10 @@ class Isam2Fusion:
             finally:
                 self.update_ms.append(1e3 * (time.perf_counter() - t0))
             return
+        if self.config.window_s > 0:
+            self._factor_index.sync(self._all_factors)  # a few us per factor, spread over the updates
+            if self._catch_up is not None:
+                self._catch_up.queue.append((graph, frozenset(int(k) for k in values.keys())))
         self.update_ms.append(1e3 * (time.perf_counter() - t0))
 
     def _make_params(self) -> gtsam.ISAM2Params:

@@ -1,0 +1,223 @@
+"""The fixed-lag window of the iSAM2 smoother: which factors stay, and how a new window is built without a spike.
+
+Every ``window_rebase_every`` states the smoother moves on to a new iSAM2 holding only the last ``window_s`` of
+states (the older states and the landmarks seen only from them leave the graph and keep their last estimate;
+the oldest kept state and every kept landmark also seen from a dropped state get a prior at their estimate).
+
+Re-solving that window in one batch costs ~0.15 s at 40 keyframes x 150 observations (measured: iSAM2's batch
+update is ~2x a plain linearize + eliminate, and the GIL keeps a second thread from hiding it). So the new
+window is *caught up* instead: :func:`plan_window` picks the factors, :func:`split_window` cuts them into
+``steps`` chunks in state order (a landmark enters with the chunk of its ``min_observations``-th view, so each
+chunk is well posed), and :class:`WindowCatchUp` feeds one chunk per keyframe to a second iSAM2 while the
+current one goes on, then the updates the current one received meanwhile, and hands the new iSAM2 over. Each
+keyframe pays for one small incremental update instead of one keyframe paying for the whole window.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Any
+
+import gtsam
+import numpy as np
+
+from fgslam.factors.keys import L, X
+
+_CHR_SHIFT = 56
+_INDEX_MASK = (1 << _CHR_SHIFT) - 1
+_LANDMARK_CHR = ord("l")
+
+
+def key_parts(key: int) -> tuple[int, int]:
+    """``(character, index)`` of a ``gtsam.Symbol`` key, without a call into GTSAM."""
+    return key >> _CHR_SHIFT, key & _INDEX_MASK
+
+
+class FactorIndex:
+    """The state indices and landmark ids of every factor of one graph, as plain ints, kept in step with the
+    graph as factors are appended (``sync``); a different graph object starts it afresh.
+
+    Keys other than landmarks (``X``, ``V``, ``B``) count as the state of their index.
+    """
+
+    def __init__(self) -> None:
+        self._graph: Any = None
+        self.min_state: list[int] = []
+        self.max_state: list[int] = []
+        self.landmarks: list[tuple[int, ...]] = []
+
+    def sync(self, graph: gtsam.NonlinearFactorGraph) -> None:
+        if graph is not self._graph:
+            self._graph = graph
+            self.min_state, self.max_state, self.landmarks = [], [], []
+        for i in range(len(self.min_state), graph.size()):
+            f = graph.at(i)
+            states: list[int] = []
+            lms: list[int] = []
+            for k in (f.keys() if f is not None else ()):
+                c, idx = key_parts(int(k))
+                (lms if c == _LANDMARK_CHR else states).append(idx)
+            self.min_state.append(min(states) if states else -1)
+            self.max_state.append(max(states) if states else -1)
+            self.landmarks.append(tuple(lms))
+
+    def __len__(self) -> int:
+        return len(self.min_state)
+
+
+@dataclass
+class WindowPlan:
+    """What the window starting at state ``first`` keeps of a graph: factor indices (in graph order), the kept
+    landmarks, and the boundary landmarks (kept, but also seen from a dropped state)."""
+
+    first: int
+    factors: list[int]
+    landmarks: set[int]
+    boundary: set[int]
+
+
+def plan_window(index: FactorIndex, first: int) -> WindowPlan:
+    """Factors whose states are all >= ``first`` and whose landmarks are all kept; a landmark is kept when a
+    factor with only kept states observes it."""
+    kept: set[int] = set()
+    seen_old: set[int] = set()
+    for lo, lms in zip(index.min_state, index.landmarks, strict=True):
+        if lms and lo >= 0:
+            (kept if lo >= first else seen_old).update(lms)
+    factors = [i for i, (lo, lms) in enumerate(zip(index.min_state, index.landmarks, strict=True))
+               if (lo >= first or (lo < 0 and lms)) and all(j in kept for j in lms)]
+    return WindowPlan(first, factors, kept, seen_old & kept)
+
+
+def boundary_priors(plan: WindowPlan, estimate: gtsam.Values, pose_model: Any, point_model: Any
+                    ) -> tuple[gtsam.NonlinearFactor, dict[int, gtsam.NonlinearFactor]]:
+    """The prior on the oldest kept state and one per boundary landmark, at their current estimate."""
+    pose_prior = gtsam.PriorFactorPose3(X(plan.first), estimate.atPose3(X(plan.first)), pose_model)
+    points = {j: gtsam.PriorFactorPoint3(L(j), estimate.atPoint3(L(j)), point_model) for j in plan.boundary
+              if estimate.exists(L(j))}
+    return pose_prior, points
+
+
+def split_window(index: FactorIndex, plan: WindowPlan, newest: int, steps: int, min_observations: int
+                 ) -> list[list[int]]:
+    """The plan's factors (indices) cut into ``steps`` chunks in state order.
+
+    A state's chunk follows its index; a landmark enters with the chunk of its ``min_observations``-th view
+    (a boundary landmark, which has a prior, with its first); a factor goes with the latest chunk among its
+    keys, so no chunk holds a factor on a variable that has not entered yet.
+    """
+    span = max(newest - plan.first + 1, 1)
+
+    def state_chunk(i: int) -> int:
+        return min(max(i - plan.first, 0) * steps // span, steps - 1)
+
+    views: dict[int, list[int]] = {}
+    for i in plan.factors:
+        if index.landmarks[i] and index.max_state[i] >= 0:
+            c = state_chunk(index.max_state[i])
+            for j in index.landmarks[i]:
+                views.setdefault(j, []).append(c)
+    lm_chunk: dict[int, int] = {}
+    for j, cs in views.items():
+        cs.sort()
+        lm_chunk[j] = cs[0] if j in plan.boundary else cs[min(min_observations, len(cs)) - 1]
+    chunks: list[list[int]] = [[] for _ in range(steps)]
+    for i in plan.factors:
+        c = state_chunk(index.max_state[i]) if index.max_state[i] >= 0 else 0
+        for j in index.landmarks[i]:
+            c = max(c, lm_chunk.get(j, steps - 1))
+        chunks[c].append(i)
+    return chunks
+
+
+@dataclass
+class WindowCatchUp:
+    """A new window's iSAM2 being filled one chunk per keyframe while the current one goes on.
+
+    ``source``/``values`` are the current graph and estimate when the window was planned; updates the current
+    iSAM2 takes meanwhile are queued (``queue``) and replayed last (factors on dropped states left out; a
+    landmark that is not in the new window yet enters at the current estimate, with a boundary prior when it was
+    seen from a dropped state or existed before).
+    """
+
+    plan: WindowPlan
+    chunks: list[list[int]]
+    source: gtsam.NonlinearFactorGraph
+    values: gtsam.Values
+    pose_prior: gtsam.NonlinearFactor
+    point_priors: dict[int, gtsam.NonlinearFactor]
+    point_model: Any
+    isam: gtsam.ISAM2
+    graph: gtsam.NonlinearFactorGraph = field(default_factory=gtsam.NonlinearFactorGraph)
+    queue: list[tuple[gtsam.NonlinearFactorGraph, frozenset[int]]] = field(default_factory=list)
+    step: int = 0
+    states_in: set[int] = field(default_factory=set)
+    landmarks_in: set[int] = field(default_factory=set)
+
+    @property
+    def done(self) -> bool:
+        return self.step > len(self.chunks)
+
+    def advance(self, current: gtsam.Values) -> None:
+        """One chunk into the new iSAM2 (the last step replays the queue); raises RuntimeError from GTSAM."""
+        if self.step < len(self.chunks):
+            graph, values = self._chunk(self.step)
+        else:
+            graph, values = self._replay(current)
+        self.step += 1
+        self.isam.update(graph, values)
+        for i in range(graph.size()):
+            self.graph.add(graph.at(i))
+
+    def _chunk(self, c: int) -> tuple[gtsam.NonlinearFactorGraph, gtsam.Values]:
+        graph = gtsam.NonlinearFactorGraph()
+        values = gtsam.Values()
+        if c == 0:
+            graph.add(self.pose_prior)
+        for i in self.chunks[c]:
+            f = self.source.at(i)
+            graph.add(f)
+            for k in f.keys():
+                ch, idx = key_parts(int(k))
+                if ch == _LANDMARK_CHR:
+                    if idx not in self.landmarks_in:
+                        self.landmarks_in.add(idx)
+                        values.insert(L(idx), self.values.atPoint3(L(idx)))
+                        if idx in self.point_priors:
+                            graph.add(self.point_priors[idx])
+                elif idx not in self.states_in:
+                    self.states_in.add(idx)
+                    values.insert(X(idx), self.values.atPose3(X(idx)))
+        return graph, values
+
+    def _replay(self, current: gtsam.Values) -> tuple[gtsam.NonlinearFactorGraph, gtsam.Values]:
+        graph = gtsam.NonlinearFactorGraph()
+        values = gtsam.Values()
+        first = self.plan.first
+        for queued, new_keys in self.queue:
+            facs = [queued.at(i) for i in range(queued.size())]
+            parts = [[key_parts(int(k)) for k in f.keys()] for f in facs]
+            old = {idx for ks in parts if any(c != _LANDMARK_CHR and idx < first for c, idx in ks)
+                   for c, idx in ks if c == _LANDMARK_CHR}
+            for f, ks in zip(facs, parts, strict=True):
+                if any(c != _LANDMARK_CHR and idx < first for c, idx in ks):
+                    continue  # on a state that left the window
+                for c, idx in ks:
+                    if c == _LANDMARK_CHR:
+                        if idx in self.landmarks_in:
+                            continue
+                        self.landmarks_in.add(idx)
+                        p = current.atPoint3(L(idx))
+                        values.insert(L(idx), p)
+                        if idx in old or int(L(idx)) not in new_keys:
+                            graph.add(gtsam.PriorFactorPoint3(L(idx), p, self.point_model))
+                    elif idx not in self.states_in and current.exists(X(idx)):
+                        self.states_in.add(idx)
+                        values.insert(X(idx), current.atPose3(X(idx)))
+                graph.add(f)
+        self.queue.clear()
+        return graph, values
+
+
+def pose_boundary_model(sigma_rad: float, sigma_m: float) -> Any:
+    return gtsam.noiseModel.Diagonal.Sigmas(np.array([sigma_rad] * 3 + [sigma_m] * 3))

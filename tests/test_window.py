@@ -1,0 +1,108 @@
+"""The fixed-lag window: which factors a window keeps, its chunks, and the caught-up window equal to a rebuild."""
+
+from __future__ import annotations
+
+import gtsam
+import numpy as np
+import pytest
+
+from fgslam.backend.config import Isam2Config
+from fgslam.backend.isam2 import Isam2Fusion
+from fgslam.backend.window import FactorIndex, key_parts, plan_window, split_window
+from fgslam.factors.keys import L, X
+from fgslam.geometry import T_BODY_CAM_BOTTOM
+from fgslam.types import UCL_DRONE_BOTTOM
+from tests.synthetic import fly
+
+
+def _graph() -> gtsam.NonlinearFactorGraph:
+    """States 0..5 in a chain; landmark 1 seen from 0 and 3 (boundary for a window from 2), landmark 2 only from
+    0 and 1 (dropped), landmark 3 from 3, 4, 5 (kept), each with a floor-like unary prior."""
+    pose_noise = gtsam.noiseModel.Isotropic.Sigma(6, 0.1)
+    pt_noise = gtsam.noiseModel.Isotropic.Sigma(3, 0.1)
+    g = gtsam.NonlinearFactorGraph()
+    g.add(gtsam.PriorFactorPose3(X(0), gtsam.Pose3(), pose_noise))
+    for i in range(1, 6):
+        g.add(gtsam.BetweenFactorPose3(X(i - 1), X(i), gtsam.Pose3(), pose_noise))
+    meas = gtsam.Point2(300.0, 200.0)
+    K = gtsam.Cal3_S2(500.0, 500.0, 0.0, 320.0, 240.0)
+    for i, j in [(0, 1), (3, 1), (0, 2), (1, 2), (3, 3), (4, 3), (5, 3)]:
+        g.add(gtsam.GenericProjectionFactorCal3_S2(meas, gtsam.noiseModel.Isotropic.Sigma(2, 1.0), X(i), L(j), K))
+    for j in (1, 2, 3):
+        g.add(gtsam.PriorFactorPoint3(L(j), gtsam.Point3(0, 0, 0), pt_noise))
+    return g
+
+
+def test_key_parts_decode_gtsam_symbols():
+    assert key_parts(int(X(7))) == (ord("x"), 7)
+    assert key_parts(int(L(123456))) == (ord("l"), 123456)
+
+
+def test_factor_index_follows_its_graph():
+    g = _graph()
+    index = FactorIndex()
+    index.sync(g)
+    assert len(index) == g.size()
+    assert (index.min_state[1], index.max_state[1]) == (0, 1)
+    assert index.landmarks[7] == (1,) and index.min_state[7] == 3
+    assert index.min_state[-1] == -1 and index.landmarks[-1] == (3,)
+    g.add(gtsam.BetweenFactorPose3(X(5), X(6), gtsam.Pose3(), gtsam.noiseModel.Isotropic.Sigma(6, 0.1)))
+    index.sync(g)  # appended factors only
+    assert len(index) == g.size() and index.max_state[-1] == 6
+    other = _graph()
+    index.sync(other)  # another graph: afresh
+    assert len(index) == other.size()
+
+
+def test_plan_keeps_the_window_and_marks_the_boundary():
+    g = _graph()
+    index = FactorIndex()
+    index.sync(g)
+    plan = plan_window(index, first=2)
+    assert plan.landmarks == {1, 3} and plan.boundary == {1}
+    kept = [[key_parts(int(k)) for k in g.at(i).keys()] for i in plan.factors]
+    for ks in kept:
+        assert all(c == ord("l") or idx >= 2 for c, idx in ks)
+        assert all(c != ord("l") or idx in (1, 3) for c, idx in ks)
+    # the chain from 2 (3 factors), landmark 1 from 3, landmark 3 from 3..5, the priors of landmarks 1 and 3
+    assert len(plan.factors) == 3 + 1 + 3 + 2
+
+
+def test_chunks_bring_every_variable_in_no_later_than_its_factors():
+    g = _graph()
+    index = FactorIndex()
+    index.sync(g)
+    plan = plan_window(index, first=2)
+    chunks = split_window(index, plan, newest=5, steps=3, min_observations=2)
+    assert sorted(i for c in chunks for i in c) == sorted(plan.factors)
+    entered: dict[int, int] = {}
+    for c, facs in enumerate(chunks):
+        for i in facs:
+            for k in g.at(i).keys():
+                entered.setdefault(int(k), c)
+    # landmark 3 (not on the boundary, no prior of its own) waits for its second view (state 4, chunk 1)
+    chunk_of = {i: c for c, facs in enumerate(chunks) for i in facs}
+    views_of_3 = [i for i in plan.factors if index.landmarks[i] == (3,) and index.max_state[i] >= 0]
+    assert min(chunk_of[i] for i in views_of_3) == 1
+    assert entered[int(L(1))] == 0  # the boundary landmark comes with its first view (it has a prior)
+
+
+@pytest.mark.parametrize("steps", [3])
+def test_caught_up_window_matches_a_rebuild(steps):
+    """The window filled over ``steps`` keyframes ends where a window rebuilt at once does."""
+    runs = {}
+    for n in (0, steps):
+        fusion = Isam2Fusion(UCL_DRONE_BOTTOM.K, T_BODY_CAM_BOTTOM,
+                             Isam2Config(window_s=1.5, window_rebase_every=6, window_catchup_steps=n))
+        p_true = fly(fusion, seconds=6.0, bias=(0.0, 0.02, 0.0))
+        runs[n] = fusion
+    batch, caught = runs[0], runs[steps]
+    assert caught.rebases >= 2 and batch.rebases - 1 <= caught.rebases <= batch.rebases  # (the last may be underway)
+    assert len(caught.rebase_ms) > caught.rebases  # the work was spread over several keyframes
+    in_window = [s for s in caught.states if caught._estimate.exists(X(s.index))]
+    assert len(in_window) < len(caught.states)
+    kb, kc = batch.keyframes(), caught.keyframes()
+    assert len(kb) == len(kc) == len(caught.states)
+    assert np.abs(kb.positions_m - kc.positions_m).max() < 0.01
+    assert np.linalg.norm(kc.positions_m[-1] - p_true) < 0.03
+    assert caught.recoveries == 0 and not caught.skipped
