@@ -87,8 +87,9 @@ class Isam2Config:
     window_s: float = 0.0
     window_rebase_every: int = 20
     # the new window's iSAM2 is filled over this many keyframes while the current one goes on (0: rebuilt in
-    # one batch at the keyframe that triggers it, ~0.15 s at 40 keyframes)
-    window_catchup_steps: int = 8
+    # one batch at the keyframe that triggers it; benchmarks/backend_scaling.py: 2 gives the lowest p99 that
+    # leaves p50 alone)
+    window_catchup_steps: int = 2
     # boundary landmarks of a rebase: a prior at their estimate with this sigma, or (slow) their own marginal
     window_boundary_sigma_m: float = 0.01
     window_boundary_sigma_rad: float = 0.002

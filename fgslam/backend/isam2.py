@@ -666,7 +666,8 @@ class Isam2Fusion:
 
     def _window_plan(self) -> Any:
         t_new = self.states[-1].t_ns - int(self.config.window_s * 1e9)
-        keep_states = [s for s in self.states if s.t_ns >= t_new and self._estimate.exists(X(s.index))]
+        recent = self.states[bisect.bisect_left(self._state_times, t_new):]
+        keep_states = [s for s in recent if self._estimate.exists(X(s.index))]
         if len(keep_states) < 2 or keep_states[0].index <= self._window_start:
             return None
         self._factor_index.sync(self._all_factors)
@@ -706,8 +707,8 @@ class Isam2Fusion:
             log.warning("fixed-lag rebase skipped (marginals unavailable: %s)", " ".join(str(exc).split())[:100])
             return
         values = gtsam.Values()
-        for s in self.states:
-            if s.index >= plan.first and self._estimate.exists(X(s.index)):
+        for s in self.states[bisect.bisect_left(self.states, plan.first, key=lambda st: st.index):]:
+            if self._estimate.exists(X(s.index)):
                 values.insert(X(s.index), self._estimate.atPose3(X(s.index)))
         for j in plan.landmarks:
             values.insert(L(j), self._estimate.atPoint3(L(j)))
@@ -732,7 +733,7 @@ class Isam2Fusion:
             self._catch_up = None
             return
         try:
-            cu.advance(self._estimate)
+            cu.advance(self._factor_index, self._estimate)
         except RuntimeError as exc:
             log.warning("fixed-lag catch-up failed (%s); rebuilding the window at once",
                         " ".join(str(exc).split())[:120])
@@ -749,8 +750,9 @@ class Isam2Fusion:
                       landmarks: set[int]) -> None:
         """Hand over to the window's iSAM2: states before ``first`` and landmarks not in ``landmarks`` keep their
         last estimate outside the graph."""
-        for s in self.states:
-            if s.index < first and self._estimate.exists(X(s.index)):
+        lo = bisect.bisect_left(self.states, self._window_start, key=lambda st: st.index)
+        for s in self.states[lo:bisect.bisect_left(self.states, first, key=lambda st: st.index)]:
+            if self._estimate.exists(X(s.index)):
                 self._frozen_poses[s.index] = self._estimate.atPose3(X(s.index)).matrix()
         for j in list(self._landmarks_in_graph):
             if j not in landmarks:

@@ -45,11 +45,13 @@ class FactorIndex:
         self.min_state: list[int] = []
         self.max_state: list[int] = []
         self.landmarks: list[tuple[int, ...]] = []
+        # the states of the (rare) factors on more than two states, by factor index
+        self.many_states: dict[int, tuple[int, ...]] = {}
 
     def sync(self, graph: gtsam.NonlinearFactorGraph) -> None:
         if graph is not self._graph:
             self._graph = graph
-            self.min_state, self.max_state, self.landmarks = [], [], []
+            self.min_state, self.max_state, self.landmarks, self.many_states = [], [], [], {}
         for i in range(len(self.min_state), graph.size()):
             f = graph.at(i)
             states: list[int] = []
@@ -60,6 +62,8 @@ class FactorIndex:
             self.min_state.append(min(states) if states else -1)
             self.max_state.append(max(states) if states else -1)
             self.landmarks.append(tuple(lms))
+            if len(states) > 2:
+                self.many_states[i] = tuple(states)
 
     def __len__(self) -> int:
         return len(self.min_state)
@@ -158,36 +162,35 @@ class WindowCatchUp:
     def done(self) -> bool:
         return self.step > len(self.chunks)
 
-    def advance(self, current: gtsam.Values) -> None:
-        """One chunk into the new iSAM2 (the last step replays the queue); raises RuntimeError from GTSAM."""
+    def advance(self, index: FactorIndex, current: gtsam.Values) -> None:
+        """One chunk into the new iSAM2 (the last step replays the queue); raises RuntimeError from GTSAM.
+        ``index`` is the planned graph's (its keys, without a call into GTSAM per factor)."""
         if self.step < len(self.chunks):
-            graph, values = self._chunk(self.step)
+            graph, values = self._chunk(index, self.step)
         else:
             graph, values = self._replay(current)
         self.step += 1
         self.isam.update(graph, values)
-        for i in range(graph.size()):
-            self.graph.add(graph.at(i))
+        self.graph.push_back(graph)
 
-    def _chunk(self, c: int) -> tuple[gtsam.NonlinearFactorGraph, gtsam.Values]:
+    def _chunk(self, index: FactorIndex, c: int) -> tuple[gtsam.NonlinearFactorGraph, gtsam.Values]:
         graph = gtsam.NonlinearFactorGraph()
         values = gtsam.Values()
         if c == 0:
             graph.add(self.pose_prior)
+        source, states_in, landmarks_in = self.source, self.states_in, self.landmarks_in
         for i in self.chunks[c]:
-            f = self.source.at(i)
-            graph.add(f)
-            for k in f.keys():
-                ch, idx = key_parts(int(k))
-                if ch == _LANDMARK_CHR:
-                    if idx not in self.landmarks_in:
-                        self.landmarks_in.add(idx)
-                        values.insert(L(idx), self.values.atPoint3(L(idx)))
-                        if idx in self.point_priors:
-                            graph.add(self.point_priors[idx])
-                elif idx not in self.states_in:
-                    self.states_in.add(idx)
-                    values.insert(X(idx), self.values.atPose3(X(idx)))
+            graph.add(source.at(i))
+            for s in index.many_states.get(i, (index.min_state[i], index.max_state[i])):
+                if s >= 0 and s not in states_in:
+                    states_in.add(s)
+                    values.insert(X(s), self.values.atPose3(X(s)))
+            for j in index.landmarks[i]:
+                if j not in landmarks_in:
+                    landmarks_in.add(j)
+                    values.insert(L(j), self.values.atPoint3(L(j)))
+                    if j in self.point_priors:
+                        graph.add(self.point_priors[j])
         return graph, values
 
     def _replay(self, current: gtsam.Values) -> tuple[gtsam.NonlinearFactorGraph, gtsam.Values]:
