@@ -6,8 +6,9 @@ A drone flies a Lissajous path at 1 m over a floor strewn with landmarks (densit
 every ``--keyframe-interval-s`` a keyframe observes the landmarks in the bottom camera's view (pixel noise
 0.5 px). Navdata (200 Hz, biased), sonar (25 Hz) and attitude (50 Hz) come with it. The real
 :class:`~fgslam.backend.isam2.Isam2Fusion` consumes it all; the script reports ``update_ms_p50``,
-``update_ms_p99`` (update + estimate, per keyframe, over the last 100 keyframes before each checkpoint) and
-the process's resident memory at each checkpoint.
+``update_ms_p99`` (update + estimate, per keyframe, over the last 100 keyframes before each checkpoint), the same
+in CPU time of the thread (``update_cpu_ms_*``: what a loaded machine does not inflate) and the process's
+resident memory at each checkpoint.
 """
 
 from __future__ import annotations
@@ -55,6 +56,29 @@ def rss_mb() -> float:
     return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
 
 
+def record_cpu_ms(fusion: Isam2Fusion) -> list[float]:
+    """CPU time (this thread) of every update of ``fusion``, the fixed-lag window's work added to its update as in
+    ``update_ms`` (instance-level wrappers, the fusion's code is unchanged)."""
+    cpu_ms: list[float] = []
+
+    def wrap(fn: Any, new_entry: bool) -> Any:
+        def timed(*args: Any, **kwargs: Any) -> Any:
+            c0 = time.thread_time()
+            try:
+                return fn(*args, **kwargs)
+            finally:
+                ms = 1e3 * (time.thread_time() - c0)
+                if new_entry or not cpu_ms:
+                    cpu_ms.append(ms)
+                else:
+                    cpu_ms[-1] += ms
+        return timed
+
+    fusion._update = wrap(fusion._update, True)  # type: ignore[method-assign]
+    fusion._window_step = wrap(fusion._window_step, False)  # type: ignore[method-assign]
+    return cpu_ms
+
+
 def path_at(t_s: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Position and velocity of the synthetic Lissajous flight at 1 m (yaw 0)."""
     ax, ay, wx, wy = 8.0, 5.0, 0.03, 0.047
@@ -79,6 +103,7 @@ def main() -> int:
     n_lm = int(args.landmarks_per_m2 * (area[1] - area[0]) * (area[3] - area[2]))
     lms = np.column_stack([rng.uniform(area[0], area[1], n_lm), rng.uniform(area[2], area[3], n_lm), np.zeros(n_lm)])
     fusion = Isam2Fusion(K, T_BODY_CAM_BOTTOM, Isam2Config(**json.loads(args.backend)))
+    cpu_ms = record_cpu_ms(fusion)
     duration_s = args.keyframes * args.keyframe_interval_s
     nav_dt = 0.005
     bias = np.array([0.01, 0.06, 0.0])
@@ -110,13 +135,17 @@ def main() -> int:
             n_obs.append(len(ids))
             if kf_count in checkpoints:
                 ms = np.asarray(fusion.update_ms[-100:])
+                cpu = np.asarray(cpu_ms[-100:])
                 cp = {"update_ms_p50": float(np.percentile(ms, 50)), "update_ms_p99": float(np.percentile(ms, 99)),
+                      "update_cpu_ms_p50": float(np.percentile(cpu, 50)),
+                      "update_cpu_ms_p99": float(np.percentile(cpu, 99)),
                       "rss_mb": rss_mb(), "landmarks_in_graph": len(fusion.landmarks()),
                       "obs_per_keyframe": float(np.mean(n_obs[-100:])), "wall_s": time.perf_counter() - t0,
-                      "recoveries": fusion.recoveries}
+                      "recoveries": fusion.recoveries, "rebases": fusion.rebases}
                 results["checkpoints"][str(kf_count)] = cp  # type: ignore[index]
                 print(f"{kf_count:5d} keyframes: update p50 {cp['update_ms_p50']:.1f} ms, p99 "
-                      f"{cp['update_ms_p99']:.1f} ms, RSS {cp['rss_mb']:.0f} MB, {cp['landmarks_in_graph']} "
+                      f"{cp['update_ms_p99']:.1f} ms (CPU {cp['update_cpu_ms_p50']:.1f} / "
+                      f"{cp['update_cpu_ms_p99']:.1f} ms), RSS {cp['rss_mb']:.0f} MB, {cp['landmarks_in_graph']} "
                       f"landmarks, {cp['obs_per_keyframe']:.0f} obs/keyframe, {cp['wall_s']:.0f} s", flush=True)
             if kf_count >= args.keyframes:
                 break
