@@ -21,32 +21,38 @@ def visible_landmarks(lms: np.ndarray, T_world_body: np.ndarray, K: np.ndarray, 
     return np.flatnonzero(vis), uv[vis]
 
 
-def fly(fusion, seconds: float = 4.0, seed: int = 0, bias=(0.0, 0.0, 0.0)) -> np.ndarray:
-    """A straight flight along +y at 1 m over random floor landmarks; returns the true final position."""
-    rng = np.random.default_rng(seed)
+def feed(fusion, lms: np.ndarray, path, seconds: float, rng: np.random.Generator,
+         bias=(0.0, 0.0, 0.0)) -> np.ndarray:
+    """Fly ``path(t_s) -> (position, velocity)`` (level, yaw 0) over the floor landmarks ``lms``: navdata at 200 Hz
+    (velocity + ``bias`` + 1 cm/s noise), sonar at 25 Hz, attitude at 50 Hz, a keyframe every 0.25 s with 0.3 px
+    pixel noise; returns the true final position."""
     cam = UCL_DRONE_BOTTOM
-    K = cam.K
-    lms = np.column_stack([rng.uniform(-1.5, 1.5, 1500), rng.uniform(-1.5, 3.5, 1500), np.zeros(1500)])
-    vel = np.array([0.0, 0.4, 0.0])
-    p = np.array([0.0, 0.0, 1.0])
+    p = np.zeros(3)
     for k in range(int(seconds / 0.005) + 1):
         t = k * 0.005
         t_ns = int(round(t * 1e9))
-        p = np.array([0.0, 0.0, 1.0]) + vel * t
-        v_meas = vel + np.asarray(bias) + rng.normal(0, 0.01, 3)
-        fusion.process(Measurement(t_ns, Sensor.NAVDATA, Navdata(*v_meas, 0.0, 0.0, 0.0, 1.0)))
+        p, v = path(t)
+        v_meas = v + np.asarray(bias) + rng.normal(0, 0.01, 3)
+        fusion.process(Measurement(t_ns, Sensor.NAVDATA, Navdata(*v_meas, 0.0, 0.0, 0.0, p[2])))
         if k % 8 == 0:
-            fusion.process(Measurement(t_ns, Sensor.ALTITUDE, SonarAltitude(1.0 + rng.normal(0, 0.005))))
+            fusion.process(Measurement(t_ns, Sensor.ALTITUDE, SonarAltitude(p[2] + rng.normal(0, 0.005))))
         if k % 4 == 0:
             fusion.process(Measurement(t_ns, Sensor.ATTITUDE, Attitude(0.0, 0.0, 0.0)))
         if k % 50 == 0:
             T_wb = np.eye(4)
             T_wb[:3, 3] = p
-            ids, uv = visible_landmarks(lms, T_wb, K, cam.width, cam.height)
+            ids, uv = visible_landmarks(lms, T_wb, cam.K, cam.width, cam.height)
             new = [SimpleNamespace(landmark_id=int(j), p_world_m=lms[j]) for j in ids]
-            obs = uv + rng.normal(0, 0.3, (len(ids), 2))
-            fr = SimpleNamespace(t_ns=t_ns, is_keyframe=True, obs_ids=ids, obs_uv_px=obs, new_landmarks=new,
-                                 updated_landmarks=[], pose=None)
+            fr = SimpleNamespace(t_ns=t_ns, is_keyframe=True, obs_ids=ids, new_landmarks=new, pose=None,
+                                 obs_uv_px=uv + rng.normal(0, 0.3, (len(ids), 2)), updated_landmarks=[])
             fusion.process(Measurement(t_ns, Sensor.CAMERA, fr))
     fusion.finish()
     return p
+
+
+def fly(fusion, seconds: float = 4.0, seed: int = 0, bias=(0.0, 0.0, 0.0)) -> np.ndarray:
+    """A straight flight along +y at 0.4 m/s, 1 m over random floor landmarks; returns the true final position."""
+    rng = np.random.default_rng(seed)
+    lms = np.column_stack([rng.uniform(-1.5, 1.5, 1500), rng.uniform(-1.5, 3.5, 1500), np.zeros(1500)])
+    vel = np.array([0.0, 0.4, 0.0])
+    return feed(fusion, lms, lambda t: (np.array([0.0, 0.0, 1.0]) + vel * t, vel), seconds, rng, bias)

@@ -2,44 +2,26 @@
 
 from __future__ import annotations
 
-from types import SimpleNamespace
-
 import numpy as np
 import pytest
 
 from fgslam.backend.loop import REKEY_BASE, LoopIsam2Fusion
 from fgslam.errors import ConfigError
 from fgslam.geometry import T_BODY_CAM_BOTTOM
-from fgslam.types import UCL_DRONE_BOTTOM, Attitude, Measurement, Navdata, Sensor, SonarAltitude
-from tests.synthetic import visible_landmarks
+from fgslam.types import UCL_DRONE_BOTTOM
+from tests.synthetic import feed
 
 
 def out_and_back(fusion, seed: int = 0) -> None:
     """0.4 m/s along +y for 5 s, then back: the ground of the first seconds is seen again at the end."""
     rng = np.random.default_rng(seed)
-    cam = UCL_DRONE_BOTTOM
     lms = np.column_stack([rng.uniform(-1.0, 1.0, 1500), rng.uniform(-1.0, 3.0, 1500), np.zeros(1500)])
-    for k in range(int(10.0 / 0.005) + 1):
-        t = k * 0.005
-        t_ns = int(round(t * 1e9))
-        vy = 0.4 if t < 5.0 else -0.4
-        y = 0.4 * t if t < 5.0 else 2.0 - 0.4 * (t - 5.0)
-        p = np.array([0.0, y, 1.0])
-        fusion.process(Measurement(t_ns, Sensor.NAVDATA, Navdata(0.0, vy + 0.03 + rng.normal(0, 0.01), 0.0, 0.0,
-                                                                 0.0, 0.0, 1.0)))
-        if k % 8 == 0:
-            fusion.process(Measurement(t_ns, Sensor.ALTITUDE, SonarAltitude(1.0 + rng.normal(0, 0.005))))
-        if k % 4 == 0:
-            fusion.process(Measurement(t_ns, Sensor.ATTITUDE, Attitude(0.0, 0.0, 0.0)))
-        if k % 50 == 0:
-            T_wb = np.eye(4)
-            T_wb[:3, 3] = p
-            ids, uv = visible_landmarks(lms, T_wb, cam.K, cam.width, cam.height)
-            new = [SimpleNamespace(landmark_id=int(j), p_world_m=lms[j]) for j in ids]
-            fr = SimpleNamespace(t_ns=t_ns, is_keyframe=True, obs_ids=ids, new_landmarks=new, pose=None,
-                                 obs_uv_px=uv + rng.normal(0, 0.3, (len(ids), 2)), updated_landmarks=[])
-            fusion.process(Measurement(t_ns, Sensor.CAMERA, fr))
-    fusion.finish()
+
+    def path(t: float) -> tuple[np.ndarray, np.ndarray]:
+        y, vy = (0.4 * t, 0.4) if t < 5.0 else (2.0 - 0.4 * (t - 5.0), -0.4)
+        return np.array([0.0, y, 1.0]), np.array([0.0, vy, 0.0])
+
+    feed(fusion, lms, path, 10.0, rng, bias=(0.0, 0.03, 0.0))
 
 
 @pytest.fixture(scope="module")
