@@ -42,6 +42,16 @@ def test_fuses_vision_sonar_navdata_on_translate_y(ty2_run):
     assert fused["max_jump_m"] < 0.008
 
 
+def test_frontend_map_follows_the_graph(ty2_run):
+    _, est = ty2_run
+    graph = est.fusion.landmark_estimates()
+    front = est.frontend.landmarks
+    shared = [j for j in graph if j in front]
+    assert len(shared) > 100
+    # the last update moved the front-end's landmarks onto the graph's estimates (sync_frontend_map)
+    assert max(float(np.linalg.norm(front[j] - graph[j])) for j in shared) < 1e-9
+
+
 def test_without_tracking_frames_the_output_drifts_between_keyframes(ty2_run):
     reader, est = ty2_run
     cfg = Isam2Config(track_frames=False, bootstrap_state_interval_s=0.0)

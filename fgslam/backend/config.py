@@ -75,6 +75,9 @@ class Isam2Config:
     track_min_landmark_observations: int = 6
     # until the first landmarks are in the graph, a tracking frame becomes a state this often
     bootstrap_state_interval_s: float = 0.1
+    # after each graph update the front-end's landmarks move to their estimates (its PnP poses, new landmarks
+    # and re-acquisitions then live in the graph's map, not in the front-end's own drifting one)
+    sync_frontend_map: bool = True
     camera_timeout_s: float = 1.0
     relinearize_threshold: float = 0.01
     relinearize_skip: int = 1

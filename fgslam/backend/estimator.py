@@ -255,9 +255,19 @@ class Estimator:
         """Consume one measurement; returns the fused pose for navdata samples."""
         if self._relocalising:
             return self._hold_or_relocalise(m)
+        n_updates = len(self.fusion.update_ms)
         if m.sensor is Sensor.CAMERA and isinstance(m.data, CameraFrame):
-            return self._track(m)
-        return self.fusion.process(m)
+            out = self._track(m)
+        else:
+            out = self.fusion.process(m)
+        if len(self.fusion.update_ms) != n_updates:
+            self._sync_frontend_map()
+        return out
+
+    def _sync_frontend_map(self) -> None:
+        """The front-end's landmarks follow the graph's estimates after a graph update (``sync_frontend_map``)."""
+        if self.frontend is not None and self.backend_config.sync_frontend_map:
+            self.frontend.set_landmark_positions(self.fusion.landmark_estimates())
 
     def _track(self, m: Measurement) -> PoseEstimate | None:
         if self.frontend is None or m.data.image is None:

@@ -186,6 +186,10 @@ class Isam2Fusion:
                     if self._estimate.exists(L(j))})
         return out
 
+    def landmark_estimates(self) -> dict[int, np.ndarray]:
+        """Current estimate of every landmark variable of the graph (not those that left a fixed-lag window)."""
+        return {j: self._estimate.atPoint3(L(j)) for j in self._landmarks_in_graph if self._estimate.exists(L(j))}
+
     @property
     def landmarks_in_graph(self) -> frozenset[int]:
         """Ids of the landmarks that are variables of the graph."""

@@ -212,6 +212,21 @@ class Frontend:
             self._landmarks[j] = _Landmark(p.copy(), d.astype(self._desc_dtype), "map", [], [])
         self._next_id = int(ids.max()) + 1 if len(ids) else 0
 
+    def set_landmark_positions(self, positions_m: dict[int, np.ndarray]) -> int:
+        """Move known landmarks to the given world positions (the back-end's optimized map), so that PnP, new
+        landmarks and re-acquisition work in the back-end's map instead of the front-end's own drifting one;
+        such a landmark is no longer re-triangulated here. Unknown ids are ignored; returns how many moved."""
+        n = 0
+        for j, p in positions_m.items():
+            lm = self._landmarks.get(int(j))
+            if lm is None:
+                continue
+            lm.p_world_m = np.asarray(p, dtype=float).copy()
+            if lm.method != "map":
+                lm.method = "optimized"
+            n += 1
+        return n
+
     def drop_tracks(self) -> None:
         """Forget every active track (e.g. after a relocalisation the caller rejects)."""
         self._keep(np.zeros(len(self._ids), bool))
