@@ -545,8 +545,12 @@ class Isam2Fusion:
         st.raw_translation_m = odo.raw_translation_m()
         st.interval_s = odo.duration_s
         T_init = self._estimate.atPose3(X(prev.index)).compose(odo.delta())
+        refined = (self._refine_pose(frame, T_init, odo.sigmas(), "state-init")
+                   if frame is not None and self.K is not None and self.config.use_vision else None)
         pose = getattr(frame, "pose", None) if frame is not None else None
-        if pose is not None and np.linalg.norm(pose.T_world_body[:3, 3] - T_init.translation()) < 0.5:
+        if refined is not None:
+            T_init = refined  # the pose that fits the graph's own landmarks: new landmarks start consistent with it
+        elif pose is not None and np.linalg.norm(pose.T_world_body[:3, 3] - T_init.translation()) < 0.5:
             T_init = gtsam.Pose3(pose.T_world_body)  # the visual pose agrees with the map its landmarks came from
         values = gtsam.Values()
         values.insert(X(st.index), T_init)
@@ -595,26 +599,40 @@ class Isam2Fusion:
         cfg = self.config
         if self.K is None or not cfg.use_vision or fr.t_ns <= self.states[-1].t_ns:
             return
+        st = self.states[-1]
+        odo = self._integrate(st.t_ns, int(fr.t_ns))
+        T_pred = gtsam.Pose3(self._estimate.atPose3(X(st.index)).matrix() @ odo.delta().matrix())
+        T_f = self._refine_pose(fr, T_pred, odo.sigmas(), "track-frame")
+        if T_f is None:
+            return
+        self.frames_tracked += 1
+        self._pred_anchor = T_f.matrix()
+        last = self._nav[-1].t_ns if self._nav else int(fr.t_ns)
+        self._pred = self._integrate(int(fr.t_ns), max(last, int(fr.t_ns)))
+
+    def _refine_pose(self, fr: Any, T_pred: gtsam.Pose3, prior_sigmas: np.ndarray, what: str) -> gtsam.Pose3 | None:
+        """A frame's body pose refined against the graph's landmarks (seen ``track_min_landmark_observations``
+        times, held at their estimate) with ``T_pred`` as a prior of ``prior_sigmas`` (floored at 2 mm / mrad);
+        None without enough such landmarks, below ``min_vision_height_m``, or when the correction exceeds
+        ``track_max_correction_m`` (counted in ``skipped[what]``)."""
+        cfg = self.config
         ids_all = np.asarray(fr.obs_ids)
         if len(ids_all) < cfg.frame_state_min_observations:
-            return
+            return None
         uv_all = np.asarray(fr.obs_uv_px, dtype=float).reshape(-1, 2)
         known = np.array([self._lm_nobs.get(j, 0) >= cfg.track_min_landmark_observations
                           and self._estimate.exists(L(j)) for j in ids_all.tolist()])
         if int(known.sum()) < cfg.frame_state_min_observations:
-            return
+            return None
         ids, uv = ids_all[known], uv_all[known]
         keep = self._select_observations(ids, uv, cfg.track_max_observations)
-        st = self.states[-1]
-        odo = self._integrate(st.t_ns, int(fr.t_ns))
-        T_pred = gtsam.Pose3(self._estimate.atPose3(X(st.index)).matrix() @ odo.delta().matrix())
         if float(T_pred.translation()[2]) < cfg.min_vision_height_m:
-            return
+            return None
         key = gtsam.symbol("t", 0)
         graph = gtsam.NonlinearFactorGraph()
         values = gtsam.Values()
         values.insert(key, T_pred)
-        sig = np.maximum(odo.sigmas(), np.array([2e-3] * 3 + [2e-3] * 3))
+        sig = np.maximum(prior_sigmas, np.array([2e-3] * 3 + [2e-3] * 3))
         graph.add(gtsam.PriorFactorPose3(key, T_pred, gtsam.noiseModel.Diagonal.Sigmas(sig)))
         for j, uv_k in zip(ids[keep].tolist(), uv[keep], strict=True):
             p = self._estimate.atPoint3(L(j))
@@ -626,18 +644,14 @@ class Isam2Fusion:
             params.setMaxIterations(10)
             result = gtsam.LevenbergMarquardtOptimizer(graph, values, params).optimize()
         except RuntimeError as exc:
-            self._skip("track-frame", f"frame at {fr.t_ns}: {' '.join(str(exc).split())[:80]}")
-            return
+            self._skip(what, f"frame at {fr.t_ns}: {' '.join(str(exc).split())[:80]}")
+            return None
         T_f = result.atPose3(key)
         step = T_pred.between(T_f)
         if np.linalg.norm(step.translation()) > cfg.track_max_correction_m:
-            self._skip("track-frame", f"frame at {fr.t_ns}: correction {np.linalg.norm(step.translation()):.3f} m "
-                       "too large")
-            return
-        self.frames_tracked += 1
-        self._pred_anchor = T_f.matrix()
-        last = self._nav[-1].t_ns if self._nav else int(fr.t_ns)
-        self._pred = self._integrate(int(fr.t_ns), max(last, int(fr.t_ns)))
+            self._skip(what, f"frame at {fr.t_ns}: correction {np.linalg.norm(step.translation()):.3f} m too large")
+            return None
+        return T_f
 
     def _proj_key(self, pose_key: int, j: int, uv: np.ndarray) -> gtsam.NonlinearFactor:
         cfg = self.config
@@ -905,10 +919,16 @@ class Isam2Fusion:
         return (values.atPose3(key) if values.exists(key) else self._estimate.atPose3(key)).matrix()
 
     def _initial_landmark(self, j: int, obs: list[tuple[int, np.ndarray]], values: gtsam.Values) -> np.ndarray | None:
-        """The front-end's position if it reprojects well, else a two-view triangulation; None if neither."""
+        """The floor point of the oldest view's ray if it reprojects well in every view (the graph's own poses:
+        a floor landmark then starts consistent with them, also without parallax, e.g. during a pure yaw turn),
+        else the front-end's position if it reprojects well, else a two-view triangulation; None if none does."""
         T_cams = [self._pose_of(i, values) @ self.T_body_cam for i, _ in obs]
         uv = np.array([u for _, u in obs])
         Kmat = self.K.K()
+        floor = self._floor_point(T_cams[0], uv[0])
+        if floor is not None and max(_reprojection_px(Kmat, T, floor, u) for T, u in zip(T_cams, uv, strict=True)) \
+                <= self.config.max_landmark_reproj_px:
+            return floor
         candidates = []
         P = [Kmat @ inv_T(T)[:3] for T in (T_cams[0], T_cams[-1])]
         X4 = cv2.triangulatePoints(P[0], P[1], uv[0].reshape(2, 1), uv[-1].reshape(2, 1)).ravel()
@@ -928,6 +948,17 @@ class Isam2Fusion:
             if np.linalg.norm(proj[:2] / proj[2] - uv[0]) <= self.config.max_landmark_reproj_px:
                 return np.asarray(p, dtype=float)
         return None
+
+    def _floor_point(self, T_world_cam: np.ndarray, uv: np.ndarray) -> np.ndarray | None:
+        """Where the ray of pixel ``uv`` (undistorted) from the camera at ``T_world_cam`` meets the floor plane
+        (None if it does not, or meets it behind the camera or within 5 cm of it)."""
+        if self.config.landmark_floor_sigma_m <= 0:
+            return None
+        ray = T_world_cam[:3, :3] @ np.linalg.solve(self.K.K(), np.array([uv[0], uv[1], 1.0]))
+        if abs(ray[2]) < 1e-9:
+            return None
+        s = (self.config.floor_z_m - T_world_cam[2, 3]) / ray[2]
+        return T_world_cam[:3, 3] + s * ray if s * np.linalg.norm(ray) > 0.05 else None
 
     # -- solving -----------------------------------------------------------------------------------------
     def _update(self, values: gtsam.Values, new_state: bool = False) -> None:
@@ -1089,6 +1120,15 @@ def _culprit_landmark(message: str) -> int | None:
 
     m = re.search(r"Symbol: l(\d+)", message)
     return int(m.group(1)) if m else None
+
+
+def _reprojection_px(K: np.ndarray, T_world_cam: np.ndarray, p_world_m: np.ndarray, uv: np.ndarray) -> float:
+    """Pixel distance between ``uv`` and the projection of a world point (inf behind the camera)."""
+    pc = inv_T(T_world_cam)[:3, :3] @ p_world_m + inv_T(T_world_cam)[:3, 3]
+    if pc[2] <= 0:
+        return math.inf
+    proj = K @ pc
+    return float(np.linalg.norm(proj[:2] / proj[2] - uv))
 
 
 def _ray_angle_deg(T_world_cam1: np.ndarray, T_world_cam2: np.ndarray, p_world_m: np.ndarray) -> float:
