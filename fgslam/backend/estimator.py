@@ -268,6 +268,7 @@ class Estimator:
         """The front-end's landmarks follow the graph's estimates after a graph update (``sync_frontend_map``)."""
         if self.frontend is not None and self.backend_config.sync_frontend_map:
             self.frontend.set_landmark_positions(self.fusion.landmark_estimates())
+            self.frontend.set_landmark_positions(self.fusion.pending_floor_points(), keep_method=True)
 
     def _track(self, m: Measurement) -> PoseEstimate | None:
         if self.frontend is None or m.data.image is None:

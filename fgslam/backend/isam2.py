@@ -190,6 +190,24 @@ class Isam2Fusion:
         """Current estimate of every landmark variable of the graph (not those that left a fixed-lag window)."""
         return {j: self._estimate.atPoint3(L(j)) for j in self._landmarks_in_graph if self._estimate.exists(L(j))}
 
+    def pending_floor_points(self) -> dict[int, np.ndarray]:
+        """Landmarks seen by the graph's states but not in it yet, whose front-end position lies on the floor
+        (within ``floor_gate_m``): where the ray of their first view, from that state's estimate, meets the
+        floor (the front-end placed them from its own PnP pose, which drifts from the graph during climbs)."""
+        cfg = self.config
+        out: dict[int, np.ndarray] = {}
+        if self.K is None:
+            return out
+        for j, obs in self._landmark_obs.items():
+            p0 = self._landmark_init.get(j)
+            i, uv = obs[0]
+            if p0 is None or abs(p0[2] - cfg.floor_z_m) > cfg.floor_gate_m or not self._estimate.exists(X(i)):
+                continue
+            p = self._floor_point(self._estimate.atPose3(X(i)).matrix() @ self.T_body_cam, uv)
+            if p is not None:
+                out[j] = p
+        return out
+
     @property
     def landmarks_in_graph(self) -> frozenset[int]:
         """Ids of the landmarks that are variables of the graph."""

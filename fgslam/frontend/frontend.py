@@ -212,17 +212,18 @@ class Frontend:
             self._landmarks[j] = _Landmark(p.copy(), d.astype(self._desc_dtype), "map", [], [])
         self._next_id = int(ids.max()) + 1 if len(ids) else 0
 
-    def set_landmark_positions(self, positions_m: dict[int, np.ndarray]) -> int:
+    def set_landmark_positions(self, positions_m: dict[int, np.ndarray], keep_method: bool = False) -> int:
         """Move known landmarks to the given world positions (the back-end's optimized map), so that PnP, new
         landmarks and re-acquisition work in the back-end's map instead of the front-end's own drifting one;
-        such a landmark is no longer re-triangulated here. Unknown ids are ignored; returns how many moved."""
+        such a landmark is no longer re-triangulated here (unless ``keep_method``: a position that is only a
+        better initial one). Unknown ids are ignored; returns how many moved."""
         n = 0
         for j, p in positions_m.items():
             lm = self._landmarks.get(int(j))
             if lm is None:
                 continue
             lm.p_world_m = np.asarray(p, dtype=float).copy()
-            if lm.method != "map":
+            if lm.method != "map" and not keep_method:
                 lm.method = "optimized"
             n += 1
         return n
