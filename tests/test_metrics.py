@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import math
 import zipfile
 from pathlib import Path
 
@@ -100,3 +101,23 @@ def test_interpolation_at_other_stamps() -> None:
     assert m["ate_rmse_m"] < 1e-12 and m["poses_compared"] == len(est_t)
     with pytest.raises(FgslamError, match="do not overlap"):
         trajectory_metrics(Trajectory(gt.t_ns + 10**12, gt.positions_m, gt.quats_wxyz), gt)
+
+
+def test_anchoring_takes_position_and_yaw_of_the_first_pose_not_its_tilt():
+    """Both worlds are z-up: the anchor is the gauge (position, yaw); a tilted first estimate is not copied."""
+    from fgslam.eval.metrics import anchor_to_first
+
+    t_ns = np.arange(50, dtype=np.int64) * 100_000_000
+    p_gt = np.column_stack([np.linspace(0, 2, 50), np.zeros(50), np.full(50, 1.0)])
+    q_gt = np.tile(quat_wxyz_from_rot(rot_from_euler(0.0, 0.0, 0.3)), (50, 1))
+    gt = Trajectory(t_ns, p_gt, q_gt)
+    # the same flight in a world turned by 90 deg and moved, its first pose tilted by a 1 deg AHRS error
+    R = rot_from_euler(0.0, 0.0, math.pi / 2)
+    p_est = p_gt @ R.T + np.array([5.0, -1.0, 0.0])
+    q_est = np.tile(quat_wxyz_from_rot(R @ rot_from_euler(math.radians(1.0), 0.0, 0.3)), (50, 1))
+    est = Trajectory(t_ns, p_est, q_est)
+    np.testing.assert_allclose(anchor_to_first(est, gt), p_gt, atol=1e-9)
+    tilted = anchor_to_first(est, gt, full_pose=True)
+    assert np.abs(tilted - p_gt).max() > 0.005  # a 1 deg tilt of the whole 2 m flight
+    m = trajectory_metrics(est, gt)
+    assert m["ate_rmse_m"] < 1e-9 < m["ate_rmse_pose_anchor_m"]
