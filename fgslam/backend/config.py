@@ -23,6 +23,11 @@ class NavdataNoiseConfig:
     robust_kernel: str = "none"
     robust_k: float = 3.0
     max_gap_s: float = 0.1
+    # the AR.Drone re-references its yaw at take-off (a step of -143 deg in one 5 ms sample on the TU Delft
+    # flight): a change of the navdata yaw between consecutive samples larger than max(yaw_step_rad,
+    # max_yaw_rate_radps * dt) is taken as such a step and removed (0 = keep the yaw as reported)
+    yaw_step_rad: float = 0.2
+    max_yaw_rate_radps: float = 7.0
 
 
 @dataclass(frozen=True)

@@ -46,7 +46,7 @@ from fgslam.errors import FgslamError
 from fgslam.factors.altitude import altitude_factor, sonar_height_m
 from fgslam.factors.attitude import attitude_factor
 from fgslam.factors.keys import L, X
-from fgslam.factors.navdata import NavdataIntegrator
+from fgslam.factors.navdata import NavdataIntegrator, YawStepFilter
 from fgslam.factors.noise import diagonal, pose_sigmas, robust
 from fgslam.factors.projection import calibration, projection_factor
 from fgslam.geometry import euler_from_rot, inv_T, rot_from_euler
@@ -106,6 +106,7 @@ class Isam2Fusion:
         self._last_frame_t: int | None = None
         self._last_nav_t: int | None = None
         self._pred = NavdataIntegrator(cfg.navdata)
+        self._yaw_filter = YawStepFilter(cfg.navdata)
         self._pred_anchor = np.eye(4)
         self.vel_bias_mps = np.zeros(3)
         self.ahrs_bias_rad = np.zeros(2)
@@ -243,7 +244,7 @@ class Isam2Fusion:
                 "recoveries": self.recoveries, "rebases": self.rebases, "restarts": self.restarts,
                 "rebase_ms_p50": float(np.percentile(self.rebase_ms, 50)) if self.rebase_ms else None,
                 "skipped": dict(self.skipped),
-                "frames_tracked": self.frames_tracked}
+                "frames_tracked": self.frames_tracked, "yaw_steps": self._yaw_filter.steps}
 
     def batch_optimize(self, max_iterations: int = 50) -> tuple[Trajectory, dict[int, np.ndarray], dict[str, Any]]:
         """Bundle adjustment at the end of a run: Levenberg-Marquardt over every keyframe, landmark and factor,
@@ -324,7 +325,12 @@ class Isam2Fusion:
             log.warning("navdata gap of %.3f s before t_ns=%d: velocity held for %.2f s only",
                         (m.t_ns - self._last_nav_t) / 1e9, m.t_ns, self.config.navdata.max_gap_s)
         self._last_nav_t = m.t_ns
-        s = _NavSample(int(m.t_ns), np.array(vals[:3]), np.array(vals[3:6]), float(d.altitude_m))
+        steps = self._yaw_filter.steps
+        rpy = np.array([vals[3], vals[4], self._yaw_filter(int(m.t_ns), vals[5])])
+        if self._yaw_filter.steps > steps:
+            log.warning("navdata yaw re-referenced at t_ns=%d (a step no rotation explains): yaw offset now %.1f deg",
+                        m.t_ns, math.degrees(self._yaw_filter.offset_rad))
+        s = _NavSample(int(m.t_ns), np.array(vals[:3]), rpy, float(d.altitude_m))
         self._nav.append(s)
         if not self.states:
             self._initialise(s)
@@ -823,6 +829,8 @@ class Isam2Fusion:
                 break  # (a fixed-lag window shorter than bias_window_s has dropped the older states)
             if b.raw_translation_m is None or not (a.has_vision or a.index == 0) or not b.has_vision:
                 continue
+            if not (self._estimate.exists(X(a.index)) and self._estimate.exists(X(b.index))):
+                continue  # a state the smoother restarted after (_restart_at_newest_state) keeps no estimate
             Ta = self._estimate.atPose3(X(a.index))
             Tb = self._estimate.atPose3(X(b.index))
             d_opt = Ta.rotation().matrix().T @ (Tb.translation() - Ta.translation())
@@ -845,7 +853,7 @@ class Isam2Fusion:
         for st in reversed(self.states):
             if (t_end - st.t_ns) > self.config.ahrs_bias_window_s * 1e9 or not self._estimate.exists(X(st.index)):
                 break
-            if not st.has_vision or st.ahrs_rp_rad is None:
+            if not st.has_vision or st.ahrs_rp_rad is None or not self._estimate.exists(X(st.index)):
                 continue
             rpy = euler_from_rot(self._estimate.atPose3(X(st.index)).rotation().matrix())
             diffs.append(st.ahrs_rp_rad - rpy[:2])
