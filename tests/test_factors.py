@@ -9,7 +9,7 @@ import pytest
 from fgslam.factors.altitude import altitude_factor, sonar_height_m
 from fgslam.factors.attitude import attitude_factor
 from fgslam.factors.keys import X
-from fgslam.factors.navdata import NavdataIntegrator, NavdataNoiseConfig, navdata_odometry_factor
+from fgslam.factors.navdata import NavdataIntegrator, NavdataNoiseConfig, YawStepFilter, navdata_odometry_factor
 from fgslam.factors.noise import pose_sigmas, robust
 from fgslam.geometry import euler_from_rot, rot_from_euler
 
@@ -138,6 +138,25 @@ def test_integrator_rejects_non_increasing_time():
     integ.reset(100, 0, 0, 0)
     with pytest.raises(ValueError, match="does not increase"):
         integ.add(100, 0, 0, 0, 0, 0, 0)
+
+
+def test_yaw_step_filter_removes_a_re_reference_and_keeps_real_turns():
+    # 200 Hz navdata turning at 1 rad/s (a real rotation), with the AR.Drone's take-off re-reference of -143.5 deg
+    # between samples 100 and 101, and a wrap through +-pi later on
+    t_ns = np.arange(300) * 5_000_000
+    true_yaw = 2.5 + 1.0 * t_ns / 1e9
+    reported = true_yaw.copy()
+    reported[101:] += np.radians(-143.5)
+    reported = np.remainder(reported + np.pi, 2 * np.pi) - np.pi
+    f = YawStepFilter()
+    out = np.array([f(int(t), float(y)) for t, y in zip(t_ns, reported, strict=True)])
+    assert f.steps == 1
+    err = np.remainder(out - true_yaw + np.pi, 2 * np.pi) - np.pi
+    # the step's own sample interval is lost (held): 5 ms at 1 rad/s
+    assert np.all(np.abs(err) <= 0.005 + 1e-9)
+    off = YawStepFilter(NavdataNoiseConfig(yaw_step_rad=0.0))
+    assert [off(int(t), float(y)) for t, y in zip(t_ns, reported, strict=True)] == reported.tolist()
+    assert off.steps == 0
 
 
 def test_unknown_kernel_is_a_config_error():
