@@ -43,6 +43,11 @@ class Isam2Config:
     sonar_reaccept_s: float = 2.0
     sonar_max_climb_mps: float = 0.7
     sonar_min_range_m: float = 0.1
+    # until tracking has landmarks (take-off), navdata vz reported as exactly 0 (the firmware of real AR.Drone logs)
+    # is replaced by the slope of the plausible sonar heights over the last sonar_vz_window_s (0 = keep vz as
+    # reported): with vz = 0 the odometry held the height through the take-off and the sonar factors pulled it up
+    # over seconds. (Kept in flight, its lag and noise made the odometry fight vision: tracking lost for 2 s.)
+    sonar_vz_window_s: float = 0.2
     attitude_sigma_rad: float = 0.01
     attitude_max_dt_s: float = 0.03
     pixel_sigma_px: float = 1.0

@@ -330,7 +330,13 @@ class Isam2Fusion:
         if self._yaw_filter.steps > steps:
             log.warning("navdata yaw re-referenced at t_ns=%d (a step no rotation explains): yaw offset now %.1f deg",
                         m.t_ns, math.degrees(self._yaw_filter.offset_rad))
-        s = _NavSample(int(m.t_ns), np.array(vals[:3]), rpy, float(d.altitude_m))
+        v = np.array(vals[:3])
+        if v[2] == 0.0 and self.config.sonar_vz_window_s > 0 and not self._tracking_ready:
+            vz_world = self._sonar_climb_rate_mps(int(m.t_ns))
+            if vz_world is not None:
+                R = rot_from_euler(*rpy)
+                v[2] = (vz_world - R[2, 0] * v[0] - R[2, 1] * v[1]) / max(R[2, 2], 0.5)
+        s = _NavSample(int(m.t_ns), v, rpy, float(d.altitude_m))
         self._nav.append(s)
         if not self.states:
             self._initialise(s)
@@ -511,6 +517,25 @@ class Isam2Fusion:
             return True
         self._skip("altitude-gate", f"sonar height {h_m:.3f} m vs {h_ref + dz:.3f} m expected at t_ns={t_ns}")
         return False
+
+    def _sonar_climb_rate_mps(self, t_ns: int) -> float | None:
+        """Vertical velocity (world z) as the least-squares slope of the plausible sonar heights of the last
+        ``sonar_vz_window_s`` before ``t_ns``; None without at least 5 of them spread over half the window."""
+        window_ns = self.config.sonar_vz_window_s * 1e9
+        ts, hs = [], []
+        for t, h in reversed(self._alt):
+            if t > t_ns:
+                continue
+            if t_ns - t > window_ns:
+                break
+            ts.append(t)
+            hs.append(h)
+        if len(ts) < 5 or (ts[0] - ts[-1]) < window_ns / 2:
+            return None
+        t_s = (np.asarray(ts, dtype=float) - ts[0]) / 1e9
+        h_m = np.asarray(hs)
+        tc = t_s - t_s.mean()
+        return float(tc @ (h_m - h_m.mean()) / (tc @ tc))
 
     def _navdata_climb_m(self, t_from: int, t_to: int) -> float:
         """Vertical displacement (world z) integrated from navdata velocities over (t_from, t_to]."""
