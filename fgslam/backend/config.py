@@ -43,6 +43,8 @@ class Isam2Config:
     sonar_reaccept_s: float = 2.0
     sonar_max_climb_mps: float = 0.7
     sonar_min_range_m: float = 0.1
+    # added to every sonar range (a sonar that reads short of the body frame's height: -3.1 cm on the TU Delft flight)
+    sonar_offset_m: float = 0.0
     # until tracking has landmarks (take-off), navdata vz reported as exactly 0 (the firmware of real AR.Drone logs)
     # is replaced by the slope of the plausible sonar heights over the last sonar_vz_window_s (0 = keep vz as
     # reported): with vz = 0 the odometry held the height through the take-off and the sonar factors pulled it up

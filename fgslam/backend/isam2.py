@@ -366,6 +366,7 @@ class Isam2Fusion:
         if z < self.config.sonar_min_range_m:
             self._skip("altitude-range", f"sonar {z:.3f} m below its minimum range (on the ground?) at t_ns={m.t_ns}")
             return
+        z += self.config.sonar_offset_m
         rpy = self._attitude_at(int(m.t_ns))
         if rpy is None:
             rpy = self._nav_rpy_at(int(m.t_ns))
