@@ -88,7 +88,9 @@ def test_tud_flight_units_and_frames(datasets_dir: Path) -> None:
     nav = r.values(Sensor.NAVDATA)
     assert 0.85 < nav[:, 6].max() < 0.95  # altd 915 mm
     assert np.abs(nav[:, :2]).max() < 2.0  # m/s, not mm/s
-    assert math.radians(-156) < nav[:, 5].min() < math.radians(-154)  # yaw in rad
+    # yaw in rad, the take-off re-reference (-143.5 deg in 9 ms) removed: the drone turns by tens of degrees at most
+    assert r.yaw_steps == 1 and np.ptp(nav[:, 5]) < math.radians(30)
+    assert np.abs(np.diff(nav[:, 5])).max() < math.radians(5)
     imu = r.values(Sensor.IMU)
     assert 9.0 < imu[:, 5].mean() < 9.9  # FLU: +g on z
 

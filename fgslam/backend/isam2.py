@@ -852,11 +852,11 @@ class Isam2Fusion:
         den = 0.0
         for a, b in zip(reversed(self.states[:-1]), reversed(self.states[1:]), strict=True):
             if (t_end - b.t_ns) > self.config.bias_window_s * 1e9 or not self._estimate.exists(X(a.index)):
-                break  # (a fixed-lag window shorter than bias_window_s has dropped the older states)
+                # older states have no estimate: a fixed-lag window shorter than bias_window_s dropped them, or
+                # the smoother restarted after them (_restart_at_newest_state)
+                break
             if b.raw_translation_m is None or not (a.has_vision or a.index == 0) or not b.has_vision:
                 continue
-            if not (self._estimate.exists(X(a.index)) and self._estimate.exists(X(b.index))):
-                continue  # a state the smoother restarted after (_restart_at_newest_state) keeps no estimate
             Ta = self._estimate.atPose3(X(a.index))
             Tb = self._estimate.atPose3(X(b.index))
             d_opt = Ta.rotation().matrix().T @ (Tb.translation() - Ta.translation())
@@ -879,7 +879,7 @@ class Isam2Fusion:
         for st in reversed(self.states):
             if (t_end - st.t_ns) > self.config.ahrs_bias_window_s * 1e9 or not self._estimate.exists(X(st.index)):
                 break
-            if not st.has_vision or st.ahrs_rp_rad is None or not self._estimate.exists(X(st.index)):
+            if not st.has_vision or st.ahrs_rp_rad is None:
                 continue
             rpy = euler_from_rot(self._estimate.atPose3(X(st.index)).rotation().matrix())
             diffs.append(st.ahrs_rp_rad - rpy[:2])

@@ -153,3 +153,13 @@ class YawStepFilter:
                 self.steps += 1
         self._last = (int(t_ns), float(yaw_rad))
         return yaw_rad + self.offset_rad
+
+
+def remove_yaw_steps(t_ns: np.ndarray, yaw_rad: np.ndarray, noise: NavdataNoiseConfig | None = None
+                     ) -> tuple[np.ndarray, int]:
+    """A recording's navdata yaw with its re-references removed (:class:`YawStepFilter` over the samples in time
+    order) and how many there were: what the AR.Drone readers give every method."""
+    f = YawStepFilter(noise)
+    out = np.array([f(int(t), float(y)) for t, y in zip(np.asarray(t_ns).tolist(), np.asarray(yaw_rad).tolist(),
+                                                       strict=True)])
+    return out, f.steps

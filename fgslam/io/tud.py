@@ -14,7 +14,9 @@ Frames, checked against OptiTrack on this flight (``benchmarks/noise_models.py``
 navdata velocities in the body FLU frame (``vx`` forward, ``vy`` left; correlation with the mocap body velocity
 +0.95 / +0.98, scale 0.73 / 0.84, cross-axis correlation below 0.07), ``rotX/rotY/rotZ`` as roll / pitch / yaw
 of ``R_world_body`` (ZYX, yaw counter-clockwise positive: its rate correlates positively with mocap's), and the
-IMU with +9.1 m/s^2 on z in hover. So the reader only converts units (mm -> m, mm/s -> m/s, deg -> rad).
+IMU with +9.1 m/s^2 on z in hover. So the reader only converts units (mm -> m, mm/s -> m/s, deg -> rad), and
+removes the yaw re-references of the AR.Drone (``remove_yaw_steps``: a -143.5 deg step between two samples 9 ms
+apart at take-off on this flight), which would otherwise turn every later navdata velocity of every method.
 ``altd`` is the onboard altitude estimate built from the sonar; it is both ``Navdata.altitude_m`` and the
 ALTITUDE stream (the raw sonar range is not in the file).
 """
@@ -27,6 +29,7 @@ from typing import Any
 import numpy as np
 
 from fgslam.errors import DatasetError
+from fgslam.factors.navdata import remove_yaw_steps
 from fgslam.io.datasets import RecordingReader
 from fgslam.types import Attitude, GroundTruthPose, Imu, Navdata, Sensor, SonarAltitude, Trajectory
 
@@ -82,6 +85,7 @@ class TudFlightReader(RecordingReader):
 
     def __init__(self, path: str | Path, strict: bool = True) -> None:
         super().__init__(path, strict)
+        self.yaw_steps = 0  # navdata yaw re-references removed
         mat = load_mat(self.path)
         if "topicsOut" not in mat:
             raise DatasetError(self.path, "no 'topicsOut' struct (is this getExpData*.mat of ardrone2_dem_filter?)")
@@ -116,6 +120,7 @@ class TudFlightReader(RecordingReader):
         t = nav["stampTime"]
         v_mps = nav["vLin"].T / MM_PER_M
         rpy_rad = np.radians(nav["rot"].T)
+        rpy_rad[:, 2], self.yaw_steps = remove_yaw_steps(t, rpy_rad[:, 2])
         alt_m = nav["altd"].astype(float) / MM_PER_M
         rows = np.hstack([v_mps, rpy_rad, alt_m[:, None]]).tolist()
         self._set_stream(Sensor.NAVDATA, t, [Navdata(*r) for r in rows])
