@@ -103,8 +103,9 @@ def test_interpolation_at_other_stamps() -> None:
         trajectory_metrics(Trajectory(gt.t_ns + 10**12, gt.positions_m, gt.quats_wxyz), gt)
 
 
-def test_anchoring_takes_position_and_yaw_of_the_first_pose_not_its_tilt():
-    """Both worlds are z-up: the anchor is the gauge (position, yaw); a tilted first estimate is not copied."""
+def test_anchoring_on_the_first_pose_or_on_its_position_and_yaw():
+    """The anchored ATE puts the whole first pose on the ground truth's; the position + yaw anchor (the gauge of
+    z-up worlds) leaves a tilted first estimate as it is."""
     from fgslam.eval.metrics import anchor_to_first
 
     t_ns = np.arange(50, dtype=np.int64) * 100_000_000
@@ -116,8 +117,8 @@ def test_anchoring_takes_position_and_yaw_of_the_first_pose_not_its_tilt():
     p_est = p_gt @ R.T + np.array([5.0, -1.0, 0.0])
     q_est = np.tile(quat_wxyz_from_rot(R @ rot_from_euler(math.radians(1.0), 0.0, 0.3)), (50, 1))
     est = Trajectory(t_ns, p_est, q_est)
-    np.testing.assert_allclose(anchor_to_first(est, gt), p_gt, atol=1e-9)
-    tilted = anchor_to_first(est, gt, full_pose=True)
+    np.testing.assert_allclose(anchor_to_first(est, gt, full_pose=False), p_gt, atol=1e-9)
+    tilted = anchor_to_first(est, gt)
     assert np.abs(tilted - p_gt).max() > 0.005  # a 1 deg tilt of the whole 2 m flight
     m = trajectory_metrics(est, gt)
-    assert m["ate_rmse_m"] < 1e-9 < m["ate_rmse_pose_anchor_m"]
+    assert m["ate_rmse_posyaw_m"] < 1e-9 < m["ate_rmse_m"]

@@ -4,11 +4,10 @@ Pure computation, no I/O. The estimate is first associated with the ground truth
 (:func:`associate`: the ground truth interpolated at the estimate's stamps, or evo's nearest-stamp
 matching within ``max_diff_s``). Then :func:`trajectory_metrics` gives
 
-* ``ate_rmse_m``: position RMSE after *anchoring* (the estimate moved so that its first position and heading are
-  the ground truth's; no fitting), the figure a pilot sees. Both worlds are z-up (the estimators' from the floor
-  and gravity), so only position and yaw are the gauge; the first estimate's roll and pitch are estimated like
-  any other and are not copied from the ground truth (anchoring them too rotates the whole flight by the first
-  instant's tilt error: ``ate_rmse_pose_anchor_m``, kept for comparison);
+* ``ate_rmse_m``: position RMSE after *anchoring* (the estimate expressed relative to its first pose and
+  put on the ground truth's first pose; no fitting), the figure a pilot sees;
+* ``ate_rmse_posyaw_m``: the same anchored on the first position and yaw only (both worlds are z-up, so these
+  are the gauge; the first estimate's roll and pitch error is then not spread over the whole flight);
 * ``ate_rmse_se3_m``: position RMSE after an SE(3) Umeyama alignment (evo);
 * ``final_position_error_m``, ``path_length_m`` (of the ground truth), ``drift_percent`` (final error
   over path length, x 100), and their horizontal parts ``final_position_error_xy_m``, ``drift_xy_percent``;
@@ -96,9 +95,9 @@ def _matrices(traj: Trajectory) -> np.ndarray:
     return T
 
 
-def anchor_to_first(est: Trajectory, gt: Trajectory, full_pose: bool = False) -> np.ndarray:
-    """Positions of ``est`` moved so that its first position and yaw are ``gt``'s (``full_pose``: its whole first
-    pose, roll and pitch too)."""
+def anchor_to_first(est: Trajectory, gt: Trajectory, full_pose: bool = True) -> np.ndarray:
+    """Positions of ``est`` re-expressed relative to its first pose and placed on ``gt``'s first pose (without
+    ``full_pose``: moved so that its first position and yaw are ``gt``'s, its tilt left as estimated)."""
     T_e0 = _matrices(_subset(est, np.array([0])))[0]
     T_g0 = _matrices(_subset(gt, np.array([0])))[0]
     if full_pose:
@@ -192,8 +191,8 @@ def trajectory_metrics(est: Trajectory, gt: Trajectory, max_diff_s: float | None
     err = np.linalg.norm(p_e - g.positions_m, axis=1)
     out["ate_rmse_m"] = float(np.sqrt(np.mean(err**2)))
     out["ate_max_m"] = float(err.max())
-    err_pose = np.linalg.norm(anchor_to_first(e, g, full_pose=True) - g.positions_m, axis=1)
-    out["ate_rmse_pose_anchor_m"] = float(np.sqrt(np.mean(err_pose**2)))
+    err_posyaw = np.linalg.norm(anchor_to_first(e, g, full_pose=False) - g.positions_m, axis=1)
+    out["ate_rmse_posyaw_m"] = float(np.sqrt(np.mean(err_posyaw**2)))
     out["final_position_error_m"] = float(err[-1])
     span = (gt.t_ns >= e.t_ns[0]) & (gt.t_ns <= e.t_ns[-1])
     g_path = np.vstack([g.positions_m[:1], gt.positions_m[span], g.positions_m[-1:]])
