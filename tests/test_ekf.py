@@ -96,3 +96,22 @@ def test_ekf_corrects_navdata_drift_and_learns_the_bias():
 def test_config_is_validated():
     with pytest.raises(ConfigError, match="ekf.visual_sigma_xy_m"):
         EkfConfig(visual_sigma_xy_m=0.0)
+
+
+def test_a_take_off_with_unreported_vz_is_followed_on_the_sonar_not_gated_out():
+    """Real AR.Drone logs report vz = 0: with the reported-vz noise a 1 m/s take-off looks like sonar outliers."""
+    from fgslam.backend.ekf import Ekf, EkfConfig, Event, NavInput, SonarMeasurement
+
+    def take_off(config: EkfConfig) -> Ekf:
+        f = Ekf(config)
+        for k in range(801):  # 4 s: on the ground for 2 s, then up to 0.7 m at 1 m/s, vz reported as 0
+            t_ns = k * 5_000_000
+            z = min(0.7, max(0.0, k * 0.005 - 2.0))
+            f.apply(Event(t_ns, NavInput(0.0, 0.0, 0.0, math.radians(2.0), math.radians(3.0), 0.0, z)))
+            if k % 8 == 0:
+                f.apply(Event(t_ns, SonarMeasurement(z)))
+        return f
+
+    f = take_off(EkfConfig())
+    assert f.counts["sonar_gated"] == 0 and abs(f.x[2] - 0.7) < 0.01
+    assert take_off(EkfConfig(vz_unreported_noise_mps=0.05)).counts["sonar_gated"] > 20

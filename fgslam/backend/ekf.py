@@ -66,6 +66,11 @@ class EkfConfig:
 
     velocity_noise_mps: float = 0.02
     vz_noise_mps: float = 0.05
+    # while every navdata vz so far is exactly 0 (real AR.Drone logs do not report it), the vertical velocity is
+    # this uncertain: with the reported-vz noise the take-off's climb looked like sonar outliers and was gated
+    # out, and catching up later went partly into the x/y velocity biases (TU Delft flight, no camera: 1.55 m
+    # ATE, against navdata's 0.20 m; now 0.20 m)
+    vz_unreported_noise_mps: float = 0.5
     yaw_rate_noise_radps: float = 0.002
     velocity_bias_rw_mps_per_sqrt_s: float = 0.01
     yaw_rate_bias_rw_radps_per_sqrt_s: float = 0.0005
@@ -83,8 +88,8 @@ class EkfConfig:
     history_s: float = 1.0
 
     def __post_init__(self) -> None:
-        for name in ("velocity_noise_mps", "vz_noise_mps", "yaw_rate_noise_radps", "sonar_sigma_m",
-                     "visual_sigma_xy_m", "visual_sigma_z_m", "visual_sigma_yaw_rad", "history_s"):
+        for name in ("velocity_noise_mps", "vz_noise_mps", "vz_unreported_noise_mps", "yaw_rate_noise_radps",
+                     "sonar_sigma_m", "visual_sigma_xy_m", "visual_sigma_z_m", "visual_sigma_yaw_rad", "history_s"):
             v = getattr(self, name)
             if not (math.isfinite(v) and v > 0):
                 raise ConfigError(f"ekf.{name}: must be positive, got {v}")
@@ -167,6 +172,7 @@ class Ekf:
         self.pitch_rad = 0.0
         self._nav_yaw_rad: float | None = None
         self._nav_t_ns: int | None = None
+        self.vz_reported = False
         self.counts = {"sonar_used": 0, "sonar_gated": 0, "visual_used": 0, "visual_gated": 0,
                        "before_navdata": 0}
 
@@ -177,12 +183,12 @@ class Ekf:
     def copy_state(self) -> tuple[Any, ...]:
         """Everything that evolves, for the history."""
         return (self.x.copy(), self.P.copy(), self.t_ns, self.v_body_mps.copy(), self.wz_radps, self.roll_rad,
-                self.pitch_rad, self._nav_yaw_rad, self._nav_t_ns, dict(self.counts))
+                self.pitch_rad, self._nav_yaw_rad, self._nav_t_ns, self.vz_reported, dict(self.counts))
 
     def restore_state(self, s: tuple[Any, ...]) -> None:
         """Go back to a state from :meth:`copy_state`."""
         (x, P, self.t_ns, v, self.wz_radps, self.roll_rad, self.pitch_rad, self._nav_yaw_rad,
-         self._nav_t_ns, counts) = s
+         self._nav_t_ns, self.vz_reported, counts) = s
         self.x = x.copy()
         self.P = P.copy()
         self.v_body_mps = v.copy()
@@ -221,6 +227,7 @@ class Ekf:
         self._nav_yaw_rad = nav.yaw_rad
         self._nav_t_ns = t_ns
         self.v_body_mps = np.array([nav.vx_mps, nav.vy_mps, nav.vz_mps])
+        self.vz_reported = nav.vz_mps != 0.0
         self.wz_radps = 0.0
         self.roll_rad, self.pitch_rad = nav.roll_rad, nav.pitch_rad
 
@@ -232,6 +239,7 @@ class Ekf:
         self._nav_yaw_rad = nav.yaw_rad
         self._nav_t_ns = t_ns
         self.v_body_mps = np.array([nav.vx_mps, nav.vy_mps, nav.vz_mps])
+        self.vz_reported = self.vz_reported or nav.vz_mps != 0.0
         self.roll_rad, self.pitch_rad = nav.roll_rad, nav.pitch_rad
 
     def predict_to(self, t_ns: int) -> None:
@@ -253,7 +261,8 @@ class Ekf:
         F[IX_P, IX_YAW] = dR @ v * dt
         F[IX_P, IX_BV] = -R * dt
         F[IX_YAW, IX_BWZ] = -dt
-        Qv = R @ np.diag([c.velocity_noise_mps**2, c.velocity_noise_mps**2, c.vz_noise_mps**2]) @ R.T
+        vz_noise = c.vz_noise_mps if self.vz_reported else max(c.vz_noise_mps, c.vz_unreported_noise_mps)
+        Qv = R @ np.diag([c.velocity_noise_mps**2, c.velocity_noise_mps**2, vz_noise**2]) @ R.T
         Q = np.zeros((N_STATE, N_STATE))
         Q[IX_P, IX_P] = Qv * dt
         Q[IX_YAW, IX_YAW] = c.yaw_rate_noise_radps**2 * dt
