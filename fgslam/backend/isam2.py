@@ -199,14 +199,24 @@ class Isam2Fusion:
         out: dict[int, np.ndarray] = {}
         if self.K is None:
             return out
+        ids, states, uvs = [], [], []
         for j, obs in self._landmark_obs.items():
             p0 = self._landmark_init.get(j)
-            i, uv = obs[0]
-            if p0 is None or abs(p0[2] - cfg.floor_z_m) > cfg.floor_gate_m or not self._estimate.exists(X(i)):
-                continue
-            p = self._floor_point(self._estimate.atPose3(X(i)).matrix() @ self.T_body_cam, uv)
-            if p is not None:
-                out[j] = p
+            if p0 is not None and abs(p0[2] - cfg.floor_z_m) <= cfg.floor_gate_m:
+                ids.append(j)
+                states.append(obs[0][0])
+                uvs.append(obs[0][1])
+        # one camera pose per state, one vectorised intersection for all
+        T_cam = {i: self._estimate.atPose3(X(i)).matrix() @ self.T_body_cam for i in set(states)
+                 if self._estimate.exists(X(i))}
+        keep = [k for k, i in enumerate(states) if i in T_cam]
+        if not keep:
+            return out
+        pts = self._floor_points(np.stack([T_cam[states[k]] for k in keep]),
+                                 np.array([uvs[k] for k in keep], dtype=float).reshape(-1, 2))
+        for k, p in zip(keep, pts, strict=True):
+            if not np.isnan(p[0]):
+                out[ids[k]] = p
         return out
 
     @property
@@ -1004,13 +1014,21 @@ class Isam2Fusion:
     def _floor_point(self, T_world_cam: np.ndarray, uv: np.ndarray) -> np.ndarray | None:
         """Where the ray of pixel ``uv`` (undistorted) from the camera at ``T_world_cam`` meets the floor plane
         (None if it does not, or meets it behind the camera or within 5 cm of it)."""
-        if self.config.landmark_floor_sigma_m <= 0:
-            return None
-        ray = T_world_cam[:3, :3] @ np.linalg.solve(self.K.K(), np.array([uv[0], uv[1], 1.0]))
-        if abs(ray[2]) < 1e-9:
-            return None
-        s = (self.config.floor_z_m - T_world_cam[2, 3]) / ray[2]
-        return T_world_cam[:3, 3] + s * ray if s * np.linalg.norm(ray) > 0.05 else None
+        p = self._floor_points(T_world_cam[None], np.asarray(uv, dtype=float).reshape(1, 2))[0]
+        return None if np.isnan(p[0]) else p
+
+    def _floor_points(self, T_world_cam: np.ndarray, uv: np.ndarray) -> np.ndarray:
+        """:meth:`_floor_point` of N pixels from N cameras ((N, 4, 4), (N, 2)) as (N, 3); NaN rows where none."""
+        out = np.full((len(uv), 3), np.nan)
+        if self.config.landmark_floor_sigma_m <= 0 or self.K is None or not len(uv):
+            return out
+        rays_cam = np.column_stack([uv, np.ones(len(uv))]) @ np.linalg.inv(self.K.K()).T
+        rays = np.einsum("nij,nj->ni", T_world_cam[:, :3, :3], rays_cam)
+        ok = np.abs(rays[:, 2]) >= 1e-9
+        s = np.where(ok, (self.config.floor_z_m - T_world_cam[:, 2, 3]) / np.where(ok, rays[:, 2], 1.0), 0.0)
+        ok &= s * np.linalg.norm(rays, axis=1) > 0.05
+        out[ok] = T_world_cam[ok, :3, 3] + s[ok, None] * rays[ok]
+        return out
 
     # -- solving -----------------------------------------------------------------------------------------
     def _update(self, values: gtsam.Values, new_state: bool = False) -> None:
