@@ -37,6 +37,7 @@ from fgslam.backend.config import Isam2Config
 from fgslam.backend.window import (
     FactorIndex,
     WindowCatchUp,
+    WindowPlan,
     boundary_priors,
     plan_window,
     pose_boundary_model,
@@ -88,6 +89,7 @@ class Isam2Fusion:
         self.config = cfg = config or Isam2Config()
         self.T_body_cam = np.eye(4) if T_body_cam is None else np.asarray(T_body_cam, dtype=float)
         self.K = None if K_px is None else calibration(K_px[0, 0], K_px[1, 1], K_px[0, 2], K_px[1, 2])
+        self._K_inv = None if self.K is None else np.linalg.inv(self.K.K())
         self._params = params = self._make_params()
         self.isam = gtsam.ISAM2(params)
         self.restarts = 0
@@ -742,7 +744,7 @@ class Isam2Fusion:
         self.rebase_ms.append(ms)
         self.update_ms[-1] += ms
 
-    def _window_plan(self) -> Any:
+    def _window_plan(self) -> WindowPlan | None:
         t_new = self.states[-1].t_ns - int(self.config.window_s * 1e9)
         recent = self.states[bisect.bisect_left(self._state_times, t_new):]
         keep_states = [s for s in recent if self._estimate.exists(X(s.index))]
@@ -756,7 +758,7 @@ class Isam2Fusion:
         return (pose_boundary_model(cfg.window_boundary_sigma_rad, cfg.window_boundary_sigma_m),
                 gtsam.noiseModel.Isotropic.Sigma(3, cfg.window_boundary_sigma_m))
 
-    def _rebase(self, plan: Any) -> None:
+    def _rebase(self, plan: WindowPlan) -> None:
         """Fixed-lag at once: restart iSAM2 on the window's factors (memory and time stay bounded).
 
         States older than the window and landmarks seen only from them leave the graph and keep their last
@@ -794,10 +796,10 @@ class Isam2Fusion:
         isam.update(graph, values)
         self._enter_window(isam, graph, plan.first, plan.landmarks)
 
-    def _start_catch_up(self, plan: Any) -> None:
+    def _start_catch_up(self, plan: WindowPlan) -> None:
         cfg = self.config
         chunks = split_window(self._factor_index, plan, self.states[-1].index, cfg.window_catchup_steps,
-                                        cfg.min_landmark_observations)
+                              cfg.min_landmark_observations)
         pose_model, point_model = self._boundary_models()
         pose_prior, point_priors = boundary_priors(plan, self._estimate, pose_model, point_model)
         self._catch_up = WindowCatchUp(plan, chunks, self._all_factors, self._estimate, pose_prior,
@@ -1020,9 +1022,9 @@ class Isam2Fusion:
     def _floor_points(self, T_world_cam: np.ndarray, uv: np.ndarray) -> np.ndarray:
         """:meth:`_floor_point` of N pixels from N cameras ((N, 4, 4), (N, 2)) as (N, 3); NaN rows where none."""
         out = np.full((len(uv), 3), np.nan)
-        if self.config.landmark_floor_sigma_m <= 0 or self.K is None or not len(uv):
+        if self.config.landmark_floor_sigma_m <= 0 or self._K_inv is None or not len(uv):
             return out
-        rays_cam = np.column_stack([uv, np.ones(len(uv))]) @ np.linalg.inv(self.K.K()).T
+        rays_cam = np.column_stack([uv, np.ones(len(uv))]) @ self._K_inv.T
         rays = np.einsum("nij,nj->ni", T_world_cam[:, :3, :3], rays_cam)
         ok = np.abs(rays[:, 2]) >= 1e-9
         s = np.where(ok, (self.config.floor_z_m - T_world_cam[:, 2, 3]) / np.where(ok, rays[:, 2], 1.0), 0.0)
@@ -1094,9 +1096,8 @@ class Isam2Fusion:
         self._landmarks_in_graph.clear()
         self._landmark_obs.clear()
         graph = gtsam.NonlinearFactorGraph()
-        sig = np.array([self.config.window_boundary_sigma_rad] * 3 + [self.config.window_boundary_sigma_m] * 3)
         pose = old.atPose3(X(keep.index))
-        graph.add(gtsam.PriorFactorPose3(X(keep.index), pose, gtsam.noiseModel.Diagonal.Sigmas(sig)))
+        graph.add(gtsam.PriorFactorPose3(X(keep.index), pose, self._boundary_models()[0]))
         values = gtsam.Values()
         values.insert(X(keep.index), pose)
         self._params = self._make_params()
@@ -1194,7 +1195,8 @@ def _culprit_landmark(message: str) -> int | None:
 
 def _reprojection_px(K: np.ndarray, T_world_cam: np.ndarray, p_world_m: np.ndarray, uv: np.ndarray) -> float:
     """Pixel distance between ``uv`` and the projection of a world point (inf behind the camera)."""
-    pc = inv_T(T_world_cam)[:3, :3] @ p_world_m + inv_T(T_world_cam)[:3, 3]
+    T_cam_world = inv_T(T_world_cam)
+    pc = T_cam_world[:3, :3] @ p_world_m + T_cam_world[:3, 3]
     if pc[2] <= 0:
         return math.inf
     proj = K @ pc
