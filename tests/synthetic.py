@@ -22,10 +22,11 @@ def visible_landmarks(lms: np.ndarray, T_world_body: np.ndarray, K: np.ndarray, 
 
 
 def feed(fusion, lms: np.ndarray, path, seconds: float, rng: np.random.Generator,
-         bias=(0.0, 0.0, 0.0)) -> np.ndarray:
+         bias=(0.0, 0.0, 0.0), ahrs_bias_rad=(0.0, 0.0)) -> np.ndarray:
     """Fly ``path(t_s) -> (position, velocity)`` (level, yaw 0) over the floor landmarks ``lms``: navdata at 200 Hz
-    (velocity + ``bias`` + 1 cm/s noise), sonar at 25 Hz, attitude at 50 Hz, a keyframe every 0.25 s with 0.3 px
-    pixel noise; returns the true final position."""
+    (velocity + ``bias`` + 1 cm/s noise), sonar at 25 Hz, attitude at 50 Hz (roll/pitch = ``ahrs_bias_rad``, also in
+    navdata), a keyframe every 0.25 s with 0.3 px pixel noise; returns the true final position."""
+    roll, pitch = (float(a) for a in ahrs_bias_rad)
     cam = UCL_DRONE_BOTTOM
     p = np.zeros(3)
     for k in range(int(seconds / 0.005) + 1):
@@ -33,11 +34,11 @@ def feed(fusion, lms: np.ndarray, path, seconds: float, rng: np.random.Generator
         t_ns = int(round(t * 1e9))
         p, v = path(t)
         v_meas = v + np.asarray(bias) + rng.normal(0, 0.01, 3)
-        fusion.process(Measurement(t_ns, Sensor.NAVDATA, Navdata(*v_meas, 0.0, 0.0, 0.0, p[2])))
+        fusion.process(Measurement(t_ns, Sensor.NAVDATA, Navdata(*v_meas, roll, pitch, 0.0, p[2])))
         if k % 8 == 0:
             fusion.process(Measurement(t_ns, Sensor.ALTITUDE, SonarAltitude(p[2] + rng.normal(0, 0.005))))
         if k % 4 == 0:
-            fusion.process(Measurement(t_ns, Sensor.ATTITUDE, Attitude(0.0, 0.0, 0.0)))
+            fusion.process(Measurement(t_ns, Sensor.ATTITUDE, Attitude(roll, pitch, 0.0)))
         if k % 50 == 0:
             T_wb = np.eye(4)
             T_wb[:3, 3] = p
@@ -50,9 +51,10 @@ def feed(fusion, lms: np.ndarray, path, seconds: float, rng: np.random.Generator
     return p
 
 
-def fly(fusion, seconds: float = 4.0, seed: int = 0, bias=(0.0, 0.0, 0.0)) -> np.ndarray:
+def fly(fusion, seconds: float = 4.0, seed: int = 0, bias=(0.0, 0.0, 0.0), ahrs_bias_rad=(0.0, 0.0)) -> np.ndarray:
     """A straight flight along +y at 0.4 m/s, 1 m over random floor landmarks; returns the true final position."""
     rng = np.random.default_rng(seed)
     lms = np.column_stack([rng.uniform(-1.5, 1.5, 1500), rng.uniform(-1.5, 3.5, 1500), np.zeros(1500)])
     vel = np.array([0.0, 0.4, 0.0])
-    return feed(fusion, lms, lambda t: (np.array([0.0, 0.0, 1.0]) + vel * t, vel), seconds, rng, bias)
+    return feed(fusion, lms, lambda t: (np.array([0.0, 0.0, 1.0]) + vel * t, vel), seconds, rng, bias,
+                ahrs_bias_rad)

@@ -7,8 +7,8 @@ import numpy as np
 import pytest
 
 from fgslam.factors.altitude import altitude_factor, sonar_height_m
-from fgslam.factors.attitude import attitude_factor
-from fgslam.factors.keys import X
+from fgslam.factors.attitude import ahrs_bias_walk, attitude_factor, biased_attitude_factor
+from fgslam.factors.keys import A, X
 from fgslam.factors.navdata import NavdataIntegrator, NavdataNoiseConfig, YawStepFilter, navdata_odometry_factor
 from fgslam.factors.noise import pose_sigmas, robust
 from fgslam.geometry import euler_from_rot, rot_from_euler
@@ -89,6 +89,42 @@ def test_attitude_factor_zero_at_truth_any_yaw_and_jacobians():
         f_off = attitude_factor(X(1), roll + 0.02, pitch - 0.01, 0.01)
         assert f_off.error(v) > 1.0
         check_jacobians(f_off, v)
+
+
+def test_biased_attitude_factor_zero_at_truth_and_jacobians():
+    """Measured roll/pitch = the pose's + the bias variable; Jacobians on the pose and the bias numerically."""
+    rng = np.random.default_rng(2)
+    eps = 1e-6
+    for _ in range(5):
+        pose = random_pose(rng)
+        roll, pitch, _ = euler_from_rot(pose.rotation().matrix())
+        bias = rng.normal(0.0, 0.01, 2)
+        v = gtsam.Values()
+        v.insert(X(1), pose)
+        v.insert(A(1), bias)
+        f = biased_attitude_factor(X(1), A(1), roll + bias[0], pitch + bias[1], 0.003)
+        assert f.error(v) == pytest.approx(0.0, abs=1e-12)
+        f_off = biased_attitude_factor(X(1), A(1), roll + 0.02, pitch - 0.01, 0.003)
+        assert f_off.error(v) > 1.0
+        cols = []
+        for d in range(8):
+            vp, vm = gtsam.Values(v), gtsam.Values(v)
+            if d < 6:
+                delta = np.eye(6)[d] * eps
+                vp.update(X(1), pose.retract(delta))
+                vm.update(X(1), pose.retract(-delta))
+            else:
+                delta = np.eye(2)[d - 6] * eps
+                vp.update(A(1), bias + delta)
+                vm.update(A(1), bias - delta)
+            cols.append((f_off.whitenedError(vp) - f_off.whitenedError(vm)) / (2 * eps))
+        A_lin, _ = f_off.linearize(v).jacobian()
+        np.testing.assert_allclose(A_lin, np.column_stack(cols), atol=1e-5, rtol=1e-4)
+    walk = ahrs_bias_walk(A(1), A(2), 1e-4, 0.25)
+    v = gtsam.Values()
+    v.insert(A(1), np.array([0.01, -0.02]))
+    v.insert(A(2), np.array([0.01, -0.02]))
+    assert walk.error(v) == pytest.approx(0.0, abs=1e-12)
 
 
 def test_navdata_integrator_recovers_relative_pose_and_grows_sigma():

@@ -249,6 +249,32 @@ def test_when_the_graph_cannot_be_rebuilt_the_smoother_restarts_at_the_newest_st
     assert out[-1].T_world_body[0, 3] == pytest.approx(0.1 * 199 * 0.005, abs=0.01)
 
 
+@pytest.mark.parametrize("window_s", [0.0, 1.5])
+def test_ahrs_bias_is_estimated_in_the_graph(window_s):
+    """A constant AHRS roll/pitch bias of ~0.3 deg: as a tilt prior it moves the drone and the map sideways by
+    height x bias; with the bias as a variable of each state (also across fixed-lag windows) vision and the floor
+    recover it and the final position."""
+    from fgslam.geometry import T_BODY_CAM_BOTTOM
+    from fgslam.types import UCL_DRONE_BOTTOM
+    from tests.synthetic import fly
+
+    bias = np.array([0.006, -0.005])
+    err = {}
+    for estimate in (False, True):
+        fu = Isam2Fusion(UCL_DRONE_BOTTOM.K, T_BODY_CAM_BOTTOM, Isam2Config(
+            estimate_ahrs_bias=estimate, attitude_sigma_rad=0.003, window_s=window_s, window_rebase_every=6))
+        p_true = fly(fu, seconds=6.0, ahrs_bias_rad=bias)
+        err[estimate] = float(np.linalg.norm(fu.keyframes().positions_m[-1] - p_true))
+        if estimate:
+            assert np.abs(fu.ahrs_bias_rad - bias).max() < 0.0015
+            assert fu.stats()["ahrs_bias_deg"] == pytest.approx(np.degrees(fu.ahrs_bias_rad), abs=1e-3)
+            assert fu.recoveries == 0 and fu.restarts == 0
+            assert (fu.rebases > 0) == (window_s > 0)
+        else:
+            assert fu.ahrs_bias_rad is None
+    assert err[True] < 0.005 < 0.01 < err[False]
+
+
 def test_culprit_landmark_is_read_from_gtsam_message():
     msg = "Indeterminate linear system detected while working near variable\n7782 (Symbol: l17)."
     assert _culprit_landmark(msg) == 17

@@ -111,12 +111,11 @@ class Isam2Config:
     window_boundary_marginals: bool = False
     bias_window_s: float = 3.0
     estimate_velocity_bias: bool = True
-    # AHRS roll/pitch bias estimated from the vision states of the last ahrs_bias_window_s (at least
-    # ahrs_bias_min_states of them), clipped to +-ahrs_bias_max_rad
+    # the AHRS roll/pitch bias as a variable of every state (fgslam.factors.attitude): a prior of
+    # ahrs_bias_prior_sigma_rad on the first, a random walk of ahrs_bias_walk_rad_per_sqrt_s between states
     estimate_ahrs_bias: bool = False
-    ahrs_bias_window_s: float = 10.0
-    ahrs_bias_min_states: int = 5
-    ahrs_bias_max_rad: float = 0.05
+    ahrs_bias_prior_sigma_rad: float = 0.01
+    ahrs_bias_walk_rad_per_sqrt_s: float = 1e-4
 
     def __post_init__(self) -> None:
         from fgslam.errors import ConfigError

@@ -243,6 +243,7 @@ class ImuIsam2Fusion(Isam2Fusion):
                                                   gtsam.noiseModel.Isotropic.Sigma(3, icfg.velocity_prior_sigma_mps)))
         self._pending.add(gtsam.PriorFactorConstantBias(B(0), bias0, diagonal(np.r_[
             np.full(3, icfg.accel_bias_prior_sigma_mps2), np.full(3, icfg.gyro_bias_prior_sigma_radps)])))
+        self._attach_ahrs_bias(st, values)
         self._attach_altitude(st)
         self._attach_attitude(st)
         self._update(values)
@@ -277,6 +278,7 @@ class ImuIsam2Fusion(Isam2Fusion):
             self._pending.add(odo.factor(X(prev.index), X(st.index)))
         self.states.append(st)
         self._state_times.append(int(t_ns))
+        self._attach_ahrs_bias(st, values, prev)
         self._attach_altitude(st)
         self._attach_attitude(st)
         if frame is not None and self.config.use_vision and self.K is not None:

@@ -39,18 +39,20 @@ from fgslam.backend.window import (
     WindowCatchUp,
     WindowPlan,
     boundary_priors,
+    insert_state,
+    key_parts,
     plan_window,
     pose_boundary_model,
     split_window,
 )
 from fgslam.errors import FgslamError
 from fgslam.factors.altitude import altitude_factor, sonar_height_m
-from fgslam.factors.attitude import attitude_factor
-from fgslam.factors.keys import L, X
+from fgslam.factors.attitude import ahrs_bias_prior, ahrs_bias_walk, attitude_factor, biased_attitude_factor
+from fgslam.factors.keys import A, L, X
 from fgslam.factors.navdata import NavdataIntegrator, YawStepFilter
 from fgslam.factors.noise import diagonal, pose_sigmas, robust
 from fgslam.factors.projection import calibration, projection_factor
-from fgslam.geometry import euler_from_rot, inv_T, rot_from_euler
+from fgslam.geometry import inv_T, rot_from_euler
 from fgslam.types import Measurement, PoseEstimate, Sensor, Trajectory
 
 log = logging.getLogger(__name__)
@@ -67,8 +69,10 @@ class _State:
     raw_translation_m: np.ndarray | None = None
     interval_s: float = 0.0
     has_vision: bool = False
-    # the AHRS roll/pitch at this state as measured (before the bias correction)
+    # the AHRS roll/pitch at this state as measured
     ahrs_rp_rad: np.ndarray | None = None
+    # the state has an AHRS bias variable A(index) (estimate_ahrs_bias)
+    has_ahrs_bias: bool = False
 
 
 @dataclass
@@ -111,7 +115,6 @@ class Isam2Fusion:
         self._yaw_filter = YawStepFilter(cfg.navdata)
         self._pred_anchor = np.eye(4)
         self.vel_bias_mps = np.zeros(3)
-        self.ahrs_bias_rad = np.zeros(2)
         # one output per navdata sample for the whole flight: stored compactly (8 + 96 bytes per sample)
         self._outputs_t: array[int] = array("q")
         self._outputs_T = _PoseLog()
@@ -251,12 +254,14 @@ class Isam2Fusion:
 
     def stats(self) -> dict[str, Any]:
         ms = np.asarray(self.update_ms) if self.update_ms else np.zeros(1)
+        bias = self.ahrs_bias_rad
         return {"frames": self.frames, "keyframes": len(self.states), "landmarks": len(self._landmarks_in_graph),
                 "update_ms_p50": float(np.percentile(ms, 50)), "update_ms_p99": float(np.percentile(ms, 99)),
                 "recoveries": self.recoveries, "rebases": self.rebases, "restarts": self.restarts,
                 "rebase_ms_p50": float(np.percentile(self.rebase_ms, 50)) if self.rebase_ms else None,
                 "skipped": dict(self.skipped),
-                "frames_tracked": self.frames_tracked, "yaw_steps": self._yaw_filter.steps}
+                "frames_tracked": self.frames_tracked, "yaw_steps": self._yaw_filter.steps,
+                "ahrs_bias_deg": None if bias is None else [round(math.degrees(float(b)), 4) for b in bias]}
 
     def batch_optimize(self, max_iterations: int = 50) -> tuple[Trajectory, dict[int, np.ndarray], dict[str, Any]]:
         """Bundle adjustment at the end of a run: Levenberg-Marquardt over every keyframe, landmark and factor,
@@ -475,6 +480,7 @@ class Isam2Fusion:
         values = gtsam.Values()
         values.insert(X(0), gtsam.Pose3(T0))
         self._pending.add(prior)
+        self._attach_ahrs_bias(st, values)
         self._attach_altitude(st)
         self._attach_attitude(st)
         self._update(values)
@@ -566,6 +572,28 @@ class Isam2Fusion:
             prev_t = s.t_ns
         return dz
 
+    def _attach_ahrs_bias(self, st: _State, values: gtsam.Values, prev: _State | None = None) -> None:
+        """The state's AHRS bias variable (estimate_ahrs_bias): a random walk from ``prev``'s, or a prior."""
+        cfg = self.config
+        if not cfg.estimate_ahrs_bias:
+            return
+        if prev is not None and prev.has_ahrs_bias and self._estimate.exists(A(prev.index)):
+            values.insert(A(st.index), self._estimate.atPoint2(A(prev.index)))
+            self._pending.add(ahrs_bias_walk(A(prev.index), A(st.index), cfg.ahrs_bias_walk_rad_per_sqrt_s,
+                                             (st.t_ns - prev.t_ns) / 1e9))
+        else:
+            values.insert(A(st.index), np.zeros(2))
+            self._pending.add(ahrs_bias_prior(A(st.index), cfg.ahrs_bias_prior_sigma_rad))
+        st.has_ahrs_bias = True
+
+    @property
+    def ahrs_bias_rad(self) -> np.ndarray | None:
+        """The newest state's AHRS roll/pitch bias estimate (None without estimate_ahrs_bias)."""
+        st = self.states[-1] if self.states else None
+        if st is None or not st.has_ahrs_bias or not self._estimate.exists(A(st.index)):
+            return None
+        return np.asarray(self._estimate.atPoint2(A(st.index)), dtype=float)
+
     def _attach_attitude(self, st: _State) -> None:
         rpy = self._attitude_at(st.t_ns)
         if rpy is None:
@@ -573,8 +601,12 @@ class Isam2Fusion:
         if rpy is None:
             return
         st.ahrs_rp_rad = np.asarray(rpy[:2], dtype=float)
-        rp = st.ahrs_rp_rad - self.ahrs_bias_rad
-        self._pending.add(attitude_factor(X(st.index), float(rp[0]), float(rp[1]), self.config.attitude_sigma_rad))
+        roll, pitch = float(st.ahrs_rp_rad[0]), float(st.ahrs_rp_rad[1])
+        if st.has_ahrs_bias:
+            self._pending.add(biased_attitude_factor(X(st.index), A(st.index), roll, pitch,
+                                                     self.config.attitude_sigma_rad))
+        else:
+            self._pending.add(attitude_factor(X(st.index), roll, pitch, self.config.attitude_sigma_rad))
         st.has_attitude = True
 
     def _nav_rpy_at(self, t_ns: int) -> np.ndarray | None:
@@ -620,6 +652,7 @@ class Isam2Fusion:
         lm_before = set(self._landmarks_in_graph)
         self.states.append(st)
         self._state_times.append(t_ns)
+        self._attach_ahrs_bias(st, values, prev)
         self._attach_altitude(st)
         self._attach_attitude(st)
         z_init = float(values.atPose3(X(st.index)).translation()[2])
@@ -644,8 +677,6 @@ class Isam2Fusion:
             return
         if self.config.estimate_velocity_bias:
             self._estimate_velocity_bias()
-        if self.config.estimate_ahrs_bias:
-            self._estimate_ahrs_bias()
         if self.config.window_s > 0:
             self._window_step(st)
         self._reanchor()
@@ -758,6 +789,9 @@ class Isam2Fusion:
         return (pose_boundary_model(cfg.window_boundary_sigma_rad, cfg.window_boundary_sigma_m),
                 gtsam.noiseModel.Isotropic.Sigma(3, cfg.window_boundary_sigma_m))
 
+    def _bias_boundary_model(self) -> Any:
+        return gtsam.noiseModel.Isotropic.Sigma(2, self.config.window_boundary_sigma_rad)
+
     def _rebase(self, plan: WindowPlan) -> None:
         """Fixed-lag at once: restart iSAM2 on the window's factors (memory and time stay bounded).
 
@@ -775,8 +809,10 @@ class Isam2Fusion:
         try:
             if self.config.window_boundary_marginals:
                 pose_model = gtsam.noiseModel.Gaussian.Covariance(self.isam.marginalCovariance(X(plan.first)))
-            pose_prior, point_priors = boundary_priors(plan, self._estimate, pose_model, point_model)
-            graph.add(pose_prior)
+            state_priors, point_priors = boundary_priors(plan, self._estimate, pose_model, point_model,
+                                                         self._bias_boundary_model())
+            for prior in state_priors:
+                graph.add(prior)
             for j, prior in point_priors.items():
                 if self.config.window_boundary_marginals:
                     # one marginal per boundary landmark costs seconds per rebase with hundreds of them (measured)
@@ -788,8 +824,7 @@ class Isam2Fusion:
             return
         values = gtsam.Values()
         for s in self.states[bisect.bisect_left(self.states, plan.first, key=lambda st: st.index):]:
-            if self._estimate.exists(X(s.index)):
-                values.insert(X(s.index), self._estimate.atPose3(X(s.index)))
+            insert_state(values, self._estimate, s.index)
         for j in plan.landmarks:
             values.insert(L(j), self._estimate.atPoint3(L(j)))
         isam = gtsam.ISAM2(self._params)
@@ -801,8 +836,9 @@ class Isam2Fusion:
         chunks = split_window(self._factor_index, plan, self.states[-1].index, cfg.window_catchup_steps,
                               cfg.min_landmark_observations)
         pose_model, point_model = self._boundary_models()
-        pose_prior, point_priors = boundary_priors(plan, self._estimate, pose_model, point_model)
-        self._catch_up = WindowCatchUp(plan, chunks, self._all_factors, self._estimate, pose_prior,
+        state_priors, point_priors = boundary_priors(plan, self._estimate, pose_model, point_model,
+                                                     self._bias_boundary_model())
+        self._catch_up = WindowCatchUp(plan, chunks, self._all_factors, self._estimate, state_priors,
                                        point_priors, point_model, gtsam.ISAM2(self._params))
 
     def _catch_up_step(self) -> None:
@@ -877,27 +913,6 @@ class Isam2Fusion:
         if den >= 0.5:
             bias = num / den
             self.vel_bias_mps = np.array([bias[0], bias[1], 0.0])
-
-    def _estimate_ahrs_bias(self) -> None:
-        """Roll/pitch bias of the AHRS from the smoothed tilt of the states that saw landmarks.
-
-        Over the floor, vision fixes the camera's tilt far better than the AHRS (a constant bias of a few tenths
-        of a degree on the AR.Drone): the bias is the mean of measured minus smoothed roll/pitch over the states
-        with vision of the last ``ahrs_bias_window_s``. Later attitude factors subtract it; the estimate is a
-        fixed point (a state pulled by a biased factor moves the next estimate towards the true bias).
-        """
-        t_end = self.states[-1].t_ns
-        diffs = []
-        for st in reversed(self.states):
-            if (t_end - st.t_ns) > self.config.ahrs_bias_window_s * 1e9 or not self._estimate.exists(X(st.index)):
-                break
-            if not st.has_vision or st.ahrs_rp_rad is None:
-                continue
-            rpy = euler_from_rot(self._estimate.atPose3(X(st.index)).rotation().matrix())
-            diffs.append(st.ahrs_rp_rad - rpy[:2])
-        if len(diffs) >= self.config.ahrs_bias_min_states:
-            limit = self.config.ahrs_bias_max_rad
-            self.ahrs_bias_rad = np.clip(np.mean(diffs, axis=0), -limit, limit)
 
     def _select_observations(self, ids: np.ndarray, uv: np.ndarray, cap: int) -> np.ndarray:
         """Indices of at most ``max_observations_per_keyframe`` observations: landmarks already in the graph
@@ -1100,6 +1115,10 @@ class Isam2Fusion:
         graph.add(gtsam.PriorFactorPose3(X(keep.index), pose, self._boundary_models()[0]))
         values = gtsam.Values()
         values.insert(X(keep.index), pose)
+        if keep.has_ahrs_bias and old.exists(A(keep.index)):
+            bias = old.atPoint2(A(keep.index))
+            values.insert(A(keep.index), bias)
+            graph.add(gtsam.PriorFactorPoint2(A(keep.index), bias, self._bias_boundary_model()))
         self._params = self._make_params()
         self.isam = gtsam.ISAM2(self._params)
         self.isam.update(graph, values)
@@ -1227,7 +1246,11 @@ def _without_key(graph: gtsam.NonlinearFactorGraph, values: gtsam.Values,
 
 
 def _insert_copy(dst: gtsam.Values, src: gtsam.Values, key: int) -> None:
-    """Copy one value (pose or point) between Values containers."""
+    """Copy one value (pose, 3-D point or velocity, AHRS bias) between Values containers."""
+    chr_ = key_parts(int(key))[0]
+    if chr_ == ord("a"):
+        dst.insert(key, src.atPoint2(key))
+        return
     try:
         dst.insert(key, src.atPose3(key))
     except RuntimeError:

@@ -21,7 +21,7 @@ from typing import Any
 import gtsam
 import numpy as np
 
-from fgslam.factors.keys import L, X
+from fgslam.factors.keys import A, L, X
 
 _CHR_SHIFT = 56
 _INDEX_MASK = (1 << _CHR_SHIFT) - 1
@@ -93,13 +93,24 @@ def plan_window(index: FactorIndex, first: int) -> WindowPlan:
     return WindowPlan(first, factors, kept, seen_old & kept)
 
 
-def boundary_priors(plan: WindowPlan, estimate: gtsam.Values, pose_model: Any, point_model: Any
-                    ) -> tuple[gtsam.NonlinearFactor, dict[int, gtsam.NonlinearFactor]]:
-    """The prior on the oldest kept state and one per boundary landmark, at their current estimate."""
-    pose_prior = gtsam.PriorFactorPose3(X(plan.first), estimate.atPose3(X(plan.first)), pose_model)
+def insert_state(dst: gtsam.Values, src: gtsam.Values, index: int) -> None:
+    """Copy state ``index``'s variables (its pose, and its AHRS bias if it has one) from ``src`` to ``dst``."""
+    if src.exists(X(index)):
+        dst.insert(X(index), src.atPose3(X(index)))
+    if src.exists(A(index)):
+        dst.insert(A(index), src.atPoint2(A(index)))
+
+
+def boundary_priors(plan: WindowPlan, estimate: gtsam.Values, pose_model: Any, point_model: Any,
+                    bias_model: Any = None) -> tuple[list[gtsam.NonlinearFactor], dict[int, gtsam.NonlinearFactor]]:
+    """The priors on the oldest kept state (its pose, and its AHRS bias if it has one and ``bias_model`` is
+    given) and one per boundary landmark, at their current estimate."""
+    state = [gtsam.PriorFactorPose3(X(plan.first), estimate.atPose3(X(plan.first)), pose_model)]
+    if bias_model is not None and estimate.exists(A(plan.first)):
+        state.append(gtsam.PriorFactorPoint2(A(plan.first), estimate.atPoint2(A(plan.first)), bias_model))
     points = {j: gtsam.PriorFactorPoint3(L(j), estimate.atPoint3(L(j)), point_model) for j in plan.boundary
               if estimate.exists(L(j))}
-    return pose_prior, points
+    return state, points
 
 
 def split_window(index: FactorIndex, plan: WindowPlan, newest: int, steps: int, min_observations: int
@@ -148,7 +159,7 @@ class WindowCatchUp:
     chunks: list[list[int]]
     source: gtsam.NonlinearFactorGraph
     values: gtsam.Values
-    pose_prior: gtsam.NonlinearFactor
+    state_priors: list[gtsam.NonlinearFactor]
     point_priors: dict[int, gtsam.NonlinearFactor]
     point_model: Any
     isam: gtsam.ISAM2
@@ -177,14 +188,15 @@ class WindowCatchUp:
         graph = gtsam.NonlinearFactorGraph()
         values = gtsam.Values()
         if c == 0:
-            graph.add(self.pose_prior)
+            for prior in self.state_priors:
+                graph.add(prior)
         source, states_in, landmarks_in = self.source, self.states_in, self.landmarks_in
         for i in self.chunks[c]:
             graph.add(source.at(i))
             for s in index.many_states.get(i, (index.min_state[i], index.max_state[i])):
                 if s >= 0 and s not in states_in:
                     states_in.add(s)
-                    values.insert(X(s), self.values.atPose3(X(s)))
+                    insert_state(values, self.values, s)
             for j in index.landmarks[i]:
                 if j not in landmarks_in:
                     landmarks_in.add(j)
@@ -216,7 +228,7 @@ class WindowCatchUp:
                             graph.add(gtsam.PriorFactorPoint3(L(idx), p, self.point_model))
                     elif idx not in self.states_in and current.exists(X(idx)):
                         self.states_in.add(idx)
-                        values.insert(X(idx), current.atPose3(X(idx)))
+                        insert_state(values, current, idx)
                 graph.add(f)
         self.queue.clear()
         return graph, values
