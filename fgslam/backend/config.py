@@ -52,6 +52,9 @@ class Isam2Config:
     sonar_vz_window_s: float = 0.2
     attitude_sigma_rad: float = 0.01
     attitude_max_dt_s: float = 0.03
+    # the attitude factor of a state measures the mean AHRS roll/pitch within attitude_average_s / 2 of it (it
+    # waits for the samples after the state); 0 = the sample nearest in time (within attitude_max_dt_s)
+    attitude_average_s: float = 0.0
     pixel_sigma_px: float = 1.0
     pixel_kernel: str = "huber"
     pixel_k: float = 2.0

@@ -103,6 +103,8 @@ class Isam2Fusion:
         self._nav: deque[_NavSample] = deque()
         self._alt: deque[tuple[int, float]] = deque(maxlen=400)
         self._att: deque[tuple[int, np.ndarray]] = deque(maxlen=800)
+        # states whose attitude factor waits for the AHRS samples after them (attitude_average_s)
+        self._attitude_due: deque[_State] = deque()
         self._pending = gtsam.NonlinearFactorGraph()
         self._all_factors = gtsam.NonlinearFactorGraph()
         self._estimate = gtsam.Values()
@@ -362,6 +364,8 @@ class Isam2Fusion:
                 self._pred.add(s.t_ns, *s.v, *s.rpy)
             while self._waiting_keyframes and self._waiting_keyframes[0].t_ns <= s.t_ns:
                 self._keyframe(self._waiting_keyframes.popleft())
+            if self._attitude_due and not self._att:  # no attitude stream: the navdata angles are the AHRS
+                self._attach_due_attitudes(s.t_ns)
             while len(self._nav) > 2 and self._nav[0].t_ns < self.states[-1].t_ns and \
                     (s.t_ns - self._nav[0].t_ns) > self.config.navdata_buffer_s * 1e9:
                 self._nav.popleft()
@@ -403,7 +407,9 @@ class Isam2Fusion:
             self._skip("attitude", f"non-finite value at t_ns={m.t_ns}")
             return
         self._att.append((int(m.t_ns), rpy))
-        if self.states:
+        if self._attitude_due:
+            self._attach_due_attitudes(int(m.t_ns))
+        elif self.states and self.config.attitude_average_s <= 0:
             st = self.states[-1]
             if not st.has_attitude and abs(m.t_ns - st.t_ns) <= self.config.attitude_max_dt_s * 1e9:
                 self._attach_attitude(st)
@@ -594,10 +600,37 @@ class Isam2Fusion:
             return None
         return np.asarray(self._estimate.atPoint2(A(st.index)), dtype=float)
 
-    def _attach_attitude(self, st: _State) -> None:
-        rpy = self._attitude_at(st.t_ns)
-        if rpy is None:
-            rpy = self._nav_rpy_at(st.t_ns)
+    def _attach_due_attitudes(self, newest_t_ns: int) -> None:
+        """Attitude factors of the states whose averaging window the AHRS samples now cover."""
+        half_ns = self.config.attitude_average_s * 0.5e9
+        recent = self.states[-8:]
+        while self._attitude_due and self._attitude_due[0].t_ns + half_ns <= newest_t_ns:
+            st = self._attitude_due.popleft()
+            if any(s is st for s in recent) and not st.has_attitude:  # (not a state dropped since)
+                self._attach_attitude(st, due=True)
+
+    def _mean_ahrs_rp(self, t_ns: int) -> np.ndarray | None:
+        """Mean roll/pitch of the AHRS samples within attitude_average_s / 2 of ``t_ns`` (the attitude stream, or
+        the navdata angles without one); None if there are none."""
+        half_ns = self.config.attitude_average_s * 0.5e9
+        if self._att:
+            rp = [v[:2] for t, v in self._att if abs(t - t_ns) <= half_ns]
+        else:
+            rp = [s.rpy[:2] for s in self._nav if abs(s.t_ns - t_ns) <= half_ns]
+        return np.mean(rp, axis=0) if rp else None
+
+    def _attach_attitude(self, st: _State, due: bool = False) -> None:
+        """The state's attitude factor: the AHRS sample nearest in time, or (attitude_average_s) the mean of the
+        samples around it once they have arrived (the state waits in ``_attitude_due`` until then)."""
+        if self.config.attitude_average_s > 0:
+            if not due:
+                self._attitude_due.append(st)
+                return
+            rpy = self._mean_ahrs_rp(st.t_ns)
+        else:
+            rpy = self._attitude_at(st.t_ns)
+            if rpy is None:
+                rpy = self._nav_rpy_at(st.t_ns)
         if rpy is None:
             return
         st.ahrs_rp_rad = np.asarray(rpy[:2], dtype=float)
