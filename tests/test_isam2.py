@@ -324,3 +324,29 @@ def test_front_end_map_window_bounds_the_map_and_keeps_tracking(ty2_run):
     assert all(kf.t_ns >= fe.keyframes[-1].t_ns - 1.5e9 for kf in fe.keyframes[:-2])
     gt = reader.ground_truth()
     assert trajectory_metrics(windowed.fusion.keyframes(), gt)["ate_rmse_m"] < 0.01
+
+
+def _sonar_step_run(output_blend_s: float) -> np.ndarray:
+    """Output positions of a navdata + sonar flight whose sonar steps up by 6 cm at 0.5 s (a state every 0.1 s):
+    each state moves the estimate towards the sonar and re-anchors the output."""
+    fu = Isam2Fusion(None, None, Isam2Config(sensor_state_interval_s=0.1, output_blend_s=output_blend_s,
+                                             sonar_vz_window_s=0.0))
+    out = []
+    for k in range(800):
+        t = k * 5_000_000
+        out.append(fu.process(_nav(t, vx=0.0)))
+        if k % 8 == 0:
+            fu.process(Measurement(t + 1, Sensor.ALTITUDE, SonarAltitude(1.0 if k < 100 else 1.06)))
+    return np.array([p.T_world_body[:3, 3] for p in out if p is not None])
+
+
+def test_blended_reanchoring_spreads_the_steps_of_the_output_and_converges_to_the_same_estimate():
+    at_once = _sonar_step_run(0.0)
+    blended = _sonar_step_run(0.2)
+    step_at_once = np.abs(np.diff(at_once[:, 2])).max()
+    step_blended = np.abs(np.diff(blended[:, 2])).max()
+    assert step_at_once > 0.005  # a re-anchoring is a step of the output
+    assert step_blended < 0.2 * step_at_once
+    # the graph is the same (no camera: the output is never fed back), so the output ends where it would have
+    assert blended[-1, 2] == pytest.approx(at_once[-1, 2], abs=1e-3)
+    assert at_once[-1, 2] == pytest.approx(1.06, abs=0.005)

@@ -88,6 +88,12 @@ class Isam2Config:
     track_max_observations: int = 60
     track_max_correction_m: float = 0.1
     track_min_landmark_observations: int = 6
+    # the high-rate output takes each re-anchoring (a new state, a tracking frame's refinement) in linearly over
+    # this long instead of as a step: the step between the old and the new prediction is carried as an offset
+    # that falls to zero (0 = re-anchor at once). About one camera frame: longer, the output lags the corrections
+    # of the navdata drift (own 40 s flight, seed 0: max_jump 1.72 -> 0.30 cm at 0.03 s, ATE unchanged; 0.1 s
+    # cost +0.04 cm ATE on translate-y-2m, 0.2 s +0.13 cm)
+    output_blend_s: float = 0.03
     # until the first landmarks are in the graph, a tracking frame becomes a state this often
     bootstrap_state_interval_s: float = 0.1
     # after each graph update the front-end's landmarks move to their estimates (its PnP poses, new landmarks

@@ -12,7 +12,8 @@ front-end's :class:`~fgslam.frontend.frontend.FrameResult` (``Measurement(t_ns, 
   ``AttitudeFactorPose3``; yaw free), and reprojection factors of landmarks ``L(j)`` once a landmark has been
   seen from ``min_landmark_observations`` keyframes (initialised by the front-end, or triangulated here).
 * **Output**: for every navdata sample, the last optimized state plus the navdata integrated since — the
-  high-rate fused pose, re-anchored after each update. ``marginal_covariance()`` gives the latest pose's.
+  high-rate fused pose, re-anchored after each update (and on each tracking frame's refinement), the step of a
+  re-anchoring spread over ``output_blend_s``. ``marginal_covariance()`` gives the latest pose's.
 * **Robustness**: non-finite, duplicate and out-of-order samples are logged and skipped; a failed iSAM2
   update (GTSAM's indeterminant system) is recovered from by re-solving the whole graph with Levenberg-Marquardt
   and restarting iSAM2 from it (a failed update leaves iSAM2 half-modified, so it is never retried).
@@ -116,6 +117,8 @@ class Isam2Fusion:
         self._pred = NavdataIntegrator(cfg.navdata)
         self._yaw_filter = YawStepFilter(cfg.navdata)
         self._pred_anchor = np.eye(4)
+        # output offset being blended out (see output_blend_s): world position (m), rotation vector (rad), start
+        self._blend: tuple[np.ndarray, np.ndarray, int] | None = None
         self.vel_bias_mps = np.zeros(3)
         # one output per navdata sample for the whole flight: stored compactly (8 + 96 bytes per sample)
         self._outputs_t: array[int] = array("q")
@@ -374,7 +377,7 @@ class Isam2Fusion:
                 > self.config.camera_timeout_s * 1e9)
             if no_camera and (s.t_ns - self.states[-1].t_ns) >= self.config.sensor_state_interval_s * 1e9:
                 self._add_state(s.t_ns, frame=None)
-        T = self._pred_anchor @ self._pred.delta().matrix()
+        T = self._navdata_output(s.t_ns)
         self._outputs_t.append(s.t_ns)
         self._outputs_T.append(T)
         return PoseEstimate(s.t_ns, T)
@@ -732,9 +735,35 @@ class Isam2Fusion:
         if T_f is None:
             return
         self.frames_tracked += 1
-        self._pred_anchor = T_f.matrix()
         last = self._nav[-1].t_ns if self._nav else int(fr.t_ns)
-        self._pred = self._integrate(int(fr.t_ns), max(last, int(fr.t_ns)))
+        self._set_anchor(T_f.matrix(), self._integrate(int(fr.t_ns), max(last, int(fr.t_ns))))
+
+    def _navdata_output(self, t_ns: int) -> np.ndarray:
+        """The high-rate output at ``t_ns`` (the prediction's time): anchor + navdata since, plus what is left of
+        the blended re-anchoring offset."""
+        T = self._pred_anchor @ self._pred.delta().matrix()
+        if self._blend is None:
+            return T
+        dp_m, drot_rad, t0_ns = self._blend
+        w = 1.0 - (t_ns - t0_ns) / (self.config.output_blend_s * 1e9)
+        if w <= 0.0:
+            self._blend = None
+            return T
+        T[:3, 3] += w * dp_m
+        T[:3, :3] = gtsam.Rot3.Expmap(w * drot_rad).matrix() @ T[:3, :3]
+        return T
+
+    def _set_anchor(self, T_anchor: np.ndarray, pred: NavdataIntegrator) -> None:
+        """Re-anchor the high-rate output on ``T_anchor`` with ``pred`` integrated since; with
+        ``output_blend_s`` the step from the current output to the new one is blended out."""
+        old = self._navdata_output(pred.t_last_ns) if self.config.output_blend_s > 0 and self._outputs_T else None
+        self._pred_anchor = T_anchor
+        self._pred = pred
+        if old is None:
+            return
+        new = T_anchor @ pred.delta().matrix()
+        drot_rad = gtsam.Rot3.Logmap(gtsam.Rot3(old[:3, :3] @ new[:3, :3].T))
+        self._blend = (old[:3, 3] - new[:3, 3], drot_rad, pred.t_last_ns)
 
     def _refine_pose(self, fr: Any, T_pred: gtsam.Pose3, prior_sigmas: np.ndarray, what: str) -> gtsam.Pose3 | None:
         """A frame's body pose refined against the graph's landmarks (seen ``track_min_landmark_observations``
@@ -1232,9 +1261,8 @@ class Isam2Fusion:
     def _reanchor(self) -> None:
         """Restart the high-rate prediction from the latest optimized state and re-integrate navdata since."""
         st = self.states[-1]
-        self._pred_anchor = self._estimate.atPose3(X(st.index)).matrix()
         last = self._nav[-1].t_ns if self._nav else st.t_ns
-        self._pred = self._integrate(st.t_ns, max(last, st.t_ns))
+        self._set_anchor(self._estimate.atPose3(X(st.index)).matrix(), self._integrate(st.t_ns, max(last, st.t_ns)))
 
 
 def _culprit_landmark(message: str) -> int | None:
