@@ -249,6 +249,29 @@ def test_when_the_graph_cannot_be_rebuilt_the_smoother_restarts_at_the_newest_st
     assert out[-1].T_world_body[0, 3] == pytest.approx(0.1 * 199 * 0.005, abs=0.01)
 
 
+@pytest.mark.parametrize("average_s", [0.0, 0.2])
+def test_attitude_factor_averages_the_ahrs_around_the_state(average_s):
+    """With attitude_average_s the attitude factor of a state waits for the AHRS samples after it and measures
+    the mean within +-average_s / 2 (here a 0.2 deg square wave around 0.5 deg); without, the nearest sample."""
+    from fgslam.types import Attitude
+
+    fu = Isam2Fusion(None, None, Isam2Config(sensor_state_interval_s=0.25, attitude_average_s=average_s))
+    roll0, wobble = math.radians(0.5), math.radians(0.2)
+    for k in range(400):
+        t = k * 5_000_000
+        fu.process(_nav(t))
+        if k % 4 == 1:
+            roll = roll0 + (wobble if (k // 4) % 2 else -wobble)
+            fu.process(Measurement(t, Sensor.ATTITUDE, Attitude(roll, 0.0, 0.0)))
+    measured = [st.ahrs_rp_rad[0] for st in fu.states if st.has_attitude]
+    assert len(measured) >= len(fu.states) - 1  # (the newest may still wait for its samples)
+    err = np.abs(np.array(measured) - roll0)
+    if average_s > 0:
+        assert err.max() < 0.25 * wobble
+    else:
+        assert err.min() > 0.9 * wobble
+
+
 @pytest.mark.parametrize("window_s", [0.0, 1.5])
 def test_ahrs_bias_is_estimated_in_the_graph(window_s):
     """A constant AHRS roll/pitch bias of ~0.3 deg: as a tilt prior it moves the drone and the map sideways by
