@@ -17,8 +17,12 @@ from tests.synthetic import fly
 @pytest.fixture(scope="module")
 def flown():
     # unbiased navdata: smart factors have no landmark variable for the floor prior, so a navdata velocity bias
-    # sets the x/y scale (measured in benchmarks/smart_vs_explicit.py); here the geometry alone is checked
-    fusion = SmartIsam2Fusion(UCL_DRONE_BOTTOM.K, T_BODY_CAM_BOTTOM)
+    # sets the x/y scale (measured in benchmarks/smart_vs_explicit.py); here the geometry alone is checked.
+    # Relinearised finely: against the tight attitude factors iSAM2's default 0.01 threshold stops short of
+    # the batch optimum's error (~1.5x here), which is not what is tested
+    from fgslam.backend.config import Isam2Config
+
+    fusion = SmartIsam2Fusion(UCL_DRONE_BOTTOM.K, T_BODY_CAM_BOTTOM, Isam2Config(relinearize_threshold=0.001))
     p_true = fly(fusion, bias=(0.0, 0.0, 0.0))
     return fusion, p_true
 

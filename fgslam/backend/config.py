@@ -50,11 +50,13 @@ class Isam2Config:
     # reported): with vz = 0 the odometry held the height through the take-off and the sonar factors pulled it up
     # over seconds. (Kept in flight, its lag and noise made the odometry fight vision: tracking lost for 2 s.)
     sonar_vz_window_s: float = 0.2
-    attitude_sigma_rad: float = 0.01
+    # the AHRS's white noise averaged over attitude_average_s, with its bias a variable (estimate_ahrs_bias); a
+    # looser prior lets the drone tilt against the AHRS where a camera over a plane cannot tell tilt from a shift
+    attitude_sigma_rad: float = 0.002
     attitude_max_dt_s: float = 0.03
     # the attitude factor of a state measures the mean AHRS roll/pitch within attitude_average_s / 2 of it (it
     # waits for the samples after the state); 0 = the sample nearest in time (within attitude_max_dt_s)
-    attitude_average_s: float = 0.0
+    attitude_average_s: float = 0.2
     pixel_sigma_px: float = 1.0
     pixel_kernel: str = "huber"
     pixel_k: float = 2.0
@@ -122,7 +124,7 @@ class Isam2Config:
     estimate_velocity_bias: bool = True
     # the AHRS roll/pitch bias as a variable of every state (fgslam.factors.attitude): a prior of
     # ahrs_bias_prior_sigma_rad on the first, a random walk of ahrs_bias_walk_rad_per_sqrt_s between states
-    estimate_ahrs_bias: bool = False
+    estimate_ahrs_bias: bool = True
     ahrs_bias_prior_sigma_rad: float = 0.01
     ahrs_bias_walk_rad_per_sqrt_s: float = 1e-4
 

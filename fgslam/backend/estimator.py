@@ -297,7 +297,10 @@ class Estimator:
         """End of the stream: a run still relocalising starts without the map; the fusion flushes."""
         if self._relocalising:
             self._give_up(at_end=True)
+        n_updates = len(self.fusion.update_ms)
         self.fusion.finish()
+        if len(self.fusion.update_ms) != n_updates:
+            self._sync_frontend_map()
 
     def stats(self) -> dict[str, Any]:
         s = self.fusion.stats()

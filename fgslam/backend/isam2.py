@@ -321,6 +321,8 @@ class Isam2Fusion:
         """Flush keyframes still waiting for navdata (velocity held) and factors still pending."""
         while self._waiting_keyframes:
             self._keyframe(self._waiting_keyframes.popleft())
+        if self._attitude_due:  # the stream ended inside their averaging window: the samples there are
+            self._attach_due_attitudes(np.iinfo(np.int64).max // 2)
         if self._pending.size():
             try:
                 self._update(gtsam.Values())
