@@ -299,6 +299,37 @@ def test_ahrs_bias_is_estimated_in_the_graph(window_s):
     assert err[True] < 0.005 < 0.01 < err[False]
 
 
+def test_updates_iterate_while_the_newest_state_has_a_large_step_left():
+    """One iSAM2 update is one Gauss-Newton step. With update_iterations_max the smoother iterates while the
+    newest state's pending step exceeds relinearize_threshold (here fine, 1 mm); the extra steps relinearize it,
+    leave it a smaller step and converge to the same solution."""
+    from fgslam.geometry import T_BODY_CAM_BOTTOM
+    from fgslam.types import UCL_DRONE_BOTTOM
+    from tests.synthetic import fly
+
+    runs = {}
+    for iterations in (1, 3):
+        fu = Isam2Fusion(UCL_DRONE_BOTTOM.K, T_BODY_CAM_BOTTOM, Isam2Config(
+            update_iterations_max=iterations, relinearize_threshold=1e-3))
+        steps = []
+        update = fu._update
+
+        def recorded(values, new_state=False, fu=fu, update=update, steps=steps):
+            update(values, new_state)
+            delta = fu.isam.getDelta()
+            newest = X(fu.states[-1].index)
+            if new_state and delta.exists(newest):
+                steps.append(float(np.abs(delta.at(newest)).max()))
+        fu._update = recorded
+        p_true = fly(fu, seconds=4.0)
+        runs[iterations] = (fu, np.array(steps), p_true)
+    (fu1, steps1, p_true), (fu3, steps3, _) = runs[1], runs[3]
+    assert fu1.extra_iterations == 0 < fu3.extra_iterations == fu3.stats()["extra_iterations"]
+    assert np.mean(steps3 > 1e-3) < 0.5 * np.mean(steps1 > 1e-3)
+    end1, end3 = fu1.keyframes().positions_m[-1], fu3.keyframes().positions_m[-1]
+    assert np.linalg.norm(end3 - end1) < 0.002 and np.linalg.norm(end3 - p_true) < 0.01
+
+
 def test_culprit_landmark_is_read_from_gtsam_message():
     msg = "Indeterminate linear system detected while working near variable\n7782 (Symbol: l17)."
     assert _culprit_landmark(msg) == 17

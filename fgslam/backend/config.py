@@ -104,6 +104,9 @@ class Isam2Config:
     camera_timeout_s: float = 1.0
     relinearize_threshold: float = 0.01
     relinearize_skip: int = 1
+    # an update is one Gauss-Newton step; while a variable it touched has a step left beyond relinearize_threshold
+    # (it would be relinearized at the next update) the smoother iterates again, up to this many steps in all
+    update_iterations_max: int = 2
     factorization: str = "CHOLESKY"
     navdata_buffer_s: float = 5.0
     use_vision: bool = True
@@ -136,3 +139,6 @@ class Isam2Config:
         for name in ("sonar_sigma_m", "attitude_sigma_rad", "pixel_sigma_px", "sensor_state_interval_s"):
             if not getattr(self, name) > 0:
                 raise ConfigError(f"backend.{name}: must be positive, got {getattr(self, name)}")
+        if not (isinstance(self.update_iterations_max, int) and self.update_iterations_max >= 1):
+            raise ConfigError("backend.update_iterations_max: must be an integer >= 1, "
+                              f"got {self.update_iterations_max!r}")

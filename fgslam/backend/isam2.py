@@ -140,6 +140,7 @@ class Isam2Fusion:
         self.recoveries = 0
         self.frames = 0
         self.frames_tracked = 0
+        self.extra_iterations = 0  # updates that iterated again (update_iterations_max)
         self._lm_nobs: dict[int, int] = {}
         self._tracking_ready = False
         # keyframes stamped after the newest navdata sample (a live camera clock ahead of the navdata link)
@@ -265,7 +266,8 @@ class Isam2Fusion:
                 "recoveries": self.recoveries, "rebases": self.rebases, "restarts": self.restarts,
                 "rebase_ms_p50": float(np.percentile(self.rebase_ms, 50)) if self.rebase_ms else None,
                 "skipped": dict(self.skipped),
-                "frames_tracked": self.frames_tracked, "yaw_steps": self._yaw_filter.steps,
+                "frames_tracked": self.frames_tracked, "extra_iterations": self.extra_iterations,
+                "yaw_steps": self._yaw_filter.steps,
                 "ahrs_bias_deg": None if bias is None else [round(math.degrees(float(b)), 4) for b in bias]}
 
     def batch_optimize(self, max_iterations: int = 50) -> tuple[Trajectory, dict[int, np.ndarray], dict[str, Any]]:
@@ -1119,6 +1121,16 @@ class Isam2Fusion:
         try:
             self.isam.update(graph, values)
             self._estimate = self.isam.calculateEstimate()
+            touched = list(graph.keys()) if self.config.update_iterations_max > 1 else []
+            for _ in range(self.config.update_iterations_max - 1):
+                # the linear step left after the update on the variables it touched: beyond the threshold they
+                # are relinearized by another (empty) update, which is what an extra Gauss-Newton iteration in
+                # iSAM2 is (the whole delta's max would cost ~2.5 ms at 15 000 landmarks; its norm does not bound it)
+                if self._max_step(touched) <= self.config.relinearize_threshold:
+                    break
+                self.isam.update()
+                self._estimate = self.isam.calculateEstimate()
+                self.extra_iterations += 1
             for i in range(graph.size()):
                 self._all_factors.add(graph.at(i))
         except RuntimeError as exc:
@@ -1137,6 +1149,11 @@ class Isam2Fusion:
             if self._catch_up is not None:
                 self._catch_up.queue.append((graph, frozenset(int(k) for k in values.keys())))
         self.update_ms.append(1e3 * (time.perf_counter() - t0))
+
+    def _max_step(self, keys: list[int]) -> float:
+        """Largest component of iSAM2's pending linear step over ``keys``."""
+        delta = self.isam.getDelta()
+        return max((float(np.max(np.abs(delta.at(k)))) for k in keys if delta.exists(k)), default=0.0)
 
     def _make_params(self) -> gtsam.ISAM2Params:
         params = gtsam.ISAM2Params()
