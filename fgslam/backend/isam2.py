@@ -1151,9 +1151,12 @@ class Isam2Fusion:
         self.update_ms.append(1e3 * (time.perf_counter() - t0))
 
     def _max_step(self, keys: list[int]) -> float:
-        """Largest component of iSAM2's pending linear step over ``keys``."""
+        """Largest component of iSAM2's pending linear step over ``keys`` (all in the smoother after an update;
+        one concatenation: a numpy reduction per key would cost ~15 us each)."""
+        if not keys:
+            return 0.0
         delta = self.isam.getDelta()
-        return max((float(np.max(np.abs(delta.at(k)))) for k in keys if delta.exists(k)), default=0.0)
+        return float(np.abs(np.concatenate([delta.at(k) for k in keys])).max())
 
     def _make_params(self) -> gtsam.ISAM2Params:
         params = gtsam.ISAM2Params()
