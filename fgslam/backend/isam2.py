@@ -1120,7 +1120,6 @@ class Isam2Fusion:
         t0 = time.perf_counter()
         try:
             self.isam.update(graph, values)
-            self._estimate = self.isam.calculateEstimate()
             touched = list(graph.keys()) if self.config.update_iterations_max > 1 else []
             for _ in range(self.config.update_iterations_max - 1):
                 # the linear step left after the update on the variables it touched: beyond the threshold they
@@ -1129,8 +1128,8 @@ class Isam2Fusion:
                 if self._max_step(touched) <= self.config.relinearize_threshold:
                     break
                 self.isam.update()
-                self._estimate = self.isam.calculateEstimate()
                 self.extra_iterations += 1
+            self._estimate = self.isam.calculateEstimate()
             for i in range(graph.size()):
                 self._all_factors.add(graph.at(i))
         except RuntimeError as exc:
