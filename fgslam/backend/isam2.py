@@ -1194,14 +1194,14 @@ class Isam2Fusion:
         self._landmarks_in_graph.clear()
         self._landmark_obs.clear()
         graph = gtsam.NonlinearFactorGraph()
-        pose = old.atPose3(X(keep.index))
-        graph.add(gtsam.PriorFactorPose3(X(keep.index), pose, self._boundary_models()[0]))
+        # the kept state alone, held where it was (its pose and AHRS bias), as at a window boundary
+        pose_model, point_model = self._boundary_models()
+        state_priors, _ = boundary_priors(WindowPlan(keep.index, [], set(), set()), old, pose_model, point_model,
+                                          self._bias_boundary_model())
+        for prior in state_priors:
+            graph.add(prior)
         values = gtsam.Values()
-        values.insert(X(keep.index), pose)
-        if keep.has_ahrs_bias and old.exists(A(keep.index)):
-            bias = old.atPoint2(A(keep.index))
-            values.insert(A(keep.index), bias)
-            graph.add(gtsam.PriorFactorPoint2(A(keep.index), bias, self._bias_boundary_model()))
+        insert_state(values, old, keep.index)
         self._params = self._make_params()
         self.isam = gtsam.ISAM2(self._params)
         self.isam.update(graph, values)

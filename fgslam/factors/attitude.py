@@ -21,7 +21,7 @@ import gtsam
 import numpy as np
 
 from fgslam.factors.noise import robust
-from fgslam.geometry import rot_from_euler
+from fgslam.geometry import rot_from_euler, wrap_angle
 
 WORLD_UP = np.array([0.0, 0.0, 1.0])
 
@@ -29,10 +29,6 @@ WORLD_UP = np.array([0.0, 0.0, 1.0])
 def up_in_body(roll_rad: float, pitch_rad: float) -> np.ndarray:
     """World up expressed in the body frame for a given roll and pitch (yaw does not change it)."""
     return rot_from_euler(roll_rad, pitch_rad, 0.0).T @ WORLD_UP
-
-
-def _wrap(a: float) -> float:
-    return (a + math.pi) % (2.0 * math.pi) - math.pi
 
 
 def biased_attitude_factor(pose_key: int, bias_key: int, roll_rad: float, pitch_rad: float, sigma_rad: float,
@@ -54,7 +50,7 @@ def biased_attitude_factor(pose_key: int, bias_key: int, roll_rad: float, pitch_
             sr, cr, tp = math.sin(roll), math.cos(roll), math.tan(pitch)
             H[0] = np.array([[1.0, sr * tp, cr * tp, 0.0, 0.0, 0.0], [0.0, cr, -sr, 0.0, 0.0, 0.0]])
             H[1] = np.eye(2)
-        return np.array([_wrap(roll + b[0] - measured[0]), _wrap(pitch + b[1] - measured[1])])
+        return wrap_angle(np.array([roll + b[0] - measured[0], pitch + b[1] - measured[1]]))
 
     model = robust(gtsam.noiseModel.Isotropic.Sigma(2, sigma_rad), kernel, k)
     return gtsam.CustomFactor(model, [pose_key, bias_key], error)
