@@ -8,7 +8,9 @@ through two bounded queues with an explicit policy:
 - navdata, IMU, altitude and attitude go to a large queue and are never dropped (the reader blocks when it
   is full);
 - camera frames go to a small queue (:data:`FRAME_QUEUE_SIZE`) that drops the *oldest* frame when the
-  estimator is behind; drops are counted.
+  estimator is behind; drops are counted. An unpaced recording (a log read as fast as it is read, no
+  ``replay_speed``) has no real time to keep up with: there the reader waits for room instead, so every frame is
+  fused and the run is the same on a fast or a loaded machine.
 
 The estimator thread merges both in timestamp order (the sensor samples up to a frame's time first) and calls
 :meth:`~fgslam.backend.estimator.Estimator.process`; every fused pose goes to the sinks. The run ends at
@@ -117,6 +119,7 @@ class _FrameQueue:
         self._items: collections.deque[tuple[Measurement, float]] = collections.deque()
         self._size = size
         self._lock = threading.Lock()
+        self._room = threading.Condition(self._lock)
         self.dropped = 0
 
     def put(self, item: tuple[Measurement, float]) -> None:
@@ -126,13 +129,24 @@ class _FrameQueue:
                 self.dropped += 1
             self._items.append(item)
 
+    def put_wait(self, item: tuple[Measurement, float], timeout_s: float) -> bool:
+        """Append without dropping: wait up to ``timeout_s`` for room; False (nothing appended) if none came."""
+        with self._room:
+            if len(self._items) >= self._size and \
+                    not self._room.wait_for(lambda: len(self._items) < self._size, timeout_s):
+                return False
+            self._items.append(item)
+            return True
+
     def peek(self) -> tuple[Measurement, float] | None:
         with self._lock:
             return self._items[0] if self._items else None
 
     def pop(self) -> tuple[Measurement, float]:
-        with self._lock:
-            return self._items.popleft()
+        with self._room:
+            item = self._items.popleft()
+            self._room.notify()
+            return item
 
     def __len__(self) -> int:
         with self._lock:
@@ -190,7 +204,8 @@ class Pipeline:
     the driver's ``meta`` (a log), else for the AR.Drone the ardrone_autonomy bottom calibration (as
     ``fgslam record`` assumes), else there is no camera.
     ``status`` receives a one-line status every second (the default ignores it). ``replay_speed`` paces a
-    recorded stream (1.0 = real time); ``None`` reads as fast as the driver gives. A run also ends after
+    recorded stream (1.0 = real time); ``None`` reads as fast as the driver gives (a recording then waits for
+    the estimator: no frame is dropped). A run also ends after
     ``max_idle_s`` without any measurement (a live vehicle that went silent).
     ``camera_source`` (a :class:`~fgslam.drivers.camera.CameraSource`) replaces the driver's own video; give its
     intrinsics with ``camera``.
@@ -381,6 +396,7 @@ class Pipeline:
         # a recording stops where it is; a live driver, closed by run(), ends its stream after handing over
         # what it already received, which is recorded and fused (the log keeps everything the vehicle sent)
         recording = hasattr(self.driver, "meta")
+        lossless = recording and self.replay_speed is None  # nothing to keep up with: every frame is fused
         try:
             for m in self.driver.stream():
                 if self._stop.is_set() and recording:
@@ -408,7 +424,13 @@ class Pipeline:
                     continue  # recorded (a reference to score the run against), never fused
                 if m.sensor is Sensor.CAMERA:
                     self._last_frame_arrival = arrival
-                    self._frame_q.put((m, arrival))
+                    if not lossless:
+                        self._frame_q.put((m, arrival))
+                    else:
+                        self._wake.set()  # the estimator makes the room
+                        while not self._frame_q.put_wait((m, arrival), 0.1):
+                            if self._errors or self._stop.is_set():
+                                break
                 else:
                     self._last_sensor_arrival = arrival
                     self._last_sensor_t_ns = m.t_ns

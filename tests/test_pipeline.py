@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import threading
+import time
 from pathlib import Path
 
 import numpy as np
@@ -68,6 +69,21 @@ def test_pipeline_on_log_writes_the_run(sim_log: Path, tmp_path: Path) -> None:
     for s in (Sensor.NAVDATA, Sensor.ALTITUDE, Sensor.ATTITUDE):
         assert np.array_equal(rec.times(s), reader.times(s))
     assert sum(1 for m in rec.stream() if m.sensor is Sensor.CAMERA) == metrics["frames_received"]
+
+
+class _SlowSink(_CountingSink):
+    """A sink that takes 2 ms a pose: the estimator thread falls far behind a log read as fast as it is read."""
+
+    def write(self, pose: PoseEstimate) -> None:
+        time.sleep(0.002)
+        super().write(pose)
+
+
+def test_unpaced_recording_fuses_every_frame_however_slow_the_estimator(sim_log: Path, tmp_path: Path) -> None:
+    n_frames = sum(1 for m in LogReader(sim_log).stream() if m.sensor is Sensor.CAMERA)
+    metrics = Pipeline(open_driver("log", sim_log), Config(), tmp_path / "run", sinks=[_SlowSink()]).run()
+    assert metrics["frames_received"] == n_frames
+    assert metrics["frames_dropped"] == 0 and metrics["frames_processed"] == n_frames
 
 
 def test_pipeline_stop_is_clean(sim_log: Path, tmp_path: Path) -> None:

@@ -28,7 +28,7 @@ def register(app: typer.Typer) -> None:
         duration: Annotated[float | None, typer.Option("--duration", help="Stop after this many seconds.")] = None,
         config: Annotated[Path | None, typer.Option("--config", "-c", help="YAML configuration file.")] = None,
         speed: Annotated[float | None, typer.Option("--speed", help="Pace a recorded stream (1 = real time); "
-                                                    "default: as fast as it is read.")] = None,
+                                                    "default: as fast as it is read, every frame fused.")] = None,
         camera_from: Annotated[Path | None, typer.Option("--camera-from", help="Take the camera intrinsics and "
                                                          "T_body_cam from this log's meta.yaml.")] = None,
         camera_source: Annotated[str | None, typer.Option("--camera", help="Use this camera instead of the "
