@@ -54,6 +54,29 @@ def test_factor_index_follows_its_graph():
     assert len(index) == other.size()
 
 
+def _entries(index: FactorIndex) -> tuple[list[int], list[int], list[tuple[int, ...]], dict[int, tuple[int, ...]]]:
+    return index.min_state, index.max_state, index.landmarks, index.many_states
+
+
+def test_factor_index_takes_recorded_parts_and_reads_back_what_does_not_line_up():
+    g = _graph()
+    index = FactorIndex(g)
+    noise = gtsam.noiseModel.Isotropic.Sigma(6, 0.1)
+    g.add(gtsam.BetweenFactorPose3(X(5), X(6), gtsam.Pose3(), noise))
+    index.extend(g, [((5, 6), ())])
+    assert _entries(index) == _entries(FactorIndex(g))
+    # recorded parts are taken as given (no read back): the caller's record is what the window plans with
+    g.add(gtsam.PriorFactorPoint3(L(4), gtsam.Point3(0, 0, 0), gtsam.noiseModel.Isotropic.Sigma(3, 0.1)))
+    index.extend(g, [((), (4,))])
+    assert index.landmarks[-1] == (4,) and index.min_state[-1] == -1
+    # a factor added without its parts: the counts disagree, so the new factors are read from the graph
+    g.add(gtsam.BetweenFactorPose3(X(6), X(7), gtsam.Pose3(), noise))
+    g.add(gtsam.BetweenFactorPose3(X(7), X(8), gtsam.Pose3(), noise))
+    index.extend(g, [((7, 8), ())])
+    assert _entries(index) == _entries(FactorIndex(g))
+    assert index.states(g.size() - 1) == (7, 8) and index.states(0) == (0,)
+
+
 def test_plan_keeps_the_window_and_marks_the_boundary():
     g = _graph()
     index = FactorIndex()
@@ -97,6 +120,9 @@ def test_caught_up_window_matches_a_rebuild(steps):
         p_true = fly(fusion, seconds=6.0, bias=(0.0, 0.02, 0.0))
         runs[n] = fusion
     batch, caught = runs[0], runs[steps]
+    for fusion in runs.values():  # the index kept from the recorded parts is the one read back from the graph
+        fusion._factor_index.sync(fusion._all_factors)  # (a rebuilt window is read at its next update)
+        assert _entries(fusion._factor_index) == _entries(FactorIndex(fusion._all_factors))
     assert caught.rebases >= 2 and batch.rebases - 1 <= caught.rebases <= batch.rebases  # (the last may be underway)
     assert len(caught.rebase_ms) > caught.rebases  # the work was spread over several keyframes
     in_window = [s for s in caught.states if caught._estimate.exists(X(s.index))]

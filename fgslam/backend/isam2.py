@@ -107,6 +107,8 @@ class Isam2Fusion:
         # states whose attitude factor waits for the AHRS samples after them (attitude_average_s)
         self._attitude_due: deque[_State] = deque()
         self._pending = gtsam.NonlinearFactorGraph()
+        # (state indices, landmark ids) of each factor of _pending, for the fixed-lag index (window_s > 0)
+        self._pending_parts: list[tuple[tuple[int, ...], tuple[int, ...]]] = []
         self._all_factors = gtsam.NonlinearFactorGraph()
         self._estimate = gtsam.Values()
         self._landmark_init: dict[int, np.ndarray] = {}
@@ -133,6 +135,7 @@ class Isam2Fusion:
         self.rebase_ms: list[float] = []
         self.rebases = 0
         self._factor_index = FactorIndex()
+        self._index_factors = cfg.window_s > 0
         self._catch_up: WindowCatchUp | None = None
         if cfg.window_s > 0:
             self.name = "fixed-lag"
@@ -242,7 +245,8 @@ class Isam2Fusion:
         if landmark_id not in self._landmarks_in_graph:
             raise KeyError(f"landmark {landmark_id} is not in the graph")
         model = robust(gtsam.noiseModel.Isotropic.Sigma(3, sigma_m), kernel, k)
-        self._pending.add(gtsam.PriorFactorPoint3(L(landmark_id), gtsam.Point3(np.asarray(p_world_m, float)), model))
+        self._add(gtsam.PriorFactorPoint3(L(landmark_id), gtsam.Point3(np.asarray(p_world_m, float)), model),
+                  (), (landmark_id,))
 
     def marginal_covariance(self) -> np.ndarray | None:
         """6x6 marginal covariance ``[rot, trans]`` of the latest state."""
@@ -492,7 +496,7 @@ class Isam2Fusion:
             cfg.prior_position_sigma_m)))
         values = gtsam.Values()
         values.insert(X(0), gtsam.Pose3(T0))
-        self._pending.add(prior)
+        self._add(prior, (0,))
         self._attach_ahrs_bias(st, values)
         self._attach_altitude(st)
         self._attach_attitude(st)
@@ -519,7 +523,7 @@ class Isam2Fusion:
             return
         cfg = self.config
         st.has_altitude = True
-        self._pending.add(altitude_factor(X(st.index), h, cfg.sonar_sigma_m, cfg.sonar_kernel, cfg.sonar_k))
+        self._add(altitude_factor(X(st.index), h, cfg.sonar_sigma_m, cfg.sonar_kernel, cfg.sonar_k), (st.index,))
 
     def _sonar_plausible(self, t_ns: int, h_m: float) -> bool:
         """Is this sonar height the floor's? It must continue the last accepted one, moved by the navdata's own
@@ -592,11 +596,11 @@ class Isam2Fusion:
             return
         if prev is not None and prev.has_ahrs_bias and self._estimate.exists(A(prev.index)):
             values.insert(A(st.index), self._estimate.atPoint2(A(prev.index)))
-            self._pending.add(ahrs_bias_walk(A(prev.index), A(st.index), cfg.ahrs_bias_walk_rad_per_sqrt_s,
-                                             (st.t_ns - prev.t_ns) / 1e9))
+            self._add(ahrs_bias_walk(A(prev.index), A(st.index), cfg.ahrs_bias_walk_rad_per_sqrt_s,
+                                     (st.t_ns - prev.t_ns) / 1e9), (prev.index, st.index))
         else:
             values.insert(A(st.index), np.zeros(2))
-            self._pending.add(ahrs_bias_prior(A(st.index), cfg.ahrs_bias_prior_sigma_rad))
+            self._add(ahrs_bias_prior(A(st.index), cfg.ahrs_bias_prior_sigma_rad), (st.index,))
         st.has_ahrs_bias = True
 
     @property
@@ -643,10 +647,10 @@ class Isam2Fusion:
         st.ahrs_rp_rad = np.asarray(rpy[:2], dtype=float)
         roll, pitch = float(st.ahrs_rp_rad[0]), float(st.ahrs_rp_rad[1])
         if st.has_ahrs_bias:
-            self._pending.add(biased_attitude_factor(X(st.index), A(st.index), roll, pitch,
-                                                     self.config.attitude_sigma_rad))
+            self._add(biased_attitude_factor(X(st.index), A(st.index), roll, pitch,
+                                             self.config.attitude_sigma_rad), (st.index, st.index))
         else:
-            self._pending.add(attitude_factor(X(st.index), roll, pitch, self.config.attitude_sigma_rad))
+            self._add(attitude_factor(X(st.index), roll, pitch, self.config.attitude_sigma_rad), (st.index,))
         st.has_attitude = True
 
     def _nav_rpy_at(self, t_ns: int) -> np.ndarray | None:
@@ -688,7 +692,7 @@ class Isam2Fusion:
             T_init = gtsam.Pose3(pose.T_world_body)  # the visual pose agrees with the map its landmarks came from
         values = gtsam.Values()
         values.insert(X(st.index), T_init)
-        self._pending.add(odo.factor(X(prev.index), X(st.index)))
+        self._add(odo.factor(X(prev.index), X(st.index)), (prev.index, st.index))
         lm_before = set(self._landmarks_in_graph)
         self.states.append(st)
         self._state_times.append(t_ns)
@@ -812,6 +816,14 @@ class Isam2Fusion:
             return None
         return T_f
 
+    def _add(self, factor: gtsam.NonlinearFactor, states: tuple[int, ...] = (),
+             landmarks: tuple[int, ...] = ()) -> None:
+        """``factor`` into the next update; ``states`` / ``landmarks``: the state indices and landmark ids of its
+        keys (the fixed-lag window's index, kept without reading the keys back from the graph)."""
+        self._pending.add(factor)
+        if self._index_factors:
+            self._pending_parts.append((states, landmarks))
+
     def _proj_key(self, pose_key: int, j: int, uv: np.ndarray) -> gtsam.NonlinearFactor:
         cfg = self.config
         return projection_factor(pose_key, L(j), uv, self.K, self.T_body_cam, cfg.pixel_sigma_px,
@@ -927,6 +939,7 @@ class Isam2Fusion:
         if cu.done:
             self._catch_up = None
             self._enter_window(cu.isam, cu.graph, cu.plan.first, cu.landmarks_in)
+            self._factor_index = cu.index
 
     def _enter_window(self, isam: gtsam.ISAM2, graph: gtsam.NonlinearFactorGraph, first: int,
                       landmarks: set[int]) -> None:
@@ -1011,7 +1024,7 @@ class Isam2Fusion:
         keep = self._select_observations(ids_all, uv_all, cap) if len(ids_all) else np.zeros(0, int)
         for j, uv in zip(ids_all[keep].tolist(), uv_all[keep], strict=True):
             if j in self._landmarks_in_graph:
-                self._pending.add(self._proj(st.index, j, uv))
+                self._add(self._proj(st.index, j, uv), (st.index,), (j,))
                 self._lm_nobs[j] = self._lm_nobs.get(j, 0) + 1
                 continue
             obs = self._landmark_obs.setdefault(j, [])
@@ -1031,12 +1044,12 @@ class Isam2Fusion:
                     continue
             values.insert(L(j), gtsam.Point3(p))
             if cfg.landmark_prior_sigma_m > 0:
-                self._pending.add(gtsam.PriorFactorPoint3(L(j), gtsam.Point3(p), gtsam.noiseModel.Isotropic.Sigma(
-                    3, cfg.landmark_prior_sigma_m)))
+                self._add(gtsam.PriorFactorPoint3(L(j), gtsam.Point3(p), gtsam.noiseModel.Isotropic.Sigma(
+                    3, cfg.landmark_prior_sigma_m)), (), (j,))
             if on_floor:
-                self._pending.add(self._floor_prior(j))
+                self._add(self._floor_prior(j), (), (j,))
             for idx, uv_k in obs:
-                self._pending.add(self._proj(idx, j, uv_k))
+                self._add(self._proj(idx, j, uv_k), (idx,), (j,))
             self._landmarks_in_graph.add(j)
             self._lm_nobs[j] = len(obs)
             del self._landmark_obs[j]
@@ -1115,8 +1128,8 @@ class Isam2Fusion:
 
     # -- solving -----------------------------------------------------------------------------------------
     def _update(self, values: gtsam.Values, new_state: bool = False) -> None:
-        graph = self._pending
-        self._pending = gtsam.NonlinearFactorGraph()
+        graph, parts = self._pending, self._pending_parts
+        self._pending, self._pending_parts = gtsam.NonlinearFactorGraph(), []
         t0 = time.perf_counter()
         try:
             self.isam.update(graph, values)
@@ -1130,8 +1143,7 @@ class Isam2Fusion:
                 self.isam.update()
                 self.extra_iterations += 1
             self._estimate = self.isam.calculateEstimate()
-            for i in range(graph.size()):
-                self._all_factors.add(graph.at(i))
+            self._all_factors.push_back(graph)
         except RuntimeError as exc:
             log.warning("iSAM2 update failed (%s); rebuilding", " ".join(str(exc).split())[:160])
             self._catch_up = None  # planned on the graph that is being rebuilt
@@ -1144,7 +1156,7 @@ class Isam2Fusion:
                 self.update_ms.append(1e3 * (time.perf_counter() - t0))
             return
         if self.config.window_s > 0:
-            self._factor_index.sync(self._all_factors)  # a few us per factor, spread over the updates
+            self._factor_index.extend(self._all_factors, parts)  # the parts recorded with the factors
             if self._catch_up is not None:
                 self._catch_up.queue.append((graph, frozenset(int(k) for k in values.keys())))
         self.update_ms.append(1e3 * (time.perf_counter() - t0))

@@ -15,6 +15,7 @@ keyframe pays for one small incremental update instead of one keyframe paying fo
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -35,18 +36,30 @@ def key_parts(key: int) -> tuple[int, int]:
 
 class FactorIndex:
     """The state indices and landmark ids of every factor of one graph, as plain ints, kept in step with the
-    graph as factors are appended (``sync``); a different graph object starts it afresh.
+    graph as factors are appended; a different graph object starts it afresh.
 
-    Keys other than landmarks (``X``, ``V``, ``B``) count as the state of their index.
+    Keys other than landmarks (``X``, ``V``, ``B``, ``A``) count as the state of their index. The entries come
+    from whoever made the factors (:meth:`extend`: ~0.3 us a factor) or, where nobody recorded them, are read
+    back from the graph (:meth:`sync`: ~2 us a factor through pybind).
     """
 
-    def __init__(self) -> None:
+    def __init__(self, graph: gtsam.NonlinearFactorGraph | None = None) -> None:
         self._graph: Any = None
         self.min_state: list[int] = []
         self.max_state: list[int] = []
         self.landmarks: list[tuple[int, ...]] = []
         # the states of the (rare) factors on more than two states, by factor index
         self.many_states: dict[int, tuple[int, ...]] = {}
+        if graph is not None:
+            self.sync(graph)
+
+    def states(self, i: int) -> tuple[int, ...]:
+        """The state indices of factor ``i`` (each once)."""
+        many = self.many_states.get(i)
+        if many is not None:
+            return many
+        lo, hi = self.min_state[i], self.max_state[i]
+        return () if lo < 0 else (lo,) if lo == hi else (lo, hi)
 
     def sync(self, graph: gtsam.NonlinearFactorGraph) -> None:
         if graph is not self._graph:
@@ -59,11 +72,25 @@ class FactorIndex:
             for k in (f.keys() if f is not None else ()):
                 c, idx = key_parts(int(k))
                 (lms if c == _LANDMARK_CHR else states).append(idx)
-            self.min_state.append(min(states) if states else -1)
-            self.max_state.append(max(states) if states else -1)
-            self.landmarks.append(tuple(lms))
-            if len(states) > 2:
-                self.many_states[i] = tuple(states)
+            self.append(states, lms)
+
+    def append(self, states: Sequence[int], landmarks: Sequence[int]) -> None:
+        """The entry of the graph's next factor: its state indices and landmark ids."""
+        if len(states) > 2:
+            self.many_states[len(self.min_state)] = tuple(states)
+        self.min_state.append(min(states) if states else -1)
+        self.max_state.append(max(states) if states else -1)
+        self.landmarks.append(tuple(landmarks))
+
+    def extend(self, graph: gtsam.NonlinearFactorGraph, parts: Sequence[tuple[Sequence[int], Sequence[int]]]
+               ) -> None:
+        """``graph``'s last ``len(parts)`` factors were just added, with these ``(states, landmarks)``; read back
+        from the graph whatever does not line up (another graph, factors added without their parts)."""
+        if graph is not self._graph or len(self.min_state) + len(parts) != graph.size():
+            self.sync(graph)
+            return
+        for states, landmarks in parts:
+            self.append(states, landmarks)
 
     def __len__(self) -> int:
         return len(self.min_state)
@@ -168,6 +195,11 @@ class WindowCatchUp:
     step: int = 0
     states_in: set[int] = field(default_factory=set)
     landmarks_in: set[int] = field(default_factory=set)
+    # the new graph's index, built with it (handed over with the graph)
+    index: FactorIndex = field(init=False)
+
+    def __post_init__(self) -> None:
+        self.index = FactorIndex(self.graph)
 
     @property
     def done(self) -> bool:
@@ -176,45 +208,53 @@ class WindowCatchUp:
     def advance(self, index: FactorIndex, current: gtsam.Values) -> None:
         """One chunk into the new iSAM2 (the last step replays the queue); raises RuntimeError from GTSAM.
         ``index`` is the planned graph's (its keys, without a call into GTSAM per factor)."""
+        parts: list[tuple[tuple[int, ...], tuple[int, ...]]] = []
         if self.step < len(self.chunks):
-            graph, values = self._chunk(index, self.step)
+            graph, values = self._chunk(index, self.step, parts)
         else:
-            graph, values = self._replay(current)
+            graph, values = self._replay(current, parts)
         self.step += 1
         self.isam.update(graph, values)
         self.graph.push_back(graph)
+        self.index.extend(self.graph, parts)
 
-    def _chunk(self, index: FactorIndex, c: int) -> tuple[gtsam.NonlinearFactorGraph, gtsam.Values]:
+    def _chunk(self, index: FactorIndex, c: int, parts: list[tuple[tuple[int, ...], tuple[int, ...]]]
+               ) -> tuple[gtsam.NonlinearFactorGraph, gtsam.Values]:
         graph = gtsam.NonlinearFactorGraph()
         values = gtsam.Values()
         if c == 0:
             for prior in self.state_priors:
                 graph.add(prior)
+                parts.append(((self.plan.first,), ()))
         source, states_in, landmarks_in = self.source, self.states_in, self.landmarks_in
         for i in self.chunks[c]:
             graph.add(source.at(i))
-            for s in index.many_states.get(i, (index.min_state[i], index.max_state[i])):
-                if s >= 0 and s not in states_in:
+            states, lms = index.states(i), index.landmarks[i]
+            parts.append((states, lms))
+            for s in states:
+                if s not in states_in:
                     states_in.add(s)
                     insert_state(values, self.values, s)
-            for j in index.landmarks[i]:
+            for j in lms:
                 if j not in landmarks_in:
                     landmarks_in.add(j)
                     values.insert(L(j), self.values.atPoint3(L(j)))
                     if j in self.point_priors:
                         graph.add(self.point_priors[j])
+                        parts.append(((), (j,)))
         return graph, values
 
-    def _replay(self, current: gtsam.Values) -> tuple[gtsam.NonlinearFactorGraph, gtsam.Values]:
+    def _replay(self, current: gtsam.Values, parts: list[tuple[tuple[int, ...], tuple[int, ...]]]
+                ) -> tuple[gtsam.NonlinearFactorGraph, gtsam.Values]:
         graph = gtsam.NonlinearFactorGraph()
         values = gtsam.Values()
         first = self.plan.first
         for queued, new_keys in self.queue:
             facs = [queued.at(i) for i in range(queued.size())]
-            parts = [[key_parts(int(k)) for k in f.keys()] for f in facs]
-            old = {idx for ks in parts if any(c != _LANDMARK_CHR and idx < first for c, idx in ks)
+            keys = [[key_parts(int(k)) for k in f.keys()] for f in facs]
+            old = {idx for ks in keys if any(c != _LANDMARK_CHR and idx < first for c, idx in ks)
                    for c, idx in ks if c == _LANDMARK_CHR}
-            for f, ks in zip(facs, parts, strict=True):
+            for f, ks in zip(facs, keys, strict=True):
                 if any(c != _LANDMARK_CHR and idx < first for c, idx in ks):
                     continue  # on a state that left the window
                 for c, idx in ks:
@@ -226,10 +266,13 @@ class WindowCatchUp:
                         values.insert(L(idx), p)
                         if idx in old or int(L(idx)) not in new_keys:
                             graph.add(gtsam.PriorFactorPoint3(L(idx), p, self.point_model))
+                            parts.append(((), (idx,)))
                     elif idx not in self.states_in and current.exists(X(idx)):
                         self.states_in.add(idx)
                         insert_state(values, current, idx)
                 graph.add(f)
+                parts.append((tuple(idx for c, idx in ks if c != _LANDMARK_CHR),
+                              tuple(idx for c, idx in ks if c == _LANDMARK_CHR)))
         self.queue.clear()
         return graph, values
 
