@@ -8,13 +8,16 @@ every ``--keyframe-interval-s`` a keyframe observes the landmarks in the bottom 
 :class:`~fgslam.backend.isam2.Isam2Fusion` consumes it all; the script reports ``update_ms_p50``,
 ``update_ms_p99`` (update + estimate, per keyframe, over the last 100 keyframes before each checkpoint), the same
 in CPU time of the thread (``update_cpu_ms_*``: what a loaded machine does not inflate) and the process's
-resident memory at each checkpoint.
+resident memory at each checkpoint. ``reference_ms_start`` / ``_end``: the time of a fixed GTSAM + Python
+workload before and after, which tells a slow machine from slow code (on a shared VM the same run has taken
+1.5-1.8x longer an hour later; the update times move with it).
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import math
 import resource
 import sys
 import time
@@ -22,10 +25,12 @@ from pathlib import Path
 from types import SimpleNamespace
 from typing import Any
 
+import gtsam
 import numpy as np
 
 from fgslam.backend.config import Isam2Config
 from fgslam.backend.isam2 import Isam2Fusion
+from fgslam.factors.keys import L, X
 from fgslam.geometry import T_BODY_CAM_BOTTOM, inv_T
 from fgslam.types import UCL_DRONE_BOTTOM, Attitude, Measurement, Navdata, Sensor, SonarAltitude
 
@@ -79,6 +84,42 @@ def record_cpu_ms(fusion: Isam2Fusion) -> list[float]:
     return cpu_ms
 
 
+def reference_ms(repeats: int = 3) -> float:
+    """Wall time (ms, best of ``repeats``) of a fixed workload: Levenberg-Marquardt on a seeded 30-pose,
+    300-landmark bundle adjustment plus a pure-Python loop. The same work on every machine, so it tells a slow
+    machine (or a slow phase of a shared one) from slow code: the update times scale with it."""
+    rng = np.random.default_rng(0)
+    K = gtsam.Cal3_S2(500.0, 500.0, 0.0, 320.0, 240.0)
+    pixel = gtsam.noiseModel.Isotropic.Sigma(2, 1.0)
+    graph = gtsam.NonlinearFactorGraph()
+    values = gtsam.Values()
+    graph.add(gtsam.PriorFactorPose3(X(0), gtsam.Pose3(), gtsam.noiseModel.Isotropic.Sigma(6, 1e-3)))
+    pts = np.column_stack([rng.uniform(-2.0, 2.0, (300, 2)), np.zeros(300)])
+    step = gtsam.Pose3(gtsam.Rot3(), np.array([-0.1, 0.0, 0.0]))
+    for i in range(30):
+        T = gtsam.Pose3(gtsam.Rot3.RzRyRx(np.pi, 0.0, 0.0), np.array([0.1 * i, 0.0, 1.0]))
+        values.insert(X(i), T)
+        if i:
+            graph.add(gtsam.BetweenFactorPose3(X(i - 1), X(i), step, gtsam.noiseModel.Isotropic.Sigma(6, 0.01)))
+        cam = gtsam.PinholeCameraCal3_S2(T, K)
+        for j, pt in enumerate(pts):
+            uv = cam.project(pt)
+            if 0 <= uv[0] < 640 and 0 <= uv[1] < 480:
+                graph.add(gtsam.GenericProjectionFactorCal3_S2(uv + rng.normal(0, 1, 2), pixel, X(i), L(j), K))
+    for j, pt in enumerate(pts):
+        values.insert(L(j), pt + 0.01)
+        graph.add(gtsam.PriorFactorPoint3(L(j), pt, gtsam.noiseModel.Isotropic.Sigma(3, 0.1)))
+    best = math.inf
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        gtsam.LevenbergMarquardtOptimizer(graph, values).optimize()
+        acc = 0
+        for i in range(300_000):
+            acc += i * i
+        best = min(best, 1e3 * (time.perf_counter() - t0))
+    return best
+
+
 def path_at(t_s: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Position and velocity of the synthetic Lissajous flight at 1 m (yaw 0)."""
     ax, ay, wx, wy = 8.0, 5.0, 0.03, 0.047
@@ -108,7 +149,9 @@ def main() -> int:
     nav_dt = 0.005
     bias = np.array([0.01, 0.06, 0.0])
     checkpoints = sorted({c for c in (250, 500, 1000, 2000, args.keyframes) if c <= args.keyframes})
-    results: dict[str, object] = {"keyframes": args.keyframes, "landmarks_total": n_lm, "checkpoints": {}}
+    results: dict[str, object] = {"keyframes": args.keyframes, "landmarks_total": n_lm, "checkpoints": {},
+                                  "reference_ms_start": reference_ms()}
+    print(f"machine reference workload {results['reference_ms_start']:.0f} ms", flush=True)
     next_kf_t = 0.0
     kf_count = 0
     n_obs: list[int] = []
@@ -153,6 +196,9 @@ def main() -> int:
     est_final = fusion.keyframes().positions_m[-1]
     results["final_position_error_m"] = float(np.linalg.norm(est_final - gt_final[0]))
     print(f"final keyframe position error {results['final_position_error_m'] * 100:.1f} cm")
+    results["reference_ms_end"] = reference_ms()
+    print(f"machine reference workload {results['reference_ms_end']:.0f} ms (at the start "
+          f"{results['reference_ms_start']:.0f} ms)")
     if args.json:
         args.json.parent.mkdir(parents=True, exist_ok=True)
         args.json.write_text(json.dumps(results, indent=2))

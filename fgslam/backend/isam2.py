@@ -52,7 +52,7 @@ from fgslam.factors.attitude import ahrs_bias_prior, ahrs_bias_walk, attitude_fa
 from fgslam.factors.keys import A, L, X
 from fgslam.factors.navdata import NavdataIntegrator, YawStepFilter
 from fgslam.factors.noise import diagonal, pose_sigmas, robust
-from fgslam.factors.projection import calibration, projection_factor
+from fgslam.factors.projection import ProjectionFactors, calibration
 from fgslam.geometry import inv_T, rot_from_euler
 from fgslam.types import Measurement, PoseEstimate, Sensor, Trajectory
 
@@ -95,6 +95,8 @@ class Isam2Fusion:
         self.T_body_cam = np.eye(4) if T_body_cam is None else np.asarray(T_body_cam, dtype=float)
         self.K = None if K_px is None else calibration(K_px[0, 0], K_px[1, 1], K_px[0, 2], K_px[1, 2])
         self._K_inv = None if self.K is None else np.linalg.inv(self.K.K())
+        self._projection = None if self.K is None else ProjectionFactors(
+            self.K, self.T_body_cam, cfg.pixel_sigma_px, cfg.pixel_kernel, cfg.pixel_k)
         self._params = params = self._make_params()
         self.isam = gtsam.ISAM2(params)
         self.restarts = 0
@@ -825,9 +827,7 @@ class Isam2Fusion:
             self._pending_parts.append((states, landmarks))
 
     def _proj_key(self, pose_key: int, j: int, uv: np.ndarray) -> gtsam.NonlinearFactor:
-        cfg = self.config
-        return projection_factor(pose_key, L(j), uv, self.K, self.T_body_cam, cfg.pixel_sigma_px,
-                                 cfg.pixel_kernel, cfg.pixel_k)
+        return self._projection(pose_key, L(j), uv)
 
     def _window_step(self, st: _State) -> None:
         """Fixed-lag: every ``window_rebase_every`` states move on to a new iSAM2 on the last ``window_s`` of
@@ -1056,9 +1056,7 @@ class Isam2Fusion:
             self._landmark_init.pop(j, None)  # its value is in the graph now
 
     def _proj(self, state_index: int, j: int, uv: np.ndarray) -> gtsam.NonlinearFactor:
-        cfg = self.config
-        return projection_factor(X(state_index), L(j), uv, self.K, self.T_body_cam, cfg.pixel_sigma_px,
-                                 cfg.pixel_kernel, cfg.pixel_k)
+        return self._projection(X(state_index), L(j), uv)
 
     def _floor_prior(self, j: int) -> gtsam.NonlinearFactor:
         """Landmarks lie on the floor (z = ``floor_z_m``), robustly (Huber): features on boxes are outliers of it.

@@ -23,7 +23,19 @@ def projection_factor(pose_key: int, landmark_key: int, uv_px: np.ndarray, K: gt
                       T_body_cam: np.ndarray, sigma_px: float, kernel: str | None = "huber",
                       k: float | None = 2.0) -> gtsam.NonlinearFactor:
     """Reprojection factor of landmark ``landmark_key`` seen at ``uv_px`` (undistorted) from pose ``pose_key``."""
-    model = robust(gtsam.noiseModel.Isotropic.Sigma(2, sigma_px), kernel, k)
-    return gtsam.GenericProjectionFactorCal3_S2(
-        np.asarray(uv_px, dtype=float).reshape(2), model, pose_key, landmark_key, K, False, False,
-        gtsam.Pose3(np.asarray(T_body_cam, dtype=float)))
+    return ProjectionFactors(K, T_body_cam, sigma_px, kernel, k)(pose_key, landmark_key, uv_px)
+
+
+class ProjectionFactors:
+    """Makes the reprojection factors of one camera: the (robust) pixel noise model and the body-to-camera pose
+    are built once and shared by every factor (GTSAM noise models are immutable): ~4 us a factor instead of ~18."""
+
+    def __init__(self, K: gtsam.Cal3_S2, T_body_cam: np.ndarray, sigma_px: float, kernel: str | None = "huber",
+                 k: float | None = 2.0) -> None:
+        self.K = K
+        self.model = robust(gtsam.noiseModel.Isotropic.Sigma(2, sigma_px), kernel, k)
+        self.body_P_cam = gtsam.Pose3(np.asarray(T_body_cam, dtype=float))
+
+    def __call__(self, pose_key: int, landmark_key: int, uv_px: np.ndarray) -> gtsam.NonlinearFactor:
+        return gtsam.GenericProjectionFactorCal3_S2(np.asarray(uv_px, dtype=float).reshape(2), self.model, pose_key,
+                                                    landmark_key, self.K, False, False, self.body_P_cam)
