@@ -132,3 +132,63 @@ def test_caught_up_window_matches_a_rebuild(steps):
     assert np.abs(kb.positions_m - kc.positions_m).max() < 0.01
     assert np.linalg.norm(kc.positions_m[-1] - p_true) < 0.03
     assert caught.recoveries == 0 and not caught.skipped
+
+
+# -- the vectorised plan and split against the factor-by-factor definitions --------------------------------
+def _plan_reference(index: FactorIndex, first: int) -> tuple[list[int], set[int], set[int]]:
+    kept: set[int] = set()
+    seen_old: set[int] = set()
+    for lo, lms in zip(index.min_state, index.landmarks, strict=True):
+        if lms and lo >= 0:
+            (kept if lo >= first else seen_old).update(lms)
+    factors = [i for i, (lo, lms) in enumerate(zip(index.min_state, index.landmarks, strict=True))
+               if (lo >= first or (lo < 0 and lms)) and all(j in kept for j in lms)]
+    return factors, kept, seen_old & kept
+
+
+def _split_reference(index: FactorIndex, plan, newest: int, steps: int, min_observations: int) -> list[list[int]]:
+    span = max(newest - plan.first + 1, 1)
+
+    def state_chunk(i: int) -> int:
+        return min(max(i - plan.first, 0) * steps // span, steps - 1)
+
+    views: dict[int, list[int]] = {}
+    for i in plan.factors:
+        if index.landmarks[i] and index.max_state[i] >= 0:
+            for j in index.landmarks[i]:
+                views.setdefault(j, []).append(state_chunk(index.max_state[i]))
+    lm_chunk = {j: sorted(cs)[0] if j in plan.boundary else sorted(cs)[min(min_observations, len(cs)) - 1]
+                for j, cs in views.items()}
+    chunks: list[list[int]] = [[] for _ in range(steps)]
+    for i in plan.factors:
+        c = state_chunk(index.max_state[i]) if index.max_state[i] >= 0 else 0
+        for j in index.landmarks[i]:
+            c = max(c, lm_chunk.get(j, steps - 1))
+        chunks[c].append(i)
+    return chunks
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_vectorised_plan_and_split_equal_their_definitions(seed):
+    rng = np.random.default_rng(seed)
+    index = FactorIndex()
+    for _ in range(3000):
+        kind = rng.integers(0, 10)
+        s = int(rng.integers(0, 120))
+        if kind < 6:  # a view of a landmark from a state
+            index.append((s,), (int(rng.integers(0, 400)),))
+        elif kind == 6:  # a landmark prior (no state)
+            index.append((), (int(rng.integers(0, 400)),))
+        elif kind == 7:  # odometry
+            index.append((s, s + 1), ())
+        elif kind == 8:  # a factor on two landmarks and three states (rare kinds)
+            index.append((s, s + 1, s + 2), (int(rng.integers(0, 400)), int(rng.integers(0, 400))))
+        else:
+            index.append((s,), ())
+    for first in (0, 40, 90, 200):
+        plan = plan_window(index, first)
+        factors, kept, boundary = _plan_reference(index, first)
+        assert plan.factors == factors and plan.landmarks == kept and plan.boundary == boundary
+        for steps, min_obs in ((1, 2), (2, 2), (3, 1), (4, 3)):
+            assert split_window(index, plan, 119, steps, min_obs) == _split_reference(index, plan, 119, steps,
+                                                                                       min_obs)

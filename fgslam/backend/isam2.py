@@ -949,17 +949,19 @@ class Isam2Fusion:
         for s in self.states[lo:bisect.bisect_left(self.states, first, key=lambda st: st.index)]:
             if self._estimate.exists(X(s.index)):
                 self._frozen_poses[s.index] = self._estimate.atPose3(X(s.index)).matrix()
-        for j in list(self._landmarks_in_graph):
-            if j not in landmarks:
-                if self._estimate.exists(L(j)):
-                    self._frozen_landmarks[j] = self._estimate.atPoint3(L(j))
-                self._landmarks_in_graph.discard(j)
-        for j in list(self._landmark_obs):
-            obs = [o for o in self._landmark_obs[j] if o[0] >= first]
+        estimate = self._estimate
+        dropped = [j for j in self._landmarks_in_graph if j not in landmarks]
+        for j in dropped:
+            if estimate.exists(L(j)):
+                self._frozen_landmarks[j] = estimate.atPoint3(L(j))
+        self._landmarks_in_graph.difference_update(dropped)
+        pending = self._landmark_obs
+        for j in [j for j, obs in pending.items() if obs[0][0] < first]:  # (views in state order)
+            obs = [o for o in pending[j] if o[0] >= first]
             if obs:
-                self._landmark_obs[j] = obs
+                pending[j] = obs
             else:
-                del self._landmark_obs[j]
+                del pending[j]
         self.isam = isam
         self._estimate = isam.calculateEstimate()
         self._all_factors = graph

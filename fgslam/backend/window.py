@@ -50,6 +50,9 @@ class FactorIndex:
         self.landmarks: list[tuple[int, ...]] = []
         # the states of the (rare) factors on more than two states, by factor index
         self.many_states: dict[int, tuple[int, ...]] = {}
+        # the first landmark of each factor (-1: none), for numpy; the (rare) factors on more than one, by index
+        self.landmark1: list[int] = []
+        self.many_landmarks: dict[int, tuple[int, ...]] = {}
         if graph is not None:
             self.sync(graph)
 
@@ -65,6 +68,7 @@ class FactorIndex:
         if graph is not self._graph:
             self._graph = graph
             self.min_state, self.max_state, self.landmarks, self.many_states = [], [], [], {}
+            self.landmark1, self.many_landmarks = [], {}
         for i in range(len(self.min_state), graph.size()):
             f = graph.at(i)
             states: list[int] = []
@@ -76,11 +80,15 @@ class FactorIndex:
 
     def append(self, states: Sequence[int], landmarks: Sequence[int]) -> None:
         """The entry of the graph's next factor: its state indices and landmark ids."""
+        i = len(self.min_state)
         if len(states) > 2:
-            self.many_states[len(self.min_state)] = tuple(states)
+            self.many_states[i] = tuple(states)
+        if len(landmarks) > 1:
+            self.many_landmarks[i] = tuple(landmarks)
         self.min_state.append(min(states) if states else -1)
         self.max_state.append(max(states) if states else -1)
         self.landmarks.append(tuple(landmarks))
+        self.landmark1.append(landmarks[0] if landmarks else -1)
 
     def extend(self, graph: gtsam.NonlinearFactorGraph, parts: Sequence[tuple[Sequence[int], Sequence[int]]]
                ) -> None:
@@ -109,15 +117,21 @@ class WindowPlan:
 
 def plan_window(index: FactorIndex, first: int) -> WindowPlan:
     """Factors whose states are all >= ``first`` and whose landmarks are all kept; a landmark is kept when a
-    factor with only kept states observes it."""
-    kept: set[int] = set()
-    seen_old: set[int] = set()
-    for lo, lms in zip(index.min_state, index.landmarks, strict=True):
-        if lms and lo >= 0:
-            (kept if lo >= first else seen_old).update(lms)
-    factors = [i for i, (lo, lms) in enumerate(zip(index.min_state, index.landmarks, strict=True))
-               if (lo >= first or (lo < 0 and lms)) and all(j in kept for j in lms)]
-    return WindowPlan(first, factors, kept, seen_old & kept)
+    factor with only kept states observes it. (numpy over the index: ~1 ms for 12 000 factors, against ~9 ms
+    factor by factor)"""
+    lo = np.asarray(index.min_state, dtype=np.int64)
+    lm = np.asarray(index.landmark1, dtype=np.int64)
+    has = lm >= 0
+    kept = set(np.unique(lm[has & (lo >= first)]).tolist())
+    seen_old = set(np.unique(lm[has & (lo >= 0) & (lo < first)]).tolist())
+    for i, lms in index.many_landmarks.items():
+        if lo[i] >= 0:
+            (kept if lo[i] >= first else seen_old).update(lms)
+    kept_ids = np.fromiter(kept, dtype=np.int64, count=len(kept))
+    sel = ((lo >= first) | ((lo < 0) & has)) & (~has | np.isin(lm, kept_ids))
+    for i, lms in index.many_landmarks.items():
+        sel[i] = (lo[i] >= first or lo[i] < 0) and all(j in kept for j in lms)
+    return WindowPlan(first, np.flatnonzero(sel).tolist(), kept, seen_old & kept)
 
 
 def insert_state(dst: gtsam.Values, src: gtsam.Values, index: int) -> None:
@@ -146,30 +160,43 @@ def split_window(index: FactorIndex, plan: WindowPlan, newest: int, steps: int, 
 
     A state's chunk follows its index; a landmark enters with the chunk of its ``min_observations``-th view
     (a boundary landmark, which has a prior, with its first); a factor goes with the latest chunk among its
-    keys, so no chunk holds a factor on a variable that has not entered yet.
+    keys, so no chunk holds a factor on a variable that has not entered yet. (numpy: ~2 ms for 8 000 factors)
     """
     span = max(newest - plan.first + 1, 1)
+    F = np.asarray(plan.factors, dtype=np.int64)
+    hi = np.asarray(index.max_state, dtype=np.int64)[F]
+    lm = np.asarray(index.landmark1, dtype=np.int64)[F]
+    sc = np.where(hi >= 0, np.minimum(np.maximum(hi - plan.first, 0) * steps // span, steps - 1), 0)
+    # the factors on more than one landmark (rare): their position in F and their landmarks
+    multi = [(int(np.searchsorted(F, i)), lms) for i, lms in index.many_landmarks.items()
+             if np.searchsorted(F, i) < len(F) and F[np.searchsorted(F, i)] == i]
+    # each landmark's views: the chunk of every factor with a state that observes it
+    view = (lm >= 0) & (hi >= 0)
+    vj, vc = [lm[view]], [sc[view]]
+    for k, lms in multi:
+        if hi[k] >= 0:
+            vj.append(np.asarray(lms[1:], dtype=np.int64))
+            vc.append(np.full(len(lms) - 1, sc[k]))
+    vj_all, vc_all = np.concatenate(vj), np.concatenate(vc)
+    order = np.lexsort((vc_all, vj_all))
+    vj_all, vc_all = vj_all[order], vc_all[order]
+    ids, start, count = np.unique(vj_all, return_index=True, return_counts=True)
+    boundary = np.isin(ids, np.fromiter(plan.boundary, dtype=np.int64, count=len(plan.boundary)))
+    lm_chunk = vc_all[start + np.where(boundary, 0, np.minimum(min_observations, count) - 1)]
 
-    def state_chunk(i: int) -> int:
-        return min(max(i - plan.first, 0) * steps // span, steps - 1)
+    def chunk_of(j: np.ndarray) -> np.ndarray:
+        """The entry chunk of landmarks ``j`` (``steps - 1`` for one without a view)."""
+        if len(ids) == 0:
+            return np.full(len(j), steps - 1)
+        pos = np.minimum(np.searchsorted(ids, j), len(ids) - 1)
+        return np.where(ids[pos] == j, lm_chunk[pos], steps - 1)
 
-    views: dict[int, list[int]] = {}
-    for i in plan.factors:
-        if index.landmarks[i] and index.max_state[i] >= 0:
-            c = state_chunk(index.max_state[i])
-            for j in index.landmarks[i]:
-                views.setdefault(j, []).append(c)
-    lm_chunk: dict[int, int] = {}
-    for j, cs in views.items():
-        cs.sort()
-        lm_chunk[j] = cs[0] if j in plan.boundary else cs[min(min_observations, len(cs)) - 1]
-    chunks: list[list[int]] = [[] for _ in range(steps)]
-    for i in plan.factors:
-        c = state_chunk(index.max_state[i]) if index.max_state[i] >= 0 else 0
-        for j in index.landmarks[i]:
-            c = max(c, lm_chunk.get(j, steps - 1))
-        chunks[c].append(i)
-    return chunks
+    c = sc.copy()
+    has = lm >= 0
+    c[has] = np.maximum(c[has], chunk_of(lm[has]))
+    for k, lms in multi:
+        c[k] = max(int(c[k]), int(chunk_of(np.asarray(lms, dtype=np.int64)).max()))
+    return [F[c == s].tolist() for s in range(steps)]
 
 
 @dataclass
@@ -226,22 +253,28 @@ class WindowCatchUp:
             for prior in self.state_priors:
                 graph.add(prior)
                 parts.append(((self.plan.first,), ()))
-        source, states_in, landmarks_in = self.source, self.states_in, self.landmarks_in
+        # (the loop body is the catch-up's Python cost, ~3 us a factor: names are bound locally)
+        states_in, landmarks_in, point_priors, src_values = self.states_in, self.landmarks_in, self.point_priors, \
+            self.values
+        add, at, keep = graph.add, self.source.at, parts.append
+        lo_of, hi_of, lms_of, many = index.min_state, index.max_state, index.landmarks, index.many_states
         for i in self.chunks[c]:
-            graph.add(source.at(i))
-            states, lms = index.states(i), index.landmarks[i]
-            parts.append((states, lms))
+            add(at(i))
+            lo, hi, lms = lo_of[i], hi_of[i], lms_of[i]
+            states = many.get(i) or (() if lo < 0 else (lo,) if lo == hi else (lo, hi))
+            keep((states, lms))
             for s in states:
                 if s not in states_in:
                     states_in.add(s)
-                    insert_state(values, self.values, s)
+                    insert_state(values, src_values, s)
             for j in lms:
                 if j not in landmarks_in:
                     landmarks_in.add(j)
-                    values.insert(L(j), self.values.atPoint3(L(j)))
-                    if j in self.point_priors:
-                        graph.add(self.point_priors[j])
-                        parts.append(((), (j,)))
+                    values.insert(L(j), src_values.atPoint3(L(j)))
+                    prior = point_priors.get(j)
+                    if prior is not None:
+                        add(prior)
+                        keep(((), (j,)))
         return graph, values
 
     def _replay(self, current: gtsam.Values, parts: list[tuple[tuple[int, ...], tuple[int, ...]]]
