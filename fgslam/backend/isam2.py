@@ -138,6 +138,7 @@ class Isam2Fusion:
         self.rebases = 0
         self._factor_index = FactorIndex()
         self._index_factors = cfg.window_s > 0
+        self._retired_isam: gtsam.ISAM2 | None = None
         self._catch_up: WindowCatchUp | None = None
         if cfg.window_s > 0:
             self.name = "fixed-lag"
@@ -835,6 +836,10 @@ class Isam2Fusion:
         The update of the keyframe that does the work pays for it in ``update_ms``."""
         cfg = self.config
         t0 = time.perf_counter()
+        if self._retired_isam is not None:
+            self._retired_isam = None  # the window's previous iSAM2, freed one keyframe after the hand-over
+            self.update_ms[-1] += 1e3 * (time.perf_counter() - t0)
+            t0 = time.perf_counter()
         if self._catch_up is not None:
             self._catch_up_step()
         elif st.index - self._last_rebase_index >= cfg.window_rebase_every:
@@ -962,6 +967,9 @@ class Isam2Fusion:
                 pending[j] = obs
             else:
                 del pending[j]
+        # the old iSAM2 is freed at the next keyframe, not here: its destructor (~8 ms for a 10 s window of
+        # 200 observations a keyframe) would add to this keyframe's update, already the window's heaviest
+        self._retired_isam = self.isam
         self.isam = isam
         self._estimate = isam.calculateEstimate()
         self._all_factors = graph
