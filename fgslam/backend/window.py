@@ -168,8 +168,8 @@ def split_window(index: FactorIndex, plan: WindowPlan, newest: int, steps: int, 
     lm = np.asarray(index.landmark1, dtype=np.int64)[F]
     sc = np.where(hi >= 0, np.minimum(np.maximum(hi - plan.first, 0) * steps // span, steps - 1), 0)
     # the factors on more than one landmark (rare): their position in F and their landmarks
-    multi = [(int(np.searchsorted(F, i)), lms) for i, lms in index.many_landmarks.items()
-             if np.searchsorted(F, i) < len(F) and F[np.searchsorted(F, i)] == i]
+    position = {i: k for k, i in enumerate(plan.factors)} if index.many_landmarks else {}
+    multi = [(position[i], lms) for i, lms in index.many_landmarks.items() if i in position]
     # each landmark's views: the chunk of every factor with a state that observes it
     view = (lm >= 0) & (hi >= 0)
     vj, vc = [lm[view]], [sc[view]]
@@ -256,12 +256,10 @@ class WindowCatchUp:
         # (the loop body is the catch-up's Python cost, ~3 us a factor: names are bound locally)
         states_in, landmarks_in, point_priors, src_values = self.states_in, self.landmarks_in, self.point_priors, \
             self.values
-        add, at, keep = graph.add, self.source.at, parts.append
-        lo_of, hi_of, lms_of, many = index.min_state, index.max_state, index.landmarks, index.many_states
+        add, at, keep, states_of, lms_of = graph.add, self.source.at, parts.append, index.states, index.landmarks
         for i in self.chunks[c]:
             add(at(i))
-            lo, hi, lms = lo_of[i], hi_of[i], lms_of[i]
-            states = many.get(i) or (() if lo < 0 else (lo,) if lo == hi else (lo, hi))
+            states, lms = states_of(i), lms_of[i]
             keep((states, lms))
             for s in states:
                 if s not in states_in:
