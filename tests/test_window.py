@@ -77,6 +77,28 @@ def test_factor_index_takes_recorded_parts_and_reads_back_what_does_not_line_up(
     assert index.states(g.size() - 1) == (7, 8) and index.states(0) == (0,)
 
 
+def test_factor_index_take_copies_the_entries_of_chosen_factors():
+    g = _graph()
+    src = FactorIndex(g)
+    src.append((1, 2, 4), ())  # entries 16 and 17: a factor on three states, one on two landmarks
+    src.append((3,), (1, 2))
+    chosen = [17, 7, 1, 16, 4]
+    dst_graph = gtsam.NonlinearFactorGraph()
+    dst = FactorIndex(dst_graph)
+    dst.append((9,), ())
+    dst.take(src, chosen)
+    dst.take(src, [5])
+    expected = FactorIndex()
+    expected.append((9,), ())
+    for i in chosen + [5]:
+        expected.append(src.states(i), src.landmarks[i])
+    assert _entries(dst) == _entries(expected)
+    assert dst.landmark1 == expected.landmark1 and dst.many_landmarks == expected.many_landmarks
+    assert dst.states(4) == (1, 2, 4) and dst.landmarks[1] == (1, 2) and dst.many_landmarks == {1: (1, 2)}
+    dst.take(src, [])
+    assert len(dst) == 1 + len(chosen) + 1
+
+
 def test_plan_keeps_the_window_and_marks_the_boundary():
     g = _graph()
     index = FactorIndex()

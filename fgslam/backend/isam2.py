@@ -1166,7 +1166,7 @@ class Isam2Fusion:
         if self.config.window_s > 0:
             self._factor_index.extend(self._all_factors, parts)  # the parts recorded with the factors
             if self._catch_up is not None:
-                self._catch_up.queue.append((graph, frozenset(int(k) for k in values.keys())))
+                self._catch_up.queue.append((graph, frozenset(int(k) for k in values.keys()), parts))
         self.update_ms.append(1e3 * (time.perf_counter() - t0))
 
     def _max_step(self, keys: list[int]) -> float:

@@ -15,6 +15,7 @@ keyframe pays for one small incremental update instead of one keyframe paying fo
 
 from __future__ import annotations
 
+import operator
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 from typing import Any
@@ -99,6 +100,23 @@ class FactorIndex:
             return
         for states, landmarks in parts:
             self.append(states, landmarks)
+
+    def take(self, src: FactorIndex, factors: Sequence[int]) -> None:
+        """Append the entries of ``src``'s ``factors`` (the next factors of this index's graph are those, in that
+        order): list copies, no Python loop over the factors."""
+        if not factors:
+            return
+        n = len(self.min_state)
+        get = operator.itemgetter(*factors) if len(factors) > 1 else (lambda seq: (seq[factors[0]],))
+        self.min_state.extend(get(src.min_state))
+        self.max_state.extend(get(src.max_state))
+        self.landmarks.extend(get(src.landmarks))
+        self.landmark1.extend(get(src.landmark1))
+        for many, out in ((src.many_states, self.many_states), (src.many_landmarks, self.many_landmarks)):
+            if many:
+                for k, i in enumerate(factors):
+                    if i in many:
+                        out[n + k] = many[i]
 
     def __len__(self) -> int:
         return len(self.min_state)
@@ -218,7 +236,9 @@ class WindowCatchUp:
     point_model: Any
     isam: gtsam.ISAM2
     graph: gtsam.NonlinearFactorGraph = field(default_factory=gtsam.NonlinearFactorGraph)
-    queue: list[tuple[gtsam.NonlinearFactorGraph, frozenset[int]]] = field(default_factory=list)
+    # (graph, keys of its new values, (states, landmarks) of each factor) of each update since the plan
+    queue: list[tuple[gtsam.NonlinearFactorGraph, frozenset[int], list[tuple[tuple[int, ...], tuple[int, ...]]]]] = \
+        field(default_factory=list)
     step: int = 0
     states_in: set[int] = field(default_factory=set)
     landmarks_in: set[int] = field(default_factory=set)
@@ -235,77 +255,100 @@ class WindowCatchUp:
     def advance(self, index: FactorIndex, current: gtsam.Values) -> None:
         """One chunk into the new iSAM2 (the last step replays the queue); raises RuntimeError from GTSAM.
         ``index`` is the planned graph's (its keys, without a call into GTSAM per factor)."""
-        parts: list[tuple[tuple[int, ...], tuple[int, ...]]] = []
         if self.step < len(self.chunks):
-            graph, values = self._chunk(index, self.step, parts)
+            graph, values = self._chunk(index, self.step)
+            self.step += 1
+            self.isam.update(graph, values)
         else:
-            graph, values = self._replay(current, parts)
-        self.step += 1
-        self.isam.update(graph, values)
-        self.graph.push_back(graph)
-        self.index.extend(self.graph, parts)
+            graph, values, parts = self._replay(current)
+            self.step += 1
+            # the newest states last in the elimination order (below the landmarks they see), as the incremental
+            # smoother has them: the next updates then re-eliminate the top of the tree only (measured: 301 -> 236
+            # variables re-eliminated by the replay itself)
+            newest = gtsam.KeyGroupMap()
+            for s in sorted({st for states, _ in parts for st in states})[-5:]:
+                newest.insert2(X(s), 1)
+                if values.exists(A(s)):
+                    newest.insert2(A(s), 1)
+            self.isam.update(graph, values, constrainedKeys=newest if newest.size() else None)
+            self.graph.push_back(graph)
+            self.index.extend(self.graph, parts)
 
-    def _chunk(self, index: FactorIndex, c: int, parts: list[tuple[tuple[int, ...], tuple[int, ...]]]
-               ) -> tuple[gtsam.NonlinearFactorGraph, gtsam.Values]:
+    def _chunk(self, index: FactorIndex, c: int) -> tuple[gtsam.NonlinearFactorGraph, gtsam.Values]:
+        """Chunk ``c``'s factors (the boundary priors first in chunk 0, the priors of its boundary landmarks last)
+        and its new variables at the planned estimate; appended to the new graph and its index. Sets and numpy over
+        the index's entries: only adding the factors loops in Python (~1 us a factor)."""
         graph = gtsam.NonlinearFactorGraph()
-        values = gtsam.Values()
         if c == 0:
             for prior in self.state_priors:
                 graph.add(prior)
-                parts.append(((self.plan.first,), ()))
-        # (the loop body is the catch-up's Python cost, ~3 us a factor: names are bound locally)
-        states_in, landmarks_in, point_priors, src_values = self.states_in, self.landmarks_in, self.point_priors, \
-            self.values
-        add, at, keep, states_of, lms_of = graph.add, self.source.at, parts.append, index.states, index.landmarks
-        for i in self.chunks[c]:
+                self.index.append((self.plan.first,), ())
+        chunk = self.chunks[c]
+        add, at = graph.add, self.source.at
+        for i in chunk:
             add(at(i))
-            states, lms = states_of(i), lms_of[i]
-            keep((states, lms))
-            for s in states:
-                if s not in states_in:
-                    states_in.add(s)
-                    insert_state(values, src_values, s)
-            for j in lms:
-                if j not in landmarks_in:
-                    landmarks_in.add(j)
-                    values.insert(L(j), src_values.atPoint3(L(j)))
-                    prior = point_priors.get(j)
-                    if prior is not None:
-                        add(prior)
-                        keep(((), (j,)))
+        self.index.take(index, chunk)
+        F = np.asarray(chunk, dtype=np.int64)
+        states = set(np.asarray(index.min_state, dtype=np.int64)[F].tolist())
+        states.update(np.asarray(index.max_state, dtype=np.int64)[F].tolist())
+        lms = set(np.asarray(index.landmark1, dtype=np.int64)[F].tolist())
+        for many, out in ((index.many_states, states), (index.many_landmarks, lms)):
+            for i in set(many).intersection(chunk):
+                out.update(many[i])
+        states.discard(-1)
+        lms.discard(-1)
+        new_states = sorted(states - self.states_in)
+        new_lms = sorted(lms - self.landmarks_in)
+        self.states_in.update(new_states)
+        self.landmarks_in.update(new_lms)
+        src = self.values
+        keys = [L(j) for j in new_lms]
+        for s in new_states:
+            keys.extend(k for k in (X(s), A(s)) if src.exists(k))
+        values = src.extract(keys)
+        for j in new_lms:
+            prior = self.point_priors.get(j)
+            if prior is not None:
+                graph.add(prior)
+                self.index.append((), (j,))
+        self.graph.push_back(graph)
+        if len(self.index) != self.graph.size():  # (cannot happen: both grow by the same factors)
+            self.index.sync(self.graph)
         return graph, values
 
-    def _replay(self, current: gtsam.Values, parts: list[tuple[tuple[int, ...], tuple[int, ...]]]
-                ) -> tuple[gtsam.NonlinearFactorGraph, gtsam.Values]:
+    def _replay(self, current: gtsam.Values) -> tuple[gtsam.NonlinearFactorGraph, gtsam.Values,
+                                                      list[tuple[tuple[int, ...], tuple[int, ...]]]]:
+        """The updates queued since the plan (with the keys recorded with their factors), less the factors on
+        states that left the window."""
         graph = gtsam.NonlinearFactorGraph()
         values = gtsam.Values()
+        parts: list[tuple[tuple[int, ...], tuple[int, ...]]] = []
         first = self.plan.first
-        for queued, new_keys in self.queue:
-            facs = [queued.at(i) for i in range(queued.size())]
-            keys = [[key_parts(int(k)) for k in f.keys()] for f in facs]
-            old = {idx for ks in keys if any(c != _LANDMARK_CHR and idx < first for c, idx in ks)
-                   for c, idx in ks if c == _LANDMARK_CHR}
-            for f, ks in zip(facs, keys, strict=True):
-                if any(c != _LANDMARK_CHR and idx < first for c, idx in ks):
+        for queued, new_keys, queued_parts in self.queue:
+            if len(queued_parts) != queued.size():  # (not recorded with the factors: read back from the graph)
+                read = FactorIndex(queued)
+                queued_parts = [(read.states(i), read.landmarks[i]) for i in range(len(read))]
+            old = {j for states, lms in queued_parts if any(s < first for s in states) for j in lms}
+            for i, (states, lms) in enumerate(queued_parts):
+                if any(s < first for s in states):
                     continue  # on a state that left the window
-                for c, idx in ks:
-                    if c == _LANDMARK_CHR:
-                        if idx in self.landmarks_in:
-                            continue
-                        self.landmarks_in.add(idx)
-                        p = current.atPoint3(L(idx))
-                        values.insert(L(idx), p)
-                        if idx in old or int(L(idx)) not in new_keys:
-                            graph.add(gtsam.PriorFactorPoint3(L(idx), p, self.point_model))
-                            parts.append(((), (idx,)))
-                    elif idx not in self.states_in and current.exists(X(idx)):
-                        self.states_in.add(idx)
-                        insert_state(values, current, idx)
-                graph.add(f)
-                parts.append((tuple(idx for c, idx in ks if c != _LANDMARK_CHR),
-                              tuple(idx for c, idx in ks if c == _LANDMARK_CHR)))
+                for j in lms:
+                    if j in self.landmarks_in:
+                        continue
+                    self.landmarks_in.add(j)
+                    p = current.atPoint3(L(j))
+                    values.insert(L(j), p)
+                    if j in old or int(L(j)) not in new_keys:
+                        graph.add(gtsam.PriorFactorPoint3(L(j), p, self.point_model))
+                        parts.append(((), (j,)))
+                for s in states:
+                    if s not in self.states_in and current.exists(X(s)):
+                        self.states_in.add(s)
+                        insert_state(values, current, s)
+                graph.add(queued.at(i))
+                parts.append((states, lms))
         self.queue.clear()
-        return graph, values
+        return graph, values, parts
 
 
 def pose_boundary_model(sigma_rad: float, sigma_m: float) -> Any:
