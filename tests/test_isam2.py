@@ -8,7 +8,7 @@ import gtsam
 import numpy as np
 import pytest
 
-from fgslam.backend.config import Isam2Config
+from fgslam.backend.config import Isam2Config, NavdataNoiseConfig
 from fgslam.backend.estimator import run_estimator
 from fgslam.backend.isam2 import Isam2Fusion, _culprit_landmark
 from fgslam.errors import FgslamError
@@ -405,3 +405,31 @@ def test_blended_reanchoring_spreads_the_steps_of_the_output_and_converges_to_th
     # the graph is the same (no camera: the output is never fed back), so the output ends where it would have
     assert blended[-1, 2] == pytest.approx(at_once[-1, 2], abs=1e-3)
     assert at_once[-1, 2] == pytest.approx(1.06, abs=0.005)
+
+
+def _take_off_heights(config: Isam2Config) -> tuple[np.ndarray, np.ndarray]:
+    """A take-off as the AR.Drone logs it: vz reported as 0 throughout, the sonar below its range (0) until 0.3 m,
+    then the climb at 1 m/s to 0.8 m; a state every 0.1 s, no camera. (time s, estimated - true height m)."""
+    fu = Isam2Fusion(None, None, config)
+    ts, err = [], []
+    for k in range(800):
+        t = k * 5_000_000
+        z = min(0.8, max(0.0, (k - 200) * 0.005))
+        out = fu.process(_nav(t, vx=0.0, alt=z if z >= 0.3 else 0.0))
+        fu.process(Measurement(t + 1, Sensor.ALTITUDE, SonarAltitude(z if z >= 0.3 else 0.0)))
+        if out is not None:
+            ts.append(t / 1e9)
+            err.append(out.T_world_body[2, 3] - z)
+    return np.array(ts), np.array(err)
+
+
+def test_a_take_off_with_unreported_vz_follows_the_sonar_once_it_reads():
+    """vz = 0 is no measurement: the odometry must not hold the height against the sonar (the TU Delft take-off)."""
+    t, err = _take_off_heights(Isam2Config(sensor_state_interval_s=0.1))
+    climb = (t > 1.45) & (t < 1.8)  # the sonar reads from 1.3 s (0.3 m) on; the drone reaches 0.8 m at 1.8 s
+    assert np.abs(err[climb]).max() < 0.05
+    assert np.abs(err[t > 2.2]).max() < 0.01
+    # trusted as a measured 0 (only the sonar's slope replacing it), the odometry held the estimate 30 cm back
+    _, held = _take_off_heights(Isam2Config(sensor_state_interval_s=0.1,
+                                            navdata=NavdataNoiseConfig(vz_unreported_sigma_mps=0.0)))
+    assert np.abs(held[climb]).max() > 0.25

@@ -28,6 +28,10 @@ class NavdataNoiseConfig:
     # max_yaw_rate_radps * dt) is taken as such a step and removed (0 = keep the yaw as reported)
     yaw_step_rad: float = 0.2
     max_yaw_rate_radps: float = 7.0
+    # a navdata vz of exactly 0 is no measurement (ardrone_autonomy's AR.Drone logs report none): the odometry's
+    # vertical sigma grows by this much per second of such samples, so the sonar (and vision) decide the height
+    # instead of the odometry holding it (the TU Delft take-off: 0 -> 0.85 m in 1 s against vz = 0); 0 = trust it
+    vz_unreported_sigma_mps: float = 0.5
 
 
 @dataclass(frozen=True)

@@ -82,6 +82,8 @@ class _NavSample:
     v: np.ndarray
     rpy: np.ndarray
     altitude_m: float
+    # False: the navdata reported no vertical velocity (vz exactly 0, none from the sonar either)
+    vz_known: bool = True
 
 
 class Isam2Fusion:
@@ -369,13 +371,14 @@ class Isam2Fusion:
             if vz_world is not None:
                 R = rot_from_euler(*rpy)
                 v[2] = (vz_world - R[2, 0] * v[0] - R[2, 1] * v[1]) / max(R[2, 2], 0.5)
-        s = _NavSample(int(m.t_ns), v, rpy, float(d.altitude_m))
+        s = _NavSample(int(m.t_ns), v, rpy, float(d.altitude_m),
+                       vz_known=v[2] != 0.0 or self.config.navdata.vz_unreported_sigma_mps <= 0)
         self._nav.append(s)
         if not self.states:
             self._initialise(s)
         else:
             if self._pred.started and s.t_ns > self._pred.t_last_ns:
-                self._pred.add(s.t_ns, *s.v, *s.rpy)
+                self._pred.add(s.t_ns, *s.v, *s.rpy, vz_known=s.vz_known)
             while self._waiting_keyframes and self._waiting_keyframes[0].t_ns <= s.t_ns:
                 self._keyframe(self._waiting_keyframes.popleft())
             if self._attitude_due and not self._att:  # no attitude stream: the navdata angles are the AHRS
@@ -675,7 +678,7 @@ class Isam2Fusion:
             if s.t_ns > t_to:
                 break
             if s.t_ns > t_from:
-                integ.add(s.t_ns, *s.v, *s.rpy)
+                integ.add(s.t_ns, *s.v, *s.rpy, vz_known=s.vz_known)
         integ.extend_to(t_to)
         return integ
 

@@ -36,6 +36,7 @@ class NavdataIntegrator:
         self._t0_ns: int | None = None
         self._t_last_ns: int | None = None
         self._v_last = np.zeros(3)
+        self._vz_unknown_s = 0.0
         self.samples = 0
 
     def reset(self, t_ns: int, roll_rad: float, pitch_rad: float, yaw_rad: float,
@@ -50,6 +51,7 @@ class NavdataIntegrator:
         self._R_last = self._R_i
         self._p = np.zeros(3)
         self._t0_ns = self._t_last_ns = int(t_ns)
+        self._vz_unknown_s = 0.0
         self.samples = 0
 
     @property
@@ -68,8 +70,9 @@ class NavdataIntegrator:
         return (self._t_last_ns - self._t0_ns) / 1e9
 
     def add(self, t_ns: int, vx_mps: float, vy_mps: float, vz_mps: float, roll_rad: float, pitch_rad: float,
-            yaw_rad: float) -> None:
-        """Add one navdata sample (zero-order hold of its velocity back to the previous sample)."""
+            yaw_rad: float, vz_known: bool = True) -> None:
+        """Add one navdata sample (zero-order hold of its velocity back to the previous sample). ``vz_known``
+        False: the sample reports no vertical velocity (``vz_mps`` is a placeholder), see :meth:`sigmas`."""
         if self._t_last_ns is None:
             raise RuntimeError("NavdataIntegrator.add before reset")
         t_ns = int(t_ns)
@@ -82,6 +85,8 @@ class NavdataIntegrator:
         v = np.array([vx_mps, vy_mps, vz_mps])
         self._p += R_ik @ (v - self._bias) * dt
         self._p_raw += R_ik @ v * dt
+        if not vz_known:
+            self._vz_unknown_s += dt
         self._R_last = R_k
         self._t_last_ns = t_ns
         self.samples += 1
@@ -101,11 +106,14 @@ class NavdataIntegrator:
         return gtsam.Pose3(gtsam.Rot3(self._R_i.T @ self._R_last), self._p.copy())
 
     def sigmas(self) -> np.ndarray:
-        """Pose3 sigmas ``[rot, trans]`` of :meth:`delta`."""
+        """Pose3 sigmas ``[rot, trans]`` of :meth:`delta`; the vertical one also grows by
+        ``vz_unreported_sigma_mps`` per second of samples without a vz."""
         n = self.noise
         T = max(self.duration_s, 1e-3)
         bias = np.array([n.vel_bias_x_mps, n.vel_bias_y_mps, n.vel_bias_z_mps])
         trans = np.sqrt(n.vel_noise_density_m2ps * T + (bias * T) ** 2)
+        if self._vz_unknown_s > 0.0:
+            trans[2] = math.hypot(trans[2], n.vz_unreported_sigma_mps * self._vz_unknown_s)
         trans = np.maximum(trans, n.min_sigma_m)
         rot = np.array([n.tilt_sigma_rad, n.tilt_sigma_rad, max(n.yaw_rate_sigma_radps * T, n.min_sigma_rad)])
         return pose_sigmas(np.maximum(rot, n.min_sigma_rad), trans)
