@@ -243,6 +243,31 @@ def test_convert_and_dataset_info_cli(datasets_dir: Path, tmp_path: Path) -> Non
     assert res.exit_code == 1 and "no 'topicsOut' struct" in res.output
 
 
+def test_replay_and_compare_read_a_recording_directly(datasets_dir: Path, tmp_path: Path) -> None:
+    """``fgslam replay/compare PATH --format F`` on a recording: converted on the fly (a temporary log), the
+    recording named in the metrics; the TU Delft driver odometry (reference.tum) is compare's extra row."""
+    runner = CliRunner()
+    mat = datasets_dir / TUD
+    res = runner.invoke(app, ["compare", str(mat), "-m", "navdata", "--no-plots", "--json", "--out",
+                              str(tmp_path / "cmp")])
+    assert res.exit_code == 0, res.output
+    doc = json.loads((tmp_path / "cmp" / "compare.json").read_text())
+    assert doc["log"] == str(mat) and set(doc["methods"]) == {"navdata", "reference"}
+    ref = doc["methods"]["reference"]
+    assert ref["poses_compared"] > 1000 and ref["ate_rmse_se3_m"] < 0.5  # its own odometry, yaw step kept
+    assert (tmp_path / "cmp" / "reference" / "trajectory.tum").is_file()
+    res = runner.invoke(app, ["replay", str(mat), "--format", "tud", "-m", "navdata", "-q", "--out",
+                              str(tmp_path / "run")])
+    assert res.exit_code == 0, res.output
+    metrics = json.loads((tmp_path / "run" / "metrics.json").read_text())
+    assert metrics["log"] == str(mat) and metrics["ate_rmse_m"] < 0.5
+    # a reader that cannot read it, a path that is nothing: one line each, exit 1
+    res = runner.invoke(app, ["replay", str(mat), "--format", "kitti", "-q", "--out", str(tmp_path / "bad")])
+    assert res.exit_code == 1 and len(res.output.strip().splitlines()) == 1, res.output
+    res = runner.invoke(app, ["compare", str(tmp_path / "nothing"), "--out", str(tmp_path / "bad2")])
+    assert res.exit_code == 1 and "nothing" in res.output
+
+
 def test_simulate_augment_keeps_real_streams(tmp_path: Path) -> None:
     src = tmp_path / "real"
     meta = LogMeta(streams=(Sensor.NAVDATA, Sensor.GROUND_TRUTH), source="unit real flight")

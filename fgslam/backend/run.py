@@ -168,11 +168,13 @@ METHODS: dict[str, Callable[[LogReader, Config], MethodOutput]] = {
 
 
 def replay(log: str | Path, method: str, out: str | Path, config: Config | None = None,
-           overwrite: bool = True, observer: Any = None, prior_map: str | Path | None = None) -> RunResult:
+           overwrite: bool = True, observer: Any = None, prior_map: str | Path | None = None,
+           source: str | Path | None = None) -> RunResult:
     """Run ``method`` on the log at ``log`` and write the RUN folder ``out``; returns what was written.
 
     ``observer(m, estimator, pose)`` sees every measurement of the isam2 / fixed-lag methods (the rerun view).
-    ``prior_map``: a map folder (``RUN/map``) to relocalise in first (isam2 and fixed-lag only)."""
+    ``prior_map``: a map folder (``RUN/map``) to relocalise in first (isam2 and fixed-lag only). ``source``: the
+    recording the log was converted from, named in ``metrics.json`` instead of the log."""
     if method not in METHODS:
         raise FgslamError(f"unknown method {method!r} (known: {', '.join(sorted(METHODS))})")
     map_data = None
@@ -195,7 +197,8 @@ def replay(log: str | Path, method: str, out: str | Path, config: Config | None 
     else:
         result = METHODS[method](reader, config)
     wall_s = time.perf_counter() - t0
-    metrics: dict[str, Any] = {"log": str(Path(log)), "method": method, "wall_s": wall_s, **result.stats}
+    metrics: dict[str, Any] = {"log": str(Path(source if source is not None else log)), "method": method,
+                               "wall_s": wall_s, **result.stats}
     gt = reader.ground_truth()
     if gt is not None and len(result.trajectory) > 0:
         from fgslam.eval.metrics import trajectory_metrics

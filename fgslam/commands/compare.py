@@ -18,7 +18,9 @@ def register(app: typer.Typer) -> None:
     @app.command()
     @known_errors
     def compare(
-        log: Annotated[Path, typer.Argument(help="A log folder (fgslam simulate output or a recording).")],
+        log: Annotated[Path, typer.Argument(help="A log folder (fgslam simulate output or a recording), or any "
+                                                 "recording convert reads (EuRoC, TUM, KITTI, bag, .ulg, .tlog, "
+                                                 ".mat).")],
         out: Annotated[Path, typer.Option("--out", "-o", help="Folder to write (one sub-folder per method).")],
         method: Annotated[
             list[str] | None,
@@ -28,6 +30,9 @@ def register(app: typer.Typer) -> None:
         config: Annotated[
             Path | None, typer.Option("--config", "-c", help="YAML config (see 'fgslam config dump').")
         ] = None,
+        fmt: Annotated[str | None, typer.Option("--format", "-f", help="Reader of a recording that is not a log "
+                                                                       "(see convert); guessed by default.")] = None,
+        lenient: Annotated[bool, typer.Option("--lenient", help="Skip unreadable parts of a recording.")] = False,
         plots: Annotated[bool, typer.Option("--plots/--no-plots", help="Draw the PNG plots.")] = True,
         as_json: Annotated[bool, typer.Option("--json", help="Print compare.json instead of a table.")] = False,
         rerun: Annotated[RerunMode | None, typer.Option(
@@ -46,6 +51,11 @@ def register(app: typer.Typer) -> None:
           fgslam compare runs/bf -m isam2 -m replace -m ekf --out runs/bf-compare --json
 
           fgslam compare runs/bf --out runs/bf-compare --rerun save
+
+          fgslam compare ../shared/datasets/ardrone2_tud_optitrack/getExpData10_29_25.mat --out runs/tud-compare
+
+        A log with a reference.tum (the recording's own estimate, such as the AR.Drone driver's
+        /ardrone/odometry, kept by convert) gets it as an extra row, "reference".
         """
         from rich.console import Console
         from rich.table import Table
@@ -56,9 +66,11 @@ def register(app: typer.Typer) -> None:
 
         console = Console(stderr=True, quiet=as_json)
         cfg = load_config(config)
-        with console.status("comparing") as status:
-            res = run_compare(log, method or list(DEFAULT_METHODS), out, cfg, plots=plots,
-                              progress=lambda msg: status.update(f"running {msg}"))
+        from fgslam.io.convert import log_of
+
+        with console.status("comparing") as status, log_of(log, fmt, strict=not lenient) as log_dir:
+            res = run_compare(log_dir, method or list(DEFAULT_METHODS), out, cfg, plots=plots,
+                              progress=lambda msg: status.update(f"running {msg}"), source=log)
         if rerun is not None:
             from fgslam.viz.rerun_view import log_compare, open_view, serve_until_interrupted
 

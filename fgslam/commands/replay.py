@@ -48,9 +48,14 @@ def register(app: typer.Typer) -> None:
     @app.command()
     @known_errors
     def replay(
-        log: Annotated[Path, typer.Argument(help="A log folder (fgslam simulate output or a recording).")],
+        log: Annotated[Path, typer.Argument(help="A log folder (fgslam simulate output or a recording), or any "
+                                                 "recording convert reads (EuRoC, TUM, KITTI, bag, .ulg, .tlog, "
+                                                 ".mat).")],
         out: Annotated[Path, typer.Option("--out", "-o", help="RUN folder to write.")],
         method: Annotated[str, typer.Option("--method", "-m", help="Method: vo, isam2, navdata.")] = "vo",
+        fmt: Annotated[str | None, typer.Option("--format", "-f", help="Reader of a recording that is not a log "
+                                                                       "(see convert); guessed by default.")] = None,
+        lenient: Annotated[bool, typer.Option("--lenient", help="Skip unreadable parts of a recording.")] = False,
         config: Annotated[
             Path | None, typer.Option("--config", "-c", help="YAML config (see 'fgslam config dump').")
         ] = None,
@@ -76,27 +81,31 @@ def register(app: typer.Typer) -> None:
           fgslam replay runs/bf --method isam2 --map runs/ty2-isam2/map --out runs/bf-in-map
 
           fgslam replay runs/ty2 --method isam2 --out runs/ty2-isam2 --rerun save
+
+          fgslam replay ../shared/datasets/ardrone2_tud_optitrack/getExpData10_29_25.mat -m isam2 --out runs/tud
         """
         from fgslam.backend.run import replay as run_replay
         from fgslam.config import load_config
+        from fgslam.io.convert import log_of
 
         cfg = load_config(config)
-        if rerun is None:
-            res = run_replay(log, method, out, cfg, prior_map=prior_map)
-        else:
-            from fgslam.viz.rerun_view import LIVE_METHODS, log_replay, open_view, serve_until_interrupted
+        with log_of(log, fmt, strict=not lenient) as log_dir:
+            if rerun is None:
+                res = run_replay(log_dir, method, out, cfg, prior_map=prior_map, source=log)
+            else:
+                from fgslam.viz.rerun_view import LIVE_METHODS, log_replay, open_view, serve_until_interrupted
 
-            view = open_view(rerun.value, out)
-            try:
-                res = run_replay(log, method, out, cfg, prior_map=prior_map,
-                                 observer=view.observe if method in LIVE_METHODS else None)
-                log_replay(view, log, method, res.trajectory)
-            finally:
-                view.close()
-            res.metrics.update({k: v for k, v in view.stats().items() if v is not None})
-            if not quiet:
-                typer.echo(f"rerun: {view.path or view.url or 'viewer'} ({rerun.value})", err=True)
-            serve_until_interrupted(view, lambda line: typer.echo(line, err=True))
+                view = open_view(rerun.value, out)
+                try:
+                    res = run_replay(log_dir, method, out, cfg, prior_map=prior_map, source=log,
+                                     observer=view.observe if method in LIVE_METHODS else None)
+                    log_replay(view, log_dir, method, res.trajectory)
+                finally:
+                    view.close()
+                res.metrics.update({k: v for k, v in view.stats().items() if v is not None})
+                if not quiet:
+                    typer.echo(f"rerun: {view.path or view.url or 'viewer'} ({rerun.value})", err=True)
+                serve_until_interrupted(view, lambda line: typer.echo(line, err=True))
         if quiet:
             return
         if as_json:

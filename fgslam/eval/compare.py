@@ -5,6 +5,8 @@
 * ``OUT/<method>/trajectory.tum`` and ``OUT/<method>/metrics.json`` (the figures of ``fgslam replay``'s
   ``metrics.json``: the method's stats plus, with ground truth, :func:`~fgslam.eval.metrics.trajectory_metrics`);
 * ``OUT/compare.json`` = ``{"log": ..., "methods": {NAME: metrics}}`` and ``OUT/config.yaml``;
+* ``OUT/reference/``: the log's ``reference.tum`` (the recording's own estimate, kept by ``fgslam convert``)
+  scored the same way, when there is one;
 * the PNG plots of :mod:`fgslam.eval.plots` (top view, x/y/z/yaw over time per method, error over time, ATE bars).
 
 The 2016 visual poses (the ``vo`` method) are computed once and shared by ``vo``, ``replace`` and ``ekf``, so
@@ -27,6 +29,8 @@ from fgslam.errors import FgslamError
 from fgslam.types import Sensor, Trajectory
 
 DEFAULT_METHODS: tuple[str, ...] = ("isam2", "replace", "ekf", "vo", "navdata")
+# the row of a log's reference.tum (the recording's own estimate, e.g. the AR.Drone driver's /ardrone/odometry)
+REFERENCE_METHOD = "reference"
 # methods that consume the shared 2016 visual poses
 VISUAL_METHODS: tuple[str, ...] = ("vo", "replace", "ekf")
 # the columns of the comparison table, in order
@@ -68,15 +72,17 @@ def _check_methods(methods: Sequence[str]) -> list[str]:
 
 def compare(log: str | Path, methods: Sequence[str] = DEFAULT_METHODS, out: str | Path = "compare",
             config: Config | None = None, plots: bool = True,
-            progress: Callable[[str], None] | None = None) -> CompareResult:
-    """Run ``methods`` on the log at ``log``, write ``out`` (see the module doc) and return the result."""
+            progress: Callable[[str], None] | None = None, source: str | Path | None = None) -> CompareResult:
+    """Run ``methods`` on the log at ``log``, write ``out`` (see the module doc) and return the result.
+    ``source``: the recording the log was converted from, named as the log in the metrics."""
     from fgslam.backend.ekf import run_ekf
     from fgslam.backend.replace import run_replace
     from fgslam.backend.run import METHODS, MethodOutput
     from fgslam.eval.metrics import trajectory_metrics
     from fgslam.frontend.vo2016 import run_vo2016
+    from fgslam.io.convert import REFERENCE_FILE
     from fgslam.io.logformat import LogReader
-    from fgslam.io.tum import trajectory_from_poses, write_tum
+    from fgslam.io.tum import read_trajectory, trajectory_from_poses, write_tum
 
     names = _check_methods(methods)
     config = config or Config()
@@ -86,6 +92,7 @@ def compare(log: str | Path, methods: Sequence[str] = DEFAULT_METHODS, out: str 
     reader = LogReader(log)
     gt = reader.ground_truth()
     say = progress or (lambda _msg: None)
+    log_name = str(Path(source if source is not None else log))
 
     # 1. the shared front-end output, once
     vo_run = None
@@ -121,7 +128,7 @@ def compare(log: str | Path, methods: Sequence[str] = DEFAULT_METHODS, out: str 
             res = METHODS[name](reader, config)
         own_s = time.perf_counter() - t0
         shared_s = vo_wall_s if name in VISUAL_METHODS else 0.0
-        m: dict[str, Any] = {"log": str(Path(log)), "method": name, "wall_s": own_s + shared_s, **res.stats}
+        m: dict[str, Any] = {"log": log_name, "method": name, "wall_s": own_s + shared_s, **res.stats}
         if name in VISUAL_METHODS:
             m["fusion_wall_s"] = own_s if name != "vo" else 0.0
             m["frontend_wall_s"] = shared_s
@@ -139,7 +146,22 @@ def compare(log: str | Path, methods: Sequence[str] = DEFAULT_METHODS, out: str 
         metrics[name] = m
         trajectories[name] = res.trajectory
 
-    result = CompareResult(out_dir, str(Path(log)), metrics, trajectories, gt)
+    # the recording's own estimate (an on-board driver's odometry, an autopilot's), when convert kept one
+    ref_path = Path(log) / REFERENCE_FILE
+    if ref_path.is_file():
+        ref = read_trajectory(ref_path)
+        if len(ref) > 0:
+            m = {"log": log_name, "method": REFERENCE_METHOD, "source": reader.meta.source}
+            if gt is not None:
+                m.update(trajectory_metrics(ref, gt))
+            run_dir = out_dir / REFERENCE_METHOD
+            run_dir.mkdir(parents=True, exist_ok=True)
+            write_tum(run_dir / "trajectory.tum", ref)
+            (run_dir / "metrics.json").write_text(json.dumps(m, indent=2) + "\n")
+            metrics[REFERENCE_METHOD] = m
+            trajectories[REFERENCE_METHOD] = ref
+
+    result = CompareResult(out_dir, log_name, metrics, trajectories, gt)
     (out_dir / "compare.json").write_text(json.dumps(result.to_json(), indent=2) + "\n")
     dump_config(config, out_dir / "config.yaml")
 
@@ -171,5 +193,5 @@ def table_rows(metrics: dict[str, dict[str, Any]], columns: Sequence[str] = TABL
     return rows
 
 
-__all__ = ["DEFAULT_METHODS", "TABLE_COLUMNS", "TABLE_HEADERS", "VISUAL_METHODS", "CompareResult", "compare",
-           "table_rows"]
+__all__ = ["DEFAULT_METHODS", "REFERENCE_METHOD", "TABLE_COLUMNS", "TABLE_HEADERS", "VISUAL_METHODS", "CompareResult",
+           "compare", "table_rows"]

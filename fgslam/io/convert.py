@@ -8,7 +8,10 @@ reference trajectory (a driver's odometry, an autopilot's estimate) goes beside 
 
 from __future__ import annotations
 
-from collections.abc import Callable
+import logging
+import tempfile
+from collections.abc import Callable, Iterator
+from contextlib import contextmanager
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -22,6 +25,7 @@ from fgslam.io.logformat import LogMeta, LogWriter
 from fgslam.types import Measurement, Sensor
 
 REFERENCE_FILE = "reference.tum"
+log = logging.getLogger(__name__)
 ProgressFn = Callable[[int], None]
 
 
@@ -128,4 +132,24 @@ def convert(path: str | Path, out: str | Path, fmt: str | None = None, *, strict
                          reference=ref is not None and len(ref) > 0)
 
 
-__all__ = ["REFERENCE_FILE", "ConvertResult", "convert", "open_recording", "recording_summary"]
+@contextmanager
+def log_of(path: str | Path, fmt: str | None = None, *, strict: bool = True,
+           progress: ProgressFn | None = None) -> Iterator[Path]:
+    """The log folder of any recording: ``path`` itself when it is one, else ``path`` converted (:func:`convert`)
+    into a temporary folder that is removed when the block ends. What ``fgslam replay/compare PATH --format F``
+    run on; a bad path or format raises :class:`~fgslam.errors.FgslamError` naming it."""
+    p = Path(path)
+    name = fmt or guess_driver(p)
+    if name == "log":
+        if not (p / "meta.yaml").is_file():
+            raise FgslamError(f"{p}: not a log folder (no meta.yaml)")
+        yield p
+        return
+    with tempfile.TemporaryDirectory(prefix="fgslam-log-") as tmp:
+        res = convert(p, Path(tmp) / "log", name, strict=strict, png_compression=0, progress=progress)
+        for problem in res.problems:
+            log.warning("%s: skipped %s", p, problem)
+        yield res.path
+
+
+__all__ = ["REFERENCE_FILE", "ConvertResult", "convert", "log_of", "open_recording", "recording_summary"]
