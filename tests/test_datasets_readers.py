@@ -276,6 +276,7 @@ def test_simulate_augment_keeps_real_streams(tmp_path: Path) -> None:
             t_ns = 10**9 + k * 10_000_000
             w.write(Measurement(t_ns, Sensor.GROUND_TRUTH, GroundTruthPose(0.5 * k / 200, 0.0, 1.0, 1.0, 0, 0, 0)))
             w.write(Measurement(t_ns + 1, Sensor.NAVDATA, Navdata(0.5, 0.0, 0.0, 0.0, 0.0, 0.0, 1.0)))
+    (src / "reference.tum").write_text("1.0 0 0 1 0 0 0 1\n1.5 0.25 0 1 0 0 0 1\n")  # an on-board estimate
     cfg = tmp_path / "cfg.yaml"
     cfg.write_text("sim:\n  camera:\n    rate_hz: 10.0\n")
     out = tmp_path / "aug"
@@ -287,5 +288,9 @@ def test_simulate_augment_keeps_real_streams(tmp_path: Path) -> None:
     np.testing.assert_array_equal(log.values(Sensor.NAVDATA), LogReader(src).values(Sensor.NAVDATA))
     img = next(m for m in log.stream() if m.sensor is Sensor.CAMERA).data.image
     assert img.std() > 10  # the textured floor is visible
+    from fgslam.io.tum import read_trajectory
+
+    kept = read_trajectory(out / "reference.tum")  # the on-board estimate is kept, as convert does
+    np.testing.assert_allclose(kept.positions_m, [[0, 0, 1], [0.25, 0, 1]])
     res = CliRunner().invoke(app, ["simulate", "--augment", str(tmp_path / "nope"), "--out", str(tmp_path / "x")])
     assert res.exit_code == 1

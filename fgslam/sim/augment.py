@@ -69,7 +69,8 @@ def augment(source: str | Path, out: str | Path, *, seed: int = 0, config: SimCo
     """Copy the real streams of ``source`` (a log, or any recording ``fgslam convert`` reads) to ``out`` and add
     camera frames rendered along its ground truth. Camera model, rate, distortion and renderer come from
     ``config`` (``SimConfig``: ``camera``, ``render``, ``workers``, ``png_compression``)."""
-    from fgslam.io.convert import open_recording
+    from fgslam.io.convert import REFERENCE_FILE, open_recording
+    from fgslam.io.tum import read_trajectory, write_tum
     from fgslam.sim.simulate import camera_for
 
     t0 = time.perf_counter()
@@ -85,6 +86,11 @@ def augment(source: str | Path, out: str | Path, *, seed: int = 0, config: SimCo
         src_meta = getattr(reader, "meta", None)
         src_rates = dict(src_meta.rates_hz) if src_meta is not None else dict(getattr(reader, "rates_hz", dict)())
         src_text = (src_meta.source if src_meta is not None else getattr(reader, "source", "")) or str(source)
+        # the recording's own estimate (the TU Delft driver's /ardrone/odometry), kept beside the log as convert does
+        reference_fn = getattr(reader, "reference", None)
+        reference = reference_fn() if callable(reference_fn) else None
+        if reference is None and (Path(source) / REFERENCE_FILE).is_file():
+            reference = read_trajectory(Path(source) / REFERENCE_FILE)
     camera, T_body_cam = camera_for(cfg.camera.model, cfg.camera.distortion, cfg.camera.rate_hz)
     if cfg.camera.model == "front":
         reach = 8.0
@@ -127,6 +133,8 @@ def augment(source: str | Path, out: str | Path, *, seed: int = 0, config: SimCo
                 if progress is not None:
                     progress(k + 1, len(frame_t))
         counts = {s.value: n for s, n in w.counts.items()}
+    if reference is not None and len(reference):
+        write_tum(Path(out) / REFERENCE_FILE, reference)
     return AugmentResult(path=Path(out), source=str(source), frames=len(frame_t), counts=counts,
                          duration_s=(t_hi - t_lo) / 1e9, wall_s=time.perf_counter() - t0)
 
