@@ -365,3 +365,25 @@ def test_smart_factor_zero_at_truth_and_jacobians():
     lin = f.linearize(off)
     np.testing.assert_allclose(lin.information(), G, atol=1e-3 * np.abs(G).max(), rtol=1e-4)
     np.testing.assert_allclose(np.asarray(lin.linearTerm()).ravel(), g, atol=1e-3 * np.abs(g).max(), rtol=1e-4)
+
+
+def test_navdata_without_vz_leaves_the_height_to_other_sensors():
+    """Samples that report no vz (exactly 0 on the AR.Drone) grow the vertical sigma by vz_unreported_sigma_mps a
+    second; x, y and the rotation keep theirs, and the delta is the same."""
+    noise = NavdataNoiseConfig(vz_unreported_sigma_mps=0.5)
+    known, unknown = NavdataIntegrator(noise), NavdataIntegrator(noise)
+    for integ in (known, unknown):
+        integ.reset(0, 0.0, 0.0, 0.0)
+    for k in range(1, 41):  # 0.2 s at 200 Hz, the last 0.1 s without vz
+        known.add(k * 5_000_000, 0.3, 0.0, 0.0, 0.0, 0.0, 0.0)
+        unknown.add(k * 5_000_000, 0.3, 0.0, 0.0, 0.0, 0.0, 0.0, vz_known=k <= 20)
+    s_known, s_unknown = known.sigmas(), unknown.sigmas()
+    np.testing.assert_allclose(s_unknown[:5], s_known[:5])
+    assert s_unknown[5] == pytest.approx(np.hypot(s_known[5], 0.5 * 0.1), rel=1e-6)
+    assert known.delta().equals(unknown.delta(), 1e-12)
+    unknown.reset(0, 0.0, 0.0, 0.0)  # a new interval starts afresh
+    unknown.add(5_000_000, 0.3, 0.0, 0.0, 0.0, 0.0, 0.0)
+    fresh = NavdataIntegrator(noise)
+    fresh.reset(0, 0.0, 0.0, 0.0)
+    fresh.add(5_000_000, 0.3, 0.0, 0.0, 0.0, 0.0, 0.0)
+    np.testing.assert_allclose(unknown.sigmas(), fresh.sigmas())

@@ -312,8 +312,6 @@ class WindowCatchUp:
                 graph.add(prior)
                 self.index.append((), (j,))
         self.graph.push_back(graph)
-        if len(self.index) != self.graph.size():  # (cannot happen: both grow by the same factors)
-            self.index.sync(self.graph)
         return graph, values
 
     def _replay(self, current: gtsam.Values) -> tuple[gtsam.NonlinearFactorGraph, gtsam.Values,
