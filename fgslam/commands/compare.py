@@ -68,7 +68,8 @@ def register(app: typer.Typer) -> None:
         cfg = load_config(config)
         from fgslam.io.convert import log_of
 
-        with console.status("comparing") as status, log_of(log, fmt, strict=not lenient) as log_dir:
+        with console.status("comparing") as status, log_of(log, fmt, strict=not lenient,
+                                                           announce=console.print) as log_dir:
             res = run_compare(log_dir, method or list(DEFAULT_METHODS), out, cfg, plots=plots,
                               progress=lambda msg: status.update(f"running {msg}"), source=log)
         if rerun is not None:

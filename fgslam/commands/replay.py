@@ -89,7 +89,8 @@ def register(app: typer.Typer) -> None:
         from fgslam.io.convert import log_of
 
         cfg = load_config(config)
-        with log_of(log, fmt, strict=not lenient) as log_dir:
+        with log_of(log, fmt, strict=not lenient,
+                    announce=None if quiet else lambda line: typer.echo(line, err=True)) as log_dir:
             if rerun is None:
                 res = run_replay(log_dir, method, out, cfg, prior_map=prior_map, source=log)
             else:

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import logging
 import tempfile
+import time
 from collections.abc import Callable, Iterator
 from contextlib import contextmanager
 from dataclasses import dataclass, field
@@ -134,10 +135,11 @@ def convert(path: str | Path, out: str | Path, fmt: str | None = None, *, strict
 
 @contextmanager
 def log_of(path: str | Path, fmt: str | None = None, *, strict: bool = True,
-           progress: ProgressFn | None = None) -> Iterator[Path]:
+           progress: ProgressFn | None = None, announce: Callable[[str], None] | None = None) -> Iterator[Path]:
     """The log folder of any recording: ``path`` itself when it is one, else ``path`` converted (:func:`convert`)
     into a temporary folder that is removed when the block ends. What ``fgslam replay/compare PATH --format F``
-    run on; a bad path or format raises :class:`~fgslam.errors.FgslamError` naming it."""
+    run on; a bad path or format raises :class:`~fgslam.errors.FgslamError` naming it. ``announce`` is told
+    when a conversion starts and ends (one line each)."""
     p = Path(path)
     name = fmt or guess_driver(p)
     if name == "log":
@@ -146,7 +148,13 @@ def log_of(path: str | Path, fmt: str | None = None, *, strict: bool = True,
         yield p
         return
     with tempfile.TemporaryDirectory(prefix="fgslam-log-") as tmp:
+        if announce is not None:
+            announce(f"reading {p} ({name}) into a temporary log")
+        t0 = time.perf_counter()
         res = convert(p, Path(tmp) / "log", name, strict=strict, png_compression=0, progress=progress)
+        if announce is not None:
+            counts = ", ".join(f"{k} {v}" for k, v in res.counts.items())
+            announce(f"read {p}: {counts} ({time.perf_counter() - t0:.1f} s)")
         for problem in res.problems:
             log.warning("%s: skipped %s", p, problem)
         yield res.path
