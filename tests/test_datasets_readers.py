@@ -268,6 +268,27 @@ def test_replay_and_compare_read_a_recording_directly(datasets_dir: Path, tmp_pa
     assert res.exit_code == 1 and "nothing" in res.output
 
 
+def test_log_of_passes_a_log_through_and_converts_anything_else_into_a_temporary_log(datasets_dir: Path,
+                                                                                      tmp_path: Path) -> None:
+    from fgslam.errors import FgslamError
+    from fgslam.io.convert import log_of
+
+    src = tmp_path / "log"
+    with LogWriter(src, LogMeta(streams=(Sensor.NAVDATA,), source="unit")) as w:
+        w.write(Measurement(1, Sensor.NAVDATA, Navdata(0.1, 0.0, 0.0, 0.0, 0.0, 0.0, 1.0)))
+    with log_of(src) as p:
+        assert p == src
+    with pytest.raises(FgslamError, match="not a log folder"):
+        with log_of(tmp_path, "log"):
+            pass
+    lines: list[str] = []
+    with log_of(datasets_dir / "px4_ulog_samples/sample_log_small.ulg", announce=lines.append) as p:
+        assert len(LogReader(p).times(Sensor.IMU)) == 1298
+        converted = p
+    assert not converted.exists()  # removed with the block
+    assert lines[0].startswith("reading ") and "(ulog)" in lines[0] and "imu0 1298" in lines[1]
+
+
 def test_simulate_augment_keeps_real_streams(tmp_path: Path) -> None:
     src = tmp_path / "real"
     meta = LogMeta(streams=(Sensor.NAVDATA, Sensor.GROUND_TRUTH), source="unit real flight")
