@@ -80,9 +80,8 @@ def compare(log: str | Path, methods: Sequence[str] = DEFAULT_METHODS, out: str 
     from fgslam.backend.run import METHODS, MethodOutput
     from fgslam.eval.metrics import trajectory_metrics
     from fgslam.frontend.vo2016 import run_vo2016
-    from fgslam.io.convert import REFERENCE_FILE
     from fgslam.io.logformat import LogReader
-    from fgslam.io.tum import read_trajectory, trajectory_from_poses, write_tum
+    from fgslam.io.tum import trajectory_from_poses, write_tum
 
     names = _check_methods(methods)
     config = config or Config()
@@ -147,19 +146,17 @@ def compare(log: str | Path, methods: Sequence[str] = DEFAULT_METHODS, out: str 
         trajectories[name] = res.trajectory
 
     # the recording's own estimate (an on-board driver's odometry, an autopilot's), when convert kept one
-    ref_path = Path(log) / REFERENCE_FILE
-    if ref_path.is_file():
-        ref = read_trajectory(ref_path)
-        if len(ref) > 0:
-            m = {"log": log_name, "method": REFERENCE_METHOD, "source": reader.meta.source}
-            if gt is not None:
-                m.update(trajectory_metrics(ref, gt))
-            run_dir = out_dir / REFERENCE_METHOD
-            run_dir.mkdir(parents=True, exist_ok=True)
-            write_tum(run_dir / "trajectory.tum", ref)
-            (run_dir / "metrics.json").write_text(json.dumps(m, indent=2) + "\n")
-            metrics[REFERENCE_METHOD] = m
-            trajectories[REFERENCE_METHOD] = ref
+    ref = reader.reference()
+    if ref is not None:
+        m = {"log": log_name, "method": REFERENCE_METHOD, "source": reader.meta.source}
+        if gt is not None:
+            m.update(trajectory_metrics(ref, gt))
+        run_dir = out_dir / REFERENCE_METHOD
+        run_dir.mkdir(parents=True, exist_ok=True)
+        write_tum(run_dir / "trajectory.tum", ref)
+        (run_dir / "metrics.json").write_text(json.dumps(m, indent=2) + "\n")
+        metrics[REFERENCE_METHOD] = m
+        trajectories[REFERENCE_METHOD] = ref
 
     result = CompareResult(out_dir, log_name, metrics, trajectories, gt)
     (out_dir / "compare.json").write_text(json.dumps(result.to_json(), indent=2) + "\n")

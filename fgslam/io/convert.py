@@ -22,10 +22,9 @@ import numpy as np
 from fgslam import __version__
 from fgslam.drivers import Driver, guess_driver, open_driver
 from fgslam.errors import FgslamError
-from fgslam.io.logformat import LogMeta, LogWriter
+from fgslam.io.logformat import REFERENCE_FILE, LogMeta, LogWriter
 from fgslam.types import Measurement, Sensor
 
-REFERENCE_FILE = "reference.tum"
 log = logging.getLogger(__name__)
 ProgressFn = Callable[[int], None]
 

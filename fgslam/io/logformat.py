@@ -45,6 +45,9 @@ from fgslam.types import (
     Trajectory,
 )
 
+# beside a log: the recording's own estimate (written by convert and augment, read by LogReader.reference)
+REFERENCE_FILE = "reference.tum"
+
 LOG_FORMAT = "fgslam-log"
 LOG_VERSION = 1
 
@@ -401,6 +404,17 @@ class LogReader(FileReplay):
             return None
         t, v = self._arrays[Sensor.GROUND_TRUTH]
         return Trajectory(t, v[:, :3], v[:, 3:7], name="groundtruth")
+
+    def reference(self) -> Trajectory | None:
+        """The recording's own estimate kept beside the log (``reference.tum``: an on-board driver's odometry, an
+        autopilot's estimate), or ``None``."""
+        path = self.path / REFERENCE_FILE
+        if not path.is_file():
+            return None
+        from fgslam.io.tum import read_trajectory
+
+        ref = read_trajectory(path)
+        return ref if len(ref) else None
 
     # -- access ------------------------------------------------------------------------------------------
     @property

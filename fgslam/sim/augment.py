@@ -70,7 +70,7 @@ def augment(source: str | Path, out: str | Path, *, seed: int = 0, config: SimCo
     camera frames rendered along its ground truth. Camera model, rate, distortion and renderer come from
     ``config`` (``SimConfig``: ``camera``, ``render``, ``workers``, ``png_compression``)."""
     from fgslam.io.convert import REFERENCE_FILE, open_recording
-    from fgslam.io.tum import read_trajectory, write_tum
+    from fgslam.io.tum import write_tum
     from fgslam.sim.simulate import camera_for
 
     t0 = time.perf_counter()
@@ -89,8 +89,6 @@ def augment(source: str | Path, out: str | Path, *, seed: int = 0, config: SimCo
         # the recording's own estimate (the TU Delft driver's /ardrone/odometry), kept beside the log as convert does
         reference_fn = getattr(reader, "reference", None)
         reference = reference_fn() if callable(reference_fn) else None
-        if reference is None and (Path(source) / REFERENCE_FILE).is_file():
-            reference = read_trajectory(Path(source) / REFERENCE_FILE)
     camera, T_body_cam = camera_for(cfg.camera.model, cfg.camera.distortion, cfg.camera.rate_hz)
     if cfg.camera.model == "front":
         reach = 8.0
