@@ -250,6 +250,58 @@ def test_when_the_graph_cannot_be_rebuilt_the_smoother_restarts_at_the_newest_st
     assert out[-1].T_world_body[0, 3] == pytest.approx(0.1 * 199 * 0.005, abs=0.01)
 
 
+def test_a_restart_at_the_newest_state_leaves_no_landmark_named_in_the_graph(monkeypatch):
+    """When a keyframe's update, its recovery and the rebuild of the graph before it all fail, the smoother restarts
+    at the newest state without any landmark; the landmarks seen again re-enter as new ones. (Before: the failed
+    state's handler named the landmarks of before the restart in the graph again, so every later observation of one
+    was a factor on a key the smoother did not have, and every later update failed.)"""
+    from fgslam.factors.keys import L
+    from fgslam.geometry import T_BODY_CAM_BOTTOM
+    from fgslam.types import UCL_DRONE_BOTTOM
+    from tests.synthetic import fly
+
+    fu = Isam2Fusion(UCL_DRONE_BOTTOM.K, T_BODY_CAM_BOTTOM, Isam2Config())
+    real_isam2, real_recover, real_add_state = gtsam.ISAM2, fu._recover, fu._add_state
+    failures = {"armed": False, "n": 0}
+
+    class FailingTwice:
+        """iSAM2 whose next two updates once armed (the keyframe's, then the rebuild of the graph before it) fail."""
+
+        def __init__(self, params):
+            self.isam = real_isam2(params)
+
+        def __getattr__(self, name):
+            return getattr(self.isam, name)
+
+        def update(self, *args, **kwargs):
+            if failures["armed"] and failures["n"] < 2:
+                failures["n"] += 1
+                raise RuntimeError("Indeterminant linear system detected near variable 1 (Symbol: x5).")
+            return self.isam.update(*args, **kwargs)
+
+    def recover(graph, values, message):
+        if failures["n"] < 2:
+            raise FgslamError("the factor graph cannot be solved even after recovery: test")
+        return real_recover(graph, values, message)
+
+    def add_state(t_ns, frame):
+        if frame is not None and len(fu.states) == 8 and not failures["armed"]:
+            failures["armed"] = True
+            fu.isam = FailingTwice(fu._params)
+        return real_add_state(t_ns, frame)
+
+    monkeypatch.setattr(gtsam, "ISAM2", FailingTwice)
+    monkeypatch.setattr(fu, "_recover", recover)
+    monkeypatch.setattr(fu, "_add_state", add_state)
+    p_true = fly(fu, seconds=4.0)
+    stats = fu.stats()
+    assert failures["n"] == 2 and stats["restarts"] == 1 and stats["skipped"]["state"] == 1
+    assert fu.recoveries == 0 and "visual-update" not in stats["skipped"]
+    assert fu.landmarks_in_graph and all(fu._estimate.exists(L(j)) for j in fu.landmarks_in_graph)
+    assert sum(st.has_vision for st in fu.states[-6:]) == 6
+    assert np.linalg.norm(fu.keyframes().positions_m[-1] - p_true) < 0.02
+
+
 @pytest.mark.parametrize("average_s", [0.0, 0.2])
 def test_attitude_factor_averages_the_ahrs_around_the_state(average_s):
     """With attitude_average_s the attitude factor of a state waits for the AHRS samples after it and measures

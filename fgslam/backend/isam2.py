@@ -450,7 +450,7 @@ class Isam2Fusion:
                 try:
                     self._update(values)
                 except FgslamError as exc:
-                    self._landmarks_in_graph = lm_before
+                    self._landmarks_back(lm_before)
                     self._skip("visual-update", f"first image's observations dropped: {exc}")
             return
         if self._last_nav_t is None or fr.t_ns > self._last_nav_t + int(self.config.keyframe_wait_s * 1e9):
@@ -721,7 +721,7 @@ class Isam2Fusion:
             # prediction goes on from the previous one and the next keyframe tries again
             self.states.pop()
             self._state_times.pop()
-            self._landmarks_in_graph = lm_before
+            self._landmarks_back(lm_before)
             self._skip("state", f"state at t_ns={t_ns} dropped: {exc}")
             self._reanchor()
             return
@@ -1301,6 +1301,13 @@ class Isam2Fusion:
         except RuntimeError as exc:
             raise FgslamError("the factor graph cannot be solved even after recovery: "
                               f"{' '.join(str(exc).split())[:200]}") from exc
+
+    def _landmarks_back(self, before: set[int]) -> None:
+        """After a failed update the smoother is back on a graph without it: the landmarks in the graph are those of
+        ``before`` that it holds. (Not ``before`` itself: a restart at the newest state (_restart_at_newest_state)
+        left every landmark out, and naming them in the graph again made each later observation of one a factor
+        on a key the smoother does not have, so every later update failed.)"""
+        self._landmarks_in_graph = {j for j in before if self._estimate.exists(L(j))}
 
     def _reanchor(self) -> None:
         """Restart the high-rate prediction from the latest optimized state and re-integrate navdata since."""
