@@ -156,6 +156,41 @@ def test_caught_up_window_matches_a_rebuild(steps):
     assert caught.recoveries == 0 and not caught.skipped
 
 
+def test_a_window_that_cannot_be_solved_at_its_hand_over_leaves_the_smoother_running(monkeypatch):
+    """The new window's iSAM2 can fail when its estimate is computed at the hand-over (GTSAM's indeterminant
+    system, seen on the TU Delft flight): the current smoother is then unchanged, the window is rebuilt at once,
+    and the flight goes on. (Before: the exception left the fusion half handed over and ended the replay.)"""
+    fusion = Isam2Fusion(UCL_DRONE_BOTTOM.K, T_BODY_CAM_BOTTOM,
+                         Isam2Config(window_s=1.5, window_rebase_every=6, window_catchup_steps=2))
+    real_start = fusion._start_catch_up
+    failed = {"n": 0}
+
+    class FailingEstimate:
+        """The catch-up's iSAM2, whose estimate at the hand-over throws as GTSAM does."""
+
+        def __init__(self, isam):
+            self.isam = isam
+
+        def __getattr__(self, name):
+            return getattr(self.isam, name)
+
+        def calculateEstimate(self, *args):
+            failed["n"] += 1
+            raise RuntimeError("Indeterminant linear system detected near variable 7 (Symbol: l7).")
+
+    def start(plan):
+        real_start(plan)
+        if failed["n"] == 0:  # the first window only
+            fusion._catch_up.isam = FailingEstimate(fusion._catch_up.isam)
+
+    monkeypatch.setattr(fusion, "_start_catch_up", start)
+    p_true = fly(fusion, seconds=6.0, bias=(0.0, 0.02, 0.0))
+    assert failed["n"] == 1 and fusion.rebases >= 2 and fusion.recoveries == 0
+    in_window = [s for s in fusion.states if fusion._estimate.exists(X(s.index))]
+    assert len(in_window) < len(fusion.states)
+    assert np.linalg.norm(fusion.keyframes().positions_m[-1] - p_true) < 0.03
+
+
 # -- the vectorised plan and split against the factor-by-factor definitions --------------------------------
 def _plan_reference(index: FactorIndex, first: int) -> tuple[list[int], set[int], set[int]]:
     kept: set[int] = set()

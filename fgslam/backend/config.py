@@ -54,6 +54,12 @@ class Isam2Config:
     # reported): with vz = 0 the odometry held the height through the take-off and the sonar factors pulled it up
     # over seconds. (Kept in flight, its lag and noise made the odometry fight vision: tracking lost for 2 s.)
     sonar_vz_window_s: float = 0.2
+    # with an IMU stream and navdata vz reported as exactly 0, the take-off's climb comes from the IMU until the
+    # sonar reads (fgslam.backend.climb): a climb starts when the vertical specific force exceeds its median at
+    # rest by this much (m/s^2; 0 = off) and is integrated for at most takeoff_imu_max_s. (TU Delft flight: the
+    # sonar reads 0 up to 0.3 m, reached 0.7 s after lift-off, and vision started only with the sonar)
+    takeoff_imu_threshold_mps2: float = 0.4
+    takeoff_imu_max_s: float = 3.0
     # the AHRS's white noise averaged over attitude_average_s, with its bias a variable (estimate_ahrs_bias); a
     # looser prior lets the drone tilt against the AHRS where a camera over a plane cannot tell tilt from a shift
     attitude_sigma_rad: float = 0.002
@@ -140,6 +146,9 @@ class Isam2Config:
 
         if self.factorization not in ("CHOLESKY", "QR"):
             raise ConfigError(f"backend.factorization: must be CHOLESKY or QR, got {self.factorization!r}")
+        if not (self.takeoff_imu_threshold_mps2 >= 0 and self.takeoff_imu_max_s > 0):
+            raise ConfigError("backend.takeoff_imu_threshold_mps2 must be >= 0 (0 = off) and takeoff_imu_max_s > 0, "
+                              f"got {self.takeoff_imu_threshold_mps2!r} and {self.takeoff_imu_max_s!r}")
         for name in ("sonar_sigma_m", "attitude_sigma_rad", "pixel_sigma_px", "sensor_state_interval_s"):
             if not getattr(self, name) > 0:
                 raise ConfigError(f"backend.{name}: must be positive, got {getattr(self, name)}")

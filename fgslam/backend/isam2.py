@@ -34,6 +34,7 @@ import cv2
 import gtsam
 import numpy as np
 
+from fgslam.backend.climb import TakeOffClimb
 from fgslam.backend.config import Isam2Config
 from fgslam.backend.window import (
     FactorIndex,
@@ -154,6 +155,9 @@ class Isam2Fusion:
         # keyframes stamped after the newest navdata sample (a live camera clock ahead of the navdata link)
         # wait here until navdata covers their capture time, so their state's odometry is integrated, not held
         self._waiting_keyframes: deque[Any] = deque()
+        # the take-off's climb from the IMU while navdata reports no vz and the sonar reads nothing yet
+        self._climb = (TakeOffClimb(cfg.takeoff_imu_threshold_mps2, max_climb_s=cfg.takeoff_imu_max_s)
+                       if cfg.takeoff_imu_threshold_mps2 > 0 else None)
 
     # -- public API --------------------------------------------------------------------------------------
     def process(self, m: Measurement) -> PoseEstimate | None:
@@ -166,6 +170,8 @@ class Isam2Fusion:
             self._on_attitude(m)
         elif m.sensor is Sensor.CAMERA:
             self._on_frame(m)
+        elif m.sensor is Sensor.IMU:
+            self._on_imu(m)
         return None
 
     def predict(self, t_ns: int) -> np.ndarray | None:
@@ -366,8 +372,12 @@ class Isam2Fusion:
             log.warning("navdata yaw re-referenced at t_ns=%d (a step no rotation explains): yaw offset now %.1f deg",
                         m.t_ns, math.degrees(self._yaw_filter.offset_rad))
         v = np.array(vals[:3])
-        if v[2] == 0.0 and self.config.sonar_vz_window_s > 0 and not self._tracking_ready:
-            vz_world = self._sonar_climb_rate_mps(int(m.t_ns))
+        if v[2] == 0.0:
+            vz_world = None
+            if self._climb is not None and self._climb.climbing:
+                vz_world = self._climb.vz_mps
+            elif self.config.sonar_vz_window_s > 0 and not self._tracking_ready:
+                vz_world = self._sonar_climb_rate_mps(int(m.t_ns))
             if vz_world is not None:
                 R = rot_from_euler(*rpy)
                 v[2] = (vz_world - R[2, 0] * v[0] - R[2, 1] * v[1]) / max(R[2, 2], 0.5)
@@ -412,11 +422,27 @@ class Isam2Fusion:
         if not self._sonar_plausible(int(m.t_ns), h):
             return
         self._alt.append((int(m.t_ns), h))
+        if self._climb is not None and self._climb.phase != "done":
+            self._climb.end()  # the sonar measures the height from here on
+            log.info("take-off climb from the IMU ends at the first sonar height %.3f m (integrated: %.3f m)",
+                     h, self._climb.height_m)
         # a sonar sample that arrives after its state was made is attached late
         if self.states:
             st = self.states[-1]
             if not st.has_altitude and abs(m.t_ns - st.t_ns) <= self.config.sonar_max_dt_s * 1e9:
                 self._attach_altitude(st)
+
+    def _on_imu(self, m: Measurement) -> None:
+        """IMU samples feed the take-off climb (:mod:`fgslam.backend.climb`) until the sonar reads; the specific
+        force is rotated to world z with the newest navdata roll/pitch."""
+        if self._climb is None or self._climb.phase == "done":
+            return
+        f = np.array(m.data[3:6], dtype=float)
+        if not np.all(np.isfinite(f)):
+            self._skip("imu", f"non-finite value at t_ns={m.t_ns}")
+            return
+        roll, pitch = (self._nav[-1].rpy[:2] if self._nav else (0.0, 0.0))
+        self._climb.add(int(m.t_ns), float(rot_from_euler(roll, pitch, 0.0)[2] @ f))
 
     def _on_attitude(self, m: Measurement) -> None:
         rpy = np.array(m.data[:3], dtype=float)
@@ -913,9 +939,15 @@ class Isam2Fusion:
             insert_state(values, self._estimate, s.index)
         for j in plan.landmarks:
             values.insert(L(j), self._estimate.atPoint3(L(j)))
-        isam = gtsam.ISAM2(self._params)
-        isam.update(graph, values)
-        self._enter_window(isam, graph, plan.first, plan.landmarks)
+        try:
+            isam = gtsam.ISAM2(self._params)
+            isam.update(graph, values)
+            self._enter_window(isam, graph, plan.first, plan.landmarks)
+        except RuntimeError as exc:
+            # the current smoother goes on unchanged; the window moves at the next rebase
+            log.warning("fixed-lag rebase failed (%s); the window stays until the next rebase",
+                        " ".join(str(exc).split())[:120])
+            self._skip("rebase", f"window at state {plan.first} not entered")
 
     def _start_catch_up(self, plan: WindowPlan) -> None:
         cfg = self.config
@@ -936,23 +968,26 @@ class Isam2Fusion:
             return
         try:
             cu.advance(self._factor_index, self._estimate)
+            if cu.done:
+                self._catch_up = None
+                self._enter_window(cu.isam, cu.graph, cu.plan.first, cu.landmarks_in)
+                self._factor_index = cu.index
         except RuntimeError as exc:
+            # (the hand-over computes the new window's estimate before it changes anything: the current smoother
+            # is intact here)
             log.warning("fixed-lag catch-up failed (%s); rebuilding the window at once",
                         " ".join(str(exc).split())[:120])
             self._catch_up = None
             plan = self._window_plan()
             if plan is not None:
                 self._rebase(plan)
-            return
-        if cu.done:
-            self._catch_up = None
-            self._enter_window(cu.isam, cu.graph, cu.plan.first, cu.landmarks_in)
-            self._factor_index = cu.index
 
     def _enter_window(self, isam: gtsam.ISAM2, graph: gtsam.NonlinearFactorGraph, first: int,
                       landmarks: set[int]) -> None:
         """Hand over to the window's iSAM2: states before ``first`` and landmarks not in ``landmarks`` keep their
-        last estimate outside the graph."""
+        last estimate outside the graph. Its estimate comes first: if the new window cannot be solved (RuntimeError),
+        nothing has changed."""
+        new_estimate = isam.calculateEstimate()
         lo = bisect.bisect_left(self.states, self._window_start, key=lambda st: st.index)
         for s in self.states[lo:bisect.bisect_left(self.states, first, key=lambda st: st.index)]:
             if self._estimate.exists(X(s.index)):
@@ -974,7 +1009,7 @@ class Isam2Fusion:
         # 200 observations a keyframe) would add to this keyframe's update, already the window's heaviest
         self._retired_isam = self.isam
         self.isam = isam
-        self._estimate = isam.calculateEstimate()
+        self._estimate = new_estimate
         self._all_factors = graph
         self._window_start = first
         self.rebases += 1
