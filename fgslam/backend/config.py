@@ -60,6 +60,11 @@ class Isam2Config:
     # sonar reads 0 up to 0.3 m, reached 0.7 s after lift-off, and vision started only with the sonar)
     takeoff_imu_threshold_mps2: float = 0.4
     takeoff_imu_max_s: float = 3.0
+    # static alignment: when the first navdata sample finds the drone on the floor (sonar below
+    # sonar_min_range_m), the first state waits this long (s; 0 = off) for IMU samples; at rest their gravity
+    # direction is its roll/pitch and the AHRS bias starts at the AHRS minus that (AR.Drone navdata angles are
+    # relative to its flat trim: 1.2 deg off OptiTrack at rest on the TU Delft flight, the accelerometer 0.5 deg)
+    static_alignment_s: float = 0.1
     # the AHRS's white noise averaged over attitude_average_s, with its bias a variable (estimate_ahrs_bias); a
     # looser prior lets the drone tilt against the AHRS where a camera over a plane cannot tell tilt from a shift
     attitude_sigma_rad: float = 0.002
@@ -146,6 +151,8 @@ class Isam2Config:
 
         if self.factorization not in ("CHOLESKY", "QR"):
             raise ConfigError(f"backend.factorization: must be CHOLESKY or QR, got {self.factorization!r}")
+        if not self.static_alignment_s >= 0:
+            raise ConfigError(f"backend.static_alignment_s: must be >= 0 (0 = off), got {self.static_alignment_s!r}")
         if not (self.takeoff_imu_threshold_mps2 >= 0 and self.takeoff_imu_max_s > 0):
             raise ConfigError("backend.takeoff_imu_threshold_mps2 must be >= 0 (0 = off) and takeoff_imu_max_s > 0, "
                               f"got {self.takeoff_imu_threshold_mps2!r} and {self.takeoff_imu_max_s!r}")

@@ -156,6 +156,8 @@ class Isam2Fusion:
         # wait here until navdata covers their capture time, so their state's odometry is integrated, not held
         self._waiting_keyframes: deque[Any] = deque()
         # the take-off's climb from the IMU while navdata reports no vz and the sonar reads nothing yet
+        self._first_nav_t: int | None = None
+        self._imu_rest: deque[tuple[int, np.ndarray]] = deque(maxlen=400)  # IMU samples of the static alignment
         self._climb = (TakeOffClimb(cfg.takeoff_imu_threshold_mps2, max_climb_s=cfg.takeoff_imu_max_s)
                        if cfg.takeoff_imu_threshold_mps2 > 0 else None)
 
@@ -171,7 +173,7 @@ class Isam2Fusion:
         elif m.sensor is Sensor.CAMERA:
             self._on_frame(m)
         elif m.sensor is Sensor.IMU:
-            self._on_imu(m)
+            self._on_imu_aiding(m)
         return None
 
     def predict(self, t_ns: int) -> np.ndarray | None:
@@ -385,6 +387,8 @@ class Isam2Fusion:
                        vz_known=v[2] != 0.0 or self.config.navdata.vz_unreported_sigma_mps <= 0)
         self._nav.append(s)
         if not self.states:
+            if self._aligning(s):
+                return None
             self._initialise(s)
         else:
             if self._pred.started and s.t_ns > self._pred.t_last_ns:
@@ -432,17 +436,45 @@ class Isam2Fusion:
             if not st.has_altitude and abs(m.t_ns - st.t_ns) <= self.config.sonar_max_dt_s * 1e9:
                 self._attach_altitude(st)
 
-    def _on_imu(self, m: Measurement) -> None:
-        """IMU samples feed the take-off climb (:mod:`fgslam.backend.climb`) until the sonar reads; the specific
-        force is rotated to world z with the newest navdata roll/pitch."""
-        if self._climb is None or self._climb.phase == "done":
+    def _on_imu_aiding(self, m: Measurement) -> None:
+        """IMU samples (this back-end does not preintegrate them) give the first state's tilt at rest
+        (static_alignment_s) and feed the take-off climb (:mod:`fgslam.backend.climb`) until the sonar reads; the
+        specific force is rotated to world z with the newest navdata roll/pitch."""
+        aligning = not self.states and self.config.static_alignment_s > 0
+        if not aligning and (self._climb is None or self._climb.phase == "done"):
             return
         f = np.array(m.data[3:6], dtype=float)
         if not np.all(np.isfinite(f)):
             self._skip("imu", f"non-finite value at t_ns={m.t_ns}")
             return
-        roll, pitch = (self._nav[-1].rpy[:2] if self._nav else (0.0, 0.0))
-        self._climb.add(int(m.t_ns), float(rot_from_euler(roll, pitch, 0.0)[2] @ f))
+        if aligning:
+            self._imu_rest.append((int(m.t_ns), f))
+        if self._climb is not None and self._climb.phase != "done":
+            roll, pitch = (self._nav[-1].rpy[:2] if self._nav else (0.0, 0.0))
+            self._climb.add(int(m.t_ns), float(rot_from_euler(roll, pitch, 0.0)[2] @ f))
+
+    def _aligning(self, s: _NavSample) -> bool:
+        """The first state waits ``static_alignment_s`` for IMU samples when the first navdata sample finds the
+        drone on the floor (the sonar below its range)."""
+        cfg = self.config
+        if self._first_nav_t is None:
+            self._first_nav_t = s.t_ns
+        return (cfg.static_alignment_s > 0 and self._T_world_body0 is None
+                and self._nav[0].altitude_m < cfg.sonar_min_range_m
+                and (s.t_ns - self._first_nav_t) < cfg.static_alignment_s * 1e9)
+
+    def _accel_tilt(self, t_ns: int) -> np.ndarray | None:
+        """Roll/pitch (rad) of gravity in the mean specific force of the IMU samples of the alignment, if there are
+        at least 10 and they show rest (each axis' spread < 0.3 m/s^2, |f| within 15 % of g: this AR.Drone's
+        accelerometer reads 9.03-9.12 m/s^2 at rest)."""
+        lo = t_ns - int((self.config.static_alignment_s + 0.05) * 1e9)
+        f = np.array([v for t, v in self._imu_rest if lo <= t <= t_ns])
+        if len(f) < 10 or f.std(axis=0).max() > 0.3:
+            return None
+        m = f.mean(axis=0)
+        if not 0.85 * 9.80665 < np.linalg.norm(m) < 1.15 * 9.80665:
+            return None
+        return np.array([math.atan2(m[1], m[2]), math.atan2(-m[0], math.hypot(m[1], m[2]))])
 
     def _on_attitude(self, m: Measurement) -> None:
         rpy = np.array(m.data[:3], dtype=float)
@@ -513,11 +545,22 @@ class Isam2Fusion:
 
     # -- graph building ----------------------------------------------------------------------------------
     def _initialise(self, s: _NavSample) -> None:
+        ahrs_bias0 = None
         if self._T_world_body0 is not None:
             T0 = np.asarray(self._T_world_body0, dtype=float)
         else:
             T0 = np.eye(4)
-            T0[:3, :3] = rot_from_euler(*s.rpy)
+            rpy = s.rpy
+            tilt = self._accel_tilt(s.t_ns) if self.config.static_alignment_s > 0 else None
+            if tilt is not None:
+                # at rest on the floor the accelerometer sees gravity: the AHRS's angles (relative to the
+                # AR.Drone's flat trim) start as its bias from that
+                att = self._attitude_at(s.t_ns)
+                ahrs_bias0 = (att[:2] if att is not None else s.rpy[:2]) - tilt
+                rpy = np.array([tilt[0], tilt[1], s.rpy[2]])
+                log.info("static alignment: tilt from the accelerometer (%.2f, %.2f) deg, AHRS bias (%.2f, %.2f) deg",
+                         *np.degrees(tilt), *np.degrees(ahrs_bias0))
+            T0[:3, :3] = rot_from_euler(*rpy)
             T0[2, 3] = s.altitude_m
         st = _State(0, s.t_ns)
         self.states.append(st)
@@ -529,7 +572,7 @@ class Isam2Fusion:
         values = gtsam.Values()
         values.insert(X(0), gtsam.Pose3(T0))
         self._add(prior, (0,))
-        self._attach_ahrs_bias(st, values)
+        self._attach_ahrs_bias(st, values, bias0=ahrs_bias0)
         self._attach_altitude(st)
         self._attach_attitude(st)
         self._update(values)
@@ -621,8 +664,10 @@ class Isam2Fusion:
             prev_t = s.t_ns
         return dz
 
-    def _attach_ahrs_bias(self, st: _State, values: gtsam.Values, prev: _State | None = None) -> None:
-        """The state's AHRS bias variable (estimate_ahrs_bias): a random walk from ``prev``'s, or a prior."""
+    def _attach_ahrs_bias(self, st: _State, values: gtsam.Values, prev: _State | None = None,
+                          bias0: np.ndarray | None = None) -> None:
+        """The state's AHRS bias variable (estimate_ahrs_bias): a random walk from ``prev``'s, or a prior (at
+        ``bias0``, else 0)."""
         cfg = self.config
         if not cfg.estimate_ahrs_bias:
             return
@@ -631,8 +676,9 @@ class Isam2Fusion:
             self._add(ahrs_bias_walk(A(prev.index), A(st.index), cfg.ahrs_bias_walk_rad_per_sqrt_s,
                                      (st.t_ns - prev.t_ns) / 1e9), (prev.index, st.index))
         else:
-            values.insert(A(st.index), np.zeros(2))
-            self._add(ahrs_bias_prior(A(st.index), cfg.ahrs_bias_prior_sigma_rad), (st.index,))
+            b0 = np.zeros(2) if bias0 is None else np.asarray(bias0, dtype=float)
+            values.insert(A(st.index), b0)
+            self._add(ahrs_bias_prior(A(st.index), cfg.ahrs_bias_prior_sigma_rad, b0), (st.index,))
         st.has_ahrs_bias = True
 
     @property
