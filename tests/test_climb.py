@@ -99,3 +99,48 @@ def test_the_fusion_follows_a_take_off_through_the_sonar_dead_zone_with_the_imu(
     assert np.abs(without[dead_zone]).max() > 0.2
     _, off = _take_off(Isam2Config(sensor_state_interval_s=0.1, takeoff_imu_threshold_mps2=0.0))
     assert np.abs(off[dead_zone]).max() > 0.2
+
+
+def _on_the_floor(config: Isam2Config, imu: bool, altitude_m: float = 0.0) -> tuple[list, Isam2Fusion]:
+    """0.5 s at rest: the accelerometer sees gravity at roll 0.5 deg, pitch -0.3 deg (as this AR.Drone's reads 1 g:
+    F_REST); the AHRS (navdata angles, relative to a flat trim) says 1.5 / 0.7 deg."""
+    import math
+
+    rng = np.random.default_rng(3)
+    roll, pitch = math.radians(0.5), math.radians(-0.3)
+    g_body = F_REST * np.array([-math.sin(pitch), math.sin(roll) * math.cos(pitch), math.cos(roll) * math.cos(pitch)])
+    fu = Isam2Fusion(None, None, config)
+    outs = []
+    for k in range(100):
+        t_ns = k * 5_000_000
+        nav = Navdata(0.0, 0.0, 0.0, math.radians(1.5), math.radians(0.7), 0.0, altitude_m)
+        outs.append(fu.process(Measurement(t_ns, Sensor.NAVDATA, nav)))
+        if imu:
+            fu.process(Measurement(t_ns, Sensor.IMU, Imu(0.0, 0.0, 0.0, *(g_body + rng.normal(0, 0.05, 3)))))
+    return outs, fu
+
+
+def _roll_pitch_deg(T: np.ndarray) -> np.ndarray:
+    R = T[:3, :3]
+    return np.degrees([np.arctan2(R[2, 1], R[2, 2]), -np.arcsin(R[2, 0])])
+
+
+def test_a_drone_on_the_floor_takes_its_first_tilt_from_the_accelerometer():
+    """Static alignment: the first state waits 0.1 s; its roll/pitch are gravity's in the accelerometer, not the
+    AHRS's (to 0.07 deg from 20 samples of 0.05 m/s^2 noise), and the AHRS bias starts at their difference."""
+    cfg = Isam2Config(sensor_state_interval_s=0.1)
+    outs, fu = _on_the_floor(cfg, imu=True)
+    first = next(i for i, o in enumerate(outs) if o is not None)
+    assert first == 20  # 0.1 s at 200 Hz
+    assert _roll_pitch_deg(outs[first].T_world_body) == pytest.approx([0.5, -0.3], abs=0.15)
+    assert _roll_pitch_deg(outs[-1].T_world_body) == pytest.approx([0.5, -0.3], abs=0.15)
+    assert np.degrees(fu.ahrs_bias_rad) == pytest.approx([1.0, 1.0], abs=0.15)
+    # without an IMU (or with the alignment off) the AHRS's tilt, as before
+    outs, _ = _on_the_floor(cfg, imu=False)
+    first = next(i for i, o in enumerate(outs) if o is not None)
+    assert first == 20 and _roll_pitch_deg(outs[first].T_world_body) == pytest.approx([1.5, 0.7], abs=0.01)
+    outs, _ = _on_the_floor(Isam2Config(sensor_state_interval_s=0.1, static_alignment_s=0.0), imu=True)
+    assert outs[0] is not None and _roll_pitch_deg(outs[0].T_world_body) == pytest.approx([1.5, 0.7], abs=0.01)
+    # in the air the accelerometer sees thrust, not gravity: no alignment, no wait
+    outs, _ = _on_the_floor(cfg, imu=True, altitude_m=0.8)
+    assert outs[0] is not None and _roll_pitch_deg(outs[0].T_world_body) == pytest.approx([1.5, 0.7], abs=0.01)
