@@ -155,9 +155,10 @@ class Isam2Fusion:
         # keyframes stamped after the newest navdata sample (a live camera clock ahead of the navdata link)
         # wait here until navdata covers their capture time, so their state's odometry is integrated, not held
         self._waiting_keyframes: deque[Any] = deque()
-        # the take-off's climb from the IMU while navdata reports no vz and the sonar reads nothing yet
+        # the static alignment: the first navdata sample's time, the IMU samples until the first state
         self._first_nav_t: int | None = None
-        self._imu_rest: deque[tuple[int, np.ndarray]] = deque(maxlen=400)  # IMU samples of the static alignment
+        self._imu_rest: deque[tuple[int, np.ndarray]] = deque(maxlen=400)
+        # the take-off's climb from the IMU while navdata reports no vz and the sonar reads nothing yet
         self._climb = (TakeOffClimb(cfg.takeoff_imu_threshold_mps2, max_climb_s=cfg.takeoff_imu_max_s)
                        if cfg.takeoff_imu_threshold_mps2 > 0 else None)
 
