@@ -1,6 +1,11 @@
 """Cost of the iSAM2 back-end as the graph grows (synthetic, seeded; no images).
 
     python benchmarks/backend_scaling.py --keyframes 2000 --json results/backend_scaling.json
+    python benchmarks/backend_scaling.py --keyframes 2000 --method isam2   # the full smoother instead
+
+``--method fixed-lag`` (the default: what a long flight runs, ``fgslam replay --method fixed-lag``, with its
+default window of 10 s unless ``--backend`` sets ``window_s``) or ``isam2`` (the full smoother, whose cost grows
+with the graph).
 
 A drone flies a Lissajous path at 1 m over a floor strewn with landmarks (density ``--landmarks-per-m2``);
 every ``--keyframe-interval-s`` a keyframe observes the landmarks in the bottom camera's view (pixel noise
@@ -30,6 +35,7 @@ import numpy as np
 
 from fgslam.backend.config import Isam2Config
 from fgslam.backend.isam2 import Isam2Fusion
+from fgslam.backend.run import FIXED_LAG_DEFAULT_WINDOW_S
 from fgslam.factors.keys import L, X
 from fgslam.geometry import T_BODY_CAM_BOTTOM, inv_T
 from fgslam.types import UCL_DRONE_BOTTOM, Attitude, Measurement, Navdata, Sensor, SonarAltitude
@@ -135,23 +141,32 @@ def main() -> int:
     ap.add_argument("--landmarks-per-m2", type=float, default=250.0)
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--json", type=Path, default=None)
+    ap.add_argument("--method", choices=("fixed-lag", "isam2"), default="fixed-lag")
     ap.add_argument("--backend", default="{}", help='backend settings as JSON, e.g. \'{"relinearize_skip": 10}\'')
     args = ap.parse_args()
+    settings = json.loads(args.backend)
+    if args.method == "isam2":
+        settings["window_s"] = 0.0
+    elif settings.get("window_s", 0.0) <= 0:
+        settings["window_s"] = FIXED_LAG_DEFAULT_WINDOW_S
     rng = np.random.default_rng(args.seed)
     cam = UCL_DRONE_BOTTOM
     K = cam.K
     area = (-10.0, 10.0, -7.0, 7.0)
     n_lm = int(args.landmarks_per_m2 * (area[1] - area[0]) * (area[3] - area[2]))
     lms = np.column_stack([rng.uniform(area[0], area[1], n_lm), rng.uniform(area[2], area[3], n_lm), np.zeros(n_lm)])
-    fusion = Isam2Fusion(K, T_BODY_CAM_BOTTOM, Isam2Config(**json.loads(args.backend)))
+    config = Isam2Config(**settings)
+    fusion = Isam2Fusion(K, T_BODY_CAM_BOTTOM, config)
     cpu_ms = record_cpu_ms(fusion)
     duration_s = args.keyframes * args.keyframe_interval_s
     nav_dt = 0.005
     bias = np.array([0.01, 0.06, 0.0])
     checkpoints = sorted({c for c in (250, 500, 1000, 2000, args.keyframes) if c <= args.keyframes})
-    results: dict[str, object] = {"keyframes": args.keyframes, "landmarks_total": n_lm, "checkpoints": {},
-                                  "reference_ms_start": reference_ms()}
-    print(f"machine reference workload {results['reference_ms_start']:.0f} ms", flush=True)
+    results: dict[str, object] = {"keyframes": args.keyframes, "method": args.method, "window_s": config.window_s,
+                                  "window_rebase_every": config.window_rebase_every, "landmarks_total": n_lm,
+                                  "checkpoints": {}, "reference_ms_start": reference_ms()}
+    print(f"{args.method} (window {config.window_s:g} s); machine reference workload "
+          f"{results['reference_ms_start']:.0f} ms", flush=True)
     next_kf_t = 0.0
     kf_count = 0
     n_obs: list[int] = []
