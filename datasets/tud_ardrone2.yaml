@@ -11,7 +11,7 @@
 # their height before the sonar reads (0.15 m, this file's value before, gave 2.1 cm on seed 0, but 41 cm and 82
 # recoveries on seed 1 without the static alignment, where vision from 18 cm above that floor turned the system
 # indeterminate).
-# Fixed-lag ATE over three augment seeds (0, 1, 2): 2.11 / 2.23 / 2.14 cm (docs/datasets.md).
+# Fixed-lag ATE over three augment seeds (0, 1, 2): 2.16 / 2.21 / 2.08 cm (docs/datasets.md); isam2 2.0 / 2.2 / 2.1.
 # Use: fgslam replay LOG --method isam2 --out RUN --config datasets/tud_ardrone2.yaml
 backend:
   attitude_sigma_rad: 0.01
