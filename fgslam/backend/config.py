@@ -130,7 +130,7 @@ class Isam2Config:
     # every window_rebase_every states. Each rebase puts its work on about five keyframes (planning, two chunks,
     # the replay, the first update of the new tree and the old one's destructor: 11-38 ms each), so it sets
     # how many updates are heavy. benchmarks/backend_scaling.py at 2000 keyframes, p50 / p99 ms: 20 gave
-    # 7.9-11.8 / 40-58, 40 gives 7.3-8.4 / 32-40 (5 of 6 runs; 12.9 / 62 in a slow phase of the VM), 60 gave
+    # 7.9-11.8 / 40-58, 40 gives 7.3-9.4 / 32-41 (6 of 7 runs; 12.9 / 62 in a slow phase of the VM), 60 gave
     # 9.1-11.9 / 55-58 (the current tree spans window_s + window_rebase_every states, 20 s here); TU Delft
     # fixed-lag ATE unchanged (2.1-2.2 cm).
     window_s: float = 0.0
