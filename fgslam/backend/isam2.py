@@ -34,7 +34,7 @@ import cv2
 import gtsam
 import numpy as np
 
-from fgslam.backend.climb import TakeOffClimb
+from fgslam.backend.climb import G_MPS2, TakeOffClimb
 from fgslam.backend.config import Isam2Config
 from fgslam.backend.window import (
     FactorIndex,
@@ -473,7 +473,7 @@ class Isam2Fusion:
         if len(f) < 10 or f.std(axis=0).max() > 0.3:
             return None
         m = f.mean(axis=0)
-        if not 0.85 * 9.80665 < np.linalg.norm(m) < 1.15 * 9.80665:
+        if not 0.85 * G_MPS2 < np.linalg.norm(m) < 1.15 * G_MPS2:
             return None
         return np.array([math.atan2(m[1], m[2]), math.atan2(-m[0], math.hypot(m[1], m[2]))])
 
