@@ -58,3 +58,9 @@ def fly(fusion, seconds: float = 4.0, seed: int = 0, bias=(0.0, 0.0, 0.0), ahrs_
     vel = np.array([0.0, 0.4, 0.0])
     return feed(fusion, lms, lambda t: (np.array([0.0, 0.0, 1.0]) + vel * t, vel), seconds, rng, bias,
                 ahrs_bias_rad)
+
+
+def outputs_after_alignment(n_navdata: int, stats: dict) -> int:
+    """How many poses a run outputs for ``n_navdata`` navdata samples: one per sample from the end of the initial
+    alignment on (``alignment_navdata_samples`` got none), plus the image pose that ends it in the air."""
+    return n_navdata - int(stats["alignment_navdata_samples"]) + int(bool(stats["first_output_from_image"]))

@@ -141,6 +141,8 @@ def test_a_drone_on_the_floor_takes_its_first_tilt_from_the_accelerometer():
     assert first == 20 and _roll_pitch_deg(outs[first].T_world_body) == pytest.approx([1.5, 0.7], abs=0.01)
     outs, _ = _on_the_floor(Isam2Config(sensor_state_interval_s=0.1, static_alignment_s=0.0), imu=True)
     assert outs[0] is not None and _roll_pitch_deg(outs[0].T_world_body) == pytest.approx([1.5, 0.7], abs=0.01)
-    # in the air the accelerometer sees thrust, not gravity: no alignment, no wait
+    # in the air the accelerometer sees thrust, not gravity: the AHRS's tilt (the output starts at the first state
+    # 0.1 s on, tests/test_alignment.py)
     outs, _ = _on_the_floor(cfg, imu=True, altitude_m=0.8)
-    assert outs[0] is not None and _roll_pitch_deg(outs[0].T_world_body) == pytest.approx([1.5, 0.7], abs=0.01)
+    first = next(i for i, o in enumerate(outs) if o is not None)
+    assert first == 20 and _roll_pitch_deg(outs[first].T_world_body) == pytest.approx([1.5, 0.7], abs=0.01)

@@ -16,6 +16,7 @@ from fgslam.eval.metrics import trajectory_metrics
 from fgslam.factors.keys import X
 from fgslam.io.logformat import LogReader
 from fgslam.types import Measurement, Navdata, Sensor, SonarAltitude
+from tests.synthetic import outputs_after_alignment
 
 
 @pytest.fixture(scope="module")
@@ -33,7 +34,7 @@ def test_fuses_vision_sonar_navdata_on_translate_y(ty2_run):
     # navdata alone drifts tens of cm here; the graph stays within a few mm per metre
     assert fused["drift_percent"] < 1.0 and kfs["ate_rmse_m"] < 0.01
     # output at every navdata sample
-    assert len(est.fusion.trajectory()) == len(reader.times(Sensor.NAVDATA))
+    assert len(est.fusion.trajectory()) == outputs_after_alignment(len(reader.times(Sensor.NAVDATA)), est.stats())
     assert est.fusion.stats()["landmarks"] > 100
     cov = est.fusion.marginal_covariance()
     assert cov is not None and cov.shape == (6, 6) and np.all(np.linalg.eigvalsh(cov) > 0)
@@ -128,7 +129,8 @@ def test_early_images_wait_for_navdata_up_to_their_capture_time(simulated_log):
     ate_early = trajectory_metrics(early.fusion.keyframes(), gt)["ate_rmse_m"]
     # (the first state, at t = 0, has no image: a different first tilt, which the full-pose anchor amplifies)
     assert ate_early < ate_on_time + 0.0035
-    assert len(early.fusion.trajectory()) == len(reader.times(Sensor.NAVDATA))
+    assert len(early.fusion.trajectory()) == outputs_after_alignment(len(reader.times(Sensor.NAVDATA)),
+                                                                     early.stats())
 
 
 def _nav(t_ns: int, vx: float = 0.1, alt: float = 1.0) -> Measurement:
@@ -157,7 +159,7 @@ def test_bad_input_is_logged_skipped_and_the_estimator_keeps_running():
     skipped = fu.stats()["skipped"]
     assert skipped["navdata"] == 3 and skipped["altitude"] == 1 and skipped.get("altitude-gate", 0) >= 2
     poses = [p for p in out if p is not None]
-    assert len(poses) == 500
+    assert len(poses) == outputs_after_alignment(500, fu.stats())
     z = fu.keyframes().positions_m[:, 2]
     assert np.all(np.abs(z - 1.0) < 0.03)  # the outlier burst did not pull the height
     # constant 0.1 m/s forward for 2.0 s, across the 2 s gap for max_gap_s (0.1 s) only, then 0.5 s

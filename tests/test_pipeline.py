@@ -21,6 +21,7 @@ from fgslam.pipeline import Pipeline
 from fgslam.sim.scenarios import scenario_from_trajectory_file
 from fgslam.sim.simulate import simulate
 from fgslam.types import PoseEstimate, Sensor
+from tests.synthetic import outputs_after_alignment
 
 from .test_ardrone_loopback import _free_ports
 from .test_simulate import write_tum
@@ -56,8 +57,8 @@ def test_pipeline_on_log_writes_the_run(sim_log: Path, tmp_path: Path) -> None:
     run = tmp_path / "run"
     for name in RUN_FILES:
         assert (run / name).is_file(), name
-    assert metrics["outputs"] == n_nav == len(sink.poses) and sink.closed
-    assert len(read_tum(run / "trajectory.tum")) == n_nav
+    assert metrics["outputs"] == outputs_after_alignment(n_nav, metrics) == len(sink.poses) and sink.closed
+    assert len(read_tum(run / "trajectory.tum")) == metrics["outputs"]
     on_disk = json.loads((run / "metrics.json").read_text())
     for key in ("frames", "keyframes", "landmarks", "update_ms_p50", "update_ms_p99", "latency_ms_p50",
                 "latency_ms_p95", "frames_dropped", "output_rate_hz", "wall_s", "ate_rmse_m"):
@@ -122,7 +123,7 @@ def test_pipeline_against_fake_drone(tmp_path: Path) -> None:
         metrics = Pipeline(drv, Config(), tmp_path / "run", status=lines.append).run(duration_s=3.0)
     assert metrics["end_reason"] == "duration"
     assert metrics["counts"]["navdata"] > 200 and metrics["frames_received"] > 20  # 600 and 90 nominal; load
-    assert metrics["outputs"] == metrics["counts"]["navdata"]
+    assert metrics["outputs"] == outputs_after_alignment(metrics["counts"]["navdata"], metrics)
     # one fused pose per navdata sample (asserted above); the wall-clock output rate depends on the machine's
     # load (the estimator catches up in bursts), so it is reported, not thresholded
     assert metrics["output_rate_hz"] is not None and metrics["output_rate_hz"] > 0

@@ -28,6 +28,7 @@ from fgslam.pipeline import LatencyHistogram, Pipeline
 from fgslam.sim.scenarios import scenario_from_trajectory_file
 from fgslam.sim.simulate import simulate
 from fgslam.types import Sensor
+from tests.synthetic import outputs_after_alignment
 
 from .test_ardrone_loopback import _free_ports
 from .test_simulate import write_tum
@@ -131,7 +132,8 @@ def test_fake_drone_killed_and_restarted_reconnects(tmp_path: Path, flight: Flig
     # one pose per navdata sample on both sides of the gap, the run's own clock going on across it
     rec = _check_run_folder(tmp_path / "run")
     nav_t = rec.times(Sensor.NAVDATA)
-    assert metrics["outputs"] == len(nav_t) == len(read_tum(tmp_path / "run" / "trajectory.tum"))
+    assert metrics["outputs"] == outputs_after_alignment(len(nav_t), metrics) == len(read_tum(tmp_path / "run"
+                                                                                             / "trajectory.tum"))
     assert np.max(np.diff(nav_t)) > 1e9  # the gap is in the log...
     after = nav_t > nav_t[np.argmax(np.diff(nav_t))]
     assert after.sum() > 300  # ...and navdata resumed after it
@@ -155,7 +157,8 @@ def test_fake_drone_killed_for_good_stops_cleanly(tmp_path: Path, flight: Flight
         run.pipe.stop("test")
     assert metrics["end_reason"] == "no data for 1.5 s"
     rec = _check_run_folder(tmp_path / "run")
-    assert len(rec.times(Sensor.NAVDATA)) == metrics["outputs"] and metrics["keyframes"] >= 2  # type: ignore[operator]
+    assert outputs_after_alignment(len(rec.times(Sensor.NAVDATA)), metrics) == metrics["outputs"]  # type: ignore[arg-type]
+    assert metrics["keyframes"] >= 2  # type: ignore[operator]
 
 
 def test_video_stall_while_navdata_continues(tmp_path: Path, flight: FlightData) -> None:
@@ -192,7 +195,7 @@ def test_video_stall_while_navdata_continues(tmp_path: Path, flight: FlightData)
     in_stall = (nav_t > cam_t[gap]) & (nav_t < cam_t[gap + 1])
     # navdata went on through the stall at its rate (sample spacing, not wall time) and each got its pose
     assert in_stall.sum() > 100 and np.max(np.diff(nav_t[in_stall])) < 0.2e9
-    assert metrics["outputs"] == len(nav_t)
+    assert metrics["outputs"] == outputs_after_alignment(len(nav_t), metrics)
 
 
 def _tmpfs(path: Path, size: str) -> bool:
@@ -218,7 +221,7 @@ def test_full_disk_under_the_log_is_reported(sim_log: Path, tmp_path: Path) -> N
     assert metrics["log_ok"] is False and metrics["log_rows_lost"] > 0
     assert "recording stopped" in str(metrics["log_error"])
     assert any("LOG WRITE FAILED" in line for line in lines)
-    assert metrics["outputs"] == n_nav and metrics["keyframes"] >= 2
+    assert metrics["outputs"] == outputs_after_alignment(n_nav, metrics) and metrics["keyframes"] >= 2
     for name in ("trajectory.tum", "keyframes.tum", "metrics.json", "map/meta.yaml"):
         assert (run / name).is_file(), name
 
@@ -249,7 +252,7 @@ def test_file_size_limit_on_the_log_is_reported(sim_log: Path, tmp_path: Path) -
     assert m["log_ok"] is False and "could not write image" in m["log_error"]
     assert any("LOG WRITE FAILED" in line for line in out["lines"])
     n_nav = len(LogReader(sim_log, load_images=False).times(Sensor.NAVDATA))
-    assert m["outputs"] == n_nav and m["keyframes"] >= 2
+    assert m["outputs"] == outputs_after_alignment(n_nav, m) and m["keyframes"] >= 2
     assert (tmp_path / "run" / "trajectory.tum").is_file() and (tmp_path / "run" / "map" / "meta.yaml").is_file()
 
 

@@ -60,10 +60,14 @@ class Isam2Config:
     # sonar reads 0 up to 0.3 m, reached 0.7 s after lift-off, and vision started only with the sonar)
     takeoff_imu_threshold_mps2: float = 0.4
     takeoff_imu_max_s: float = 3.0
-    # static alignment: when the first navdata sample finds the drone on the floor (sonar below
-    # sonar_min_range_m), the first state waits this long (s; 0 = off) for IMU samples; at rest their gravity
-    # direction is its roll/pitch and the AHRS bias starts at the AHRS minus that (AR.Drone navdata angles are
-    # relative to its flat trim: 1.2 deg off OptiTrack at rest on the TU Delft flight, the accelerometer 0.5 deg)
+    # the initial alignment (s; 0 = off). On the floor (first navdata sample's sonar below sonar_min_range_m) the
+    # first state waits this long for IMU samples; at rest their gravity direction is its roll/pitch and the AHRS
+    # bias starts at the AHRS minus that (AR.Drone navdata angles are relative to its flat trim: 1.2 deg off
+    # OptiTrack at rest on the TU Delft flight, the accelerometer 0.5 deg). In the air the first state is made at
+    # once but the output starts at the first state this long after it, whose estimate is the first pose, with
+    # the first state's height from the mean navdata altitude of the interval (the poses before are the
+    # front-end's prediction only). The output's first pose is what a pilot's zero is: anchored on navdata
+    # propagated from the first state, its yaw carried the yaw samples' noise (0.1 deg) into the whole flight
     static_alignment_s: float = 0.1
     # the AHRS's white noise averaged over attitude_average_s, with its bias a variable (estimate_ahrs_bias); a
     # looser prior lets the drone tilt against the AHRS where a camera over a plane cannot tell tilt from a shift
@@ -91,6 +95,11 @@ class Isam2Config:
     keyframe_wait_s: float = 0.2
     max_landmark_reproj_px: float = 4.0
     prior_position_sigma_m: float = 0.001
+    # height of the first state: not a gauge freedom like x, y and yaw (the sonar measures it), so not pinned. In
+    # the air it is the mean navdata altitude of the alignment (static_alignment_s), on the floor the first
+    # sample's (<= 0: prior_position_sigma_m). Pinned at one navdata sample (3 mm noise), square-loop-4m's height
+    # sat 5 mm high all flight, a 0.4 % scale error of the map (keyframe ATE 0.37 cm, 0.12 cm with this)
+    prior_height_sigma_m: float = 0.005
     prior_rotation_sigma_rad: float = 0.001
     # roll/pitch of the first state: the AHRS's (biased) tilt is only a loose start, vision + floor refine it
     prior_tilt_sigma_rad: float = 0.02

@@ -59,6 +59,10 @@ from fgslam.types import Measurement, PoseEstimate, Sensor, Trajectory
 
 log = logging.getLogger(__name__)
 
+# the first state's height prior while the alignment in the air runs: a start only (its sonar sample and then the
+# interval's mean navdata altitude give the height)
+AIR_ALIGN_START_HEIGHT_SIGMA_M = 0.5
+
 
 @dataclass
 class _State:
@@ -157,6 +161,15 @@ class Isam2Fusion:
         self._waiting_keyframes: deque[Any] = deque()
         # the static alignment: the first navdata sample's time, the IMU samples until the first state
         self._first_nav_t: int | None = None
+        # the alignment in the air: the first state is made at once (the front-end needs its pose) with a loose
+        # height; the first state made static_alignment_s or more later brings the first state's height from the
+        # mean navdata altitude of that interval, and the output starts at it (the poses before are provisional:
+        # the front-end's prediction only)
+        self._air_align_until: int | None = None
+        self._first_output: PoseEstimate | None = None
+        # navdata samples the alignment (floor or air) consumed without an output; is the first output an image's
+        self.aligning_samples = 0
+        self.first_output_from_image = False
         self._imu_rest: deque[tuple[int, np.ndarray]] = deque(maxlen=400)
         # the take-off's climb from the IMU while navdata reports no vz and the sonar reads nothing yet
         self._climb = (TakeOffClimb(cfg.takeoff_imu_threshold_mps2, max_climb_s=cfg.takeoff_imu_max_s)
@@ -164,7 +177,8 @@ class Isam2Fusion:
 
     # -- public API --------------------------------------------------------------------------------------
     def process(self, m: Measurement) -> PoseEstimate | None:
-        """Consume one measurement; returns the fused pose for navdata samples once initialised."""
+        """Consume one measurement; returns the fused pose for navdata samples once initialised (and, for the
+        image whose state ends the alignment in the air, that state's pose: the first output)."""
         if m.sensor is Sensor.NAVDATA:
             return self._on_navdata(m)
         if m.sensor is Sensor.ALTITUDE:
@@ -173,6 +187,12 @@ class Isam2Fusion:
             self._on_attitude(m)
         elif m.sensor is Sensor.CAMERA:
             self._on_frame(m)
+            first, self._first_output = self._first_output, None
+            if first is not None:
+                self.first_output_from_image = True
+                self._outputs_t.append(first.t_ns)
+                self._outputs_T.append(first.T_world_body)
+            return first
         elif m.sensor is Sensor.IMU:
             self._on_imu_aiding(m)
         return None
@@ -286,6 +306,9 @@ class Isam2Fusion:
                 "skipped": dict(self.skipped),
                 "frames_tracked": self.frames_tracked, "extra_iterations": self.extra_iterations,
                 "yaw_steps": self._yaw_filter.steps,
+                # outputs = navdata samples - alignment_navdata_samples (+ 1 when the first output is an image's)
+                "alignment_navdata_samples": self.aligning_samples,
+                "first_output_from_image": self.first_output_from_image,
                 "ahrs_bias_deg": None if bias is None else [round(math.degrees(float(b)), 4) for b in bias]}
 
     def batch_optimize(self, max_iterations: int = 50) -> tuple[Trajectory, dict[int, np.ndarray], dict[str, Any]]:
@@ -348,6 +371,9 @@ class Isam2Fusion:
                 self._update(gtsam.Values())
             except FgslamError as exc:
                 self._skip("final-update", f"the last pending factors were dropped: {exc}")
+        if self._air_align_until is not None:
+            log.warning("the stream ended inside the alignment: the output is the provisional poses")
+            self._air_align_until = None
 
     # -- sensors -----------------------------------------------------------------------------------------
     def _skip(self, what: str, msg: str) -> None:
@@ -389,6 +415,7 @@ class Isam2Fusion:
         self._nav.append(s)
         if not self.states:
             if self._aligning(s):
+                self.aligning_samples += 1
                 return None
             self._initialise(s)
         else:
@@ -406,9 +433,13 @@ class Isam2Fusion:
                 > self.config.camera_timeout_s * 1e9)
             if no_camera and (s.t_ns - self.states[-1].t_ns) >= self.config.sensor_state_interval_s * 1e9:
                 self._add_state(s.t_ns, frame=None)
+        self._first_output = None  # (a state made here: this sample's output is the first)
         T = self._navdata_output(s.t_ns)
         self._outputs_t.append(s.t_ns)
         self._outputs_T.append(T)
+        if self._air_align_until is not None:
+            self.aligning_samples += 1
+            return None  # aligning: a provisional pose, for the front-end's prediction only
         return PoseEstimate(s.t_ns, T)
 
     def _on_altitude(self, m: Measurement) -> None:
@@ -463,6 +494,42 @@ class Isam2Fusion:
         return (cfg.static_alignment_s > 0 and self._T_world_body0 is None
                 and self._nav[0].altitude_m < cfg.sonar_min_range_m
                 and (s.t_ns - self._first_nav_t) < cfg.static_alignment_s * 1e9)
+
+    def _aligned_height_m(self, t0_ns: int, t1_ns: int) -> float:
+        """Height at ``t0_ns`` from the navdata altitudes of [t0, t1], each moved back by the navdata's own vertical
+        motion since t0 (none where vz is unreported)."""
+        samples = [s for s in self._nav if t0_ns <= s.t_ns <= t1_ns]
+        z_rel, t_prev, heights = 0.0, samples[0].t_ns, []
+        for s in samples:
+            if s.vz_known:
+                z_rel += float(rot_from_euler(*s.rpy)[2] @ s.v) * (s.t_ns - t_prev) / 1e9
+            t_prev = s.t_ns
+            heights.append(s.altitude_m - z_rel)
+        return float(np.mean(heights))
+
+    def _add_aligned_height(self, t_ns: int) -> None:
+        """The end of the alignment in the air: the first state's height from the mean navdata altitude of
+        [its time, ``t_ns``] (into the next update), and its attitude factor from the AHRS samples so far if due."""
+        st0 = self.states[0]
+        z_m = self._aligned_height_m(st0.t_ns, t_ns)
+        self._add(altitude_factor(X(st0.index), z_m, self.config.prior_height_sigma_m, kernel=None), (st0.index,))
+        if st0 in self._attitude_due and not st0.has_attitude:
+            self._attitude_due.remove(st0)
+            self._attach_attitude(st0, due=True)
+        log.info("aligned in the air over %.2f s: first height %.3f m from %d navdata altitudes",
+                 (t_ns - st0.t_ns) / 1e9, z_m, sum(1 for s in self._nav if st0.t_ns <= s.t_ns <= t_ns))
+
+    def _start_output(self, st: _State) -> None:
+        """The output starts at state ``st``, the first after the alignment (the provisional poses before were the
+        front-end's prediction only), without a blend. Made by an image, the state's estimate is the first pose
+        (returned for that image): a first pose moved on by navdata would carry the yaw samples' noise (0.1 deg)
+        into where a pilot's zero is. Made at a navdata sample, the output of that sample is the state's."""
+        self._air_align_until = None
+        self._outputs_t = array("q")
+        self._outputs_T = _PoseLog()
+        self._blend = None
+        self._reanchor()
+        self._first_output = PoseEstimate(st.t_ns, self._estimate.atPose3(X(st.index)).matrix())
 
     def _accel_tilt(self, t_ns: int) -> np.ndarray | None:
         """Roll/pitch (rad) of gravity in the mean specific force of the IMU samples of the alignment, if there are
@@ -567,9 +634,14 @@ class Isam2Fusion:
         self.states.append(st)
         self._state_times.append(s.t_ns)
         cfg = self.config
+        height_sigma_m = cfg.prior_height_sigma_m if cfg.prior_height_sigma_m > 0 else cfg.prior_position_sigma_m
+        if (self._T_world_body0 is None and cfg.static_alignment_s > 0 and cfg.prior_height_sigma_m > 0
+                and s.altitude_m >= cfg.sonar_min_range_m):
+            self._air_align_until = s.t_ns + int(cfg.static_alignment_s * 1e9)
+            height_sigma_m = AIR_ALIGN_START_HEIGHT_SIGMA_M
         prior = gtsam.PriorFactorPose3(X(0), gtsam.Pose3(T0), diagonal(pose_sigmas(
             np.array([cfg.prior_tilt_sigma_rad, cfg.prior_tilt_sigma_rad, cfg.prior_rotation_sigma_rad]),
-            cfg.prior_position_sigma_m)))
+            np.array([cfg.prior_position_sigma_m, cfg.prior_position_sigma_m, height_sigma_m]))))
         values = gtsam.Values()
         values.insert(X(0), gtsam.Pose3(T0))
         self._add(prior, (0,))
@@ -787,6 +859,9 @@ class Isam2Fusion:
                 # on (or just above) the ground the floor is centimetres from the camera: projections become
                 # so stiff against the other factors that the linear system turns indeterminate
                 self._skip("vision-low", f"no landmark factors at {z_init:.2f} m above the floor (t_ns={t_ns})")
+        aligned = self._air_align_until is not None and t_ns >= self._air_align_until
+        if aligned:
+            self._add_aligned_height(t_ns)
         try:
             self._update(values, new_state=True)
         except FgslamError as exc:
@@ -803,6 +878,8 @@ class Isam2Fusion:
         if self.config.window_s > 0:
             self._window_step(st)
         self._reanchor()
+        if aligned:
+            self._start_output(st)
 
     def _track_frame(self, fr: Any) -> None:
         """Motion-only refinement of a tracking frame's pose; the high-rate output re-anchors on it.
