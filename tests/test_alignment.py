@@ -1,5 +1,6 @@
-"""The iSAM2 fusion's start in the air: the first state's height is not pinned at one navdata sample, the output
-starts at the first state after the alignment interval, and the front-end has a prediction meanwhile."""
+"""The iSAM2 fusion's start in the air: the first state's height is the alignment interval's mean navdata altitude,
+not one sample's; the output starts at the first state after that interval, and the front-end has a prediction
+meanwhile."""
 
 from __future__ import annotations
 
@@ -50,14 +51,13 @@ def test_the_output_starts_at_the_first_state_after_the_alignment_with_the_mean_
     assert fu.stats()["alignment_navdata_samples"] == 20 and not fu.stats()["first_output_from_image"]
 
 
-def test_the_first_height_is_not_pinned_at_the_first_navdata_sample():
-    """The sonar measures the height: a first state far off (a 3 cm navdata error) moves to the sonar's height
-    (with vision the later states' heights are tied to it, and a pinned one biased the whole flight and the map's
-    scale: 5 mm, 0.4 % on square-loop-4m)."""
+def test_the_first_height_is_the_alignments_mean_not_the_first_navdata_sample():
+    """A first navdata altitude 3 cm off moves the first state by its share of the mean only (with vision the later
+    states' heights are tied to it: at one sample 6 mm off, square-loop-4m's map was 0.4 % too large)."""
     outs, fu, _ = _hover(Isam2Config(sensor_state_interval_s=0.1), first_altitude_error_m=0.03)
     z_states = fu.keyframes().positions_m[:, 2]
     assert abs(z_states[0] - HEIGHT_M) < 0.003 and abs(z_states.mean() - HEIGHT_M) < 0.005
-    # pinned (the height prior as tight as x and y's), the first state stays at the first sample's height
+    # without (prior_height_sigma_m <= 0) the first state stays at the first sample's height
     _, fu_pinned, _ = _hover(Isam2Config(sensor_state_interval_s=0.1, prior_height_sigma_m=0.0),
                              first_altitude_error_m=0.03)
     assert fu_pinned.keyframes().positions_m[0, 2] == pytest.approx(HEIGHT_M + 0.03, abs=0.002)

@@ -95,11 +95,14 @@ class Isam2Config:
     keyframe_wait_s: float = 0.2
     max_landmark_reproj_px: float = 4.0
     prior_position_sigma_m: float = 0.001
-    # height of the first state: not a gauge freedom like x, y and yaw (the sonar measures it), so not pinned. In
-    # the air it is the mean navdata altitude of the alignment (static_alignment_s), on the floor the first
-    # sample's (<= 0: prior_position_sigma_m). Pinned at one navdata sample (3 mm noise), square-loop-4m's height
-    # sat 5 mm high all flight, a 0.4 % scale error of the map (keyframe ATE 0.37 cm, 0.12 cm with this)
-    prior_height_sigma_m: float = 0.005
+    # height of the first state. In the air it is the mean navdata altitude of the alignment (static_alignment_s;
+    # ~20 samples of 3 mm white noise in the simulator, so ~1 mm), on the floor the first sample's (<= 0:
+    # prior_position_sigma_m, and no alignment in the air: the first sample's). Vision ties every later height to
+    # it: at one sample, square-loop-4m's first was 6 mm off and its states sat 5 mm high all flight, a 0.4 % scale
+    # error of the map (keyframe ATE 0.37 cm; 0.13 cm from the mean). Looser (5 mm, 2 cm), the sonar moved the
+    # later states but not the first output, which the anchored ATE carries over the flight (hover-60s: 0.28 /
+    # 0.30 cm against 0.13 cm)
+    prior_height_sigma_m: float = 0.001
     prior_rotation_sigma_rad: float = 0.001
     # roll/pitch of the first state: the AHRS's (biased) tilt is only a loose start, vision + floor refine it
     prior_tilt_sigma_rad: float = 0.02
