@@ -659,7 +659,7 @@ class Pipeline:
                         continue
                 if frame is not None:
                     m, arrival = self._frame_q.pop()
-                    pose = self._process(m)  # (a pose only for the image that ends the estimator's alignment)
+                    self._process(m)
                     last = est.frame_results[-1] if est.frame_results else None
                     if last is not None and last is not self._last_frame:
                         self._last_frame = last
@@ -668,8 +668,6 @@ class Pipeline:
                         self._on_frame_result(last)
                         if len(est.frame_results) > FRAME_RESULTS_KEPT:
                             del est.frame_results[:-FRAME_RESULTS_KEPT // 2]
-                    if pose is not None:
-                        self._output(pose, waiting_latency)
                     continue
                 if self._driver_done.is_set() and (self.camera_source is None or self._camera_done.is_set()):
                     if self._sensor_q.empty() and len(self._frame_q) == 0:

@@ -62,5 +62,6 @@ def fly(fusion, seconds: float = 4.0, seed: int = 0, bias=(0.0, 0.0, 0.0), ahrs_
 
 def outputs_after_alignment(n_navdata: int, stats: dict) -> int:
     """How many poses a run outputs for ``n_navdata`` navdata samples: one per sample from the end of the initial
-    alignment on (``alignment_navdata_samples`` got none), plus the image pose that ends it in the air."""
-    return n_navdata - int(stats["alignment_navdata_samples"]) + int(bool(stats["first_output_from_image"]))
+    alignment on (``alignment_navdata_samples`` got none; the sample that ends it in the air gives the first
+    state's pose)."""
+    return n_navdata - int(stats["alignment_navdata_samples"])

@@ -37,18 +37,20 @@ def _hover(config: Isam2Config, seconds: float = 3.0, first_altitude_error_m: fl
     return outs, fu, predictions
 
 
-def test_the_output_starts_at_the_first_state_after_the_alignment_with_the_mean_navdata_height():
+def test_the_output_starts_after_the_alignment_with_the_first_state_at_the_mean_navdata_height():
     cfg = Isam2Config(sensor_state_interval_s=0.1)
     outs, fu, predictions = _hover(cfg)
     first = next(i for i, o in enumerate(outs) if o is not None)
-    assert first == 20  # the first state 0.1 s after the first one (no camera: sensor_state_interval_s)
-    assert fu.trajectory().t_ns[0] == fu.states[1].t_ns == 100_000_000
+    assert first == 20  # the sample 0.1 s on ends the alignment...
+    assert outs[first].t_ns == 0 == fu.trajectory().t_ns[0]  # ...with the first state's pose, at its time
+    assert np.abs(outs[first].T_world_body[:2, 3]).max() < 1e-3  # (the origin of the estimate's frame)
+    assert fu.trajectory().t_ns[1] == 105_000_000
     # the first pose's height is the interval's mean navdata altitude, not the first sample's (6 mm high)
     assert abs(outs[first].T_world_body[2, 3] - HEIGHT_M) < 0.0015
     # meanwhile the front-end gets a (provisional) prediction, which is not in the output
     assert len(predictions) == 20 and all(p is not None for p in predictions)
     assert len(fu.trajectory()) == len(outs) - 20 == len([o for o in outs if o is not None])
-    assert fu.stats()["alignment_navdata_samples"] == 20 and not fu.stats()["first_output_from_image"]
+    assert fu.stats()["alignment_navdata_samples"] == 20
 
 
 def test_the_first_height_is_the_alignments_mean_not_the_first_navdata_sample():

@@ -64,10 +64,9 @@ class Isam2Config:
     # first state waits this long for IMU samples; at rest their gravity direction is its roll/pitch and the AHRS
     # bias starts at the AHRS minus that (AR.Drone navdata angles are relative to its flat trim: 1.2 deg off
     # OptiTrack at rest on the TU Delft flight, the accelerometer 0.5 deg). In the air the first state is made at
-    # once but the output starts at the first state this long after it, whose estimate is the first pose, with
-    # the first state's height from the mean navdata altitude of the interval (the poses before are the
-    # front-end's prediction only). The output's first pose is what a pilot's zero is: anchored on navdata
-    # propagated from the first state, its yaw carried the yaw samples' noise (0.1 deg) into the whole flight
+    # once (the front-end's first image needs its pose) and this long after, the mean navdata altitude of the
+    # interval gives it its height; the output then starts with the first state's pose at its time (the origin of
+    # the estimate's frame), the poses before were the front-end's prediction only
     static_alignment_s: float = 0.1
     # the AHRS's white noise averaged over attitude_average_s, with its bias a variable (estimate_ahrs_bias); a
     # looser prior lets the drone tilt against the AHRS where a camera over a plane cannot tell tilt from a shift
@@ -81,7 +80,11 @@ class Isam2Config:
     pixel_k: float = 2.0
     min_landmark_observations: int = 2
     max_observations_per_keyframe: int = 100
-    landmark_floor_sigma_m: float = 0.01
+    # landmarks within floor_gate_m of the floor lie on it (Huber): a floor flat to a few millimetres. 1 cm let the
+    # map bend more between loop closures: own 40 s flight, seed 0, ATE anchored on the first position and yaw
+    # 1.01 -> 0.84 cm, cluttered-y-2m drift 0.53 -> 0.44 %; the others within 0.03 cm, but texture-gap's
+    # anchored ATE 0.69 -> 0.79 cm (on the first position and yaw 0.41 -> 0.38 cm)
+    landmark_floor_sigma_m: float = 0.003
     landmark_floor_kernel: str = "huber"
     landmark_floor_k: float = 1.345
     floor_z_m: float = 0.0

@@ -162,14 +162,14 @@ class Isam2Fusion:
         # the static alignment: the first navdata sample's time, the IMU samples until the first state
         self._first_nav_t: int | None = None
         # the alignment in the air: the first state is made at once (the front-end needs its pose) with a loose
-        # height; the first state made static_alignment_s or more later brings the first state's height from the
-        # mean navdata altitude of that interval, and the output starts at it (the poses before are provisional:
-        # the front-end's prediction only)
+        # height; static_alignment_s later the mean navdata altitude of the interval gives it its height and the
+        # output starts with its pose (the poses before are provisional: the front-end's prediction only)
         self._air_align_until: int | None = None
-        self._first_output: PoseEstimate | None = None
-        # navdata samples the alignment (floor or air) consumed without an output; is the first output an image's
+        # navdata samples the alignment (on the floor or in the air) consumed without an output
         self.aligning_samples = 0
-        self.first_output_from_image = False
+        # from the end of the alignment in the air to the next output: the prediction from the first state was
+        # never published, so a re-anchoring then has no step to blend out
+        self._aligned_unpublished = False
         self._imu_rest: deque[tuple[int, np.ndarray]] = deque(maxlen=400)
         # the take-off's climb from the IMU while navdata reports no vz and the sonar reads nothing yet
         self._climb = (TakeOffClimb(cfg.takeoff_imu_threshold_mps2, max_climb_s=cfg.takeoff_imu_max_s)
@@ -177,8 +177,8 @@ class Isam2Fusion:
 
     # -- public API --------------------------------------------------------------------------------------
     def process(self, m: Measurement) -> PoseEstimate | None:
-        """Consume one measurement; returns the fused pose for navdata samples once initialised (and, for the
-        image whose state ends the alignment in the air, that state's pose: the first output)."""
+        """Consume one measurement; returns the fused pose for navdata samples once initialised (the sample that
+        ends the alignment in the air returns the first state's pose, at its time: the first output)."""
         if m.sensor is Sensor.NAVDATA:
             return self._on_navdata(m)
         if m.sensor is Sensor.ALTITUDE:
@@ -187,12 +187,6 @@ class Isam2Fusion:
             self._on_attitude(m)
         elif m.sensor is Sensor.CAMERA:
             self._on_frame(m)
-            first, self._first_output = self._first_output, None
-            if first is not None:
-                self.first_output_from_image = True
-                self._outputs_t.append(first.t_ns)
-                self._outputs_T.append(first.T_world_body)
-            return first
         elif m.sensor is Sensor.IMU:
             self._on_imu_aiding(m)
         return None
@@ -306,9 +300,8 @@ class Isam2Fusion:
                 "skipped": dict(self.skipped),
                 "frames_tracked": self.frames_tracked, "extra_iterations": self.extra_iterations,
                 "yaw_steps": self._yaw_filter.steps,
-                # outputs = navdata samples - alignment_navdata_samples (+ 1 when the first output is an image's)
+                # outputs = navdata samples - alignment_navdata_samples
                 "alignment_navdata_samples": self.aligning_samples,
-                "first_output_from_image": self.first_output_from_image,
                 "ahrs_bias_deg": None if bias is None else [round(math.degrees(float(b)), 4) for b in bias]}
 
     def batch_optimize(self, max_iterations: int = 50) -> tuple[Trajectory, dict[int, np.ndarray], dict[str, Any]]:
@@ -433,10 +426,12 @@ class Isam2Fusion:
                 > self.config.camera_timeout_s * 1e9)
             if no_camera and (s.t_ns - self.states[-1].t_ns) >= self.config.sensor_state_interval_s * 1e9:
                 self._add_state(s.t_ns, frame=None)
-        self._first_output = None  # (a state made here: this sample's output is the first)
+        if self._air_align_until is not None and s.t_ns >= self._air_align_until:
+            return self._finish_air_alignment(s.t_ns)
         T = self._navdata_output(s.t_ns)
         self._outputs_t.append(s.t_ns)
         self._outputs_T.append(T)
+        self._aligned_unpublished = False
         if self._air_align_until is not None:
             self.aligning_samples += 1
             return None  # aligning: a provisional pose, for the front-end's prediction only
@@ -507,29 +502,33 @@ class Isam2Fusion:
             heights.append(s.altitude_m - z_rel)
         return float(np.mean(heights))
 
-    def _add_aligned_height(self, t_ns: int) -> None:
-        """The end of the alignment in the air: the first state's height from the mean navdata altitude of
-        [its time, ``t_ns``] (into the next update), and its attitude factor from the AHRS samples so far if due."""
+    def _finish_air_alignment(self, t_ns: int) -> PoseEstimate:
+        """The end of the alignment in the air (at navdata sample ``t_ns``): the first state's height factor from
+        the mean navdata altitude of the interval (and its attitude factor from the AHRS samples so far, if still
+        due), one update, and the output starts. Its first pose is the first state's estimate, at that state's
+        time: the origin of the estimate's own frame, so a pilot's zero (and the anchored ATE's) carries no error
+        of the interval. The provisional poses before were the front-end's prediction only."""
+        self._air_align_until = None
         st0 = self.states[0]
         z_m = self._aligned_height_m(st0.t_ns, t_ns)
         self._add(altitude_factor(X(st0.index), z_m, self.config.prior_height_sigma_m, kernel=None), (st0.index,))
         if st0 in self._attitude_due and not st0.has_attitude:
             self._attitude_due.remove(st0)
             self._attach_attitude(st0, due=True)
+        try:
+            self._update(gtsam.Values())
+        except FgslamError as exc:
+            self._skip("alignment", f"the first state's aligned height was not fused: {exc}")
         log.info("aligned in the air over %.2f s: first height %.3f m from %d navdata altitudes",
                  (t_ns - st0.t_ns) / 1e9, z_m, sum(1 for s in self._nav if st0.t_ns <= s.t_ns <= t_ns))
-
-    def _start_output(self, st: _State) -> None:
-        """The output starts at state ``st``, the first after the alignment (the provisional poses before were the
-        front-end's prediction only), without a blend. Made by an image, the state's estimate is the first pose
-        (returned for that image): a first pose moved on by navdata would carry the yaw samples' noise (0.1 deg)
-        into where a pilot's zero is. Made at a navdata sample, the output of that sample is the state's."""
-        self._air_align_until = None
-        self._outputs_t = array("q")
+        T0 = self._estimate.atPose3(X(st0.index)).matrix()
+        self._outputs_t = array("q", [st0.t_ns])
         self._outputs_T = _PoseLog()
+        self._outputs_T.append(T0)
         self._blend = None
         self._reanchor()
-        self._first_output = PoseEstimate(st.t_ns, self._estimate.atPose3(X(st.index)).matrix())
+        self._aligned_unpublished = True
+        return PoseEstimate(st0.t_ns, T0)
 
     def _accel_tilt(self, t_ns: int) -> np.ndarray | None:
         """Roll/pitch (rad) of gravity in the mean specific force of the IMU samples of the alignment, if there are
@@ -859,9 +858,6 @@ class Isam2Fusion:
                 # on (or just above) the ground the floor is centimetres from the camera: projections become
                 # so stiff against the other factors that the linear system turns indeterminate
                 self._skip("vision-low", f"no landmark factors at {z_init:.2f} m above the floor (t_ns={t_ns})")
-        aligned = self._air_align_until is not None and t_ns >= self._air_align_until
-        if aligned:
-            self._add_aligned_height(t_ns)
         try:
             self._update(values, new_state=True)
         except FgslamError as exc:
@@ -878,8 +874,6 @@ class Isam2Fusion:
         if self.config.window_s > 0:
             self._window_step(st)
         self._reanchor()
-        if aligned:
-            self._start_output(st)
 
     def _track_frame(self, fr: Any) -> None:
         """Motion-only refinement of a tracking frame's pose; the high-rate output re-anchors on it.
@@ -920,7 +914,8 @@ class Isam2Fusion:
     def _set_anchor(self, T_anchor: np.ndarray, pred: NavdataIntegrator) -> None:
         """Re-anchor the high-rate output on ``T_anchor`` with ``pred`` integrated since; with
         ``output_blend_s`` the step from the current output to the new one is blended out."""
-        old = self._navdata_output(pred.t_last_ns) if self.config.output_blend_s > 0 and self._outputs_T else None
+        old = (self._navdata_output(pred.t_last_ns)
+               if self.config.output_blend_s > 0 and self._outputs_T and not self._aligned_unpublished else None)
         self._pred_anchor = T_anchor
         self._pred = pred
         if old is None:
