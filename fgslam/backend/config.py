@@ -80,11 +80,11 @@ class Isam2Config:
     pixel_k: float = 2.0
     min_landmark_observations: int = 2
     max_observations_per_keyframe: int = 100
-    # landmarks within floor_gate_m of the floor lie on it (Huber): a floor flat to a few millimetres. 1 cm let the
-    # map bend more between loop closures: own 40 s flight, seed 0, ATE anchored on the first position and yaw
-    # 1.01 -> 0.84 cm, cluttered-y-2m drift 0.53 -> 0.44 %; the others within 0.03 cm, but texture-gap's
-    # anchored ATE 0.69 -> 0.79 cm (on the first position and yaw 0.41 -> 0.38 cm)
-    landmark_floor_sigma_m: float = 0.003
+    # landmarks within floor_gate_m of the floor lie on it (Huber). 3 mm bent the map less between loop closures
+    # (own 40 s flight, seed 0, ATE on the first position and yaw 1.01 -> 0.84 cm; cluttered-y-2m drift 0.53 ->
+    # 0.44 %) but made the landmarks relinearise more often: benchmarks/backend_scaling.py at 2000 keyframes
+    # p50 / p99 7.8 / 33 -> 10.8 / 56 ms, over the scaling limit
+    landmark_floor_sigma_m: float = 0.01
     landmark_floor_kernel: str = "huber"
     landmark_floor_k: float = 1.345
     floor_z_m: float = 0.0
