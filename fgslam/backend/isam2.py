@@ -511,24 +511,27 @@ class Isam2Fusion:
         self._air_align_until = None
         st0 = self.states[0]
         z_m = self._aligned_height_m(st0.t_ns, t_ns)
-        self._add(altitude_factor(X(st0.index), z_m, self.config.prior_height_sigma_m, kernel=None), (st0.index,))
-        if st0 in self._attitude_due and not st0.has_attitude:
-            self._attitude_due.remove(st0)
-            self._attach_attitude(st0, due=True)
-        try:
-            self._update(gtsam.Values())
-        except FgslamError as exc:
-            self._skip("alignment", f"the first state's aligned height was not fused: {exc}")
+        if self._estimate.exists(X(st0.index)):  # (not a smoother restarted since on a later state)
+            self._add(altitude_factor(X(st0.index), z_m, self.config.prior_height_sigma_m, kernel=None),
+                      (st0.index,))
+            if not st0.has_attitude and any(d is st0 for d in self._attitude_due):
+                self._attitude_due = deque(d for d in self._attitude_due if d is not st0)
+                self._attach_attitude(st0, due=True)
+            try:
+                self._update(gtsam.Values())
+            except FgslamError as exc:
+                self._skip("alignment", f"the first state's aligned height was not fused: {exc}")
         log.info("aligned in the air over %.2f s: first height %.3f m from %d navdata altitudes",
                  (t_ns - st0.t_ns) / 1e9, z_m, sum(1 for s in self._nav if st0.t_ns <= s.t_ns <= t_ns))
-        T0 = self._estimate.atPose3(X(st0.index)).matrix()
-        self._outputs_t = array("q", [st0.t_ns])
+        first = st0 if self._estimate.exists(X(st0.index)) else self.states[-1]
+        T0 = self._estimate.atPose3(X(first.index)).matrix()
+        self._outputs_t = array("q", [first.t_ns])
         self._outputs_T = _PoseLog()
         self._outputs_T.append(T0)
         self._blend = None
         self._reanchor()
         self._aligned_unpublished = True
-        return PoseEstimate(st0.t_ns, T0)
+        return PoseEstimate(first.t_ns, T0)
 
     def _accel_tilt(self, t_ns: int) -> np.ndarray | None:
         """Roll/pitch (rad) of gravity in the mean specific force of the IMU samples of the alignment, if there are
