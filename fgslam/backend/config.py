@@ -102,9 +102,9 @@ class Isam2Config:
     # ~20 samples of 3 mm white noise in the simulator, so ~1 mm), on the floor the first sample's (<= 0:
     # prior_position_sigma_m, and no alignment in the air: the first sample's). Vision ties every later height to
     # it: at one sample, square-loop-4m's first was 6 mm off and its states sat 5 mm high all flight, a 0.4 % scale
-    # error of the map (keyframe ATE 0.37 cm; 0.13 cm from the mean). Looser (5 mm, 2 cm), the sonar moved the
-    # later states but not the first output, which the anchored ATE carries over the flight (hover-60s: 0.28 /
-    # 0.30 cm against 0.13 cm)
+    # error of the map (keyframe ATE 0.37 cm; 0.14 cm from the mean). Looser (5 mm, 2 cm), the sonar moved the
+    # later states but not the first output, which the anchored ATE carries over the flight (hover-60s, with the
+    # first output then at the first state after the interval: 0.28 / 0.30 cm against 0.13 cm)
     prior_height_sigma_m: float = 0.001
     prior_rotation_sigma_rad: float = 0.001
     # roll/pitch of the first state: the AHRS's (biased) tilt is only a loose start, vision + floor refine it
