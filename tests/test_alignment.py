@@ -17,9 +17,8 @@ HEIGHT_M = 1.0
 def _hover(config: Isam2Config, seconds: float = 3.0, first_altitude_error_m: float = 0.006,
            seed: int = 0) -> tuple[list, Isam2Fusion, list]:
     """A hover at 1 m: navdata at 200 Hz (vz with 2 cm/s noise) whose altitude has 3 mm of white noise (the first
-    sample 6 mm high), the
-    sonar at 25 Hz with 1 cm. Returns the outputs (None where the fusion gave none), the fusion and the
-    predictions asked for at each sample while it gave none."""
+    sample 6 mm high), the sonar at 25 Hz with 1 cm. Returns the outputs (None where the fusion gave none), the
+    fusion and the predictions asked for at each sample while it gave none."""
     rng = np.random.default_rng(seed)
     fu = Isam2Fusion(None, None, config)
     outs, predictions = [], []

@@ -490,9 +490,9 @@ class Isam2Fusion:
                 and self._nav[0].altitude_m < cfg.sonar_min_range_m
                 and (s.t_ns - self._first_nav_t) < cfg.static_alignment_s * 1e9)
 
-    def _aligned_height_m(self, t0_ns: int, t1_ns: int) -> float:
+    def _aligned_height_m(self, t0_ns: int, t1_ns: int) -> tuple[float, int]:
         """Height at ``t0_ns`` from the navdata altitudes of [t0, t1], each moved back by the navdata's own vertical
-        motion since t0 (none where vz is unreported)."""
+        motion since t0 (none where vz is unreported), and how many samples gave it."""
         samples = [s for s in self._nav if t0_ns <= s.t_ns <= t1_ns]
         z_rel, t_prev, heights = 0.0, samples[0].t_ns, []
         for s in samples:
@@ -500,7 +500,7 @@ class Isam2Fusion:
                 z_rel += float(rot_from_euler(*s.rpy)[2] @ s.v) * (s.t_ns - t_prev) / 1e9
             t_prev = s.t_ns
             heights.append(s.altitude_m - z_rel)
-        return float(np.mean(heights))
+        return float(np.mean(heights)), len(heights)
 
     def _finish_air_alignment(self, t_ns: int) -> PoseEstimate:
         """The end of the alignment in the air (at navdata sample ``t_ns``): the first state's height factor from
@@ -510,8 +510,9 @@ class Isam2Fusion:
         of the interval. The provisional poses before were the front-end's prediction only."""
         self._air_align_until = None
         st0 = self.states[0]
-        z_m = self._aligned_height_m(st0.t_ns, t_ns)
-        if self._estimate.exists(X(st0.index)):  # (not a smoother restarted since on a later state)
+        z_m, n = self._aligned_height_m(st0.t_ns, t_ns)
+        in_graph = self._estimate.exists(X(st0.index))  # (not a smoother restarted since on a later state)
+        if in_graph:
             self._add(altitude_factor(X(st0.index), z_m, self.config.prior_height_sigma_m, kernel=None),
                       (st0.index,))
             if not st0.has_attitude and any(d is st0 for d in self._attitude_due):
@@ -522,8 +523,8 @@ class Isam2Fusion:
             except FgslamError as exc:
                 self._skip("alignment", f"the first state's aligned height was not fused: {exc}")
         log.info("aligned in the air over %.2f s: first height %.3f m from %d navdata altitudes",
-                 (t_ns - st0.t_ns) / 1e9, z_m, sum(1 for s in self._nav if st0.t_ns <= s.t_ns <= t_ns))
-        first = st0 if self._estimate.exists(X(st0.index)) else self.states[-1]
+                 (t_ns - st0.t_ns) / 1e9, z_m, n)
+        first = st0 if in_graph else self.states[-1]
         T0 = self._estimate.atPose3(X(first.index)).matrix()
         self._outputs_t = array("q", [first.t_ns])
         self._outputs_T = _PoseLog()
