@@ -9,7 +9,10 @@ the same visual poses) and the ratios the compare issue asks for
 
 ``--tune-ekf`` instead runs the grid of EKF noise settings on ``square-loop-4m`` that chose the EKF defaults.
 
-    python benchmarks/compare.py --out results/compare [--seed 0] [--logs translate-y-2m own-40s]
+``first_tilt_floor`` per log is what the first pose's tilt alone costs the anchored ATE (see
+:func:`first_tilt_floor`); ``--seeds 0 1 2`` runs several seeds and summarises each ratio over them.
+
+    python benchmarks/compare.py --out results/compare [--seed 0 | --seeds 0 1 2] [--logs translate-y-2m own-40s]
 """
 
 from __future__ import annotations
@@ -30,8 +33,12 @@ import numpy as np
 SCENARIOS = ("translate-y-2m", "back-and-forth-y-2m", "hover-60s", "square-loop-4m")
 OWN = "own-40s"
 METHODS = ("isam2", "replace", "ekf", "vo", "navdata")
-FIGURES = ("ate_rmse_m", "ate_rmse_se3_m", "final_position_error_m", "drift_percent", "max_jump_m",
-           "rpe_trans_rmse_m", "wall_s")
+FIGURES = ("ate_rmse_m", "ate_rmse_posyaw_m", "ate_rmse_se3_m", "final_position_error_m", "drift_percent",
+           "max_jump_m", "rpe_trans_rmse_m", "wall_s")
+# the compare issue's goals: ate_rmse_m(isam2) <= 0.2 x replace's and <= 0.5 x ekf's
+GOALS = {"ate_isam2_over_replace": 0.2, "ate_isam2_over_ekf": 0.5}
+# the AHRS samples after the first output's time that give the first pose's tilt (the back-end's alignment)
+FIRST_TILT_WINDOW_S = 0.1
 # (t_s, x_m, y_m, z_m, yaw_deg) waypoints of our own flight, joined by minimum-jerk segments
 OWN_WAYPOINTS = (
     (0.0, 0.0, 0.0, 0.8, 0.0), (3.0, 0.0, 0.0, 0.8, 0.0), (9.0, 2.0, 0.0, 1.2, 0.0), (12.0, 2.0, 0.0, 1.2, 90.0),
@@ -100,6 +107,42 @@ def _ratio(a: float | None, b: float | None) -> float | None:
     return a / b if a is not None and b else None
 
 
+def first_tilt_floor(log: Path, est_tum: Path) -> dict[str, Any] | None:
+    """What the first pose's tilt alone costs ``ate_rmse_m``, which anchors the whole first pose.
+
+    An estimator in the air knows its first roll/pitch only from the AHRS (nothing else measures tilt 0.1 s into
+    a flight), so its first pose carries the AHRS's error there, and the anchoring turns the whole trajectory
+    by it. This is the ``ate_rmse_m`` of a perfect estimate at ``est_tum``'s times (ground truth) whose first
+    pose has the AHRS's mean roll/pitch error over the FIRST_TILT_WINDOW_S after the first time: a floor for
+    any estimate whose later poses are level (their tilt right, as a smoother that estimates the AHRS bias
+    makes them). None without an attitude stream or ground truth."""
+    from fgslam.eval.metrics import anchor_to_first, interpolate
+    from fgslam.geometry import euler_from_rot, quat_wxyz_from_rot, rot_from_euler, rot_from_quat_wxyz
+    from fgslam.io.logformat import LogReader
+    from fgslam.io.tum import read_tum
+    from fgslam.types import Sensor
+
+    reader = LogReader(log, load_images=False)
+    gt = reader.ground_truth()
+    if gt is None or Sensor.ATTITUDE not in reader.streams:
+        return None
+    t_est = read_tum(est_tum).t_ns
+    t_att, att = reader.times(Sensor.ATTITUDE), reader.values(Sensor.ATTITUDE)
+    sel = (t_att >= t_est[0]) & (t_att <= t_est[0] + FIRST_TILT_WINDOW_S * 1e9)
+    if not sel.any():
+        return None
+    truth = np.array([euler_from_rot(rot_from_quat_wxyz(q)) for q in interpolate(gt, t_att[sel]).quats_wxyz])
+    tilt_error = (att[sel, :2] - truth[:, :2]).mean(axis=0)
+    perfect = interpolate(gt, t_est)
+    rpy0 = euler_from_rot(rot_from_quat_wxyz(perfect.quats_wxyz[0]))
+    quats = perfect.quats_wxyz.copy()
+    quats[0] = quat_wxyz_from_rot(rot_from_euler(rpy0[0] + tilt_error[0], rpy0[1] + tilt_error[1], rpy0[2]))
+    tilted = dataclasses.replace(perfect, quats_wxyz=quats)
+    err = np.linalg.norm(anchor_to_first(tilted, perfect) - perfect.positions_m, axis=1)
+    return {"first_tilt_error_deg": [round(math.degrees(float(a)), 4) for a in tilt_error],
+            "ate_rmse_m": float(np.sqrt(np.mean(err**2)))}
+
+
 def run(out: Path, logs: list[str], seed: int) -> dict[str, Any]:
     """Simulate and compare every log; the figures per log and method."""
     from fgslam.eval.compare import compare
@@ -113,10 +156,17 @@ def run(out: Path, logs: list[str], seed: int) -> dict[str, Any]:
         per["replace@2.3Hz"] = {k: v for k, v in _replace_at(log, out / "compare" / name / "vo" / "trajectory.tum",
                                                              2.3).items() if k in FIGURES or k == "visual_used"}
         isam2, rep, ekf = (res.metrics.get(m, {}) for m in ("isam2", "replace", "ekf"))
+        floor = first_tilt_floor(log, out / "compare" / name / "isam2" / "trajectory.tum")
+        per["first_tilt_floor"] = floor
         per["ratios"] = {
             "ate_isam2_over_replace": _ratio(isam2.get("ate_rmse_m"), rep.get("ate_rmse_m")),
             "ate_isam2_over_replace_2.3Hz": _ratio(isam2.get("ate_rmse_m"), per["replace@2.3Hz"]["ate_rmse_m"]),
             "ate_isam2_over_ekf": _ratio(isam2.get("ate_rmse_m"), ekf.get("ate_rmse_m")),
+            # the same anchored on the first position and yaw (ate_rmse_posyaw_m)
+            "ate_posyaw_isam2_over_replace": _ratio(isam2.get("ate_rmse_posyaw_m"), rep.get("ate_rmse_posyaw_m")),
+            "ate_posyaw_isam2_over_ekf": _ratio(isam2.get("ate_rmse_posyaw_m"), ekf.get("ate_rmse_posyaw_m")),
+            # the lowest ate_isam2_over_replace a level estimate could reach: the first tilt's floor over replace
+            "first_tilt_floor_over_replace": _ratio(floor["ate_rmse_m"] if floor else None, rep.get("ate_rmse_m")),
             "max_jump_isam2_over_replace": _ratio(isam2.get("max_jump_m"), rep.get("max_jump_m")),
             "max_jump_isam2_over_replace_2.3Hz": _ratio(isam2.get("max_jump_m"),
                                                         per["replace@2.3Hz"]["max_jump_m"]),
@@ -125,6 +175,25 @@ def run(out: Path, logs: list[str], seed: int) -> dict[str, Any]:
         result["logs"][name] = per
         print(json.dumps({name: per}), file=sys.stderr, flush=True)
     return result
+
+
+def summarise(runs: list[dict[str, Any]]) -> dict[str, Any]:
+    """Per log and ratio over the seeds: each seed's value, the median, the worst, how many seeds meet the goal."""
+    summary: dict[str, Any] = {}
+    for name in runs[0]["logs"]:
+        per: dict[str, Any] = {}
+        for key in runs[0]["logs"][name]["ratios"]:
+            vals = [r["logs"][name]["ratios"][key] for r in runs if r["logs"][name]["ratios"][key] is not None]
+            if not vals:
+                continue
+            row: dict[str, Any] = {"per_seed": vals, "median": float(np.median(vals)), "max": max(vals)}
+            goal = GOALS.get(key) or GOALS.get(key.replace("_posyaw", ""))
+            if goal is not None and "floor" not in key:
+                row["goal"] = goal
+                row["seeds_meeting_goal"] = sum(v <= goal for v in vals)
+            per[key] = row
+        summary[name] = per
+    return summary
 
 
 def tune_ekf(out: Path, seed: int) -> dict[str, Any]:
@@ -155,11 +224,18 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--out", type=Path, default=Path("results/compare"))
     ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--seeds", type=int, nargs="+", help="several seeds (each in OUT/seed<N>), with a summary")
     ap.add_argument("--logs", nargs="*", default=[*SCENARIOS, OWN], help=f"scenario names and/or {OWN}")
     ap.add_argument("--tune-ekf", action="store_true", help="run the EKF noise grid instead")
     args = ap.parse_args()
     args.out.mkdir(parents=True, exist_ok=True)
-    result = tune_ekf(args.out, args.seed) if args.tune_ekf else run(args.out, args.logs, args.seed)
+    if args.tune_ekf:
+        result = tune_ekf(args.out, args.seed)
+    elif args.seeds:
+        runs = [run(args.out / f"seed{seed}", args.logs, seed) for seed in args.seeds]
+        result = {"seeds": args.seeds, "summary": summarise(runs), "runs": runs}
+    else:
+        result = run(args.out, args.logs, args.seed)
     text = json.dumps(result, indent=2)
     (args.out / ("tune_ekf.json" if args.tune_ekf else "compare.json")).write_text(text + "\n")
     print(text)
