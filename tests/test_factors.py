@@ -387,3 +387,36 @@ def test_navdata_without_vz_leaves_the_height_to_other_sensors():
     fresh.reset(0, 0.0, 0.0, 0.0)
     fresh.add(5_000_000, 0.3, 0.0, 0.0, 0.0, 0.0, 0.0)
     np.testing.assert_allclose(unknown.sigmas(), fresh.sigmas())
+
+
+def test_refine_pose_on_points_matches_gtsam_motion_only_problem():
+    """The numpy motion-only refinement solves the same problem as GTSAM's graph of a pose prior, robust projection
+    factors and fixed (NonlinearEquality) points, outliers included."""
+    from fgslam.factors.projection import ProjectionFactors, calibration, refine_pose_on_points
+
+    rng = np.random.default_rng(0)
+    K = calibration(200.0, 200.0, 160.0, 120.0)
+    T_body_cam = np.array([[0, -1, 0, 0.02], [-1, 0, 0, 0.0], [0, 0, -1, -0.05], [0, 0, 0, 1.0]])
+    pf = ProjectionFactors(K, T_body_cam, 1.0, "huber", 2.0)
+    T_true = gtsam.Pose3(gtsam.Rot3.RzRyRx(0.01, -0.02, 0.7), np.array([0.3, -0.2, 1.2]))
+    P = np.column_stack([rng.uniform(-1, 1.5, 300), rng.uniform(-1, 1, 300), np.zeros(300)])
+    cam = gtsam.PinholeCameraCal3_S2(T_true.compose(gtsam.Pose3(T_body_cam)), K)
+    uv = np.array([cam.project(p) for p in P]) + rng.normal(0, 1, (300, 2))
+    uv[:10] += 15.0  # outliers, down-weighted by the Huber kernel
+    inside = (uv[:, 0] > 0) & (uv[:, 0] < 320) & (uv[:, 1] > 0) & (uv[:, 1] < 240)
+    P, uv = P[inside], uv[inside]
+    T_prior = T_true.compose(gtsam.Pose3(gtsam.Rot3.RzRyRx(0.01, 0.005, -0.01), np.array([0.02, -0.015, 0.01])))
+    sigmas = np.array([0.01] * 3 + [0.02] * 3)
+    T_np = refine_pose_on_points(T_prior, sigmas, P, uv, K, T_body_cam, pf.model)
+
+    key = gtsam.symbol("t", 0)
+    graph, values = gtsam.NonlinearFactorGraph(), gtsam.Values()
+    values.insert(key, T_prior)
+    graph.add(gtsam.PriorFactorPose3(key, T_prior, gtsam.noiseModel.Diagonal.Sigmas(sigmas)))
+    for j, (p, u) in enumerate(zip(P, uv, strict=True)):
+        values.insert(gtsam.symbol("l", j), p)
+        graph.add(gtsam.NonlinearEqualityPoint3(gtsam.symbol("l", j), p))
+        graph.add(pf(key, gtsam.symbol("l", j), u))
+    T_gt = gtsam.LevenbergMarquardtOptimizer(graph, values).optimize().atPose3(key)
+    assert np.abs(gtsam.Pose3.Logmap(T_np.between(T_gt))).max() < 1e-5
+    assert np.linalg.norm(T_np.translation() - T_true.translation()) < 0.01

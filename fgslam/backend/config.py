@@ -116,8 +116,11 @@ class Isam2Config:
     frame_state_min_observations: int = 20
     frame_state_max_observations: int = 30
     # tracking frames: a motion-only refinement against the graph's landmarks re-anchors the high-rate output
+    # (fgslam.factors.projection.refine_pose_on_points, in numpy). 150 observations instead of 60: own 40 s flight
+    # ATE on the first position and yaw, seeds 0 / 1 / 2, 1.013 / 0.619 / 1.024 -> 0.824 / 0.605 / 1.003 cm;
+    # square-loop-4m and translate-y-2m within 0.01 cm
     track_frames: bool = True
-    track_max_observations: int = 60
+    track_max_observations: int = 150
     track_max_correction_m: float = 0.1
     track_min_landmark_observations: int = 6
     # the high-rate output takes each re-anchoring (a new state, a tracking frame's refinement) in linearly over

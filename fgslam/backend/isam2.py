@@ -53,7 +53,7 @@ from fgslam.factors.attitude import ahrs_bias_prior, ahrs_bias_walk, attitude_fa
 from fgslam.factors.keys import A, L, X
 from fgslam.factors.navdata import NavdataIntegrator, YawStepFilter
 from fgslam.factors.noise import diagonal, pose_sigmas, robust
-from fgslam.factors.projection import ProjectionFactors, calibration
+from fgslam.factors.projection import ProjectionFactors, calibration, refine_pose_on_points
 from fgslam.geometry import inv_T, rot_from_euler
 from fgslam.types import Measurement, PoseEstimate, Sensor, Trajectory
 
@@ -946,25 +946,14 @@ class Isam2Fusion:
         keep = self._select_observations(ids, uv, cfg.track_max_observations)
         if float(T_pred.translation()[2]) < cfg.min_vision_height_m:
             return None
-        key = gtsam.symbol("t", 0)
-        graph = gtsam.NonlinearFactorGraph()
-        values = gtsam.Values()
-        values.insert(key, T_pred)
         sig = np.maximum(prior_sigmas, np.array([2e-3] * 3 + [2e-3] * 3))
-        graph.add(gtsam.PriorFactorPose3(key, T_pred, gtsam.noiseModel.Diagonal.Sigmas(sig)))
-        for j, uv_k in zip(ids[keep].tolist(), uv[keep], strict=True):
-            p = self._estimate.atPoint3(L(j))
-            values.insert(L(j), p)
-            graph.add(gtsam.NonlinearEqualityPoint3(L(j), p))
-            graph.add(self._proj_key(key, j, uv_k))
+        points = np.array([self._estimate.atPoint3(L(j)) for j in ids[keep].tolist()])
         try:
-            params = gtsam.LevenbergMarquardtParams()
-            params.setMaxIterations(10)
-            result = gtsam.LevenbergMarquardtOptimizer(graph, values, params).optimize()
-        except RuntimeError as exc:
+            T_f = refine_pose_on_points(T_pred, sig, points, uv[keep], self.K, self.T_body_cam,
+                                        self._projection.model)
+        except (np.linalg.LinAlgError, RuntimeError) as exc:
             self._skip(what, f"frame at {fr.t_ns}: {' '.join(str(exc).split())[:80]}")
             return None
-        T_f = result.atPose3(key)
         step = T_pred.between(T_f)
         if np.linalg.norm(step.translation()) > cfg.track_max_correction_m:
             self._skip(what, f"frame at {fr.t_ns}: correction {np.linalg.norm(step.translation()):.3f} m too large")
@@ -978,9 +967,6 @@ class Isam2Fusion:
         self._pending.add(factor)
         if self._index_factors:
             self._pending_parts.append((states, landmarks))
-
-    def _proj_key(self, pose_key: int, j: int, uv: np.ndarray) -> gtsam.NonlinearFactor:
-        return self._projection(pose_key, L(j), uv)
 
     def _window_step(self, st: _State) -> None:
         """Fixed-lag: every ``window_rebase_every`` states move on to a new iSAM2 on the last ``window_s`` of
