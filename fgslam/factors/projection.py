@@ -50,8 +50,10 @@ def refine_pose_on_points(T_prior: gtsam.Pose3, prior_sigmas: np.ndarray, points
     observation's whitened 2-D error, as GTSAM's projection factors weigh them).
 
     The same problem as a graph of one ``PriorFactorPose3``, projection factors and ``NonlinearEquality`` points,
-    solved in numpy: about 0.2 ms for 150 points instead of ~5 ms, so a tracking frame can use all its
-    landmarks. Points behind the camera at an iteration contribute nothing (as the factors' cheirality)."""
+    solved in numpy: 3.2 ms for 150 points against 12.6 ms for GTSAM's Levenberg-Marquardt on that graph (this
+    machine, another job on the other core; the same pose to 1e-6), so a tracking frame can use all its
+    landmarks. The reweighting makes the convergence linear: about 7 iterations to ``tol``. Points behind the
+    camera at an iteration contribute nothing (as the factors' cheirality)."""
     Kc = K.K()
     fx, fy, cx, cy = Kc[0, 0], Kc[1, 1], Kc[0, 2], Kc[1, 2]
     T_cb = np.linalg.inv(np.asarray(T_body_cam, dtype=float))
