@@ -117,8 +117,8 @@ class Isam2Config:
     frame_state_max_observations: int = 30
     # tracking frames: a motion-only refinement against the graph's landmarks re-anchors the high-rate output
     # (fgslam.factors.projection.refine_pose_on_points, in numpy). 150 observations instead of 60: own 40 s flight
-    # ATE on the first position and yaw, seeds 0 / 1 / 2, 1.013 / 0.619 / 1.024 -> 0.824 / 0.605 / 1.003 cm;
-    # square-loop-4m and translate-y-2m by at most 0.012 cm
+    # ATE on the first position and yaw, seeds 0-4, 1.013 / 0.619 / 1.024 / 1.146 / 1.438 -> 0.824 / 0.605 /
+    # 1.003 / 1.160 / 1.468 cm (mean 1.048 -> 1.012); square-loop-4m and translate-y-2m by at most 0.012 cm
     track_frames: bool = True
     track_max_observations: int = 150
     track_max_correction_m: float = 0.1
