@@ -50,10 +50,10 @@ def refine_pose_on_points(T_prior: gtsam.Pose3, prior_sigmas: np.ndarray, points
     observation's whitened 2-D error, as GTSAM's projection factors weigh them).
 
     The same problem as a graph of one ``PriorFactorPose3``, projection factors and ``NonlinearEquality`` points,
-    solved in numpy: 3.2 ms for 150 points against 12.6 ms for GTSAM's Levenberg-Marquardt on that graph (this
-    machine, another job on the other core; the same pose to 1e-6), so a tracking frame can use all its
-    landmarks. The reweighting makes the convergence linear: about 7 iterations to ``tol``. Points behind the
-    camera at an iteration contribute nothing (as the factors' cheirality)."""
+    solved in numpy: 2.0 ms for 150 points against 6.7 ms for GTSAM's Levenberg-Marquardt on that graph (this
+    machine, idle; the same pose to 1e-5), so a tracking frame can use all its landmarks. The reweighting makes
+    the convergence linear: about 7 iterations to ``tol``. Points behind the camera at an iteration contribute
+    nothing (as the factors' cheirality)."""
     Kc = K.K()
     fx, fy, cx, cy = Kc[0, 0], Kc[1, 1], Kc[0, 2], Kc[1, 2]
     T_cb = np.linalg.inv(np.asarray(T_body_cam, dtype=float))
@@ -72,17 +72,15 @@ def refine_pose_on_points(T_prior: gtsam.Pose3, prior_sigmas: np.ndarray, points
         ok = z > 1e-6
         zi = np.where(ok, 1.0 / np.where(ok, z, 1.0), 0.0)
         r = np.column_stack([fx * p_c[:, 0] * zi + cx, fy * p_c[:, 1] * zi + cy]) - uv
-        # d uv / d p_c (N, 2, 3), d p_c / d xi (N, 3, 6) for T' = T Exp(xi), xi = (omega, v): d p_b = p_b x omega - v
+        # d uv / d p_c (N, 2, 3), then through p_c = R_cb p_b + t_cb to xi = (omega, v) of T' = T Exp(xi), for which
+        # d p_b = p_b x omega - v: a row a of d uv / d p_b gives a . (p_b x omega) = (a x p_b) . omega
         Jp = np.zeros((len(P), 2, 3))
         Jp[:, 0, 0] = fx * zi
         Jp[:, 0, 2] = -fx * p_c[:, 0] * zi**2
         Jp[:, 1, 1] = fy * zi
         Jp[:, 1, 2] = -fy * p_c[:, 1] * zi**2
-        skew = np.zeros((len(P), 3, 3))
-        skew[:, 0, 1], skew[:, 0, 2], skew[:, 1, 2] = -p_b[:, 2], p_b[:, 1], -p_b[:, 0]
-        skew -= skew.transpose(0, 2, 1)
-        Jxi = np.concatenate([R_cb @ skew, np.broadcast_to(-R_cb, (len(P), 3, 3))], axis=2)
-        J = Jp @ Jxi  # (N, 2, 6)
+        Jb = Jp @ R_cb  # d uv / d p_b
+        J = np.concatenate([np.cross(Jb, p_b[:, None, :]), -Jb], axis=2)  # (N, 2, 6)
         w = np.where(ok, 1.0, 0.0) / sigma_px**2
         if est is not None:
             w = w * np.array([est.weight(x) for x in (np.linalg.norm(r, axis=1) / sigma_px).tolist()])
