@@ -155,3 +155,44 @@ def test_track_command_writes_frontend_json(simulated_log, tmp_path) -> None:
     assert (out / "tracks.mp4").exists() or (out / "tracks.png").exists()
     bad = CliRunner().invoke(app, ["track", str(tmp_path / "nope"), "--out", str(out)])
     assert bad.exit_code == 1
+
+
+def _old_views(log, loop_merge: bool) -> tuple[Frontend, int, list[float], list[float]]:
+    """Run the front-end over ``log`` on ground-truth predictions; returns it, the views of landmarks first seen
+    over ``loop_min_age_s`` before (and not tracked since the previous frame), those views' reprojection errors
+    (px) from the ground-truth pose, and the errors of the other views of the same frames."""
+    reader, predict, frames = _frames(log)
+    cfg = FrontendConfig(loop_merge=loop_merge)
+    cam = CameraModel.from_intrinsics(reader.meta.camera)
+    fe = Frontend(cam, reader.meta.T_body_cam, cfg)
+    first: dict[int, int] = {}
+    prev: set[int] = set()
+    n_old, errs, others = 0, [], []
+    for t_ns, img, alt in frames:
+        res = fe.track(t_ns, img, predict(t_ns), alt)
+        T_cam_world = np.linalg.inv(predict(t_ns) @ reader.meta.T_body_cam)
+        frame_errs, old = [], []
+        for j, uv in zip(res.obs_ids.tolist(), res.obs_uv_px, strict=True):
+            first.setdefault(j, t_ns)
+            q = T_cam_world[:3, :3] @ fe._landmarks[j].p_world_m + T_cam_world[:3, 3]
+            frame_errs.append(float(np.linalg.norm(cam.K[:2, :2] @ (q[:2] / q[2]) + cam.K[:2, 2] - uv)))
+            old.append(j not in prev and (t_ns - first[j]) / 1e9 > cfg.loop_min_age_s)
+        if any(old):
+            n_old += sum(old)
+            errs += [e for e, o in zip(frame_errs, old, strict=True) if o]
+            others += [e for e, o in zip(frame_errs, old, strict=True) if not o]
+        prev = set(res.track_ids.tolist())
+    return fe, n_old, errs, others
+
+
+def test_loop_merge_reacquires_old_landmarks_while_tracking_is_fine(simulated_log) -> None:
+    # back-and-forth-y-2m comes back over its start with tracking never lost: re-acquisition by re-detection
+    # runs only when tracks run short, the loop merge re-finds more of the old map, and its views are right
+    log = simulated_log("back-and-forth-y-2m", 0)
+    on, n_on, errs, others = _old_views(log, True)
+    off, n_off, _, _ = _old_views(log, False)
+    assert off.loop_merged_tracks == 0
+    assert on.loop_merged_tracks > 100 and n_on > n_off + 50
+    # the re-acquired views fit the ground-truth pose as well as the tracked ones of the same frames (the
+    # front-end's own map, not bundle-adjusted, is ~3 px off): right matches, not descriptor look-alikes
+    assert np.median(errs) < np.median(others) + 0.5 and np.percentile(errs, 95) < np.percentile(others, 95) + 1.0

@@ -309,6 +309,8 @@ class Estimator:
             s["frontend_ms_p95"] = float(np.percentile(self.frontend_ms, 95))
         s["frames_rejected"] = self.frames_rejected
         s["frames_before_navdata"] = self.frames_before_navdata
+        if self.frontend is not None:
+            s["loop_merged_tracks"] = self.frontend.loop_merged_tracks
         if self.prior_map is not None:
             s["prior_map"] = self.prior_map.source
             s["prior_map_landmarks"] = int(len(self.prior_map.landmark_ids))

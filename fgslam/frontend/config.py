@@ -49,6 +49,17 @@ class FrontendConfig:
     map_window_s: float = 0.0
     loop_min_visible: int = 30
     loop_max_candidates: int = 3
+    # loop merge (Frontend._merge_loops): at a keyframe that sees old landmarks (no keyframe saw them for
+    # loop_min_age_s nor over the last loop_merge_min_path_m of the camera's path), fresh detections re-acquire
+    # them, verified by PnP (a pose within loop_merge_max_shift_m / loop_merge_max_turn_deg of the keyframe's),
+    # so the back-end sees the old map again although tracking never broke (re-acquisition otherwise runs only
+    # when tracks run short). Without it the own 40 s flight's loop never closed: back over the start, 2-4 of
+    # ~175 observations per state were of the start's landmarks. The path condition keeps hovering out of it
+    # (hover-60s: every update a loop closure, update_ms p50 / p99 11 / 17 -> 36 / 311 ms)
+    loop_merge: bool = True
+    loop_merge_min_path_m: float = 1.0
+    loop_merge_max_shift_m: float = 0.2
+    loop_merge_max_turn_deg: float = 5.0
     target_min_matches: int = 12
     target_margin_px: float = 12.0
     target_hold_frames: int = 5
@@ -71,3 +82,6 @@ class FrontendConfig:
             raise ConfigError(f"frontend.klt_window_px: must be odd, got {self.klt_window_px}")
         if not 0.0 < self.match_ratio <= 1.0:
             raise ConfigError(f"frontend.match_ratio: must be in (0, 1], got {self.match_ratio}")
+        for name in ("loop_merge_min_path_m", "loop_merge_max_shift_m", "loop_merge_max_turn_deg"):
+            if not getattr(self, name) >= 0.0:
+                raise ConfigError(f"frontend.{name}: must be >= 0, got {getattr(self, name)}")

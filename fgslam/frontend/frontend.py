@@ -129,6 +129,10 @@ class FrameResult:
         return [(int(i), float(u), float(v)) for i, (u, v) in zip(self.obs_ids, self.obs_uv_px, strict=True)]
 
 
+# the loop merge's camera path is measured in steps of at least this much (m)
+PATH_STEP_M = 0.1
+
+
 @dataclass
 class _Landmark:
     p_world_m: np.ndarray
@@ -168,6 +172,12 @@ class Frontend:
         self._keyframes: list[Keyframe] = []
         self._kf_count = 0
         self.forgotten_landmarks = 0
+        self.loop_merged_tracks = 0
+        # landmark id -> (time in ns, path length in m) of the last keyframe that saw it, the path length being the
+        # camera's along its keyframes (the loop merge's age of a landmark)
+        self._last_kf_seen: dict[int, tuple[int, float]] = {}
+        self._path_m = 0.0
+        self._path_anchor: np.ndarray | None = None
         self._next_id = 0
         self._state = TrackingState.INITIALISING
         self._had_pose = False
@@ -335,6 +345,8 @@ class Frontend:
                 self._forget_old(int(t_ns))
             if T_cam is not None and pose is not None:
                 loops = self._loop_candidates(t_ns, T_cam)
+            if T_cam is not None and pose is not None and cfg.loop_merge:
+                self.loop_merged_tracks += self._merge_loops(int(t_ns), gray, T_cam, target_poly)
         self._state = state
 
         in_map = np.array([i in self._landmarks for i in self._ids.tolist()], bool)
@@ -360,6 +372,7 @@ class Frontend:
         old = [j for j, lm in self._landmarks.items() if lm.last_seen_ns < horizon and lm.method != "map"]
         for j in old:
             del self._landmarks[j]
+            self._last_kf_seen.pop(j, None)
         self.forgotten_landmarks += len(old)
 
     def _check_image(self, image: np.ndarray) -> np.ndarray:
@@ -548,14 +561,16 @@ class Frontend:
         return Features(feats.uv_px[chosen], feats.response[chosen],
                         None if feats.descriptors is None else feats.descriptors[chosen])
 
-    def _reacquire(self, feats: Features, T_cam: np.ndarray | None) -> np.ndarray:
-        """Landmark id of each new detection that re-finds an untracked map landmark, -1 for fresh ones."""
+    def _reacquire(self, feats: Features, T_cam: np.ndarray | None, only: set[int] | None = None) -> np.ndarray:
+        """Landmark id of each new detection that re-finds an untracked map landmark (of ``only``, if given),
+        -1 for fresh ones."""
         cfg = self.config
         ids = np.full(len(feats), -1, np.int64)
         if T_cam is None or not self._landmarks or feats.descriptors is None:
             return ids
         tracked = set(self._ids.tolist())
-        lm_ids = np.array([i for i in self._landmarks if i not in tracked], np.int64)
+        lm_ids = np.array([i for i in (self._landmarks if only is None else only) if i not in tracked
+                           and i in self._landmarks], np.int64)
         if len(lm_ids) == 0:
             return ids
         pos = np.stack([self._landmarks[i].p_world_m for i in lm_ids.tolist()])
@@ -675,6 +690,72 @@ class Frontend:
                 lm.method = "triangulated"
                 out.append(NewLandmark(lid, p.copy(), "triangulated"))
         return out
+
+    def _merge_loops(self, t_ns: int, gray: np.ndarray, T_cam: np.ndarray, target_poly: np.ndarray | None) -> int:
+        """Back over old ground: re-acquire the old landmarks in view although tracking is fine; returns how many.
+
+        Old landmarks are those no keyframe has seen for ``loop_min_age_s`` nor over the last
+        ``loop_merge_min_path_m`` of the camera's path (hovering in place, landmarks that fell out of tracking are
+        not a loop: re-attaching them made every update a loop closure). When at least ``pnp_min_inliers`` of
+        them project into the image from ``T_cam``, fresh features are detected away from the current tracks and
+        matched to them as :meth:`_reacquire` does (projection within ``reacquire_radius_px``, descriptor);
+        PnP-RANSAC on the pairs verifies them, and only a PnP pose within ``loop_merge_max_shift_m`` /
+        ``loop_merge_max_turn_deg`` of ``T_cam`` is taken (a false match, or a drift beyond what a loop should
+        fix, is left alone). The inliers become tracks of the old landmarks, so the back-end sees the old map
+        again (a loop closure) while tracking never broke; re-acquisition otherwise runs only when tracks run short.
+        """
+        cfg = self.config
+        # the path in steps of at least PATH_STEP_M, so that the jitter of a hover does not add up to a path
+        step = float(np.linalg.norm(T_cam[:3, 3] - self._path_anchor)) if self._path_anchor is not None else 0.0
+        if self._path_anchor is None or step >= PATH_STEP_M:
+            self._path_m += step
+            self._path_anchor = T_cam[:3, 3].copy()
+        for j in self._ids.tolist():
+            self._last_kf_seen[j] = (t_ns, self._path_m)
+        horizon = t_ns - int(cfg.loop_min_age_s * NS_PER_S)
+        path_horizon = self._path_m - cfg.loop_merge_min_path_m
+        old = [j for j, (t, path) in self._last_kf_seen.items() if t < horizon and path < path_horizon]
+        old = [j for j in old if j in self._landmarks]
+        if len(old) < cfg.pnp_min_inliers:
+            return 0
+        pos = np.stack([self._landmarks[j].p_world_m for j in old])
+        T_cam_world = inv_T(T_cam)
+        uv, front = self.camera.project(pos @ T_cam_world[:3, :3].T + T_cam_world[:3, 3])
+        if int((front & self.camera.in_image(uv)).sum()) < cfg.pnp_min_inliers:
+            return 0
+        mask = np.full(gray.shape, 255, np.uint8)
+        r = int(round(cfg.min_distance_px))
+        for u, v in self._uv.astype(int).tolist():
+            cv2.circle(mask, (u, v), r, 0, -1)
+        if target_poly is not None:
+            cv2.fillConvexPoly(mask, np.round(target_poly).astype(np.int32), 0)
+        feats = self.extractor.detect(gray, cfg.max_features, mask)
+        if len(feats) < cfg.pnp_min_inliers or feats.descriptors is None:
+            return 0
+        ids = self._reacquire(feats, T_cam, only=set(old))
+        got = np.flatnonzero(ids >= 0)
+        if len(got) < cfg.pnp_min_inliers:
+            return 0
+        p_old = np.stack([self._landmarks[int(j)].p_world_m for j in ids[got].tolist()])
+        res = solve_pnp(p_old, self.camera.undistort_points(feats.uv_px[got]), self.camera.focal_px,
+                        cfg.pnp_reproj_px, cfg.pnp_min_inliers, cfg.pnp_ransac_iterations, T_world_cam_guess=T_cam,
+                        rng_seed=int(t_ns % 1_000_003))
+        if res is None:
+            return 0
+        d = T_cam_world @ res.T_world_cam
+        turn = float(np.degrees(np.arccos(np.clip((np.trace(d[:3, :3]) - 1.0) / 2.0, -1.0, 1.0))))
+        if np.linalg.norm(d[:3, 3]) > cfg.loop_merge_max_shift_m or turn > cfg.loop_merge_max_turn_deg:
+            return 0
+        keep = got[res.inliers]
+        self._add_tracks(ids[keep], feats.uv_px[keep], feats.descriptors[keep], T_cam)
+        for j in ids[keep].tolist():
+            self._last_kf_seen[int(j)] = (t_ns, self._path_m)
+        if self._keyframes:
+            last = self._keyframes[-1]
+            self._keyframes[-1] = dataclasses.replace(
+                last, landmark_ids=self._ids.copy(), uv_px=self._uv.copy(),
+                xy_norm=self.camera.undistort_points(self._uv), descriptors=self._desc.copy())
+        return len(keep)
 
     def _loop_candidates(self, t_ns: int, T_cam: np.ndarray) -> list[LoopCandidate]:
         """Old keyframes that should be visible from ``T_cam``, verified by descriptor matches + PnP."""
