@@ -511,8 +511,9 @@ class Frontend:
         self._add_tracks(new_ids, feats.uv_px[inl[:, 0]], feats.descriptors[inl[:, 0]], res.T_world_cam)
         return self._pose(res.T_world_cam, len(res.inliers), res.rms_px)
 
-    def _redetect(self, gray: np.ndarray, frame_feats: Features | None, target_poly: np.ndarray | None,
-                  T_cam: np.ndarray | None) -> int:
+    def _detection_mask(self, gray: np.ndarray, target_poly: np.ndarray | None) -> np.ndarray:
+        """Where new features may be detected: away from the current tracks (``min_distance_px``) and off the
+        moving target with its margin."""
         cfg = self.config
         mask = np.full(gray.shape, 255, np.uint8)
         r = int(round(cfg.min_distance_px))
@@ -522,6 +523,12 @@ class Frontend:
             cv2.fillConvexPoly(mask, np.round(target_poly).astype(np.int32), 0)
             poly = target_poly.mean(axis=0) + 1.0 * (target_poly - target_poly.mean(axis=0))
             cv2.polylines(mask, [np.round(poly).astype(np.int32)], True, 0, int(2 * cfg.target_margin_px))
+        return mask
+
+    def _redetect(self, gray: np.ndarray, frame_feats: Features | None, target_poly: np.ndarray | None,
+                  T_cam: np.ndarray | None) -> int:
+        cfg = self.config
+        mask = self._detection_mask(gray, target_poly)
         budget = cfg.max_features - len(self._ids)
         if frame_feats is not None and len(frame_feats):
             ok = mask[np.clip(frame_feats.uv_px[:, 1].astype(int), 0, gray.shape[0] - 1),
@@ -723,13 +730,7 @@ class Frontend:
         uv, front = self.camera.project(pos @ T_cam_world[:3, :3].T + T_cam_world[:3, 3])
         if int((front & self.camera.in_image(uv)).sum()) < cfg.pnp_min_inliers:
             return 0
-        mask = np.full(gray.shape, 255, np.uint8)
-        r = int(round(cfg.min_distance_px))
-        for u, v in self._uv.astype(int).tolist():
-            cv2.circle(mask, (u, v), r, 0, -1)
-        if target_poly is not None:
-            cv2.fillConvexPoly(mask, np.round(target_poly).astype(np.int32), 0)
-        feats = self.extractor.detect(gray, cfg.max_features, mask)
+        feats = self.extractor.detect(gray, cfg.max_features, self._detection_mask(gray, target_poly))
         if len(feats) < cfg.pnp_min_inliers or feats.descriptors is None:
             return 0
         ids = self._reacquire(feats, T_cam, only=set(old))
