@@ -69,7 +69,7 @@ def main() -> int:
         print(f"{mode}: {est.fusion.stats()}", file=sys.stderr, flush=True)
     out: dict[str, object] = {"log": str(log), "scenario": args.scenario, "seed": args.seed, "modes": {}}
     off_traj = runs["off"].fusion.trajectory()
-    frontend_loop_candidates = sum(len(fr.loop_candidates) for fr in runs["all"].frame_results)
+    frontend_loop_merged = runs["all"].frontend.loop_merged_tracks
     for mode, est in runs.items():
         f = est.fusion
         traj = f.trajectory()
@@ -101,7 +101,7 @@ def main() -> int:
                                     "before_t_s": (tb - int(traj.t_ns[0])) / 1e9,
                                     "after_t_s": (ta - int(traj.t_ns[0])) / 1e9}
         out["modes"][mode] = res  # type: ignore[index]
-    out["frontend_loop_candidates"] = frontend_loop_candidates
+    out["frontend_loop_merged_tracks"] = frontend_loop_merged
     print(json.dumps(out, indent=2))
     if args.json:
         args.json.parent.mkdir(parents=True, exist_ok=True)

@@ -47,6 +47,10 @@ class FrontendConfig:
     # forget keyframes older than this and landmarks not seen by a keyframe for this long (0 = keep the whole
     # map); bounds memory on long flights (the fixed-lag estimator sets it from its window)
     map_window_s: float = 0.0
+    # loop candidates (FrameResult.loop_candidates: old keyframes verified by global descriptor matching + PnP) are
+    # only reported, nothing in fgslam uses them, and they cost 92 ms a keyframe on the TU Delft flight (348
+    # keyframes, 32 s of its 74 s of front-end time; the loop merge below is what closes loops): off by default
+    loop_candidates: bool = False
     loop_min_visible: int = 30
     loop_max_candidates: int = 3
     # loop merge (Frontend._merge_loops): at a keyframe that sees old landmarks (no keyframe saw them for

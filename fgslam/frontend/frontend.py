@@ -12,8 +12,10 @@ Per frame (the thesis's 4.2.3 scheme, plus what a factor graph needs):
    project near a new detection with a matching descriptor, so they keep their ids;
 6. keyframe policy (:mod:`fgslam.frontend.keyframes`); at a keyframe, tracks become landmarks (triangulated
    from their first view when the rays span ``min_parallax_deg``, else the ray meets the floor plane
-   ``altitude_m`` below the body), floor-initialised landmarks with enough parallax are re-triangulated, and
-   older keyframes that should be visible are checked as loop candidates (descriptor matches + PnP inliers).
+   ``altitude_m`` below the body), floor-initialised landmarks with enough parallax are re-triangulated, old
+   landmarks in view are re-acquired (the loop merge, :meth:`Frontend._merge_loops`), and, with
+   ``loop_candidates``, older keyframes that should be visible are checked as loop candidates (descriptor matches
+   + PnP inliers).
 
 Observations are reported in **undistorted pixel coordinates** (the pinhole image of the point with the same
 K, distortion removed), ``FrameResult.obs_uv_px``; ``CameraModel`` converts to normalized coordinates.
@@ -343,7 +345,7 @@ class Frontend:
                                             self.camera.undistort_points(self._uv), self._desc.copy()))
             if self.config.map_window_s > 0:
                 self._forget_old(int(t_ns))
-            if T_cam is not None and pose is not None:
+            if T_cam is not None and pose is not None and cfg.loop_candidates:
                 loops = self._loop_candidates(t_ns, T_cam)
             if T_cam is not None and pose is not None and cfg.loop_merge:
                 self.loop_merged_tracks += self._merge_loops(int(t_ns), gray, T_cam, target_poly)
