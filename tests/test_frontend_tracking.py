@@ -196,3 +196,26 @@ def test_loop_merge_reacquires_old_landmarks_while_tracking_is_fine(simulated_lo
     # the re-acquired views fit the ground-truth pose as well as the tracked ones of the same frames (the
     # front-end's own map, not bundle-adjusted, is ~3 px off): right matches, not descriptor look-alikes
     assert np.median(errs) < np.median(others) + 0.5 and np.percentile(errs, 95) < np.percentile(others, 95) + 1.0
+
+
+def test_klt_prewarp_by_the_rotation_homography_tracks_a_fast_turn() -> None:
+    # a textured image turned by 3 deg about its centre (a yaw turn seen by a downward camera): LK with the
+    # previous image pre-warped by the known rotation's homography lands on the true positions, plain LK is off
+    from fgslam.frontend.tracking import KltTracker
+
+    rng = np.random.default_rng(3)
+    img = cv2.GaussianBlur((rng.random((240, 320)) * 255).astype(np.uint8), (0, 0), 2.0)
+    c = (160.0, 120.0)
+    A = cv2.getRotationMatrix2D(c, 3.0, 1.0)
+    nxt = cv2.warpAffine(img, A, (320, 240), flags=cv2.INTER_LINEAR, borderMode=cv2.BORDER_REFLECT)
+    nxt = np.clip(nxt + rng.normal(0.0, 2.0, nxt.shape), 0, 255).astype(np.uint8)  # sensor noise, as rendered
+    pts = np.column_stack([rng.uniform(60, 260, 200), rng.uniform(50, 190, 200)]).astype(np.float32)
+    truth = pts @ A[:, :2].T + A[:, 2]
+    H = np.vstack([A, [0.0, 0.0, 1.0]])
+    klt = KltTracker(21, 3, 1.0)
+    plain, ok_plain = klt.track(img, nxt, pts)
+    warped, ok_warped = klt.track(img, nxt, pts, H_prev_next=H)
+    err_plain = np.linalg.norm(plain[ok_plain] - truth[ok_plain], axis=1)
+    err_warped = np.linalg.norm(warped[ok_warped] - truth[ok_warped], axis=1)
+    assert ok_warped.mean() > 0.8 and ok_plain.mean() > 0.8
+    assert np.median(err_warped) < 0.5 * np.median(err_plain)

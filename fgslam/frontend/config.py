@@ -30,6 +30,12 @@ class FrontendConfig:
     klt_window_px: int = 21
     klt_levels: int = 3
     fb_max_px: float = 1.0
+    # KLT pre-warp (Frontend._rotation_homography; 0 = off): when the predicted turn about the optical axis since
+    # the previous frame exceeds this (deg), the previous image is warped by the predicted rotation's homography
+    # before tracking. In yaw turns (up to ~1.9 deg a frame) plain LK left tracks 1.3-1.9 px (median) off the
+    # true projection, 0.18-0.35 px with it. Below 0.5 the navdata yaw's noise (0.14 deg between frames) would
+    # trigger it on straight flights. Figures: docs/architecture.md
+    klt_prewarp_min_deg: float = 0.5
     kf_min_tracked_ratio: float = 0.6
     kf_parallax_px: float = 40.0
     kf_max_interval_s: float = 0.5
@@ -86,6 +92,7 @@ class FrontendConfig:
             raise ConfigError(f"frontend.klt_window_px: must be odd, got {self.klt_window_px}")
         if not 0.0 < self.match_ratio <= 1.0:
             raise ConfigError(f"frontend.match_ratio: must be in (0, 1], got {self.match_ratio}")
-        for name in ("loop_merge_min_path_m", "loop_merge_max_shift_m", "loop_merge_max_turn_deg"):
+        for name in ("loop_merge_min_path_m", "loop_merge_max_shift_m", "loop_merge_max_turn_deg",
+                     "klt_prewarp_min_deg"):
             if not getattr(self, name) >= 0.0:
                 raise ConfigError(f"frontend.{name}: must be >= 0, got {getattr(self, name)}")

@@ -170,6 +170,7 @@ class Frontend:
         self._birth_pose = np.zeros((0, 4, 4))
         self._birth_has_pose = np.zeros(0, bool)
         self._prev_gray: np.ndarray | None = None
+        self._prev_pred_cam: np.ndarray | None = None
         self._landmarks: dict[int, _Landmark] = {}
         self._keyframes: list[Keyframe] = []
         self._kf_count = 0
@@ -282,11 +283,13 @@ class Frontend:
             if blank:
                 self._keep(np.zeros(len(self._ids), bool))
             else:
-                uv, good = self.klt.track(self._prev_gray, gray, self._uv)
+                uv, good = self.klt.track(self._prev_gray, gray, self._uv,
+                                          H_prev_next=self._rotation_homography(T_pred_cam))
                 self._uv = uv.astype(np.float32)
                 self._keep(good)
             n_carried = len(self._ids)
         self._prev_gray = gray
+        self._prev_pred_cam = T_pred_cam
 
         # 2. Moving target: detect it, drop its features.
         frame_feats: Features | None = None
@@ -512,6 +515,24 @@ class Frontend:
         self._keep(keep)
         self._add_tracks(new_ids, feats.uv_px[inl[:, 0]], feats.descriptors[inl[:, 0]], res.T_world_cam)
         return self._pose(res.T_world_cam, len(res.inliers), res.rms_px)
+
+    def _rotation_homography(self, T_pred_cam: np.ndarray | None) -> np.ndarray | None:
+        """``K R^T K^-1``, ``R`` the predicted camera rotation since the previous frame, when its turn about the
+        optical axis exceeds ``klt_prewarp_min_deg`` (None otherwise, or without both predictions): KLT's
+        pre-warp, mapping the previous image's pixels to the current one's."""
+        cfg = self.config
+        prev = self._prev_pred_cam
+        if cfg.klt_prewarp_min_deg <= 0 or prev is None or T_pred_cam is None:
+            return None
+        R_prev_next = prev[:3, :3].T @ T_pred_cam[:3, :3]
+        # the turn about the optical axis (a yaw turn of a downward camera): tilting changes, a few tenths of a
+        # degree a frame as the drone accelerates, are left to LK. The homography is the pinhole one on raw
+        # pixels: with lens distortion it is only a start, which LK refines
+        angle = abs(float(np.degrees(np.arctan2(R_prev_next[1, 0], R_prev_next[0, 0]))))
+        if angle < cfg.klt_prewarp_min_deg:
+            return None
+        K = self.camera.K
+        return K @ R_prev_next.T @ np.linalg.inv(K)
 
     def _detection_mask(self, gray: np.ndarray, target_poly: np.ndarray | None) -> np.ndarray:
         """Where new features may be detected: away from the current tracks (``min_distance_px``) and off the

@@ -17,11 +17,22 @@ class KltTracker:
         self.criteria = (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 20, 0.03)
 
     def track(self, prev_img: np.ndarray, next_img: np.ndarray, uv_px: np.ndarray,
-              guess_px: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+              guess_px: np.ndarray | None = None,
+              H_prev_next: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
         """Tracked positions (N, 2) and a mask of good tracks for points ``uv_px`` (N, 2) of the previous frame.
 
         ``guess_px`` (N, 2) is an optional initial guess for the new positions (e.g. from a predicted pose).
+        ``H_prev_next`` (3, 3), a homography from the previous image to the next (e.g. the predicted rotation
+        between them, ``K R K^-1``): the previous image is warped by it first, so that LK's translation-only
+        model only has to take the rest (a yaw turn of 1.5 deg a frame otherwise left tracks 1-4 px off).
         """
+        if H_prev_next is not None:
+            h, w = next_img.shape[:2]
+            # replicated borders: black ones would pull the coarse pyramid levels (1 in 4 tracks lost at 3 deg)
+            prev_img = cv2.warpPerspective(prev_img, H_prev_next, (w, h), flags=cv2.INTER_LINEAR,
+                                           borderMode=cv2.BORDER_REPLICATE)
+            uv_px = cv2.perspectiveTransform(np.asarray(uv_px, dtype=np.float32).reshape(-1, 1, 2),
+                                             H_prev_next.astype(np.float64)).reshape(-1, 2)
         p0 = np.asarray(uv_px, dtype=np.float32).reshape(-1, 1, 2)
         n = len(p0)
         if n == 0:
