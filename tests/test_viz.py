@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import re
 from pathlib import Path
 from typing import Any
 
@@ -206,7 +207,10 @@ def test_serve_gives_a_url() -> None:
         s.bind(("127.0.0.1", 0))
         port = s.getsockname()[1]
     view = RerunView("serve", grpc_port=port, web=False)
-    assert view.url is not None and f":{port}/proxy" in view.url
+    # rerun < 0.47 serves ".../proxy", 0.47 on ".../relay": the URL names the port, and the server listens on it
+    assert view.url is not None and re.fullmatch(rf"rerun\+http://127\.0\.0\.1:{port}/(proxy|relay)", view.url)
+    with socket.create_connection(("127.0.0.1", port), timeout=5):
+        pass
     view.close()
 
 

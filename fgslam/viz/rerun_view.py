@@ -239,7 +239,9 @@ class RerunView:
                                       "use --rerun save (then 'rerun RUN/recording.rrd') or --rerun serve")
                 self.rec.spawn()
             else:
-                self.url = self.rec.serve_grpc(grpc_port=grpc_port) if grpc_port else self.rec.serve_grpc()
+                # rerun >= 0.47 renamed serve_grpc to serve_relay (the old name warns); same arguments
+                serve = getattr(self.rec, "serve_relay", None) or self.rec.serve_grpc
+                self.url = serve(grpc_port=grpc_port) if grpc_port else serve()
                 if web:
                     rr.serve_web_viewer(connect_to=self.url, open_browser=False)
         except ViewerError:
