@@ -33,12 +33,13 @@ import numpy as np
 
 from fgslam.backend.config import Isam2Config
 from fgslam.backend.isam2 import Isam2Fusion
+from fgslam.backend.step import EstimatorStatus, StepResult
 from fgslam.errors import FgslamError, FrontendError
 from fgslam.frontend.camera import CameraModel
 from fgslam.frontend.config import FrontendConfig
 from fgslam.frontend.frontend import FrameResult, Frontend, NewLandmark, PnpPose
 from fgslam.geometry import euler_from_rot, inv_T, rot_from_euler
-from fgslam.types import CameraFrame, Measurement, PoseEstimate, Sensor
+from fgslam.types import CameraFrame, Measurement, PoseEstimate, Sensor, Trajectory
 
 log = logging.getLogger(__name__)
 
@@ -61,7 +62,7 @@ class Estimator:
                  target_image: np.ndarray | None = None, T_world_body0: np.ndarray | None = None,
                  prior_map: Any = None, relocalise_min_inliers: int = RELOCALISE_MIN_INLIERS,
                  relocalise_timeout_s: float = RELOCALISE_TIMEOUT_S,
-                 map_landmark_sigma_m: float = MAP_LANDMARK_SIGMA_M) -> None:
+                 map_landmark_sigma_m: float = MAP_LANDMARK_SIGMA_M, keep_frame_results: bool = True) -> None:
         self.camera = camera
         self.T_body_cam = T_body_cam
         self.backend_config = backend or Isam2Config()
@@ -77,7 +78,12 @@ class Estimator:
                          if camera is not None and T_body_cam is not None else None)
         self.fusion = Isam2Fusion(camera.K if camera is not None else None, T_body_cam, self.backend_config,
                                   T_world_body0)
+        # every frame's FrameResult (replays and tests read them; online, the step results carry them instead)
+        self.keep_frame_results = keep_frame_results
         self.frame_results: list[FrameResult] = []
+        self._newest_frame: FrameResult | None = None
+        self._last_frame: FrameResult | None = None
+        self._last_frame_pred: np.ndarray | None = None
         self.frontend_ms: list[float] = []
         self.frames_rejected = 0
         self.frames_before_navdata = 0
@@ -252,17 +258,67 @@ class Estimator:
 
     # -- measurements ------------------------------------------------------------------------------------
     def process(self, m: Measurement) -> PoseEstimate | None:
-        """Consume one measurement; returns the fused pose for navdata samples."""
+        """Consume one measurement; returns the fused pose for navdata samples (``step(m).pose``)."""
+        return self.step(m).pose
+
+    def step(self, m: Measurement) -> StepResult:
+        """Consume one measurement; returns what happened (:class:`~fgslam.backend.step.StepResult`)."""
+        fusion_before = self.fusion
+        n_states, n_updates = self.fusion.n_states, self.fusion.n_updates
+        n_rejected, n_skipped = self.frames_rejected, self.fusion.n_skipped
+        self._last_frame = None
+        self._last_frame_pred = None
         if self._relocalising:
-            return self._hold_or_relocalise(m)
-        n_updates = len(self.fusion.update_ms)
-        if m.sensor is Sensor.CAMERA and isinstance(m.data, CameraFrame):
-            out = self._track(m)
+            pose = self._hold_or_relocalise(m)
         else:
-            out = self.fusion.process(m)
-        if len(self.fusion.update_ms) != n_updates:
+            if m.sensor is Sensor.CAMERA and isinstance(m.data, CameraFrame):
+                pose = self._track(m)
+            else:
+                pose = self.fusion.process(m)
+        fusion_new = self.fusion is not fusion_before  # the fusion started (relocalised, or gave up)
+        updated = fusion_new or self.fusion.n_updates != n_updates
+        if updated and not self._relocalising and not fusion_new:
             self._sync_frontend_map()
-        return out
+        skipped = None
+        if self.frames_rejected != n_rejected:
+            skipped = "frame rejected by the front-end"
+        elif not fusion_new and self.fusion.n_skipped != n_skipped:
+            skipped = "rejected by the back-end (see stats()['skipped'])"
+        return StepResult(int(m.t_ns), m.sensor, pose, self._last_frame, self._last_frame_pred,
+                          keyframe=fusion_new or self.fusion.n_states != n_states, updated=updated,
+                          skipped=skipped, status=self.status())
+
+    def status(self) -> EstimatorStatus:
+        """Keyframes, landmarks, tracking state and relocalisation progress, for a status line."""
+        fr = self._newest_frame
+        return EstimatorStatus(self.fusion.n_states, len(self.fusion.landmarks_in_graph),
+                               fr.state.value if fr is not None else "no frames", self._relocalising,
+                               self.relocalise_attempts)
+
+    # -- the estimate (the queries a pipeline, a viewer or an exporter uses) -----------------------------
+    def trajectory(self) -> Trajectory:
+        """The high-rate fused output, one pose per navdata sample."""
+        return self.fusion.trajectory()
+
+    def keyframes(self) -> Trajectory:
+        """The smoothed keyframe states."""
+        return self.fusion.keyframes()
+
+    def landmarks(self) -> dict[int, np.ndarray]:
+        """The landmarks' current estimates."""
+        return self.fusion.landmarks()
+
+    def marginal_covariance(self) -> np.ndarray | None:
+        """6x6 marginal covariance ``[rot, trans]`` of the newest state."""
+        return self.fusion.marginal_covariance()
+
+    def pose_at(self, t_ns: int) -> np.ndarray | None:
+        """The fused body pose at (or just before) ``t_ns``; None before the first."""
+        return self.fusion.predict(t_ns)
+
+    def batch_optimize(self) -> tuple[Trajectory, dict[int, np.ndarray], dict[str, Any]]:
+        """Bundle adjustment of the whole graph (keyframes, landmarks, the solver's figures)."""
+        return self.fusion.batch_optimize()
 
     def _sync_frontend_map(self) -> None:
         """The front-end's landmarks follow the graph's estimates after a graph update (``sync_frontend_map``)."""
@@ -287,7 +343,10 @@ class Estimator:
             log.warning("frame at t_ns=%d skipped: %s", m.t_ns, exc)
             return None
         self.frontend_ms.append(fr.ms)
-        self.frame_results.append(fr)
+        self._newest_frame = self._last_frame = fr
+        self._last_frame_pred = pred
+        if self.keep_frame_results:
+            self.frame_results.append(fr)
         self._announce_map_landmarks(fr)
         out = self.fusion.process(Measurement(m.t_ns, Sensor.CAMERA, fr))
         self._anchor_map_landmarks(fr)
@@ -297,9 +356,9 @@ class Estimator:
         """End of the stream: a run still relocalising starts without the map; the fusion flushes."""
         if self._relocalising:
             self._give_up(at_end=True)
-        n_updates = len(self.fusion.update_ms)
+        n_updates = self.fusion.n_updates
         self.fusion.finish()
-        if len(self.fusion.update_ms) != n_updates:
+        if self.fusion.n_updates != n_updates:
             self._sync_frontend_map()
 
     def stats(self) -> dict[str, Any]:

@@ -262,6 +262,21 @@ class Isam2Fusion:
         return out
 
     @property
+    def n_states(self) -> int:
+        """How many states the graph has made so far."""
+        return len(self.states)
+
+    @property
+    def n_updates(self) -> int:
+        """How many iSAM2 updates have run (the estimate changed at each)."""
+        return len(self.update_ms)
+
+    @property
+    def n_skipped(self) -> int:
+        """How many measurements or steps were rejected so far (``stats()["skipped"]`` by kind)."""
+        return sum(self.skipped.values())
+
+    @property
     def landmarks_in_graph(self) -> frozenset[int]:
         """Ids of the landmarks that are variables of the graph."""
         return frozenset(self._landmarks_in_graph)
