@@ -12,25 +12,33 @@ from dataclasses import dataclass, field
 class NavdataNoiseConfig:
     """Noise of navdata odometry, SI units (how each enters: :mod:`fgslam.factors.navdata`)."""
 
+    # white velocity noise density (m^2/s): 2.5 cm/s correlated over 0.15 s, as navdata vs OptiTrack (TU Delft)
     vel_noise_density_m2ps: float = 0.025**2 * 0.15
+    # velocity bias size in the odometry sigma, body x: the thesis's 1 cm/s navdata drift (Appendix B)
     vel_bias_x_mps: float = 0.01
+    # the same, body y: the thesis's 6 cm/s navdata drift (Appendix B)
     vel_bias_y_mps: float = 0.06
+    # the same, body z: the simulated navdata vz noise (sim.sensors.navdata_vz_noise_std_mps)
     vel_bias_z_mps: float = 0.02
+    # yaw sigma per second of interval: the TU Delft flight's mean AHRS yaw drift, 0.57 deg/s (0.010 rad/s)
     yaw_rate_sigma_radps: float = 0.01
+    # roll/pitch sigma of the relative rotation: loose, the attitude factors hold the tilt absolutely
     tilt_sigma_rad: float = 0.01
+    # floor of the translation sigmas: an interval of a few ms must not become a near-rigid constraint
     min_sigma_m: float = 1e-3
+    # floor of the rotation sigmas, for the same reason
     min_sigma_rad: float = 1e-4
+    # robust kernel of the odometry factor (none, huber, cauchy): none, navdata errors are drift, not outliers
     robust_kernel: str = "none"
+    # width of that kernel in sigmas (used only with a kernel)
     robust_k: float = 3.0
+    # across a gap in navdata the last velocity is held at most this long: 20 samples at 200 Hz
     max_gap_s: float = 0.1
-    # the AR.Drone re-references its yaw at take-off (a step of -143 deg in one 5 ms sample on the TU Delft
-    # flight): a change of the navdata yaw between consecutive samples larger than max(yaw_step_rad,
-    # max_yaw_rate_radps * dt) is taken as such a step and removed (0 = keep the yaw as reported)
+    # yaw change between samples taken as the AR.Drone's take-off re-reference and removed (0 = keep the yaw)
     yaw_step_rad: float = 0.2
+    # ... or above this rate times the sample interval: 4x ucl_drone's yaw speed limit (control_yaw 1.75 rad/s)
     max_yaw_rate_radps: float = 7.0
-    # a navdata vz of exactly 0 is no measurement (ardrone_autonomy's AR.Drone logs report none): the odometry's
-    # vertical sigma grows by this much per second of such samples, so the sonar (and vision) decide the height
-    # instead of the odometry holding it (the TU Delft take-off: 0 -> 0.85 m in 1 s against vz = 0); 0 = trust it
+    # vertical sigma growth per second of vz reported as exactly 0 (no vz: sonar, vision set the height; 0 = trust)
     vz_unreported_sigma_mps: float = 0.5
 
 
@@ -38,135 +46,137 @@ class NavdataNoiseConfig:
 class Isam2Config:
     """Settings of the iSAM2 smoother (the ``backend`` section); sigmas in SI units, pixels undistorted."""
 
+    # noise of the navdata odometry factors (NavdataNoiseConfig above)
     navdata: NavdataNoiseConfig = field(default_factory=NavdataNoiseConfig)
+    # sonar height factor sigma: twice the altd noise against OptiTrack on the TU Delft flight (1.1 cm std)
     sonar_sigma_m: float = 0.02
+    # robust kernel of the sonar factor: Huber, so an echo that passes the gate pulls only linearly
     sonar_kernel: str = "huber"
+    # Huber width of the sonar factor in sigmas (3 cm at 2 cm sigma)
     sonar_k: float = 1.5
+    # a state takes the sonar reading within this time of it: 1.5 periods of the 25 Hz sonar
     sonar_max_dt_s: float = 0.06
+    # a reading must continue the last plausible one within this (plus the climb allowance): box tops are steps
     sonar_gate_m: float = 0.12
+    # after this long of rejected readings the new sonar level is taken: a lasting change, not an echo
     sonar_reaccept_s: float = 2.0
+    # climb allowance of the sonar gate: the AR.Drone's vertical speed limit (ucl_drone's control_vz_max 0.7 m/s)
     sonar_max_climb_mps: float = 0.7
+    # sonar readings below this are "on the ground" (dropped); the AR.Drone sonar reads 0 in its dead zone
     sonar_min_range_m: float = 0.1
-    # added to every sonar range (a sonar that reads short of the body frame's height: -3.1 cm on the TU Delft flight)
+    # added to every sonar range: 0, the simulator has none; per vehicle (TU Delft: datasets/tud_ardrone2.yaml)
     sonar_offset_m: float = 0.0
-    # until tracking has landmarks (take-off), navdata vz reported as exactly 0 (the firmware of real AR.Drone logs)
-    # is replaced by the slope of the plausible sonar heights over the last sonar_vz_window_s (0 = keep vz as
-    # reported): with vz = 0 the odometry held the height through the take-off and the sonar factors pulled it up
-    # over seconds. (Kept in flight, its lag and noise made the odometry fight vision: tracking lost for 2 s.)
+    # until tracking has landmarks, a vz of exactly 0 is the sonar heights' slope over this (0 = keep): take-off
     sonar_vz_window_s: float = 0.2
-    # with an IMU stream and navdata vz reported as exactly 0, the take-off's climb comes from the IMU until the
-    # sonar reads (fgslam.backend.climb): a climb starts when the vertical specific force exceeds its median at
-    # rest by this much (m/s^2; 0 = off) and is integrated for at most takeoff_imu_max_s. (TU Delft flight: the
-    # sonar reads 0 up to 0.3 m, reached 0.7 s after lift-off, and vision started only with the sonar)
+    # IMU take-off climb starts when vertical specific force tops its rest median by this (0 = off): 13x its noise
     takeoff_imu_threshold_mps2: float = 0.4
+    # longest integration of that climb before the sonar reads: the TU Delft sonar read 0.7 s after lift-off
     takeoff_imu_max_s: float = 3.0
-    # the initial alignment (s; 0 = off). On the floor (first navdata sample's sonar below sonar_min_range_m) the
-    # first state waits this long for IMU samples; at rest their gravity direction is its roll/pitch and the AHRS
-    # bias starts at the AHRS minus that (AR.Drone navdata angles are relative to its flat trim: 1.2 deg off
-    # OptiTrack at rest on the TU Delft flight, the accelerometer 0.5 deg). In the air the first state is made at
-    # once (the front-end's first image needs its pose) and this long after, the mean navdata altitude of the
-    # interval gives it its height; the output then starts with the first state's pose at its time (the origin of
-    # the estimate's frame), the poses before were the front-end's prediction only
+    # initial alignment (0 = off): tilt from IMU gravity on the floor, height from mean altd in the air; 20 samples
     static_alignment_s: float = 0.1
-    # the AHRS's white noise averaged over attitude_average_s, with its bias a variable (estimate_ahrs_bias); a
-    # looser prior lets the drone tilt against the AHRS where a camera over a plane cannot tell tilt from a shift
+    # AHRS roll/pitch sigma of the averaged sample: tight, a camera over a plane cannot tell a tilt from a shift
     attitude_sigma_rad: float = 0.002
+    # without averaging, the AHRS sample nearest a state within this: 1.5 periods of the 50 Hz attitude stream
     attitude_max_dt_s: float = 0.03
-    # the attitude factor of a state measures the mean AHRS roll/pitch within attitude_average_s / 2 of it (it
-    # waits for the samples after the state); 0 = the sample nearest in time (within attitude_max_dt_s)
+    # span of a state's mean AHRS roll/pitch (0 = nearest sample); tuning set: back-and-forth-y-2m, 8 seeds
     attitude_average_s: float = 0.2
+    # projection factor sigma (undistorted px): loose against KLT's 0.02-0.35 px track error
     pixel_sigma_px: float = 1.0
+    # robust kernel of the projection factors: Huber, for mistracked features
     pixel_kernel: str = "huber"
+    # Huber width of the projection factors in sigmas (2 px)
     pixel_k: float = 2.0
+    # views a landmark needs before it enters the graph: two, the fewest that triangulate
     min_landmark_observations: int = 2
+    # projection factors per keyframe at most (graph landmarks first, spread over the image): bounds update cost
     max_observations_per_keyframe: int = 100
-    # landmarks within floor_gate_m of the floor lie on it (Huber). 3 mm bent the map less between loop closures
-    # (own 40 s flight, seed 0, ATE on the first position and yaw 1.01 -> 0.84 cm; cluttered-y-2m drift 0.53 ->
-    # 0.44 %) but made the landmarks relinearise more often: benchmarks/backend_scaling.py at 2000 keyframes
-    # p50 / p99 7.8 / 33 -> 10.8 / 56 ms, over the scaling limit
+    # floor prior sigma of landmarks near the floor: tighter bends the map less but exceeds the update-time budget
     landmark_floor_sigma_m: float = 0.01
+    # robust kernel of the floor prior: Huber (under Cauchy the structure floated during height changes)
     landmark_floor_kernel: str = "huber"
+    # Huber width of the floor prior in sigmas: 1.345, the usual 95 %-efficiency constant
     landmark_floor_k: float = 1.345
+    # floor height in the world frame: the world origin is on the floor
     floor_z_m: float = 0.0
-    # a weak prior around each landmark's initial position (0 = none): keeps a landmark whose rays degenerate
-    # from making the system indeterminate
+    # weak prior at a landmark's initial position against degenerate rays (0 = none: worse on the own 40 s flight)
     landmark_prior_sigma_m: float = 0.0
+    # landmarks initialised within this of floor_z_m get the floor prior; higher ones (box tops) need parallax
     floor_gate_m: float = 0.05
+    # ray angle an off-floor landmark needs before it enters the graph (deg): its depth comes from parallax alone
     min_triangulation_deg: float = 3.0
+    # a keyframe within this of the last state is that state: less than one 5 ms navdata period
     same_state_tolerance_s: float = 0.003
-    # a keyframe stamped up to this far after the newest navdata sample waits for navdata to reach its time
+    # a keyframe stamped up to this far after the newest navdata sample waits for it (live, frames can come first)
     keyframe_wait_s: float = 0.2
+    # a new landmark's initial position must reproject within this in every view (px): twice the PnP threshold
     max_landmark_reproj_px: float = 4.0
+    # prior on the first state's x, y: it is the world origin
     prior_position_sigma_m: float = 0.001
-    # height of the first state. In the air it is the mean navdata altitude of the alignment (static_alignment_s;
-    # ~20 samples of 3 mm white noise in the simulator, so ~1 mm), on the floor the first sample's (<= 0:
-    # prior_position_sigma_m, and no alignment in the air: the first sample's). Vision ties every later height to
-    # it: at one sample, square-loop-4m's first was 6 mm off and its states sat 5 mm high all flight, a 0.4 % scale
-    # error of the map (keyframe ATE 0.37 cm; 0.14 cm from the mean). Looser (5 mm, 2 cm), the sonar moved the
-    # later states but not the first output, which the anchored ATE carries over the flight (hover-60s, with the
-    # first output then at the first state after the interval: 0.28 / 0.30 cm against 0.13 cm)
+    # prior on the first state's height (<= 0: prior_position_sigma_m): vision ties the map's scale to it
     prior_height_sigma_m: float = 0.001
+    # prior on the first state's yaw: it is the world's heading
     prior_rotation_sigma_rad: float = 0.001
-    # roll/pitch of the first state: the AHRS's (biased) tilt is only a loose start, vision + floor refine it
+    # prior on the first state's roll/pitch: loose, the AHRS tilt is biased; vision and the floor refine it
     prior_tilt_sigma_rad: float = 0.02
+    # without a camera (use_vision off, camera_timeout_s), a sensor-only state this often (initial value)
     sensor_state_interval_s: float = 0.25
-    # tracking frames (not keyframes) become states this often, observing the landmarks already in the graph
-    # (0 = states at keyframes only); they need frame_state_min_observations such landmarks
+    # tracking frames become states this often (0 = keyframes only): off, track_frames does it cheaper
     frame_state_interval_s: float = 0.0
+    # graph landmarks a tracking frame needs to be refined or to become a state (initial value)
     frame_state_min_observations: int = 20
+    # projection factors of a frame state at most (initial value)
     frame_state_max_observations: int = 30
-    # tracking frames: a motion-only refinement against the graph's landmarks re-anchors the high-rate output
-    # (fgslam.factors.projection.refine_pose_on_points, in numpy). 150 observations instead of 60: own 40 s flight
-    # ATE on the first position and yaw, seeds 0-4, 1.013 / 0.619 / 1.024 / 1.146 / 1.438 -> 0.824 / 0.605 /
-    # 1.003 / 1.160 / 1.468 cm (mean 1.048 -> 1.012); square-loop-4m and translate-y-2m by at most 0.012 cm
+    # tracking frames re-anchor the high-rate output by a motion-only refinement on the graph's landmarks
     track_frames: bool = True
+    # observations of that refinement at most: about all a frame has (tuning set: own 40 s flight, 5 seeds)
     track_max_observations: int = 150
+    # a refinement that moves the predicted pose further than this is rejected: a wrong solution, not drift
     track_max_correction_m: float = 0.1
+    # landmarks the refinement uses need this many graph observations, so their estimates are settled
     track_min_landmark_observations: int = 6
-    # the high-rate output takes each re-anchoring (a new state, a tracking frame's refinement) in linearly over
-    # this long instead of as a step: the step between the old and the new prediction is carried as an offset
-    # that falls to zero (0 = re-anchor at once). About one camera frame: longer, the output lags the corrections
-    # of the navdata drift (own 40 s flight, seed 0: max_jump 1.72 -> 0.30 cm at 0.03 s, ATE unchanged; 0.1 s
-    # cost +0.04 cm ATE on translate-y-2m, 0.2 s +0.13 cm)
+    # a re-anchoring of the output is blended in over this (0 = a step): about one camera frame, longer lags
     output_blend_s: float = 0.03
-    # until the first landmarks are in the graph, a tracking frame becomes a state this often
+    # until the first landmarks are in the graph, a tracking frame becomes a state this often (before track_frames)
     bootstrap_state_interval_s: float = 0.1
-    # after each graph update the front-end's landmarks move to their estimates (its PnP poses, new landmarks
-    # and re-acquisitions then live in the graph's map, not in the front-end's own drifting one)
+    # the front-end's landmarks take the graph's estimates after each update: its own map drifts from the graph's
     sync_frontend_map: bool = True
+    # no camera frame for this long means no camera, then sensor-only states: 30 missed frames at 30 Hz
     camera_timeout_s: float = 1.0
+    # iSAM2 relinearisation threshold (m, rad): 10x below GTSAM's 0.1, a 10 cm step is too coarse here
     relinearize_threshold: float = 0.01
+    # iSAM2 checks relinearisation at every update (GTSAM's default: every 10th); an update is a keyframe
     relinearize_skip: int = 1
-    # an update is one Gauss-Newton step; while a variable it touched has a step left beyond relinearize_threshold
-    # (it would be relinearized at the next update) the smoother iterates again, up to this many steps in all
+    # Gauss-Newton steps per update while a touched step tops relinearize_threshold; tuning set: own 40 s, 5 seeds
     update_iterations_max: int = 2
+    # iSAM2 factorization (CHOLESKY or QR): Cholesky, faster; the recovery switches to QR where it fails
     factorization: str = "CHOLESKY"
+    # navdata kept behind the newest state, for keyframes and alignments that look back (initial value)
     navdata_buffer_s: float = 5.0
+    # camera factors on (false: navdata, sonar and attitude only)
     use_vision: bool = True
+    # no camera factors below this height: a camera on the ground made the system indeterminate (TU Delft flight)
     min_vision_height_m: float = 0.25
-    # fixed-lag variant: keep only the last window_s of states (0 = full smoother); restart iSAM2 on the window
-    # every window_rebase_every states. Each rebase puts its work on about five keyframes (planning, two chunks,
-    # the replay, the first update of the new tree and the old one's destructor: 11-38 ms each), so it sets
-    # how many updates are heavy. benchmarks/backend_scaling.py at 2000 keyframes, p50 / p99 ms: 20 gave
-    # 7.9-11.8 / 40-58, 40 gives 7.3-9.4 / 32-41 (6 of 7 runs; 12.9 / 62 in a slow phase of the VM), 60 gave
-    # 9.1-11.9 / 55-58 (the current tree spans window_s + window_rebase_every states, 20 s here); TU Delft
-    # fixed-lag ATE unchanged (2.1-2.2 cm).
+    # fixed-lag window (0 = full smoother): 0, the full smoother; --method fixed-lag sets 10 s
     window_s: float = 0.0
+    # fixed-lag: states between rebases onto a new iSAM2; tuning set: benchmarks/backend_scaling.py, 2000 keyframes
     window_rebase_every: int = 40
-    # the new window's iSAM2 is filled over this many keyframes while the current one goes on (0: rebuilt in
-    # one batch at the keyframe that triggers it; benchmarks/backend_scaling.py: 2 gives the lowest p99 that
-    # leaves p50 alone)
+    # keyframes over which a new window's iSAM2 is filled (0 = one batch): the lowest p99 that leaves p50 alone
     window_catchup_steps: int = 2
-    # boundary landmarks of a rebase: a prior at their estimate with this sigma, or (slow) their own marginal
+    # rebase prior sigma of the boundary state's position and landmarks: fixed, exact marginals take seconds
     window_boundary_sigma_m: float = 0.01
+    # the same for the boundary state's rotation and AHRS bias (rad)
     window_boundary_sigma_rad: float = 0.002
+    # boundary priors from their own iSAM2 marginals instead (slow: ~0.4 s each)
     window_boundary_marginals: bool = False
+    # the navdata velocity bias is estimated from the smoothed states of this last stretch (initial value)
     bias_window_s: float = 3.0
+    # estimate that bias and subtract it from prediction and later odometry (in the graph: a Python CustomFactor)
     estimate_velocity_bias: bool = True
-    # the AHRS roll/pitch bias as a variable of every state (fgslam.factors.attitude): a prior of
-    # ahrs_bias_prior_sigma_rad on the first, a random walk of ahrs_bias_walk_rad_per_sqrt_s between states
+    # the AHRS roll/pitch bias as a variable of every state: the tilt prior is tight, the AHRS bias is not zero
     estimate_ahrs_bias: bool = True
+    # prior on the first AHRS bias: about twice the simulated AHRS bias std (0.3 deg)
     ahrs_bias_prior_sigma_rad: float = 0.01
+    # random walk of the AHRS bias between states: nearly constant, AR.Drone roll/pitch hold in flight (thesis)
     ahrs_bias_walk_rad_per_sqrt_s: float = 1e-4
 
     def __post_init__(self) -> None:

@@ -20,60 +20,81 @@ class FrontendConfig:
     Levenberg-Marquardt refinement on the inliers; a pose needs ``pnp_min_inliers``.
     """
 
+    # detector and descriptor (orb or sift): ORB, binary and fast; SIFT was the thesis's, slower
     features: str = "orb"
+    # corners kept per detection at most (initial value)
     max_features: int = 300
+    # re-detect only below this many tracks (the thesis's 4.2.3: KLT first, the detector when needed)
     min_tracks: int = 150
+    # detection grid columns: 8 x 5 cells of 80 x 72 px on the 640 x 360 bottom camera, about square
     grid_cols: int = 8
+    # detection grid rows (see grid_cols)
     grid_rows: int = 5
+    # non-maximum suppression distance between detected corners (initial value)
     min_distance_px: float = 12.0
+    # FAST threshold of the ORB detector (8-bit grey levels; initial value)
     fast_threshold: int = 12
+    # Lucas-Kanade window side (px, odd): OpenCV's default
     klt_window_px: int = 21
+    # Lucas-Kanade pyramid levels above the image: OpenCV's default
     klt_levels: int = 3
+    # a track whose backward LK track ends further than this from its start is dropped (initial value)
     fb_max_px: float = 1.0
-    # KLT pre-warp (Frontend._rotation_homography; 0 = off): when the predicted turn about the optical axis since
-    # the previous frame exceeds this (deg), the previous image is warped by the predicted rotation's homography
-    # before tracking. In yaw turns (up to ~1.9 deg a frame) plain LK left tracks 1.3-1.9 px (median) off the
-    # true projection, 0.18-0.35 px with it. Below 0.5 the navdata yaw's noise (0.14 deg between frames) would
-    # trigger it on straight flights. Figures: docs/architecture.md
+    # pre-warp KLT above this predicted turn about the optical axis a frame (0 = off): above the yaw noise
     klt_prewarp_min_deg: float = 0.5
+    # keyframe when fewer than this share of the last keyframe's landmarks is still tracked (initial value)
     kf_min_tracked_ratio: float = 0.6
+    # keyframe when the median feature displacement since the last one exceeds this: fewer cost accuracy
     kf_parallax_px: float = 40.0
+    # a keyframe at least this often: bounds how long the fused output runs on navdata alone
     kf_max_interval_s: float = 0.5
+    # the ratio and parallax rules wait this long after a keyframe (initial value)
     kf_min_interval_s: float = 0.1
+    # a new landmark is triangulated when its rays span this, else put on the floor (initial value)
     min_parallax_deg: float = 5.0
+    # a triangulated landmark must reproject within this in its views: the PnP threshold
     max_reproj_triangulation_px: float = 2.0
+    # PnP-RANSAC inlier threshold: the 2016 ucl_drone's 2 px
     pnp_reproj_px: float = 2.0
+    # inliers a PnP pose needs (initial value)
     pnp_min_inliers: int = 12
+    # RANSAC iterations of the tracking PnP (relocalisation: 4x; initial value)
     pnp_ransac_iterations: int = 100
+    # not read by the code (lost = no PnP pose); kept so that configs naming it still load
     lost_min_tracks: int = 15
+    # largest ORB descriptor distance of a match (bits of 256): a quarter of the bits
     match_max_hamming: int = 64
+    # Lowe's ratio test of descriptor matches: Lowe's 0.8
     match_ratio: float = 0.8
+    # a detection within this of an untracked landmark's projection may take its id (initial value)
     reacquire_radius_px: float = 20.0
+    # keyframes and landmarks unseen this long are old, for the loop merge and loop candidates (initial value)
     loop_min_age_s: float = 5.0
-    # forget keyframes older than this and landmarks not seen by a keyframe for this long (0 = keep the whole
-    # map); bounds memory on long flights (the fixed-lag estimator sets it from its window)
+    # forget keyframes and landmarks unseen this long (0 = keep the map): bounds memory; fixed-lag sets 3 windows
     map_window_s: float = 0.0
-    # loop candidates (FrameResult.loop_candidates: old keyframes verified by global descriptor matching + PnP) are
-    # only reported, nothing in fgslam uses them, and they cost 92 ms a keyframe on the TU Delft flight (348
-    # keyframes, 32 s of its 74 s of front-end time; the loop merge below is what closes loops): off by default
+    # report loop candidates (old keyframes by global matching + PnP): off, nothing uses them and they are slow
     loop_candidates: bool = False
+    # a loop candidate keyframe needs this many of its landmarks projecting into view (initial value)
     loop_min_visible: int = 30
+    # candidate keyframes verified per keyframe at most (initial value)
     loop_max_candidates: int = 3
-    # loop merge (Frontend._merge_loops): at a keyframe that sees old landmarks (no keyframe saw them for
-    # loop_min_age_s nor over the last loop_merge_min_path_m of the camera's path), fresh detections re-acquire
-    # them, verified by PnP (a pose within loop_merge_max_shift_m / loop_merge_max_turn_deg of the keyframe's),
-    # so the back-end sees the old map again although tracking never broke (re-acquisition otherwise runs only
-    # when tracks run short). Without it the own 40 s flight's loop never closed: back over the start, 2-4 of
-    # ~175 observations per state were of the start's landmarks. The path condition keeps hovering out of it
-    # (hover-60s: every update a loop closure, update_ms p50 / p99 11 / 17 -> 36 / 311 ms)
+    # loop merge: old landmarks re-acquired at keyframes over old ground, although tracking is fine: closes loops
     loop_merge: bool = True
+    # old also means unseen over this much of the camera's path: keeps hovering out of the loop merge
     loop_merge_min_path_m: float = 1.0
+    # the loop merge's PnP pose must lie within this of the keyframe's: tighter gates hurt 2 of 3 test flights
     loop_merge_max_shift_m: float = 0.2
+    # ... and within this turn (deg), for the same reason
     loop_merge_max_turn_deg: float = 5.0
+    # matches a target detection needs (initial value)
     target_min_matches: int = 12
+    # features within this of the target's outline are dropped: the moving target stays out of the map
     target_margin_px: float = 12.0
+    # a target lost by the detector and KLT is held this many frames (initial value)
     target_hold_frames: int = 5
+    # features detected on the target image for its model (initial value)
     target_detect_features: int = 1500
+    # floor height for landmarks placed without an altitude: the world origin is on the floor
     floor_z_m: float = 0.0
 
     def __post_init__(self) -> None:
