@@ -21,7 +21,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from fgslam.backend.navdata import integrate_navdata
+from fgslam.backend.dead_reckoning import integrate_navdata
 from fgslam.config import SimConfig
 from fgslam.geometry import euler_from_rot, image_to_image_floor_homography, rot_from_quat_wxyz
 from fgslam.io.logformat import LogReader

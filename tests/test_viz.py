@@ -12,7 +12,7 @@ import pytest
 from typer.testing import CliRunner
 
 from fgslam.backend.estimator import Estimator
-from fgslam.backend.navdata import integrate_navdata
+from fgslam.backend.dead_reckoning import integrate_navdata
 from fgslam.cli import app
 from fgslam.config import Config
 from fgslam.frontend.camera import CameraModel

@@ -99,7 +99,7 @@ def _run_fixed_lag(reader: LogReader, config: Config) -> MethodOutput:
 
 
 def _run_navdata(reader: LogReader, config: Config) -> MethodOutput:
-    from fgslam.backend.navdata import integrate_navdata
+    from fgslam.backend.dead_reckoning import integrate_navdata
     from fgslam.geometry import rot_from_euler
     from fgslam.io.tum import trajectory_from_poses
     from fgslam.types import Sensor

@@ -55,7 +55,7 @@ def register(app: typer.Typer) -> None:
 
         from fgslam.config import Config, dump_config, load_config
         from fgslam.frontend.overlay import OverlayWriter
-        from fgslam.frontend.pipeline import run_log
+        from fgslam.frontend.track_log import run_log
 
         cv2.setNumThreads(max(1, threads))
         cfg = dataclasses.replace(load_config(config).frontend, features=features.value)

@@ -1,7 +1,7 @@
 """Run the front-end alone over a log (what ``fgslam track`` and ``benchmarks/frontend.py`` do).
 
 The front-end gets, as its *prediction* only, the log's ground truth (``prediction="groundtruth"``) or
-navdata dead reckoning (``prediction="navdata"``, :func:`fgslam.backend.navdata.integrate_navdata` with the
+navdata dead reckoning (``prediction="navdata"``, :func:`fgslam.backend.dead_reckoning.integrate_navdata` with the
 navdata attitude), and the latest sonar altitude before each image.
 """
 
@@ -56,7 +56,7 @@ def make_predictor(reader: LogReader, prediction: str) -> PosePredictor | None:
             raise FrontendError(f"{reader.path}: the log has no ground truth (use --prediction navdata)")
         return PosePredictor(gt.t_ns, gt.positions_m, rot_from_quat_wxyz(gt.quats_wxyz))
     if prediction == "navdata":
-        from fgslam.backend.navdata import integrate_navdata
+        from fgslam.backend.dead_reckoning import integrate_navdata
 
         t = reader.times(Sensor.NAVDATA)
         nav = reader.values(Sensor.NAVDATA)
