@@ -47,14 +47,23 @@ log = logging.getLogger(__name__)
 class ImuFusionConfig:
     """Settings of the IMU part (SI units); the rest comes from :class:`~fgslam.backend.config.Isam2Config`."""
 
+    # IMU noise densities and bias random walks (ImuNoiseConfig)
     noise: ImuNoiseConfig = field(default_factory=ImuNoiseConfig)
+    # the first this long of IMU, vehicle at rest, gives the start tilt and bias priors (initial value)
     init_static_s: float = 0.2
+    # prior on the first roll/pitch: as the iSAM2 back-end's prior_tilt_sigma_rad
     init_tilt_sigma_rad: float = 0.02
+    # prior on the first velocity, at zero (initial value)
     velocity_prior_sigma_mps: float = 0.05
+    # prior on the first accelerometer bias: twice the simulated bias std (0.1 m/s^2)
     accel_bias_prior_sigma_mps2: float = 0.2
+    # prior on the first gyro bias: twice the simulated bias std (0.005 rad/s)
     gyro_bias_prior_sigma_radps: float = 0.01
+    # navdata odometry factors beside the IMU factor: off, the IMU replaces them
     use_navdata: bool = False
+    # IMU samples kept behind the newest state (as backend.navdata_buffer_s)
     imu_buffer_s: float = 5.0
+    # the static start sets the accelerometer bias prior to the mean specific force minus gravity (else 0)
     static_accel_bias: bool = True
 
     def __post_init__(self) -> None:

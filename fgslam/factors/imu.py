@@ -18,11 +18,17 @@ import numpy as np
 class ImuNoiseConfig:
     """Continuous-time IMU noise (densities) and bias random walks, SI units; defaults: a MEMS IMU (ADIS16448)."""
 
+    # gyro white noise density: the ADIS16448's (EuRoC sensor.yaml)
     gyro_noise_density_radps_sqrt_hz: float = 1.6968e-4
+    # accelerometer white noise density: the ADIS16448's (EuRoC sensor.yaml)
     accel_noise_density_mps2_sqrt_hz: float = 2.0e-3
+    # gyro bias random walk: the ADIS16448's (EuRoC sensor.yaml)
     gyro_bias_walk_radps2_sqrt_hz: float = 1.9393e-5
+    # accelerometer bias random walk: the ADIS16448's (EuRoC sensor.yaml)
     accel_bias_walk_mps3_sqrt_hz: float = 3.0e-3
+    # preintegration's integration noise sigma (dimensionless): GTSAM's ImuFactor examples (covariance 1e-8)
     integration_sigma: float = 1e-4
+    # gravity: the standard 9.81 m/s^2
     gravity_mps2: float = 9.81
 
 

@@ -68,26 +68,47 @@ class Vo2016Config:
     ``navdata`` (the navdata altitude) or ``visual`` (the PnP height, as ucl_drone's ``mixed_pose`` did).
     """
 
+    # detector and descriptor (orb or sift): ORB, fast; SIFT was the thesis's (4.2.2)
     features: str = "orb"
+    # features per image at most (initial value)
     max_features: int = 1000
+    # FAST threshold of the ORB detector (8-bit grey levels; initial value, as the front-end's)
     fast_threshold: int = 12
+    # Lowe's ratio test of the matches: Lowe's 0.8
     match_ratio: float = 0.8
+    # PnP-RANSAC inlier threshold: ucl_drone's 2 px
     pnp_reproj_px: float = 2.0
+    # RANSAC iterations at most (initial value)
     pnp_iterations: int = 3000
+    # RANSAC confidence (initial value)
     pnp_confidence: float = 0.999
+    # refinement on the inliers (epnp, lm, attitude, none): attitude, on a floor EPnP and 6-DoF mix tilt and shift
     refine: str = "attitude"
+    # cv2.cornerSubPix half-window for ORB corners (px; 0 = off; initial value)
     subpixel_window_px: int = 3
+    # reject a pose whose height is further than this from the navdata altitude (0 = off): a wrong PnP solution
     gate_altitude_m: float = 0.5
+    # reject a pose whose tilt is further than this from the navdata's (deg; 0 = off), for the same reason
     gate_tilt_deg: float = 5.0
+    # tracking is lost with fewer matches: ucl_drone's "more than 7"
     min_matches: int = 8
+    # ... or fewer inliers: ucl_drone's 7
     min_inliers: int = 7
+    # ... or a lower inlier share of the matches: ucl_drone's 1/7
     min_inlier_ratio: float = 1.0 / 7.0
+    # a new keyframe below this many inliers (initial value)
     kf_min_inliers: int = 80
+    # ... or below this share of the reference keyframe's points (initial value)
     kf_min_overlap: float = 0.35
+    # look for an older keyframe near the pose first (the thesis's "SLAM" variant): off, the thesis's plain VO
     keyframe_search: bool = False
+    # floor distance between footprint centres within which an older keyframe is tried (initial value)
     search_radius_m: float = 0.5
+    # older keyframes tried at most (initial value)
     search_max_candidates: int = 3
+    # height that projects a new keyframe on the floor (navdata or visual): navdata, as the thesis's 4.5.3
     keyframe_altitude: str = "navdata"
+    # a PnP translation longer than this is rejected as a failed solve: far beyond any indoor flight
     max_translation_m: float = 100.0
 
     def __post_init__(self) -> None:

@@ -44,13 +44,21 @@ class RenderConfig:
     radius); ``background_dn``: what rays that miss the floor see (walls, sky).
     """
 
+    # Gaussian sensor noise std (8-bit grey levels; initial value)
     noise_sigma_dn: float = 2.0
+    # neon flicker through the rolling shutter: off by default (the thesis tested neon light on tracking, 5.4)
     flicker: bool = False
+    # flicker depth: the gain dips to 1 - depth (initial value)
     flicker_depth: float = 0.35
+    # flicker frequency: twice the 50 Hz mains
     flicker_hz: float = 100.0
+    # rolling-shutter readout time of one row: 360 rows in 11 ms (initial value)
     row_readout_s: float = 30e-6
+    # global image gain: 1, no change
     exposure_gain: float = 1.0
+    # relative darkening at the image corners, quadratic in radius (initial value)
     vignetting: float = 0.15
+    # grey level of rays that miss the floor (walls, sky; initial value)
     background_dn: int = 90
 
 

@@ -63,47 +63,79 @@ class SensorModelConfig:
     stream is the raw range along the body -z axis.
     """
 
+    # gravity: the standard 9.81 m/s^2
     gravity_mps2: float = 9.81
-    # navdata (200 Hz with ardrone_autonomy's realtime_navdata)
+    # navdata rate: 200 Hz, as ardrone_autonomy's realtime_navdata delivers it
     navdata_rate_hz: float = 200.0
+    # std of the navdata velocity bias on body x: the thesis's 1 cm/s drift (Appendix B)
     navdata_vx_bias_std_mps: float = 0.01
+    # the same on body y: the thesis's 6 cm/s drift (Appendix B)
     navdata_vy_bias_std_mps: float = 0.06
+    # time constant of that Gauss-Markov bias: long, over one flight it is mostly the offset drawn at the start
     navdata_vel_bias_tau_s: float = 60.0
+    # navdata velocity noise std: about the TU Delft flight's residual against OptiTrack (0.024-0.033 m/s)
     navdata_vel_noise_std_mps: float = 0.025
+    # correlation time of that noise (0 = white): white by default; TU Delft's is 0.15 s (tud_flight_2020)
     navdata_vel_noise_tau_s: float = 0.0
+    # per-flight, per-axis velocity scale error std (optical flow): 0 by default; TU Delft's 0.15 (tud_flight_2020)
     navdata_vel_scale_error_std: float = 0.0
+    # navdata vz noise std (initial value)
     navdata_vz_noise_std_mps: float = 0.02
+    # report vz as exactly 0, as real AR.Drone logs do (tud_flight_2020 sets it); off: a simulated vz
     navdata_vz_reports_zero: bool = False
+    # time constant of the onboard altitude's low-pass: about altd's 90 ms lag behind OptiTrack (TU Delft)
     navdata_altitude_lowpass_tau_s: float = 0.1
+    # onboard altitude noise std: about the fast part of altd's error on the TU Delft flight (3 mm)
     navdata_altitude_noise_std_m: float = 0.003
+    # onboard altitude offset: 0 by default (TU Delft altd: -3 cm, the back-end's sonar_offset_m)
     navdata_altitude_offset_m: float = 0.0
+    # battery at the start (%): a charged battery
     navdata_battery_start_pct: float = 95.0
+    # battery drain (%/s): empty after about 13 min, the order of an AR.Drone 2.0 flight
     navdata_battery_drain_pct_per_s: float = 0.12
+    # navdata drone state: 3, flying (ardrone_autonomy's state codes)
     navdata_state: int = 3
-    # onboard AHRS (navdata angles and the attitude stream)
+    # rate of the attitude stream (the onboard AHRS, also the navdata angles; initial value)
     attitude_rate_hz: float = 50.0
+    # AHRS roll/pitch white noise std: 0.1 deg, about the TU Delft flight's fast 0.07-0.09 deg
     ahrs_roll_pitch_noise_std_rad: float = math.radians(0.1)
+    # std of the constant roll/pitch bias of a flight: the thesis's 0.34 deg flat-trim roll error (Table B.1)
     ahrs_roll_pitch_bias_std_rad: float = math.radians(0.3)
+    # AHRS yaw white noise std: as roll/pitch
     ahrs_yaw_noise_std_rad: float = math.radians(0.1)
+    # std of the yaw offset at the start: 0, the first yaw is the world's heading
     ahrs_yaw_initial_offset_std_rad: float = 0.0
+    # std of the initial yaw drift rate: the thesis's non-deterministic yaw drift (Appendix B; initial value)
     ahrs_yaw_drift_rate_std_radps: float = math.radians(0.3)
+    # random walk of that drift rate (initial value)
     ahrs_yaw_drift_rate_random_walk_radps_per_sqrt_s: float = math.radians(0.02)
-    # ultrasonic range finder (altitude.csv)
+    # rate of the ultrasonic range finder (altitude.csv): the AR.Drone 2.0 ultrasound's 25 Hz
     altitude_rate_hz: float = 25.0
+    # sonar range noise std: about altd's error std against OptiTrack on the TU Delft flight (1.1 cm)
     sonar_noise_std_m: float = 0.01
+    # share of sonar readings that are outliers (echoes; initial value)
     sonar_outlier_probability: float = 0.01
+    # shortest sonar range; below it the sonar reads nothing (initial value)
     sonar_min_range_m: float = 0.05
+    # longest sonar range: the AR.Drone ultrasound's 6 m
     sonar_max_range_m: float = 6.0
-    # IMU (optional)
+    # simulate an IMU stream (imu0): off, the AR.Drone back-ends do not need one
     imu_enabled: bool = False
+    # IMU rate: 200 Hz, as the AR.Drone's /ardrone/imu (198 Hz on the TU Delft flight) and EuRoC's ADIS16448
     imu_rate_hz: float = 200.0
+    # gyro white noise density: between the TU Delft AR.Drone's 5e-5 and the ADIS16448's 1.7e-4
     imu_gyro_noise_density_radps_per_sqrt_hz: float = 1.0e-4
+    # std of the gyro bias at the start (initial value)
     imu_gyro_bias_std_radps: float = 0.005
+    # gyro bias random walk: about the ADIS16448's 1.9e-5 (EuRoC)
     imu_gyro_bias_random_walk_radps2_per_sqrt_hz: float = 2.0e-5
+    # accelerometer white noise density: the ADIS16448's (EuRoC)
     imu_accel_noise_density_mps2_per_sqrt_hz: float = 2.0e-3
+    # std of the accelerometer bias at the start (initial value)
     imu_accel_bias_std_mps2: float = 0.1
+    # accelerometer bias random walk: the ADIS16448's (EuRoC)
     imu_accel_bias_random_walk_mps3_per_sqrt_hz: float = 3.0e-3
-    # ground truth (OptiTrack-like)
+    # ground-truth rate: OptiTrack's 120 Hz on the TU Delft flight
     groundtruth_rate_hz: float = 120.0
 
     @classmethod

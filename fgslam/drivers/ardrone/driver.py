@@ -55,17 +55,28 @@ CLOCK_DRIFT_ALLOWANCE = 1e-4
 class ArdroneConfig:
     """Connection settings; ports default to the drone's (navdata 5554, video 5555, AT 5556)."""
 
+    # the drone's address: the AR.Drone's own Wi-Fi access point
     host: str = "192.168.1.1"
+    # navdata UDP port: the drone's
     navdata_port: int = 5554
+    # video (PaVE) TCP port: the drone's
     video_port: int = 5555
+    # AT command UDP port: the drone's
     at_port: int = 5556
+    # receive the video stream (false: navdata only)
     video: bool = True
+    # the drone's reduced navdata_demo mode: off, the full navdata at 200 Hz
     navdata_demo: bool = False
     video_channel: str | None = None  # "front" / "bottom" / None (leave as is)
+    # DriverError when no navdata has come this long after open (initial value)
     connect_timeout_s: float = 5.0
+    # navdata silence after which the driver reconnects: 100 missed samples at 200 Hz
     navdata_timeout_s: float = 0.5
+    # AT command cadence: the SDK's 30 ms
     at_period_s: float = AT_PERIOD_S
+    # buffer that merges navdata and video into time order (initial value)
     reorder_s: float = 0.15
+    # navdata measurements queued for the reader at most: 100 s at 200 Hz
     queue_size: int = 20000
     frame_queue_size: int = 4  # decoded frames waiting for the reader; the oldest is dropped beyond this
 

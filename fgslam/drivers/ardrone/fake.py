@@ -185,14 +185,22 @@ def flight_from_log(path: str | Path) -> FlightData:
 class FakeDroneConfig:
     """Where and how the fake serves. Ports default to the drone's; tests use ``port_base`` on 127.0.0.1."""
 
+    # serve on loopback (tests and local runs)
     host: str = "127.0.0.1"
+    # navdata UDP port: the drone's
     navdata_port: int = 5554
+    # video (PaVE) TCP port: the drone's
     video_port: int = 5555
+    # AT command UDP port: the drone's
     at_port: int = 5556
+    # navdata rate served: the drone's full navdata rate
     navdata_rate_hz: float = 200.0
     video_rate_hz: float | None = None  # None: the flight's camera rate
+    # PaVE header size (bytes): 64, as most AR.Drone 2.0 firmwares (some 68)
     pave_header_size: int = 64
+    # the flight plays from the start (false: after a take-off command)
     airborne: bool = True
+    # serve this long, then stop (None: until stopped)
     duration_s: float | None = None
     start_s: float = 0.0  # flight time to start at (a drone restarted mid-flight resumes where it was)
 
