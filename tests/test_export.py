@@ -1,4 +1,6 @@
-"""fgslam export: PLY/PCD, COLMAP text model, TUM/KITTI keyframes, rerun recording, CLI and errors."""
+"""fgslam export: PLY/PCD, COLMAP text model (camera model of the raw images), TUM/KITTI keyframes, rerun
+recording, CLI and errors. :func:`distorted_isam2_run` (a simulated flight with lens distortion and its isam2
+run, made once per session) is shared with test_rosbag2_export."""
 
 from __future__ import annotations
 
@@ -19,10 +21,27 @@ from fgslam.geometry import (
     rot_from_quat_wxyz,
 )
 from fgslam.io.export import export_map, landmark_colours, load_run_map
-from fgslam.io.logformat import LogMeta, LogWriter
+from fgslam.io.logformat import LogMeta, LogReader, LogWriter
 from fgslam.io.mapformat import MapData, write_map
 from fgslam.io.tum import read_kitti, read_tum
 from fgslam.types import CameraFrame, CameraIntrinsics, Measurement, Sensor
+
+_DISTORTED_RUN: dict[str, tuple[Path, Path]] = {}
+
+
+def distorted_isam2_run(factory: pytest.TempPathFactory) -> tuple[Path, Path]:
+    """(RUN, LOG): ``fgslam simulate --scenario translate-y-2m --distortion`` replayed with isam2; made once."""
+    if "run" not in _DISTORTED_RUN:
+        root = factory.mktemp("distorted")
+        log, run = root / "log", root / "run"
+        runner = CliRunner()
+        r = runner.invoke(app, ["simulate", "--scenario", "translate-y-2m", "--distortion", "--out", str(log),
+                                "--quiet"])
+        assert r.exit_code == 0, r.output
+        r = runner.invoke(app, ["replay", str(log), "--method", "isam2", "--out", str(run), "--quiet"])
+        assert r.exit_code == 0, r.output
+        _DISTORTED_RUN["run"] = (run, log)
+    return _DISTORTED_RUN["run"]
 
 W, H, F = 160, 120, 100.0
 CAMERA = {"fx": F, "fy": F, "cx": 79.5, "cy": 59.5, "width": W, "height": H}
@@ -37,8 +56,8 @@ def _image(k: int) -> np.ndarray:
     return ((u + 2 * v + 10 * k) % 256).astype(np.uint8)
 
 
-def _make_log(path: Path) -> Path:
-    cam = CameraIntrinsics(W, H, F, F, 79.5, 59.5)
+def _make_log(path: Path, distortion: tuple[float, float, float, float, float] = (0.0,) * 5) -> Path:
+    cam = CameraIntrinsics(W, H, F, F, 79.5, 59.5, distortion)
     with LogWriter(path, LogMeta(camera=cam, T_body_cam=T_BODY_CAM_BOTTOM, streams=(Sensor.CAMERA,))) as w:
         for k, t in enumerate(KF_T_NS):
             w.write(Measurement(t, Sensor.CAMERA, CameraFrame(_image(k))))
@@ -193,3 +212,67 @@ def test_colmap_model_loads_in_pycolmap(run_with_log: Path, tmp_path: Path) -> N
     export_map(run_with_log, "colmap", tmp_path / "colmap")
     r = pycolmap.Reconstruction(str(tmp_path / "colmap"))
     assert r.num_images() == N_KF and r.num_points3D() == len(m.landmark_ids)
+
+
+@pytest.mark.parametrize(("distortion", "model"), [((-0.2, 0.05, 0.002, -0.001, 0.0), "OPENCV"),
+                                                   ((-0.2, 0.05, 0.002, -0.001, 0.01), "FULL_OPENCV")])
+def test_colmap_distorted_camera_model_and_raw_pixels(tmp_path: Path, distortion: tuple, model: str) -> None:
+    """A distorted log: the camera is written with its coefficients and the (undistorted) map observations are
+    moved back to the raw pixels of the images named, so COLMAP reprojects them exactly."""
+    import cv2
+
+    pycolmap = pytest.importorskip("pycolmap")
+    run = _make_run(tmp_path, str(_make_log(tmp_path / "log", distortion)))
+    m = load_run_map(run)
+    res = export_map(run, "colmap", tmp_path / "colmap")
+    assert res.note.startswith(model)
+    cameras, images, _ = _parse_colmap(tmp_path / "colmap")
+    name, w, h, params = cameras[1]
+    k1, k2, p1, p2, k3 = distortion
+    expected = [F, F, 80.0, 60.0, k1, k2, p1, p2] + ([k3, 0.0, 0.0, 0.0] if model == "FULL_OPENCV" else [])
+    assert (name, w, h) == (model, W, H) and params == pytest.approx(expected, abs=1e-12)
+    obs = m.observations[m.observations[:, 1] == 2]
+    x = np.column_stack([(obs[:, 2] - 79.5) / F, (obs[:, 3] - 59.5) / F, np.ones(len(obs))])
+    raw, _ = cv2.projectPoints(x, np.zeros(3), np.zeros(3), K, np.asarray(distortion))
+    np.testing.assert_allclose(np.array([(u, v) for u, v, _ in images[3][4]]), raw.reshape(-1, 2) + 0.5, atol=1e-9)
+    rec = pycolmap.Reconstruction(str(tmp_path / "colmap"))
+    rec.update_point_3d_errors()
+    assert rec.compute_mean_reprojection_error() < 1e-6  # the synthetic observations are exact projections
+
+
+def test_colmap_reprojection_errors_match_fgslam(tmp_path_factory: pytest.TempPathFactory, tmp_path: Path) -> None:
+    """A simulated flight with the AR.Drone lens distortion: pycolmap's reprojection errors of the exported
+    OPENCV model (raw pixels) match fgslam's own (the bundle adjustment's pinhole errors in undistorted pixels)
+    within 0.1 px per point, and the ERROR column written is pycolmap's."""
+    pycolmap = pytest.importorskip("pycolmap")
+    run, log = distorted_isam2_run(tmp_path_factory)
+    m = load_run_map(run)
+    res = export_map(run, "colmap", tmp_path / "colmap")
+    cam = LogReader(log, load_images=False).meta.camera
+    assert cam.has_distortion and res.note.startswith("OPENCV")
+    rec = pycolmap.Reconstruction(str(tmp_path / "colmap"))
+    assert rec.num_images() == len(m.keyframe_index) and rec.num_points3D() == len(m.landmark_ids)
+    assert rec.cameras[1].model.name == "OPENCV"
+    written = {pid: p.error for pid, p in rec.points3D.items()}
+    rec.update_point_3d_errors()
+    # fgslam's reprojection error of each observation: pinhole K, undistorted pixels, as its projection factors
+    T_wb = {int(k): T for k, T in zip(m.keyframe_index.tolist(), _kf_T(m), strict=True)}
+    row = {int(j): r for r, j in enumerate(m.landmark_ids.tolist())}
+    K_map = np.array([[m.camera["fx"], 0, m.camera["cx"]], [0, m.camera["fy"], m.camera["cy"]], [0, 0, 1]])
+    per_point: dict[int, list[float]] = {}
+    for j, k, u, v in m.observations.tolist():
+        T_cw = inv_T(T_wb[int(k)] @ m.T_body_cam)
+        pc = T_cw[:3, :3] @ m.landmark_xyz_m[row[int(j)]] + T_cw[:3, 3]
+        uv = (K_map @ pc)[:2] / pc[2]
+        per_point.setdefault(int(j), []).append(float(np.hypot(uv[0] - u, uv[1] - v)))
+    diff = np.array([rec.points3D[j].error - np.mean(e) for j, e in per_point.items()])
+    assert np.abs(diff).max() < 0.1
+    assert abs(rec.compute_mean_reprojection_error() - np.mean(np.concatenate(list(per_point.values())))) < 0.1
+    np.testing.assert_allclose([written[j] for j in per_point], [rec.points3D[j].error for j in per_point],
+                               atol=1e-4)
+
+
+def _kf_T(m: MapData) -> np.ndarray:
+    from fgslam.io.export import keyframe_T_world_body
+
+    return keyframe_T_world_body(m)

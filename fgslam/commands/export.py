@@ -16,33 +16,48 @@ def register(app: typer.Typer) -> None:
     @known_errors
     def export(
         run: Annotated[Path, typer.Argument(help="A RUN folder with a map/ (fgslam replay --method isam2).")],
-        fmt: Annotated[str, typer.Option("--format", "-f", help="ply, pcd, colmap, tum, kitti or rrd.")],
-        out: Annotated[Path, typer.Option("--out", "-o", help="File to write (a folder for colmap).")],
+        fmt: Annotated[str, typer.Option("--format", "-f", help="ply, pcd, colmap, tum, kitti, rrd or rosbag2.")],
+        out: Annotated[Path, typer.Option("--out", "-o", help="File to write (a folder for colmap, rosbag2).")],
         voxel_m: Annotated[
             float | None, typer.Option("--voxel-m", help="ply/pcd: voxel size (m) of a downsampling.")
         ] = None,
         remove_outliers: Annotated[
             bool, typer.Option("--remove-outliers", help="ply/pcd: statistical outlier removal.")
         ] = False,
+        storage: Annotated[str, typer.Option("--storage", help="rosbag2: sqlite3 or mcap.")] = "sqlite3",
+        images: Annotated[
+            bool, typer.Option("--images", help="rosbag2: also the log's camera images (/camera/image_raw).")
+        ] = False,
+        overwrite: Annotated[bool, typer.Option("--overwrite", help="rosbag2: replace an existing bag.")] = False,
+        log: Annotated[
+            Path | None, typer.Option("--log", help="rosbag2: the run's log (default: the one the run names).")
+        ] = None,
     ) -> None:
-        """Export a run's map: landmarks (PLY/PCD), COLMAP text model, keyframe poses (TUM/KITTI), rerun .rrd.
+        """Export a run: landmarks (PLY/PCD), COLMAP text model, keyframe poses (TUM/KITTI), rerun .rrd, ROS 2 bag.
 
         Examples:
 
           fgslam export runs/ty-map --format ply --out ty.ply --voxel-m 0.02
 
           fgslam export runs/ty-map --format colmap --out ty-colmap
+
+          fgslam export runs/ty-map --format rosbag2 --out ty-bag --storage mcap --images
         """
         from fgslam.io.export import export_map
 
-        res = export_map(run, fmt, out, voxel_m=voxel_m, remove_outliers=remove_outliers)
+        res = export_map(run, fmt, out, voxel_m=voxel_m, remove_outliers=remove_outliers, storage=storage,
+                         images=images, overwrite=overwrite, log=log)
         what = []
         if res.n_points:
             what.append(f"{res.n_points} points")
         what.append(f"{res.n_keyframes} keyframes")
         if res.colour_source:
             what.append(f"colours from {res.colour_source}")
+        if res.note:
+            what.append(res.note)
         typer.echo(f"wrote {res.path} ({', '.join(what)})")
+        for topic, n in res.messages.items():
+            typer.echo(f"  {topic}: {n} messages")
         for p in res.extra_files:
             if p != res.path:
                 typer.echo(f"  {p}")

@@ -4,19 +4,25 @@
   landmark's first observation (or, without the source log, a colour map of the observation count), and the
   observation count as an integer per-point property ``n_obs`` in the same file. Optional voxel downsampling
   (attributes averaged) and statistical outlier removal.
-- ``colmap``: a COLMAP text model folder (``cameras.txt``, ``images.txt``, ``points3D.txt``). COLMAP's pixel
-  convention puts the centre of the top-left pixel at (0.5, 0.5), so ``cx``, ``cy`` and every 2D point are the
-  OpenCV values + 0.5. Image IDs are keyframe index + 1; POINT3D_IDs are the landmark ids.
+- ``colmap``: a COLMAP text model folder (``cameras.txt``, ``images.txt``, ``points3D.txt``) naming the log's raw
+  images. A distorted camera is written as ``OPENCV`` (``FULL_OPENCV`` when k3 != 0) with the log's
+  coefficients and the observations moved back to raw (distorted) pixels, so the model matches the images as
+  they are; an undistorted one as ``PINHOLE``. COLMAP's pixel convention puts the centre of the top-left pixel
+  at (0.5, 0.5), so ``cx``, ``cy`` and every 2D point are the OpenCV values + 0.5. Image IDs are keyframe
+  index + 1; POINT3D_IDs are the landmark ids.
 - ``tum`` / ``kitti``: the keyframe poses ``T_world_body`` (KITTI also writes ``<name>.times.txt``).
 - ``rrd``: a rerun recording with the landmarks, the keyframe trajectory and the keyframe camera frusta.
+- ``rosbag2``: a ROS 2 bag of the whole run (fused odometry, TF, keyframe path, landmark cloud, optionally the
+  log's images), see :mod:`fgslam.io.rosbag2_export`; it needs ``RUN/trajectory.tum``, the rest is optional.
 
 Heavy libraries (open3d, rerun, cv2) are imported inside the functions that need them.
 """
 
 from __future__ import annotations
 
+import json
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
@@ -24,8 +30,9 @@ import numpy as np
 from fgslam.errors import FgslamError, LogFormatError
 from fgslam.geometry import inv_T, quat_wxyz_from_rot, rot_from_quat_wxyz
 from fgslam.io.mapformat import MapData, read_map
+from fgslam.types import CameraIntrinsics
 
-FORMATS = ("ply", "pcd", "colmap", "tum", "kitti", "rrd")
+FORMATS = ("ply", "pcd", "colmap", "tum", "kitti", "rrd", "rosbag2")
 # Neighbours and standard-deviation ratio of the statistical outlier removal.
 OUTLIER_NEIGHBOURS = 20
 OUTLIER_STD_RATIO = 2.0
@@ -40,6 +47,8 @@ class ExportResult:
     n_keyframes: int
     colour_source: str = ""
     extra_files: tuple[Path, ...] = ()
+    messages: dict[str, int] = field(default_factory=dict)  # rosbag2: messages per topic
+    note: str = ""  # one line on a choice made (the COLMAP camera model, the bag's storage)
 
 
 def load_run_map(run: str | Path) -> MapData:
@@ -120,6 +129,11 @@ class _SourceImages:
     def available(self) -> bool:
         return self.reader is not None
 
+    @property
+    def camera(self) -> CameraIntrinsics | None:
+        """The log's camera (with its distortion), or None without a usable log."""
+        return self.reader.meta.camera if self.reader is not None else None
+
     def file_for(self, t_ns: int) -> Path | None:
         """The image file whose stamp is nearest ``t_ns``."""
         if self.reader is None:
@@ -142,16 +156,21 @@ class _SourceImages:
 
     def raw_pixel(self, m: MapData, u: float, v: float) -> tuple[float, float]:
         """The map's undistorted pixel (u, v) in the log's raw (possibly distorted) image."""
+        uv = self.raw_pixels(m, np.array([[u, v]], dtype=float))
+        return float(uv[0, 0]), float(uv[0, 1])
+
+    def raw_pixels(self, m: MapData, uv: np.ndarray) -> np.ndarray:
+        """(N, 2) undistorted map pixels -> the log's raw (distorted) pixels (unchanged without distortion)."""
         import cv2
 
-        cam = self.reader.meta.camera if self.reader is not None else None
-        if cam is None or not any(cam.distortion):
-            return u, v
+        uv = np.asarray(uv, dtype=float).reshape(-1, 2)
+        cam = self.camera
+        if cam is None or not cam.has_distortion or len(uv) == 0:
+            return uv.copy()
         K = camera_K(m)
-        x = np.array([[(u - K[0, 2]) / K[0, 0], (v - K[1, 2]) / K[1, 1], 1.0]])
-        Kr = np.array([[cam.fx, 0.0, cam.cx], [0.0, cam.fy, cam.cy], [0.0, 0.0, 1.0]])
-        uv, _ = cv2.projectPoints(x, np.zeros(3), np.zeros(3), Kr, np.asarray(cam.distortion, dtype=float))
-        return float(uv[0, 0, 0]), float(uv[0, 0, 1])
+        x = np.column_stack([(uv[:, 0] - K[0, 2]) / K[0, 0], (uv[:, 1] - K[1, 2]) / K[1, 1], np.ones(len(uv))])
+        out, _ = cv2.projectPoints(x, np.zeros(3), np.zeros(3), cam.K, cam.dist)
+        return out.reshape(-1, 2)
 
 
 def landmark_colours(m: MapData) -> tuple[np.ndarray, str]:
@@ -233,8 +252,55 @@ def _image_names(m: MapData, images: _SourceImages) -> list[str]:
     return names
 
 
+def colmap_camera(m: MapData, cam: CameraIntrinsics | None) -> tuple[str, int, int, tuple[float, ...], bool]:
+    """COLMAP ``(model, width, height, params, raw_pixels)`` of the images the log holds.
+
+    A distorted log camera: ``OPENCV`` (fx, fy, cx, cy, k1, k2, p1, p2), or ``FULL_OPENCV`` (k3 then k4-k6 = 0,
+    the same Brown-Conrady model) when k3 != 0; ``raw_pixels`` is then True (the observations must be moved
+    back to the raw image). Otherwise ``PINHOLE`` with the map's K. Principal points in COLMAP's convention.
+    """
+    if cam is not None and cam.has_distortion:
+        k1, k2, p1, p2, k3 = (float(v) for v in cam.distortion)
+        base = (float(cam.fx), float(cam.fy), float(cam.cx) + 0.5, float(cam.cy) + 0.5, k1, k2, p1, p2)
+        if k3 == 0.0:
+            return "OPENCV", cam.width, cam.height, base, True
+        return "FULL_OPENCV", cam.width, cam.height, (*base, k3, 0.0, 0.0, 0.0), True
+    K = camera_K(m)
+    c = m.camera
+    width, height = int(c.get("width", 0)), int(c.get("height", 0))
+    return "PINHOLE", width, height, (float(K[0, 0]), float(K[1, 1]), float(K[0, 2]) + 0.5, float(K[1, 2]) + 0.5), False
+
+
+def _point_errors(m: MapData, obs: np.ndarray, uv: np.ndarray, cam: CameraIntrinsics | None) -> dict[int, float]:
+    """landmark id -> mean reprojection error (px) of its observations ``uv`` (N, 2) in the exported camera:
+    the log's distorted camera ``cam``, or the map's pinhole K when ``cam`` is None (COLMAP's ERROR column)."""
+    import cv2
+
+    K, dist = (cam.K, cam.dist) if cam is not None else (camera_K(m), np.zeros(5))
+    lm_row = {int(j): r for r, j in enumerate(m.landmark_ids.tolist())}
+    kf_row = {int(k): r for r, k in enumerate(m.keyframe_index.tolist())}
+    T_wb = keyframe_T_world_body(m)
+    T_bc = np.asarray(m.T_body_cam, dtype=float)
+    sums: dict[int, list[float]] = {}
+    for k, r in kf_row.items():
+        sel = [i for i in np.flatnonzero(obs[:, 1].astype(np.int64) == k) if int(obs[i, 0]) in lm_row]
+        if not sel:
+            continue
+        X = np.asarray(m.landmark_xyz_m, dtype=float)[[lm_row[int(obs[i, 0])] for i in sel]]
+        T_cw = inv_T(T_wb[r] @ T_bc)
+        rvec, _ = cv2.Rodrigues(T_cw[:3, :3])
+        pred, _ = cv2.projectPoints(X, rvec, T_cw[:3, 3], K, dist)
+        e = np.linalg.norm(pred.reshape(-1, 2) - uv[sel], axis=1)
+        for i, ei in zip(sel, e.tolist(), strict=True):
+            acc = sums.setdefault(int(obs[i, 0]), [0.0, 0.0])
+            acc[0] += ei
+            acc[1] += 1.0
+    return {j: a / n for j, (a, n) in sums.items()}
+
+
 def export_colmap(m: MapData, folder: str | Path) -> ExportResult:
-    """Write a COLMAP text model (one PINHOLE camera, one image per keyframe, the landmarks) into ``folder``."""
+    """Write a COLMAP text model (one camera matching the log's raw images, one image per keyframe, the
+    landmarks) into ``folder``; see the module docstring for the camera model."""
     out = Path(folder)
     if out.exists() and not out.is_dir():
         raise FgslamError(f"{out}: exists and is not a folder (COLMAP writes a model folder)")
@@ -242,32 +308,39 @@ def export_colmap(m: MapData, folder: str | Path) -> ExportResult:
         out.mkdir(parents=True, exist_ok=True)
     except OSError as exc:
         raise FgslamError(f"{out}: cannot create the folder ({exc.strerror or exc})") from exc
-    K = camera_K(m)
-    c = m.camera
-    width, height = int(c.get("width", 0)), int(c.get("height", 0))
     images = _SourceImages(m.source)
+    model, width, height, params, raw = colmap_camera(m, images.camera)
+    if raw:
+        note = f"{model} camera with the log's distortion, raw pixels"
+    elif images.available:
+        note = "PINHOLE camera (the log's camera has no distortion)"
+    else:
+        note = (f"PINHOLE camera with undistorted pixels: the source log {m.source or '(none)'} was not found, "
+                "so the images named may be distorted")
     names = _image_names(m, images)
     colours, colour_source = landmark_colours(m)
     lm_row = {int(j): r for r, j in enumerate(m.landmark_ids.tolist())}
     image_id = {int(k): r + 1 for r, k in enumerate(m.keyframe_index.tolist())}
     per_image: dict[int, list[tuple[float, float, int]]] = {i: [] for i in image_id.values()}
     tracks: dict[int, list[tuple[int, int]]] = {j: [] for j in lm_row}
-    for j, k, u, v in m.observations.tolist():
-        jj, kk = int(j), int(k)
-        if jj not in lm_row or kk not in image_id:
+    obs = np.asarray(m.observations, dtype=float).reshape(-1, 4)
+    # the map holds undistorted pixels; the images named are the raw ones
+    uv = images.raw_pixels(m, obs[:, 2:4]) if raw else obs[:, 2:4]
+    for (j, k), (u, v) in zip(obs[:, :2].astype(np.int64).tolist(), uv.tolist(), strict=True):
+        if j not in lm_row or k not in image_id:
             continue
-        iid = image_id[kk]
-        tracks[jj].append((iid, len(per_image[iid])))
-        per_image[iid].append((float(u) + 0.5, float(v) + 0.5, jj))
+        iid = image_id[k]
+        tracks[j].append((iid, len(per_image[iid])))
+        per_image[iid].append((float(u) + 0.5, float(v) + 0.5, j))
     T_wb = keyframe_T_world_body(m)
     T_bc = np.asarray(m.T_body_cam, dtype=float)
+    errors = _point_errors(m, obs, uv, images.camera if raw else None)
     try:
         with (out / "cameras.txt").open("w") as f:
             f.write("# Camera list with one line of data per camera:\n")
             f.write("#   CAMERA_ID, MODEL, WIDTH, HEIGHT, PARAMS[]\n")
             f.write("# Number of cameras: 1\n")
-            params = (float(K[0, 0]), float(K[1, 1]), float(K[0, 2]) + 0.5, float(K[1, 2]) + 0.5)
-            f.write(f"1 PINHOLE {width} {height} {' '.join(repr(v) for v in params)}\n")
+            f.write(f"1 {model} {width} {height} {' '.join(repr(v) for v in params)}\n")
         with (out / "images.txt").open("w") as f:
             f.write("# Image list with two lines of data per image:\n")
             f.write("#   IMAGE_ID, QW, QX, QY, QZ, TX, TY, TZ, CAMERA_ID, NAME\n")
@@ -288,11 +361,12 @@ def export_colmap(m: MapData, folder: str | Path) -> ExportResult:
                 x, y, z = (float(a) for a in m.landmark_xyz_m[r])
                 rgb = " ".join(str(int(a)) for a in colours[r])
                 track = " ".join(f"{i} {idx}" for i, idx in tracks[j])
-                f.write(f"{j} {x!r} {y!r} {z!r} {rgb} 0 {track}".rstrip() + "\n")
+                err = errors.get(j, -1.0)  # COLMAP: -1 when unknown
+                f.write(f"{j} {x!r} {y!r} {z!r} {rgb} {err!r} {track}".rstrip() + "\n")
     except OSError as exc:
         raise FgslamError(f"{out}: cannot write the COLMAP model ({exc.strerror or exc})") from exc
     return ExportResult(out, len(lm_row), len(image_id), colour_source,
-                        (out / "cameras.txt", out / "images.txt", out / "points3D.txt"))
+                        (out / "cameras.txt", out / "images.txt", out / "points3D.txt"), note=note)
 
 
 def export_trajectory(m: MapData, path: str | Path, fmt: str) -> ExportResult:
@@ -349,16 +423,108 @@ def export_rrd(m: MapData, path: str | Path) -> ExportResult:
     return ExportResult(p, len(m.landmark_ids), len(m.keyframe_index), colour_source)
 
 
+def _run_log(run: Path, m: MapData | None, log: str | Path | None) -> Path | None:
+    """The run's log folder: ``log`` if given (it must be one), else the first log folder among the map's
+    ``source``, ``RUN/log`` (what ``fgslam run`` records) and ``metrics.json``'s ``log``; None if none is."""
+    if log is not None:
+        lp = Path(log)
+        if not (lp / "meta.yaml").is_file():
+            raise LogFormatError(lp, "not a log folder (no meta.yaml)")
+        return lp
+    candidates = [m.source] if m is not None and m.source else []
+    candidates.append(str(run / "log"))
+    metrics = run / "metrics.json"
+    if metrics.is_file():
+        try:
+            doc = json.loads(metrics.read_text())
+        except (OSError, ValueError):
+            doc = {}
+        if isinstance(doc, dict) and isinstance(doc.get("log"), str):
+            candidates.append(doc["log"])
+    return next((Path(c) for c in candidates if (Path(c) / "meta.yaml").is_file()), None)
+
+
+def export_rosbag2(run: str | Path, out: str | Path, storage: str = "sqlite3", images: bool = False,
+                   overwrite: bool = False, log: str | Path | None = None) -> ExportResult:
+    """Write a run as a ROS 2 bag (:class:`~fgslam.io.rosbag2_export.Rosbag2Sink`): every pose of
+    ``RUN/trajectory.tum`` (odometry + TF), then, stamped at the run's last time, the keyframes
+    (``keyframes_ba.tum``, else ``keyframes.tum``) as a path and the map's landmarks as a cloud (rgb when the
+    log's images coloured them); with ``images`` the log's camera frames, in time order with the poses.
+
+    Only ``trajectory.tum`` is required. A missing RUN, a missing log with ``images``, an existing ``out``
+    without ``overwrite`` raise :class:`FgslamError`; a bag cut short by an error is removed.
+    """
+    from fgslam.io.logformat import LogReader
+    from fgslam.io.rosbag2_export import Rosbag2Sink
+    from fgslam.io.tum import read_tum
+    from fgslam.types import Sensor
+
+    rp = Path(run)
+    if not rp.is_dir():
+        raise LogFormatError(rp, "no such RUN folder")
+    traj_path = rp / "trajectory.tum"
+    if not traj_path.is_file():
+        raise LogFormatError(traj_path, "missing file (write a run with 'fgslam replay LOG --method isam2 --out RUN')")
+    traj = read_tum(traj_path)
+    kf_path = next((rp / n for n in ("keyframes_ba.tum", "keyframes.tum") if (rp / n).is_file()), None)
+    keyframes = read_tum(kf_path) if kf_path is not None else None
+    m = load_run_map(rp) if (rp / "map").is_dir() else None
+    log_dir = _run_log(rp, m, log)
+    if images and log_dir is None:
+        raise FgslamError(f"{rp}: --images needs the run's log, which was not found (map/meta.yaml source, "
+                          "metrics.json log); give it with --log LOG")
+    reader = LogReader(log_dir, load_images=False) if log_dir is not None else None
+    T_body_cam = reader.meta.T_body_cam if reader is not None else (m.T_body_cam if m is not None else None)
+    camera = reader.meta.camera if reader is not None else None
+    cam_t = reader.times(Sensor.CAMERA) if images and reader is not None else np.zeros(0, dtype=np.int64)
+    files = reader.image_files() if len(cam_t) and reader is not None else []
+    if len(files) != len(cam_t):
+        raise FgslamError(f"{log_dir}: {len(cam_t)} camera rows but {len(files)} image files")
+    colours, colour_source = (landmark_colours(m) if m is not None and len(m.landmark_ids)
+                              else (np.zeros((0, 3), np.uint8), ""))
+    ends = [int(traj.t_ns[-1]) if len(traj) else 0, int(cam_t[-1]) if len(cam_t) else 0]
+    if keyframes is not None and len(keyframes):
+        ends.append(int(keyframes.t_ns[-1]))
+    t_end = max(ends)
+    sink = Rosbag2Sink(out, storage, overwrite=overwrite, T_body_cam=T_body_cam, camera=camera)
+    try:
+        i = j = 0
+        while i < len(traj) or j < len(cam_t):
+            # poses and images merged by time (a pose first on a tie)
+            if j >= len(cam_t) or (i < len(traj) and traj.t_ns[i] <= cam_t[j]):
+                sink.write_pose(int(traj.t_ns[i]), traj.positions_m[i], traj.quats_wxyz[i])
+                i += 1
+            else:
+                assert reader is not None
+                sink.write_image(int(cam_t[j]), reader.read_image(files[j]))
+                j += 1
+        if keyframes is not None and len(keyframes):
+            sink.write_path(t_end, keyframes)
+        if m is not None and len(m.landmark_ids):
+            sink.write_cloud(t_end, m.landmark_xyz_m, colours if colour_source == "image" else None)
+    except BaseException:
+        sink.abort()
+        raise
+    sink.close()
+    return ExportResult(Path(out), len(m.landmark_ids) if m is not None else 0,
+                        len(keyframes) if keyframes is not None else 0, colour_source if colour_source == "image"
+                        else "", messages=dict(sink.counts), note=f"{sink.storage} storage")
+
+
 def export_map(run: str | Path, fmt: str, out: str | Path, voxel_m: float | None = None,
-               remove_outliers: bool = False) -> ExportResult:
+               remove_outliers: bool = False, *, storage: str = "sqlite3", images: bool = False,
+               overwrite: bool = False, log: str | Path | None = None) -> ExportResult:
     """Read ``RUN/map`` and write it as ``fmt`` (one of :data:`FORMATS`) to ``out``.
 
-    ``voxel_m`` and ``remove_outliers`` apply to the point-cloud formats only. For ``ply``/``pcd`` the
-    suffix of ``out`` is set to the format's when it has none.
+    ``voxel_m`` and ``remove_outliers`` apply to the point-cloud formats only; ``storage``, ``images``,
+    ``overwrite`` and ``log`` to ``rosbag2`` only (:func:`export_rosbag2`, which reads the whole RUN folder).
+    For ``ply``/``pcd`` the suffix of ``out`` is set to the format's when it has none.
     """
     f = fmt.lower()
     if f not in FORMATS:
         raise FgslamError(f"unknown export format {fmt!r} (known: {', '.join(FORMATS)})")
+    if f == "rosbag2":
+        return export_rosbag2(run, out, storage=storage, images=images, overwrite=overwrite, log=log)
     m = load_run_map(run)
     o = Path(out)
     writers: dict[str, Callable[[], ExportResult]] = {
@@ -370,4 +536,3 @@ def export_map(run: str | Path, fmt: str, out: str | Path, voxel_m: float | None
         "rrd": lambda: export_rrd(m, o),
     }
     return writers[f]()
-

@@ -12,10 +12,18 @@ Topics are mapped by message type (frames per REP-103: ROS world ENU / body FLU 
 ``sensor_msgs/msg/Range``                           ALTITUDE (``range`` m)
 ``geometry_msgs/msg/PoseStamped``,                  GROUND_TRUTH if the topic is ``groundtruth_topic`` or its name
 ``PoseWithCovarianceStamped``, ``TransformStamped``,  says groundtruth/mocap/vicon/optitrack/vrpn; every pose topic is
-``nav_msgs/msg/Odometry``                           also in :attr:`RosbagReader.trajectories`; the first other one
-                                                    (e.g. ``/ardrone/odometry``) is :meth:`reference`
+``nav_msgs/msg/Odometry``                           also in :attr:`RosbagReader.trajectories`; fgslam's own
+                                                    ``/fgslam/odometry`` (``fgslam export --format rosbag2``), else
+                                                    the first other one (e.g. ``/ardrone/odometry``), is
+                                                    :meth:`reference` (``reference.tum`` of a converted log)
+``tf2_msgs/msg/TFMessage`` on ``/tf_static``         ``T_body_cam`` when it holds ``base_link -> <the camera
+                                                    image's frame_id>`` (else guessed from a bottom/front topic)
 ==================================================  ==============================================================
 
+fgslam's odometry is read as the reference, not as ground truth: it is an estimate, and ``export -> convert``
+then gives back the run's ``trajectory.tum`` as ``reference.tum`` (exactly: float64 poses, ns stamps), the
+images, ``camera_info`` and ``T_body_cam``: the converted log can be tracked (``fgslam track``) and its
+reference scored (``fgslam eval``).
 Other topics are only counted. Stamps are the header stamps (the bag's receive time where a message has none).
 The ardrone_autonomy message types are registered from their ``.msg`` text (ROS 1 bags also carry their own
 definitions). A ROS 1 bag whose index is lost (a bag cut short) raises :class:`DatasetError`; with
@@ -36,6 +44,7 @@ import numpy as np
 
 from fgslam.errors import DatasetError, FgslamError
 from fgslam.io.datasets import ImageLoader, RecordingReader, trajectory_poses
+from fgslam.io.rosbag2_export import BASE_FRAME, ODOMETRY_TOPIC
 from fgslam.types import Attitude, CameraIntrinsics, Imu, Navdata, Sensor, SonarAltitude, Trajectory
 
 # The legacy /ardrone/navdata message (ardrone_autonomy msg/Navdata.msg, BSD-3, AutonomyLab), without comments.
@@ -81,6 +90,10 @@ GROUND_TRUTH_NAMES = re.compile(r"ground_?truth|mocap|vicon|optitrack|vrpn|leica
 POSE_TYPES = ("geometry_msgs/msg/PoseStamped", "geometry_msgs/msg/PoseWithCovarianceStamped",
               "geometry_msgs/msg/TransformStamped", "nav_msgs/msg/Odometry")
 IMAGE_TYPES = ("sensor_msgs/msg/Image", "sensor_msgs/msg/CompressedImage")
+TF_TYPE = "tf2_msgs/msg/TFMessage"
+# fgslam's own fused estimate in a bag it wrote, and the body frame of its /tf_static
+FGSLAM_ODOMETRY_TOPIC = ODOMETRY_TOPIC
+BODY_FRAME = BASE_FRAME
 MM_PER_M = 1000.0
 R_FLU_FRD = np.diag([1.0, -1.0, -1.0])
 
@@ -187,6 +200,7 @@ class RosbagReader(RecordingReader):
         self._typestore = make_typestore(msg_dir)
         self._acc: dict[str, list[tuple[int, Any]]] = {}
         self._camera_infos: dict[str, CameraIntrinsics] = {}
+        self._static_tf: dict[str, tuple[str, np.ndarray]] = {}
         self.source = f"ROS bag {p.name}"
         self._read()
         self._finish()
@@ -310,6 +324,7 @@ class RosbagReader(RecordingReader):
             self._count_messages(topic, [t for t, _ in items])
         gt_topic = self.groundtruth_topic or next(
             (t for t, ty in self.topic_types.items() if ty in POSE_TYPES and GROUND_TRUTH_NAMES.search(t)), None)
+        self._static_tf = self._static_transforms()
         for topic, items in self._acc.items():
             msgtype = self.topic_types[topic]
             msgs = [(t, m) for t, m in items if m is not None]
@@ -324,10 +339,31 @@ class RosbagReader(RecordingReader):
                 self._images(topic, msgs)
             elif msgtype in POSE_TYPES and msgs:
                 self._trajectory(topic, msgs, topic == gt_topic)
+        if FGSLAM_ODOMETRY_TOPIC in self.trajectories and gt_topic != FGSLAM_ODOMETRY_TOPIC:
+            self._reference = self.trajectories[FGSLAM_ODOMETRY_TOPIC]
+            self.extra["reference_topic"] = FGSLAM_ODOMETRY_TOPIC
         if self._reference is None:
             self._reference = next((tr for tp, tr in self.trajectories.items() if tp != gt_topic), None)
         if not self._data and not self.trajectories and not self._messages:
             raise DatasetError(self.path, "no messages could be read")
+
+    def _static_transforms(self) -> dict[str, tuple[str, np.ndarray]]:
+        """child frame -> (parent frame, 4x4 ``T_parent_child``) of every transform on ``/tf_static``."""
+        from fgslam.geometry import make_T, rot_from_quat_wxyz
+
+        out: dict[str, tuple[str, np.ndarray]] = {}
+        for topic, items in self._acc.items():
+            if self.topic_types.get(topic) != TF_TYPE or topic.rstrip("/").rsplit("/", 1)[-1] != "tf_static":
+                continue
+            for _, msg in items:
+                for tf in getattr(msg, "transforms", []):
+                    tr, q = tf.transform.translation, tf.transform.rotation
+                    qv = np.array([q.w, q.x, q.y, q.z], dtype=float)
+                    if not (np.all(np.isfinite(qv)) and np.linalg.norm(qv) > 0.5):
+                        continue
+                    out[str(tf.child_frame_id)] = (str(tf.header.frame_id),
+                                                   make_T(rot_from_quat_wxyz(qv), [tr.x, tr.y, tr.z]))
+        return out
 
     def _navdata(self, msgs: list[tuple[int, Any]]) -> None:
         t = [tt for tt, _ in msgs]
@@ -374,6 +410,12 @@ class RosbagReader(RecordingReader):
             from fgslam.geometry import T_BODY_CAM_FRONT
 
             self.T_body_cam = T_BODY_CAM_FRONT.copy()
+        frame = str(getattr(getattr(msgs[0][1], "header", None), "frame_id", "")) if msgs else ""
+        static = self._static_tf.get(frame)
+        if static is not None and static[0] == BODY_FRAME:
+            # the bag's own calibration beats a guess from the topic name
+            self.T_body_cam = static[1]
+            self.extra["T_body_cam_from"] = f"/tf_static {BODY_FRAME} -> {frame}"
         loaders: list[tuple[ImageLoader, str]] = [
             (self._loader(topic, raw), f"{self.path.name}:{topic}@{t}") for t, raw in msgs]
         self._set_stream(Sensor.CAMERA, [t for t, _ in msgs], loaders)
@@ -475,4 +517,5 @@ def _chunk_prefix(header: dict[bytes, bytes], body: bytes, path: Path, problems:
     yield from walk(inner, 0)
 
 
-__all__ = ["ARDRONE_NAVDATA_MSG", "NAVDATA_TYPE", "RosbagReader", "decode_image", "is_rosbag", "make_typestore"]
+__all__ = ["ARDRONE_NAVDATA_MSG", "FGSLAM_ODOMETRY_TOPIC", "NAVDATA_TYPE", "RosbagReader", "decode_image", "is_rosbag",
+           "make_typestore"]
