@@ -56,7 +56,7 @@ class Isam2Config:
     sonar_k: float = 1.5
     # a state takes the sonar reading within this time of it: 1.5 periods of the 25 Hz sonar
     sonar_max_dt_s: float = 0.06
-    # a reading must continue the last plausible one within this (plus the climb allowance): box tops are steps
+    # a reading must continue the last plausible one within this (plus the climb allowance): steps are rejected
     sonar_gate_m: float = 0.12
     # after this long of rejected readings the new sonar level is taken: a lasting change, not an echo
     sonar_reaccept_s: float = 2.0
