@@ -1,7 +1,7 @@
 """Cost of the live rerun view on a simulated flight: ms of logging per camera frame and the .rrd size.
 
 Replays a log (default: translate-y-2m, simulated into a temporary folder) through the estimator with a
-:class:`~fgslam.viz.rerun_view.RerunView` in save mode as its observer, for a few view settings, and prints the
+:class:`~fgslam.viz.rerun_view.RerunView` in save mode as its viewer, for a few view settings, and prints the
 view's own time (wall and CPU time of the estimator thread inside the view's calls, per processed frame), the
 size of the recording and the estimator's wall time without a view for reference.
 
@@ -39,7 +39,7 @@ def measure(log: Path, folder: Path) -> dict[str, Any]:
         path = folder / f"view{i}.rrd"
         view = RerunView("save", path, **options)
         t0 = time.perf_counter()
-        run_estimator(LogReader(log), observer=view.observe)
+        run_estimator(LogReader(log), viewer=view)
         view.close()
         wall = time.perf_counter() - t0
         s = view.stats()

@@ -5,7 +5,7 @@
 A 600 s TUM trajectory (circles of 1.5 m radius at 1 m, 0.24 m/s, height breathing +-10 cm, after a 5 s
 hover) is flown by the fake AR.Drone in its own process (simulated navdata 200 Hz, sonar, IMU, the bottom camera
 rendered and H.264-encoded at 30 Hz, over the real protocol); this process runs
-:class:`~fgslam.pipeline.Pipeline` on the real :class:`~fgslam.drivers.ardrone.driver.ArdroneDriver` against it
+:class:`~fgslam.online.Pipeline` on the real :class:`~fgslam.drivers.ardrone.driver.ArdroneDriver` against it
 (``--method fixed-lag``: ``backend.window_s`` = the fixed-lag default; ``isam2``: the full smoother) and samples
 every ``--every-s`` seconds its resident memory (VmRSS) and the sizes of what the pipeline and the estimator hold.
 The recorded RUN/log (PNG frames: about 2.7 GB for 10 minutes) is deleted at the end unless ``--keep``.
@@ -81,17 +81,10 @@ def _sizes(pipe: Any) -> dict[str, Any]:
     est = pipe.estimator
     out: dict[str, Any] = {"outputs": pipe.outputs, "frames_processed": pipe.frames_processed,
                            "frames_dropped": pipe._frame_q.dropped, "sensor_queue": pipe._sensor_q.qsize()}
-    if est is not None:
-        f = est.fusion
-        out.update({"frame_results": len(est.frame_results), "frontend_ms_list": len(est.frontend_ms),
-                    "states": len(f.states), "fusion_outputs": len(getattr(f, "_outputs_t", [])),
-                    "landmarks": len(getattr(f, "_landmark_obs", {})),
-                    "landmark_observations": sum(len(v) for v in getattr(f, "_landmark_obs", {}).values()),
-                    "altitude_buffer": len(getattr(f, "_alt", [])), "attitude_buffer": len(getattr(f, "_att", [])),
-                    "navdata_buffer": len(getattr(f, "_nav", [])), "update_ms_list": len(f.update_ms)})
-        fe = est.frontend
-        if fe is not None and hasattr(fe, "landmarks"):
-            out["frontend_landmarks"] = len(fe.landmarks)
+    if est is not None:  # through the estimator's queries only (its internals are the back-end's own)
+        s = est.stats()
+        out.update({"states": s.get("keyframes"), "landmarks": s.get("landmarks"),
+                    "fusion_outputs": len(est.trajectory())})
     return out
 
 
@@ -109,7 +102,7 @@ def main(argv: list[str] | None = None) -> int:
     from fgslam.backend.run import FIXED_LAG_DEFAULT_WINDOW_S
     from fgslam.config import Config
     from fgslam.drivers.ardrone.driver import ArdroneDriver
-    from fgslam.pipeline import Pipeline
+    from fgslam.online import Pipeline
     from fgslam.sim.simulate import camera_for
 
     work = args.work or Path(tempfile.mkdtemp(prefix="run_memory_"))

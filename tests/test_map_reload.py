@@ -206,9 +206,9 @@ def test_no_relocalisation_in_a_foreign_map_falls_back(flights: dict[str, Path])
     est.finish()
     s = est.stats()
     assert s["relocalised"] is False and s["relocalised_at_s"] is None and s["relocalise_attempts"] >= 5
-    assert len(est.fusion.trajectory()) > 100  # it went on, without the map:
+    assert len(est.trajectory()) > 100  # it went on, without the map:
     # its first pose is the origin, off by the 0.36 m between the two starts
-    assert _unaligned_ate_m(est.fusion.trajectory(), flights["second"]) > 0.3
+    assert _unaligned_ate_m(est.trajectory(), flights["second"]) > 0.3
 
 
 def test_replay_map_errors(flights: dict[str, Path], tmp_path: Path) -> None:

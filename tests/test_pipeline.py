@@ -17,7 +17,7 @@ from fgslam.drivers import open_driver
 from fgslam.drivers.ardrone.fake import FakeDrone, FakeDroneConfig, flight_from_scenario
 from fgslam.io.logformat import LogReader
 from fgslam.io.tum import read_tum
-from fgslam.pipeline import Pipeline
+from fgslam.online import Pipeline
 from fgslam.sim.scenarios import scenario_from_trajectory_file
 from fgslam.sim.simulate import simulate
 from fgslam.types import PoseEstimate, Sensor

@@ -24,7 +24,7 @@ from fgslam.drivers.ardrone.fake import FakeDrone, FakeDroneConfig, FlightData, 
 from fgslam.drivers.camera import CameraSource
 from fgslam.io.logformat import LogReader
 from fgslam.io.tum import read_tum
-from fgslam.pipeline import LatencyHistogram, Pipeline
+from fgslam.online import LatencyHistogram, Pipeline
 from fgslam.sim.scenarios import scenario_from_trajectory_file
 from fgslam.sim.simulate import simulate
 from fgslam.types import Sensor
@@ -109,7 +109,7 @@ def test_fake_drone_killed_and_restarted_reconnects(tmp_path: Path, flight: Flig
         fake.stop()  # killed mid-flight
         killed_at = fake.state.flight_t_s
         # noticed once the pipeline has taken everything sent before the kill
-        _wait_for(lambda: run.pipe.sensor_gap_count >= 1, "the silence to be noticed")
+        _wait_for(lambda: run.pipe.faults.sensor_gap_count >= 1, "the silence to be noticed")
         n_kill = run.navdata()
         frames_kill = run.pipe.frames_processed
         time.sleep(1.0)
@@ -170,7 +170,7 @@ def test_video_stall_while_navdata_continues(tmp_path: Path, flight: FlightData)
         run.thread.start()
         _wait_for(lambda: run.navdata() > 200 and run.pipe.frames_processed > 10, "navdata and frames")
         fake.pause_video()
-        _wait_for(lambda: run.pipe.video_stall_count >= 1, "the stall to be noticed")
+        _wait_for(lambda: run.pipe.faults.video_stall_count >= 1, "the stall to be noticed")
         time.sleep(1.0)
         frames_stall = run.pipe.frames_processed
         fake.resume_video()
@@ -230,7 +230,7 @@ _FSIZE_SCRIPT = """
 import json, resource, signal, sys
 from fgslam.config import Config
 from fgslam.drivers import open_driver
-from fgslam.pipeline import Pipeline
+from fgslam.online import Pipeline
 signal.signal(signal.SIGXFSZ, signal.SIG_IGN)  # the write fails with EFBIG instead of killing the process
 resource.setrlimit(resource.RLIMIT_FSIZE, (int(sys.argv[3]), resource.RLIM_INFINITY))
 lines = []

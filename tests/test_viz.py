@@ -1,4 +1,5 @@
-"""The rerun view: a simulated flight logged live (estimator observer, pipeline sink), read back from the .rrd."""
+"""The rerun view: a simulated flight logged live (the estimator's and the pipeline's viewer), read back from the
+.rrd."""
 
 from __future__ import annotations
 
@@ -11,13 +12,13 @@ import numpy as np
 import pytest
 from typer.testing import CliRunner
 
-from fgslam.backend.estimator import Estimator
 from fgslam.backend.dead_reckoning import integrate_navdata
+from fgslam.backend.estimator import Estimator
 from fgslam.cli import app
 from fgslam.config import Config
 from fgslam.frontend.camera import CameraModel
 from fgslam.io.logformat import LogReader
-from fgslam.pipeline import Pipeline
+from fgslam.online import Pipeline
 from fgslam.types import Sensor
 from fgslam.viz.rerun_view import RerunView, ViewerError, covariance_ellipsoid, read_recording, recording_rows
 
@@ -50,8 +51,7 @@ def live(simulated_log, tmp_path_factory: pytest.TempPathFactory) -> dict[str, A
     for m in reader.stream(sensors=tuple(s for s in reader.streams if s is not Sensor.GROUND_TRUTH)):
         if m.t_ns > T_END_NS:
             break
-        pose = est.process(m)
-        view.observe(m, est, pose)
+        view.step(m, est.step(m), est)
         if m.sensor is Sensor.NAVDATA:
             nav_t.append(m.t_ns)
             nav.append(list(m.data)[:7])
@@ -85,7 +85,7 @@ def test_live_view_writes_a_readable_recording(live: dict[str, Any]) -> None:
 def test_live_view_paths_match_the_estimator(live: dict[str, Any]) -> None:
     rows, est = live["rows"], live["est"]
     fused = _strip_points(rows, "/world/fused/path/")
-    traj = est.fusion.trajectory()
+    traj = est.trajectory()
     np.testing.assert_allclose(fused, traj.positions_m, atol=1e-5)  # float32 in the recording
     navdata = _strip_points(rows, "/world/navdata/path/")
     np.testing.assert_allclose(navdata, integrate_navdata(live["nav_t"], live["nav"]), atol=1e-5)
@@ -137,7 +137,7 @@ def test_covariance_ellipsoid_reproduces_the_world_covariance() -> None:
 
 
 def test_pipeline_calls_the_view(simulated_log, tmp_path: Path) -> None:
-    """The online pipeline with the view as one more sink: poses by write(), frames by the on_measurement hook."""
+    """The online pipeline with the view as its viewer: every step (fused poses, frames) through view.step."""
 
     class FirstSeconds(LogReader):  # the log driver, ending at T_END_NS
         def stream(self, *args: Any, **kwargs: Any) -> Any:
@@ -147,7 +147,7 @@ def test_pipeline_calls_the_view(simulated_log, tmp_path: Path) -> None:
                 yield m
 
     view = RerunView("save", tmp_path / "run" / "recording.rrd")
-    pipe = Pipeline(FirstSeconds(simulated_log("translate-y-2m")), Config(), tmp_path / "run", sinks=[view])
+    pipe = Pipeline(FirstSeconds(simulated_log("translate-y-2m")), Config(), tmp_path / "run", viewer=view)
     metrics = pipe.run()
     assert view.closed
     s = view.stats()
@@ -216,19 +216,22 @@ def test_serve_gives_a_url() -> None:
 
 def test_a_logging_error_never_stops_the_estimator(live: dict[str, Any], tmp_path: Path) -> None:
     """The view contains its own failures (a broken estimator object here): counted, logged, the run goes on."""
+    from fgslam.backend.step import StepResult
     from fgslam.types import CameraFrame, Measurement
 
     view = RerunView("save", tmp_path / "r.rrd")
     est = live["est"]
     fr = est.frame_results[-1]
 
-    class Broken:  # an estimator whose fusion is gone
-        frame_results = [fr]
-        camera = est.camera
-        fusion = None
+    class Broken:  # an estimator whose estimate is gone
+        def camera_mount(self) -> Any:
+            return est.camera_mount()
 
-    view.on_measurement(Measurement(fr.t_ns, Sensor.CAMERA, CameraFrame(np.zeros((360, 640), np.uint8))), None,
-                        Broken())
+        def pose_at(self, t_ns: int) -> Any:
+            raise RuntimeError("the estimate is gone")
+
+    view.step(Measurement(fr.t_ns, Sensor.CAMERA, CameraFrame(np.zeros((360, 640), np.uint8))),
+              StepResult(fr.t_ns, Sensor.CAMERA, frame=fr), Broken())  # type: ignore[arg-type]
     view.close()
     assert view.stats()["view_errors"] == 1
 

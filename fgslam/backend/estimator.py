@@ -40,6 +40,7 @@ from fgslam.frontend.config import FrontendConfig
 from fgslam.frontend.frontend import FrameResult, Frontend, NewLandmark, PnpPose
 from fgslam.geometry import euler_from_rot, inv_T, rot_from_euler
 from fgslam.types import CameraFrame, Measurement, PoseEstimate, Sensor, Trajectory
+from fgslam.viz.viewer import NULL_VIEWER, Viewer
 
 log = logging.getLogger(__name__)
 
@@ -320,6 +321,12 @@ class Estimator:
         """Bundle adjustment of the whole graph (keyframes, landmarks, the solver's figures)."""
         return self.fusion.batch_optimize()
 
+    def camera_mount(self) -> tuple[CameraModel, np.ndarray] | None:
+        """The camera model and ``T_body_cam`` (None without a camera), e.g. for a viewer's frustums."""
+        if self.camera is None or self.T_body_cam is None:
+            return None
+        return self.camera, np.asarray(self.T_body_cam, dtype=float)
+
     def _sync_frontend_map(self) -> None:
         """The front-end's landmarks follow the graph's estimates after a graph update (``sync_frontend_map``)."""
         if self.frontend is not None and self.backend_config.sync_frontend_map:
@@ -404,10 +411,11 @@ class Estimator:
 
 
 def run_estimator(reader: Any, backend: Isam2Config | None = None, frontend: FrontendConfig | None = None,
-                  use_camera: bool = True, prior_map: Any = None, observer: Any = None) -> tuple[Estimator, float]:
+                  use_camera: bool = True, prior_map: Any = None,
+                  viewer: Viewer = NULL_VIEWER) -> tuple[Estimator, float]:
     """Replay a log (any Driver with ``meta``) through an :class:`Estimator`; returns it and the wall time (s).
-    ``prior_map`` (MapData): relocalise in that map first (see the module docstring). ``observer(m, estimator,
-    pose)`` is called after every measurement (``pose``: the fused pose it gave, or None)."""
+    ``prior_map`` (MapData): relocalise in that map first (see the module docstring). ``viewer.step(m, step,
+    estimator)`` is called after every measurement (:class:`~fgslam.viz.viewer.Viewer`; the caller closes it)."""
     meta = getattr(reader, "meta", None)
     camera = CameraModel.from_intrinsics(meta.camera) if use_camera and meta is not None and meta.camera else None
     if prior_map is not None and camera is None:
@@ -424,8 +432,6 @@ def run_estimator(reader: Any, backend: Isam2Config | None = None, frontend: Fro
                                                     if s not in (Sensor.CAMERA, Sensor.GROUND_TRUTH))
     stream = reader.stream() if sensors is None else reader.stream(sensors=sensors)
     for m in stream:
-        pose = est.process(m)
-        if observer is not None:
-            observer(m, est, pose)
+        viewer.step(m, est.step(m), est)
     est.finish()
     return est, time.perf_counter() - t0

@@ -10,7 +10,6 @@ method by adding an entry.
 
 from __future__ import annotations
 
-import json
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -19,10 +18,11 @@ from typing import Any
 
 import numpy as np
 
-from fgslam.config import Config, dump_config
+from fgslam.config import Config
 from fgslam.errors import FgslamError
 from fgslam.io.logformat import LogReader
 from fgslam.types import Trajectory
+from fgslam.viz.viewer import NULL_VIEWER, Viewer
 
 
 @dataclass
@@ -59,7 +59,7 @@ def _run_vo(reader: LogReader, config: Config) -> MethodOutput:
     return MethodOutput(traj, stats)
 
 
-def _run_isam2(reader: LogReader, config: Config, fixed_lag: bool = False, observer: Any = None,
+def _run_isam2(reader: LogReader, config: Config, fixed_lag: bool = False, viewer: Viewer = NULL_VIEWER,
                prior_map: Any = None) -> MethodOutput:
     import dataclasses
 
@@ -70,23 +70,20 @@ def _run_isam2(reader: LogReader, config: Config, fixed_lag: bool = False, obser
         backend = dataclasses.replace(backend, window_s=FIXED_LAG_DEFAULT_WINDOW_S)
     if not fixed_lag and backend.window_s > 0:
         backend = dataclasses.replace(backend, window_s=0.0)
-    est, wall_s = run_estimator(reader, backend, config.frontend, observer=observer, prior_map=prior_map)
+    est, wall_s = run_estimator(reader, backend, config.frontend, viewer=viewer, prior_map=prior_map)
     stats = est.stats()
     stats["method_wall_s"] = wall_s
-    traj = est.fusion.trajectory()
+    traj = est.trajectory()
     if len(traj) > 1:
         stats["output_rate_hz"] = (len(traj) - 1) / ((traj.t_ns[-1] - traj.t_ns[0]) / 1e9)
         stats["wall_us_per_output"] = 1e6 * wall_s / len(traj)  # whole replay (front-end included) per output
-    extra = {"keyframes": est.fusion.keyframes()}
+    extra = {"keyframes": est.keyframes()}
     map_data = None
     if not fixed_lag:
-        ba_traj, ba_points, ba_stats = est.fusion.batch_optimize()
+        ba_traj, ba_points, ba_stats = est.batch_optimize()
         stats.update(ba_stats)
         extra["keyframes_ba"] = ba_traj
-        map_data = est.map_data(ba_traj, ba_points, source=str(reader.path))
-        if reader.meta.camera is not None:
-            c = reader.meta.camera
-            map_data.camera.update({"width": c.width, "height": c.height})
+        map_data = est.map_data(ba_traj, ba_points, source=str(reader.path))  # the image size: RunFolder.write
     return MethodOutput(traj, stats, extra, map_data)
 
 
@@ -152,7 +149,7 @@ def _run_variant(reader: LogReader, config: Config, kind: str) -> MethodOutput:
     est, wall_s = run_estimator_with(reader, factory, backend, config.frontend)
     stats = est.stats()
     stats["method_wall_s"] = wall_s
-    return MethodOutput(est.fusion.trajectory(), stats, {"keyframes": est.fusion.keyframes()})
+    return MethodOutput(est.trajectory(), stats, {"keyframes": est.keyframes()})
 
 
 METHODS: dict[str, Callable[[LogReader, Config], MethodOutput]] = {
@@ -168,11 +165,12 @@ METHODS: dict[str, Callable[[LogReader, Config], MethodOutput]] = {
 
 
 def replay(log: str | Path, method: str, out: str | Path, config: Config | None = None,
-           overwrite: bool = True, observer: Any = None, prior_map: str | Path | None = None,
+           overwrite: bool = True, viewer: Viewer = NULL_VIEWER, prior_map: str | Path | None = None,
            source: str | Path | None = None) -> RunResult:
     """Run ``method`` on the log at ``log`` and write the RUN folder ``out``; returns what was written.
 
-    ``observer(m, estimator, pose)`` sees every measurement of the isam2 / fixed-lag methods (the rerun view).
+    ``viewer`` (:class:`~fgslam.viz.viewer.Viewer`, e.g. the rerun view) sees every measurement of the isam2 /
+    fixed-lag methods; the caller closes it.
     ``prior_map``: a map folder (``RUN/map``) to relocalise in first (isam2 and fixed-lag only). ``source``: the
     recording the log was converted from, named in ``metrics.json`` instead of the log."""
     if method not in METHODS:
@@ -184,16 +182,14 @@ def replay(log: str | Path, method: str, out: str | Path, config: Config | None 
         from fgslam.io.mapformat import read_map
 
         map_data = read_map(prior_map)
+    from fgslam.io.run_folder import RunFolder
+
     config = config or Config()
-    out_dir = Path(out)
-    if out_dir.exists() and not out_dir.is_dir():
-        raise FgslamError(f"{out_dir}: exists and is not a folder")
-    if not overwrite and (out_dir / "trajectory.tum").exists():
-        raise FgslamError(f"{out_dir}: a run already exists here")
+    run = RunFolder(out, overwrite)
     reader = LogReader(log)
     t0 = time.perf_counter()
-    if (observer is not None or map_data is not None) and method in ("isam2", "fixed-lag"):
-        result = _run_isam2(reader, config, fixed_lag=method == "fixed-lag", observer=observer, prior_map=map_data)
+    if method in ("isam2", "fixed-lag"):  # the methods that a viewer follows and that take a prior map
+        result = _run_isam2(reader, config, fixed_lag=method == "fixed-lag", viewer=viewer, prior_map=map_data)
     else:
         result = METHODS[method](reader, config)
     wall_s = time.perf_counter() - t0
@@ -211,20 +207,8 @@ def replay(log: str | Path, method: str, out: str | Path, config: Config | None 
         for name, traj in result.extra.items():
             if len(traj) > 1:
                 metrics[name] = trajectory_metrics(traj, gt)
-    from fgslam.io.tum import write_tum
-
-    out_dir.mkdir(parents=True, exist_ok=True)
-    write_tum(out_dir / "trajectory.tum", result.trajectory)
-    for name, traj in result.extra.items():
-        write_tum(out_dir / f"{name}.tum", traj)
-    if result.map_data is not None:
-        from fgslam.io.mapformat import write_map
-
-        write_map(out_dir / "map", result.map_data)
-        metrics["map_landmarks"] = int(len(result.map_data.landmark_ids))
-    (out_dir / "metrics.json").write_text(json.dumps(metrics, indent=2) + "\n")
-    dump_config(config, out_dir / "config.yaml")
-    return RunResult(out_dir, result.trajectory, metrics)
+    run.write(result.trajectory, result.extra, result.map_data, metrics, config, camera=reader.meta.camera)
+    return RunResult(run.path, result.trajectory, metrics)
 
 
 __all__ = ["METHODS", "MethodOutput", "RunResult", "replay"]

@@ -94,12 +94,11 @@ def register(app: typer.Typer) -> None:
             if rerun is None:
                 res = run_replay(log_dir, method, out, cfg, prior_map=prior_map, source=log)
             else:
-                from fgslam.viz.rerun_view import LIVE_METHODS, log_replay, open_view, serve_until_interrupted
+                from fgslam.viz.rerun_view import log_replay, open_view, serve_until_interrupted
 
                 view = open_view(rerun.value, out)
                 try:
-                    res = run_replay(log_dir, method, out, cfg, prior_map=prior_map, source=log,
-                                     observer=view.observe if method in LIVE_METHODS else None)
+                    res = run_replay(log_dir, method, out, cfg, prior_map=prior_map, source=log, viewer=view)
                     log_replay(view, log_dir, method, res.trajectory)
                 finally:
                     view.close()

@@ -69,7 +69,7 @@ def register(app: typer.Typer) -> None:
         from fgslam.commands.ardrone import parse_driver_options
         from fgslam.config import Config, load_config
         from fgslam.drivers import open_driver
-        from fgslam.pipeline import Pipeline
+        from fgslam.online import Pipeline
 
         options: dict[str, Any] = parse_driver_options(list(ctx.args))
         cfg = load_config(config) if config is not None else Config()
@@ -105,11 +105,10 @@ def register(app: typer.Typer) -> None:
         pipeline = Pipeline(drv, cfg, out, camera=camera, T_body_cam=T_body_cam, status=status, replay_speed=speed,
                             overwrite=overwrite, max_idle_s=max_idle, prior_map=map_data, camera_source=source)
         view = None
-        if rerun is not None:  # the live view is one more sink (fgslam.viz.rerun_view)
+        if rerun is not None:  # the live view replaces the null viewer once the RUN folder is accepted
             from fgslam.viz.rerun_view import open_view
 
-            view = open_view(rerun, out)
-            pipeline.sinks.append(view)
+            pipeline.viewer = view = open_view(rerun, out)
 
         def on_signal(signum: int, frame: object) -> None:
             name = signal.Signals(signum).name

@@ -22,9 +22,10 @@ seconds):
 Modes (:class:`~fgslam.viz.RerunMode`): ``save`` writes an ``.rrd`` file, ``spawn`` starts a viewer and
 streams to it, ``serve`` starts a gRPC server (plus the web viewer when ``web``) that viewers connect to.
 
-It is a :class:`~fgslam.pipeline.PoseSink` (``write(pose)``, ``close()``) with the pipeline's optional hook
-``on_measurement(m, pose, estimator)``; :meth:`observe` is the same for ``run_estimator``'s observer (where no
-separate ``write`` call comes). :meth:`log_trajectory` adds a finished trajectory (compare, ground truth).
+It is a :class:`~fgslam.viz.viewer.Viewer`: ``step(m, step, estimate)`` after each measurement (the pipeline's
+and ``run_estimator``'s call) reads the :class:`~fgslam.backend.step.StepResult` (fused pose, frame result) and,
+at keyframes, the estimator's query methods (landmarks, keyframes, covariance, pose at a time, camera mount);
+``close()`` at the end. :meth:`log_trajectory` adds a finished trajectory (compare, ground truth).
 rerun is imported when a view is created, never at module import.
 """
 
@@ -36,12 +37,17 @@ import os
 import sys
 import time
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
 from fgslam.errors import FgslamError
 from fgslam.types import Measurement, PoseEstimate, Sensor, Trajectory
+
+if TYPE_CHECKING:
+    from fgslam.backend.step import StepResult
+    from fgslam.frontend.frontend import FrameResult
+    from fgslam.viz.viewer import ViewerQueries
 
 log = logging.getLogger(__name__)
 
@@ -199,7 +205,6 @@ class RerunView:
         self._target_shown = False
         self._state: Any = None
         self._frames_seen = 0
-        self._last_frame_t: int | None = None
         self._last_pose_t: int | None = None
         self._last_landmarks_t: int | None = None
         self._last_covariance_t: int | None = None
@@ -250,9 +255,27 @@ class RerunView:
             raise ViewerError(f"rerun {mode}: {type(exc).__name__}: {exc}") from exc
 
     # -- the live part -----------------------------------------------------------------------------------
-    def write(self, pose: PoseEstimate) -> None:
-        """A fused pose (one per navdata sample): the path, and the body transform at ``pose_every_s``."""
+    def step(self, m: Measurement, step: StepResult, estimate: ViewerQueries) -> None:
+        """The :class:`~fgslam.viz.viewer.Viewer` call after each measurement: a fused pose goes to the path (and
+        the body transform at ``pose_every_s``); navdata feeds the navdata-only path; a frame the front-end
+        processed logs the image, tracks, visual pose, and at keyframes the frustum, landmarks and covariance."""
         t0, c0 = time.perf_counter(), time.thread_time()
+        if step.pose is not None:
+            self._write_pose(step.pose)
+        try:
+            if m.sensor is Sensor.NAVDATA:
+                p = self._dead_reckoning.add(m.t_ns, m.data)
+                if p is not None:
+                    self._navdata.add(self, m.t_ns, p)
+            elif step.frame is not None:
+                self._on_frame(m, step.frame, estimate)
+                self.frame_ms.append(1e3 * (time.perf_counter() - t0))
+        except Exception as exc:  # noqa: BLE001 - the view must never stop the estimator
+            self._failed(m.sensor.value, exc)
+        self._spent(t0, c0)
+
+    def _write_pose(self, pose: PoseEstimate) -> None:
+        """A fused pose (one per navdata sample): the path, and the body transform at ``pose_every_s``."""
         try:
             T = np.asarray(pose.T_world_body, dtype=float)
             self._fused.add(self, pose.t_ns, T[:3, 3])
@@ -262,33 +285,6 @@ class RerunView:
                 self.rec.log("world/body", self.rr.Transform3D(translation=T[:3, 3], mat3x3=T[:3, :3]))
         except Exception as exc:  # noqa: BLE001 - the view must never stop the estimator
             self._failed("pose", exc)
-        self._spent(t0, c0)
-
-    def on_measurement(self, m: Measurement, pose: PoseEstimate | None, estimator: Any) -> None:
-        """The pipeline's hook, after ``estimator.process(m)``: navdata feeds the navdata-only path; a camera
-        frame the front-end processed logs the image, tracks, visual pose, and at keyframes the frustum,
-        landmarks and covariance."""
-        t0, c0 = time.perf_counter(), time.thread_time()
-        try:
-            if m.sensor is Sensor.NAVDATA:
-                p = self._dead_reckoning.add(m.t_ns, m.data)
-                if p is not None:
-                    self._navdata.add(self, m.t_ns, p)
-            elif m.sensor is Sensor.CAMERA:
-                results = getattr(estimator, "frame_results", None)
-                if results and results[-1].t_ns == m.t_ns and self._last_frame_t != m.t_ns:
-                    self._last_frame_t = m.t_ns
-                    self._on_frame(m, results[-1], estimator)
-                    self.frame_ms.append(1e3 * (time.perf_counter() - t0))
-        except Exception as exc:  # noqa: BLE001 - the view must never stop the estimator
-            self._failed(m.sensor.value, exc)
-        self._spent(t0, c0)
-
-    def observe(self, m: Measurement, estimator: Any, pose: PoseEstimate | None) -> None:
-        """``run_estimator``'s observer: :meth:`on_measurement` and, for a fused pose, :meth:`write`."""
-        self.on_measurement(m, pose, estimator)
-        if pose is not None:
-            self.write(pose)
 
     def _failed(self, what: str, exc: Exception) -> None:
         """A logging error: counted, the first few logged; the run goes on without that item."""
@@ -342,20 +338,21 @@ class RerunView:
             self._state = fr.state
             rec.log("log/tracking", rr.TextLog(f"tracking {fr.state.value}"))
 
-    def _on_frame(self, m: Measurement, fr: Any, estimator: Any) -> None:
+    def _on_frame(self, m: Measurement, fr: FrameResult, estimate: ViewerQueries) -> None:
         rr, rec = self.rr, self.rec
-        fusion = estimator.fusion
-        T_bc = np.asarray(fusion.T_body_cam, dtype=float)
-        camera = getattr(estimator, "camera", None)
+        mount = estimate.camera_mount()
+        if mount is None:
+            return  # a frame without a camera model (cannot happen: the front-end needs one)
+        camera, T_bc = mount
         rec.set_time(TIMELINE, duration=_ns(m.t_ns))
-        if not self._camera_logged and camera is not None:
+        if not self._camera_logged:
             self._K = np.asarray(camera.K, dtype=float)
             self._size = (int(camera.width), int(camera.height))
             rec.log("world/camera", rr.Pinhole(image_from_camera=self._K, width=self._size[0], height=self._size[1],
                                                camera_xyz=rr.ViewCoordinates.RDF, image_plane_distance=0.3),
                     static=True)
             self._camera_logged = True
-        T_wb = fusion.predict(m.t_ns)
+        T_wb = estimate.pose_at(m.t_ns)  # after the step: a keyframe's re-anchored pose
         if T_wb is not None:
             T_wc = T_wb @ T_bc
             rec.log("world/camera", rr.Transform3D(translation=T_wc[:3, 3], mat3x3=T_wc[:3, :3]))
@@ -369,9 +366,10 @@ class RerunView:
         if fr.pose is not None:
             self._visual.add(self, m.t_ns, np.asarray(fr.pose.T_world_body)[:3, 3])
         if fr.is_keyframe:
-            self._on_keyframe(m.t_ns, fr, fusion, T_wb, T_bc)
+            self._on_keyframe(m.t_ns, fr, estimate, T_wb, T_bc)
 
-    def _on_keyframe(self, t_ns: int, fr: Any, fusion: Any, T_wb: np.ndarray | None, T_bc: np.ndarray) -> None:
+    def _on_keyframe(self, t_ns: int, fr: FrameResult, estimate: ViewerQueries, T_wb: np.ndarray | None,
+                     T_bc: np.ndarray) -> None:
         rr, rec = self.rr, self.rec
         index = fr.keyframe_index if fr.keyframe_index is not None else len(self._keyframes_logged)
         if T_wb is not None and index not in self._keyframes_logged:
@@ -387,23 +385,23 @@ class RerunView:
                                                 f"{len(fr.obs_ids)} observations, state {fr.state.value}"))
         if self._last_landmarks_t is None or t_ns - self._last_landmarks_t >= self.landmarks_every_ns:
             self._last_landmarks_t = t_ns
-            lms = fusion.landmarks()
+            lms = estimate.landmarks()
             if lms:
                 pts = np.asarray(list(lms.values()), dtype=np.float32).reshape(-1, 3)
                 rec.log("world/landmarks", rr.Points3D(pts, colors=[COLOURS["landmarks"]], radii=0.008))
-            kfs = fusion.keyframes()
+            kfs = estimate.keyframes()
             if len(kfs) >= 2:
                 rec.log("world/keyframes/path", rr.LineStrips3D([kfs.positions_m.astype(np.float32)],
                                                                 colors=[COLOURS["keyframes"]], radii=0.004))
         if self._last_covariance_t is None or t_ns - self._last_covariance_t >= self.covariance_every_ns:
             self._last_covariance_t = t_ns
-            self._log_covariance(fusion)
+            self._log_covariance(estimate)
 
-    def _log_covariance(self, fusion: Any) -> None:
+    def _log_covariance(self, estimate: ViewerQueries) -> None:
         from fgslam.geometry import rot_from_quat_wxyz
 
-        cov = fusion.marginal_covariance()
-        kfs = fusion.keyframes()
+        cov = estimate.marginal_covariance()
+        kfs = estimate.keyframes()
         if cov is None or len(kfs) == 0:
             return
         R = rot_from_quat_wxyz(kfs.quats_wxyz[-1])
@@ -472,7 +470,7 @@ def open_view(mode: str, folder: str | Path, **options: Any) -> RerunView:
     return RerunView(str(mode), Path(folder) / RECORDING_FILE if str(mode) == "save" else None, **options)
 
 
-# the replay methods whose every measurement the view sees live (fgslam.backend.run.replay's observer)
+# the replay methods whose every measurement the view sees live (fgslam.backend.run.replay's viewer)
 LIVE_METHODS = ("isam2", "fixed-lag")
 
 
