@@ -17,8 +17,8 @@ import cv2
 import numpy as np
 
 from fgslam.frontend import CameraModel, Frontend, FrontendConfig
-from fgslam.frontend.track_log import TrackRun, iter_log_frames, make_predictor, run_log
 from fgslam.frontend.target import points_in_polygon
+from fgslam.frontend.track_log import TrackRun, iter_log_frames, make_predictor, run_log
 from fgslam.geometry import inv_T
 from fgslam.io.datasets import EurocCameraReader, KittiOdometryReader
 from fgslam.io.logformat import LogReader

@@ -22,9 +22,8 @@ from typing import Any, TypeVar
 
 import yaml
 
+from fgslam.backend.baseline_config import EkfConfig, ReplaceConfig
 from fgslam.backend.config import Isam2Config
-from fgslam.backend.ekf import EkfConfig
-from fgslam.backend.replace import ReplaceConfig
 from fgslam.errors import ConfigError
 from fgslam.frontend.config import FrontendConfig
 from fgslam.frontend.vo2016 import Vo2016Config

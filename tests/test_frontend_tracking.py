@@ -14,8 +14,8 @@ from fgslam.errors import FrontendError, LogFormatError
 from fgslam.frontend import Frontend, FrontendConfig, TrackingState
 from fgslam.frontend.camera import CameraModel
 from fgslam.frontend.keyframes import KeyframePolicy
-from fgslam.frontend.track_log import iter_log_frames, make_predictor
 from fgslam.frontend.target import points_in_polygon
+from fgslam.frontend.track_log import iter_log_frames, make_predictor
 from fgslam.geometry import T_BODY_CAM_BOTTOM
 from fgslam.io.datasets import EurocCameraReader, KittiOdometryReader
 from fgslam.io.logformat import LogReader

@@ -172,3 +172,61 @@ def test_writer_refuses_non_increasing_time_and_existing_log(tmp_path: Path, sma
 def test_guess_driver_knows_tlog(datasets_dir: Path):
     tlogs = sorted((datasets_dir / "mavlink_tlog_sitl_vtol").glob("*.tlog"))
     assert tlogs and guess_driver(tlogs[0]) == "mavlink"
+
+
+def _target_log(tmp_path: Path, scenario: str = "unit", image: np.ndarray | None = None) -> Path:
+    meta = LogMeta(scenario=scenario, streams=(Sensor.NAVDATA,))
+    with LogWriter(tmp_path / "log", meta) as w:
+        w.write(Measurement(0, Sensor.NAVDATA, Navdata(0, 0, 0, 0, 0, 0, 1.0)))
+        if image is not None:
+            w.write_target_image(image)
+    return tmp_path / "log"
+
+
+def test_target_image_named_in_meta_round_trips(tmp_path: Path):
+    img = np.random.default_rng(0).integers(0, 256, size=(40, 30), dtype=np.uint8)
+    log = _target_log(tmp_path, image=img)
+    assert yaml.safe_load((log / "meta.yaml").read_text())["target_image"] == "target.png"
+    reader = LogReader(log)
+    assert reader.meta.target_image == "target.png" and "target_image" not in reader.meta.extra
+    assert np.array_equal(reader.target_image(), img)
+    assert LogReader(write_log(tmp_path / "plain", make_measurements())).target_image() is None
+
+
+@pytest.mark.parametrize("damage", ["missing", "corrupt"])
+def test_target_image_missing_or_corrupt_is_a_typed_error(tmp_path: Path, damage: str):
+    log = _target_log(tmp_path, image=np.zeros((8, 8), np.uint8))
+    if damage == "missing":
+        (log / "target.png").unlink()
+    else:
+        (log / "target.png").write_bytes(b"not a png")
+    with pytest.raises(LogFormatError, match="target image") as exc:
+        LogReader(log).target_image()
+    assert exc.value.path == log / "target.png"
+    lenient = LogReader(log, strict=False)
+    assert lenient.target_image() is None and lenient.problems[0].path == log / "target.png"
+
+
+def test_target_image_key_must_stay_inside_the_log(tmp_path: Path):
+    log = _target_log(tmp_path)
+    meta = yaml.safe_load((log / "meta.yaml").read_text())
+    meta["target_image"] = "../elsewhere.png"
+    (log / "meta.yaml").write_text(yaml.safe_dump(meta))
+    with pytest.raises(LogFormatError, match="target_image"):
+        LogReader(log)
+
+
+def test_old_moving_target_log_warns_and_has_no_target(tmp_path: Path, caplog: pytest.LogCaptureFixture):
+    import subprocess
+    import sys
+
+    log = _target_log(tmp_path, scenario="moving-target")
+    with caplog.at_level("WARNING", logger="fgslam.io.logformat"):
+        assert LogReader(log).target_image() is None
+    assert "without 'target_image'" in caplog.text
+    # the front-end's source of the target no longer renders it from the simulator
+    code = ("import sys; from fgslam.frontend.track_log import target_image_for; from fgslam.io.logformat import "
+            f"LogReader; assert target_image_for(LogReader({str(log)!r})) is None; "
+            "print([m for m in sys.modules if m.startswith('fgslam.sim')])")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
+    assert out.stdout.strip() == "[]"

@@ -90,3 +90,35 @@ def test_imu_and_front_camera_options(tmp_path: Path):
     assert np.mean(imu[:, 5]) == pytest.approx(9.81, abs=0.3)
     assert r.meta.camera is not None and r.meta.camera.fx == pytest.approx(569.883158064802)
     np.testing.assert_allclose(r.meta.T_body_cam[:3, 2], [1, 0, 0])  # optical axis forward
+
+
+def test_moving_target_log_carries_the_target_image_to_the_front_end(simulated_log, monkeypatch):
+    """The log names its target picture (meta.yaml target_image); fgslam track and the estimator get it from the
+    log, not from the simulator."""
+    import fgslam.backend.estimator as estimator_module
+    from fgslam.frontend.track_log import run_log
+    from fgslam.sim.world import TARGET_WIDTH_PX, World
+
+    log = simulated_log("moving-target", 0)
+    reader = LogReader(log)
+    assert reader.meta.target_image == "target.png" and (log / "target.png").is_file()
+    img = reader.target_image()
+    world = World(get_scenario("moving-target").world, 0, (-1.0, 1.0, -1.0, 1.0))
+    assert img is not None and img.shape[1] == TARGET_WIDTH_PX and np.array_equal(img, world.target_image)
+
+    assert run_log(log, max_frames=1).frontend.target is not None  # fgslam track
+
+    class Built(Exception):
+        pass
+
+    seen = {}
+
+    class Spy(estimator_module.Estimator):
+        def __init__(self, *args, target_image=None, **kwargs):
+            seen["target"] = target_image
+            raise Built  # the replay itself is not under test
+
+    monkeypatch.setattr(estimator_module, "Estimator", Spy)
+    with pytest.raises(Built):
+        estimator_module.run_estimator(reader)
+    assert np.array_equal(seen["target"], img)

@@ -122,5 +122,11 @@ def test_reads_evo_test_data(datasets_dir: Path) -> None:
 
 
 def test_log_folder_ground_truth(small_log: Path) -> None:
-    gt = read_trajectory(small_log)
+    from fgslam.io.logformat import read_trajectory_or_log
+
+    gt = read_trajectory_or_log(small_log)
     assert len(gt) > 0
+    assert len(read_trajectory_or_log(small_log / "groundtruth.csv", "euroc")) == len(gt)
+    # a folder is a log, which the trajectory-file module does not read (it would import logformat back)
+    with pytest.raises(TrajectoryError, match="read_trajectory_or_log"):
+        read_trajectory(small_log)

@@ -422,10 +422,9 @@ def run_estimator(reader: Any, backend: Isam2Config | None = None, frontend: Fro
         raise FgslamError(f"{getattr(reader, 'path', 'the log')}: relocalising in a map needs a camera stream")
     T_body_cam = meta.T_body_cam if meta is not None else None
     target = None
-    if camera is not None and getattr(meta, "scenario", "") == "moving-target":
-        from fgslam.frontend.pipeline import target_image_for
-
-        target = target_image_for(reader)
+    if camera is not None and hasattr(reader, "target_image"):
+        # the target template the log names (meta.yaml target_image), simulated or recorded; None without
+        target = reader.target_image()
     est = Estimator(camera, T_body_cam, backend, frontend, target_image=target, prior_map=prior_map)
     t0 = time.perf_counter()
     sensors = None if camera is not None else tuple(s for s in reader.streams

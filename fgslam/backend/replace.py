@@ -23,12 +23,12 @@ import math
 import time
 from collections import deque
 from collections.abc import Sequence
-from dataclasses import dataclass
 from typing import TYPE_CHECKING, Any, NamedTuple
 
 import numpy as np
 
-from fgslam.errors import ConfigError, FgslamError
+from fgslam.backend.baseline_config import ReplaceConfig
+from fgslam.errors import FgslamError
 from fgslam.geometry import make_T, rot_from_euler, wrap_angle
 from fgslam.types import Navdata, PoseEstimate, Sensor
 
@@ -37,31 +37,6 @@ if TYPE_CHECKING:
     from fgslam.config import Config
     from fgslam.frontend.vo2016 import VisualPose
     from fgslam.io.logformat import LogReader
-
-
-@dataclass(frozen=True)
-class ReplaceConfig:
-    """Settings of the ``replace`` baseline (the ``replace`` section of :class:`fgslam.config.Config`).
-
-    ``visual_delay_s``: time from an image's capture to its visual pose reaching the fusion;
-    ``visual_rate_hz``: rate of the visual poses used (0 = all of them); ``queue_size``: increments kept;
-    ``max_visual_age_s``: a visual pose older than this on arrival is dropped.
-    """
-
-    visual_delay_s: float = 0.3
-    visual_rate_hz: float = 0.0
-    queue_size: int = 200
-    max_visual_age_s: float = 0.5
-
-    def __post_init__(self) -> None:
-        if not (math.isfinite(self.visual_delay_s) and self.visual_delay_s >= 0.0):
-            raise ConfigError(f"replace.visual_delay_s: must be >= 0, got {self.visual_delay_s}")
-        if not (math.isfinite(self.visual_rate_hz) and self.visual_rate_hz >= 0.0):
-            raise ConfigError(f"replace.visual_rate_hz: must be >= 0 (0 = every pose), got {self.visual_rate_hz}")
-        if self.queue_size < 1:
-            raise ConfigError(f"replace.queue_size: must be >= 1, got {self.queue_size}")
-        if not self.max_visual_age_s > 0.0:
-            raise ConfigError(f"replace.max_visual_age_s: must be positive, got {self.max_visual_age_s}")
 
 
 class Increment(NamedTuple):

@@ -142,13 +142,13 @@ def register(app: typer.Typer) -> None:
         """
         from fgslam.errors import TrajectoryError
         from fgslam.eval.metrics import ape_statistics, associate, trajectory_metrics
-        from fgslam.io.tum import read_trajectory
+        from fgslam.io.logformat import read_trajectory_or_log
 
         problems: list[TrajectoryError] = []
         f = fmt.value if fmt is not None else None
         est_path = est / "trajectory.tum" if est.is_dir() and (est / "trajectory.tum").is_file() else est
-        gt_traj = read_trajectory(gt, None if gt.is_dir() else f, strict=not lenient, problems=problems)
-        est_traj = read_trajectory(est_path, f, strict=not lenient, problems=problems)
+        gt_traj = read_trajectory_or_log(gt, None if gt.is_dir() else f, strict=not lenient, problems=problems)
+        est_traj = read_trajectory_or_log(est_path, f, strict=not lenient, problems=problems)
         e, g = associate(est_traj, gt_traj, max_diff_s)
         result: dict[str, Any] = {"gt": str(gt), "est": str(est_path), "align": align.value}
         result.update({f"ape_{k}" if k in ("scale", "degenerate") else f"ape_{k}_m": v

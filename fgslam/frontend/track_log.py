@@ -73,20 +73,13 @@ def make_predictor(reader: LogReader, prediction: str) -> PosePredictor | None:
     raise FrontendError(f"unknown prediction {prediction!r} (groundtruth, navdata or none)")
 
 
-def target_image_for(reader: LogReader) -> np.ndarray | None:
-    """The target picture of a simulated log with a moving target (``target.csv``), else None."""
-    if reader.target_poses() is None:
-        return None
-    from fgslam.errors import ScenarioError
-    from fgslam.sim.scenarios import get_scenario
-    from fgslam.sim.world import TARGET_WIDTH_PX, make_target_image
+def target_image_for(reader: Any) -> np.ndarray | None:
+    """The moving target's template a log names in ``meta.yaml`` (:meth:`LogReader.target_image`), else None.
 
-    try:
-        spec = get_scenario(reader.meta.scenario).world.target
-    except ScenarioError:
-        spec = None
-    sx, sy = spec.size_m if spec is not None else (1.0, 1.0)
-    return make_target_image(TARGET_WIDTH_PX, sy / sx)
+    Any reader without that method (another driver) has no target.
+    """
+    target_image = getattr(reader, "target_image", None)
+    return target_image() if target_image is not None else None
 
 
 @dataclass

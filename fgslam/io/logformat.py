@@ -2,7 +2,8 @@
 
 Layout (see ``docs/log-format.md``)::
 
-    meta.yaml              format: fgslam-log, version: 1, camera, T_body_cam, rates_hz, streams, source, scenario
+    meta.yaml              format: fgslam-log, version: 1, camera, T_body_cam, rates_hz, streams, source, scenario,
+                           target_image (optional)
     cam0/data.csv          t_ns,filename           images in cam0/data/ (PNG, 8-bit gray or BGR)
     navdata.csv            t_ns,vx_mps,vy_mps,vz_mps,roll_rad,pitch_rad,yaw_rad,altitude_m   (body FLU velocities)
     altitude.csv           t_ns,altitude_m         raw sonar range
@@ -10,6 +11,7 @@ Layout (see ``docs/log-format.md``)::
     imu0/data.csv          t_ns,wx_radps,wy_radps,wz_radps,ax_mps2,ay_mps2,az_mps2        (optional)
     groundtruth.csv        t_ns,px_m,py_m,pz_m,qw,qx,qy,qz  = T_world_body                  (optional)
     target.csv             t_ns,x_m,y_m,yaw_rad    pose of a moving target on the floor      (optional)
+    target.png             the moving target's template picture, named by meta.yaml's target_image (optional)
 
 :class:`LogWriter` writes one, :class:`LogReader` reads one (a :class:`~fgslam.drivers.base.Driver` that
 replays every stream merged in time order). A missing or malformed file raises
@@ -20,6 +22,7 @@ and recorded in :attr:`LogReader.problems` so nothing good is lost.
 from __future__ import annotations
 
 import csv
+import logging
 import math
 from collections.abc import Iterator
 from dataclasses import dataclass, field
@@ -31,7 +34,8 @@ import numpy as np
 import yaml
 
 from fgslam.drivers.base import FileReplay
-from fgslam.errors import LogFormatError
+from fgslam.errors import LogFormatError, TrajectoryError
+from fgslam.io.tum import read_trajectory
 from fgslam.types import (
     Attitude,
     CameraFrame,
@@ -44,6 +48,8 @@ from fgslam.types import (
     SonarAltitude,
     Trajectory,
 )
+
+log = logging.getLogger(__name__)
 
 # beside a log: the recording's own estimate (written by convert and augment, read by LogReader.reference)
 REFERENCE_FILE = "reference.tum"
@@ -70,6 +76,8 @@ STREAM_COLUMNS: dict[Sensor, tuple[str, ...]] = {
 }
 TARGET_FILE = "target.csv"
 TARGET_COLUMNS = ("x_m", "y_m", "yaw_rad")
+# the moving target's template picture as fgslam simulate writes it (meta.yaml's target_image names it)
+TARGET_IMAGE_FILE = "target.png"
 # Streams a log has when meta.yaml does not list its streams.
 DEFAULT_STREAMS = (Sensor.CAMERA, Sensor.NAVDATA, Sensor.ALTITUDE, Sensor.ATTITUDE)
 
@@ -84,6 +92,8 @@ class LogMeta:
     streams: tuple[Sensor, ...] = DEFAULT_STREAMS
     source: str = ""
     scenario: str = ""
+    # file (relative to the log folder) of the moving target's template picture; "" = none
+    target_image: str = ""
     extra: dict[str, Any] = field(default_factory=dict)
 
     def to_yaml_dict(self) -> dict[str, Any]:
@@ -99,6 +109,8 @@ class LogMeta:
         d["streams"] = [str(s) for s in self.streams]
         d["source"] = self.source
         d["scenario"] = self.scenario
+        if self.target_image:
+            d["target_image"] = self.target_image
         d.update(self.extra)
         return d
 
@@ -147,11 +159,15 @@ class LogMeta:
         rates = d.get("rates_hz") or {}
         if not isinstance(rates, dict):
             raise LogFormatError(path, "rates_hz must be a mapping of stream name to Hz")
-        known_keys = {"format", "version", "camera", "T_body_cam", "rates_hz", "streams", "source", "scenario"}
+        target_image = d.get("target_image") or ""
+        if not isinstance(target_image, str) or Path(target_image).is_absolute() or ".." in Path(target_image).parts:
+            raise LogFormatError(path, f"target_image must name a file inside the log folder, got {target_image!r}")
+        known_keys = {"format", "version", "camera", "T_body_cam", "rates_hz", "streams", "source", "scenario",
+                      "target_image"}
         extra = {k: v for k, v in d.items() if k not in known_keys}
         return cls(camera=camera, T_body_cam=T, rates_hz={str(k): float(v) for k, v in rates.items()},
                    streams=streams, source=str(d.get("source", "")), scenario=str(d.get("scenario", "")),
-                   extra=extra)
+                   target_image=target_image, extra=extra)
 
 
 def _fmt(v: float) -> str:
@@ -242,6 +258,14 @@ class LogWriter:
             self._target_file = (self.path / TARGET_FILE).open("w", newline="")
             self._target_file.write("t_ns," + ",".join(TARGET_COLUMNS) + "\n")
         self._target_file.write(f"{int(t_ns)},{_fmt(x_m)},{_fmt(y_m)},{_fmt(yaw_rad)}\n")
+
+    def write_target_image(self, image: np.ndarray, name: str = TARGET_IMAGE_FILE) -> None:
+        """Store the moving target's template picture (PNG) and name it in ``meta.yaml`` (``target_image``)."""
+        path = self.path / name
+        path.parent.mkdir(parents=True, exist_ok=True)
+        if not cv2.imwrite(str(path), image, [cv2.IMWRITE_PNG_COMPRESSION, self.png_compression]):
+            raise LogFormatError(path, "could not write the target image")
+        self.meta.target_image = name
 
     def close(self) -> None:
         """Flush every stream and write ``meta.yaml``."""
@@ -411,8 +435,6 @@ class LogReader(FileReplay):
         path = self.path / REFERENCE_FILE
         if not path.is_file():
             return None
-        from fgslam.io.tum import read_trajectory
-
         ref = read_trajectory(path)
         return ref if len(ref) else None
 
@@ -459,6 +481,34 @@ class LogReader(FileReplay):
             return None
         t, rows = _read_rows(p, TARGET_COLUMNS, self.strict, self.problems)
         return _parse_floats(p, t, rows, self.strict, self.problems)
+
+    def target_image(self) -> np.ndarray | None:
+        """The moving target's template picture that ``meta.yaml`` names (``target_image``), or None.
+
+        A missing or undecodable file raises :class:`LogFormatError` naming it (lenient: recorded in
+        :attr:`problems`, None). A moving-target log without the key (written before it existed) gets a warning.
+        """
+        name = self.meta.target_image
+        if not name:
+            if self.meta.scenario == "moving-target" or (self.path / TARGET_FILE).is_file():
+                log.warning("%s: a moving-target log without 'target_image' in meta.yaml (written before fgslam "
+                            "stored the target picture): the front-end runs without the target; simulate it again",
+                            self.path)
+            return None
+        path = self.path / name
+        try:
+            if not path.is_file():
+                raise LogFormatError(path, "missing target image (named by meta.yaml's target_image)")
+            try:
+                return self.read_image(path)
+            except LogFormatError as exc:
+                raise LogFormatError(path, f"target image: {exc.reason}") from exc
+        except LogFormatError as exc:
+            if self.strict:
+                raise
+            self.problems.append(exc)
+            log.warning("%s; the front-end runs without the target", exc)
+            return None
 
     def summary(self) -> dict[str, Any]:
         """What the log holds: per stream count, time span and mean rate; ground-truth path length."""
@@ -528,3 +578,15 @@ class LogReader(FileReplay):
         make = _RECORD[sensor]
         for t_ns, row in zip(t.tolist(), data.tolist(), strict=True):
             yield Measurement(t_ns, sensor, make(row))
+
+
+def read_trajectory_or_log(path: str | Path, fmt: str | None = None, *, strict: bool = True,
+                           problems: list[TrajectoryError] | None = None) -> Trajectory:
+    """A trajectory file (:func:`fgslam.io.tum.read_trajectory`) or, for a log folder, the log's ground truth."""
+    p = Path(path)
+    if not p.is_dir():
+        return read_trajectory(p, fmt, strict=strict, problems=problems)
+    gt = LogReader(p, strict=strict).ground_truth()
+    if gt is None:
+        raise TrajectoryError(p, "the log has no ground truth (groundtruth.csv)")
+    return gt

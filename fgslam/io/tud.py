@@ -28,8 +28,8 @@ from typing import Any
 
 import numpy as np
 
+from fgslam.backend.dead_reckoning import remove_yaw_steps
 from fgslam.errors import DatasetError
-from fgslam.factors.navdata import remove_yaw_steps
 from fgslam.io.datasets import RecordingReader
 from fgslam.types import Attitude, GroundTruthPose, Imu, Navdata, Sensor, SonarAltitude, Trajectory
 

@@ -305,18 +305,14 @@ def guess_format(path: str | Path) -> str:
 
 def read_trajectory(path: str | Path, fmt: str | None = None, *, strict: bool = True,
                     problems: list[TrajectoryError] | None = None) -> Trajectory:
-    """Read a trajectory in ``fmt`` (``tum``, ``kitti``, ``euroc``; guessed when ``None``).
+    """Read a trajectory file in ``fmt`` (``tum``, ``kitti``, ``euroc``; guessed when ``None``).
 
-    A folder is read as an fgslam log and its ground truth returned.
+    A log folder's ground truth: :func:`fgslam.io.logformat.read_trajectory_or_log` (logs are not this module's).
     """
     p = Path(path)
     if p.is_dir():
-        from fgslam.io.logformat import LogReader
-
-        gt = LogReader(p, strict=strict).ground_truth()
-        if gt is None:
-            raise TrajectoryError(p, "the log has no ground truth (groundtruth.csv)")
-        return gt
+        raise TrajectoryError(p, "a folder, not a trajectory file (a log's ground truth: "
+                                 "fgslam.io.logformat.read_trajectory_or_log)")
     fmt = fmt or guess_format(p)
     if fmt == "tum":
         return read_tum(p, strict=strict, problems=problems)

@@ -157,6 +157,9 @@ def simulate(scenario: Scenario, out: str | Path, seed: int = 0, config: SimConf
                 if progress is not None:
                     progress(i + 1, n_frames)
         if world.spec.target is not None:
+            # the template picture too, so that the front-end finds the target without the simulator
+            if world.target_image is not None:
+                w.write_target_image(world.target_image)
             for t_ns in frame_t_ns.tolist():
                 x, y, yaw = world.target_pose_at(t_ns / 1e9)
                 w.write_target(t_ns, x, y, yaw)
