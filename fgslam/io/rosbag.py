@@ -44,7 +44,6 @@ import numpy as np
 
 from fgslam.errors import DatasetError, FgslamError
 from fgslam.io.datasets import ImageLoader, RecordingReader, trajectory_poses
-from fgslam.io.rosbag2_export import BASE_FRAME, ODOMETRY_TOPIC
 from fgslam.types import Attitude, CameraIntrinsics, Imu, Navdata, Sensor, SonarAltitude, Trajectory
 
 # The legacy /ardrone/navdata message (ardrone_autonomy msg/Navdata.msg, BSD-3, AutonomyLab), without comments.
@@ -91,9 +90,10 @@ POSE_TYPES = ("geometry_msgs/msg/PoseStamped", "geometry_msgs/msg/PoseWithCovari
               "geometry_msgs/msg/TransformStamped", "nav_msgs/msg/Odometry")
 IMAGE_TYPES = ("sensor_msgs/msg/Image", "sensor_msgs/msg/CompressedImage")
 TF_TYPE = "tf2_msgs/msg/TFMessage"
-# fgslam's own fused estimate in a bag it wrote, and the body frame of its /tf_static
-FGSLAM_ODOMETRY_TOPIC = ODOMETRY_TOPIC
-BODY_FRAME = BASE_FRAME
+# fgslam's own fused estimate in a bag it wrote, and the body frame of its /tf_static: the names rosbag2_export
+# writes (ODOMETRY_TOPIC, BASE_FRAME), spelled here so that the reader does not import the exporter back
+FGSLAM_ODOMETRY_TOPIC = "/fgslam/odometry"
+BODY_FRAME = "base_link"
 MM_PER_M = 1000.0
 R_FLU_FRD = np.diag([1.0, -1.0, -1.0])
 
