@@ -74,8 +74,8 @@ def run(log: Path, kind: str, backend: Isam2Config | None = None, init_static_s:
         return run_estimator_with(reader, Isam2Fusion, backend)
     imu = ImuFusionConfig(use_navdata=kind == "isam2-imu+navdata", init_static_s=init_static_s)
 
-    def factory(K, T, b):  # noqa: ANN001, ANN202
-        return ImuIsam2Fusion(K, T, b, imu=imu)
+    def factory(K, T, b, T0=None):  # noqa: ANN001, ANN202
+        return ImuIsam2Fusion(K, T, b, T0, imu=imu)
 
     return run_estimator_with(reader, factory, backend, use_camera=kind != "isam2-imu-novision")
 

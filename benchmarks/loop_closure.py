@@ -61,8 +61,8 @@ def main() -> int:
     gt = reader.ground_truth()
     runs = {}
     for mode in ("off", "verified", "all"):
-        def factory(K, T, b, mode=mode):  # noqa: ANN001, ANN202
-            return LoopIsam2Fusion(K, T, b, mode=mode)
+        def factory(K, T, b, T0=None, mode=mode):  # noqa: ANN001, ANN202
+            return LoopIsam2Fusion(K, T, b, T0, mode=mode)
 
         est, wall_s = run_estimator_with(LogReader(log), factory)
         runs[mode] = est

@@ -42,11 +42,11 @@ def run_one(log: Path, method: str, linearization: str) -> dict[str, object]:
     reader = LogReader(log)
     gt = reader.ground_truth()
     if method == "smart":
-        def factory(K, T, b):  # noqa: ANN001, ANN202
-            return SmartIsam2Fusion(K, T, b, linearization=linearization)
+        def factory(K, T, b, T0=None):  # noqa: ANN001, ANN202
+            return SmartIsam2Fusion(K, T, b, T0, linearization=linearization)
     elif method == "explicit-no-floor":
-        def factory(K, T, b):  # noqa: ANN001, ANN202
-            return Isam2Fusion(K, T, Isam2Config(landmark_floor_sigma_m=0.0))
+        def factory(K, T, b, T0=None):  # noqa: ANN001, ANN202
+            return Isam2Fusion(K, T, Isam2Config(landmark_floor_sigma_m=0.0), T0)
     else:
         factory = Isam2Fusion
     est, wall_s = run_estimator_with(reader, factory)

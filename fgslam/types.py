@@ -39,6 +39,7 @@ class Sensor(enum.StrEnum):
     ATTITUDE = "attitude"
     IMU = "imu0"
     GROUND_TRUTH = "groundtruth"
+    BAROMETER = "baro0"
 
 
 @dataclass(frozen=True)
@@ -120,6 +121,12 @@ class SonarAltitude(NamedTuple):
     """Raw ultrasonic range to whatever is below the drone (m)."""
 
     altitude_m: float
+
+
+class Barometer(NamedTuple):
+    """Static air pressure (Pa), e.g. MAVLink SCALED_PRESSURE's press_abs (hPa) x 100."""
+
+    pressure_pa: float
 
 
 class Attitude(NamedTuple):

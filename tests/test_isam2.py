@@ -10,7 +10,8 @@ import pytest
 
 from fgslam.backend.config import Isam2Config, NavdataNoiseConfig
 from fgslam.backend.estimator import run_estimator
-from fgslam.backend.isam2 import Isam2Fusion, _culprit_landmark
+from fgslam.backend.isam2 import Isam2Fusion
+from fgslam.backend.smoother.recovery import culprit_landmark as _culprit_landmark
 from fgslam.errors import FgslamError
 from fgslam.eval.metrics import trajectory_metrics
 from fgslam.factors.keys import X
@@ -170,7 +171,7 @@ def test_a_state_whose_update_cannot_be_recovered_is_dropped_and_the_estimator_g
     """When even the rebuild fails (GTSAM gives up on a graph), the smoother returns to the graph before that
     state, the state is dropped (logged), and later states are added as usual: no missing-key failures after."""
     fu = Isam2Fusion(None, None, Isam2Config(sensor_state_interval_s=0.1))
-    real_recover = fu._recover
+    real_recover = fu.recover
     calls = {"n": 0}
 
     def failing_update_once(*args, **kwargs):
@@ -197,14 +198,14 @@ def test_a_state_whose_update_cannot_be_recovered_is_dropped_and_the_estimator_g
         raise FgslamError("the factor graph cannot be solved even after recovery: test")
 
     fu.isam = Once(fu.isam)
-    monkeypatch.setattr(fu, "_recover", recover_fails)
+    monkeypatch.setattr(fu, "recover", recover_fails)
     out = [fu.process(_nav(k * 5_000_000)) for k in range(100, 200)]
-    monkeypatch.setattr(fu, "_recover", real_recover)
+    monkeypatch.setattr(fu, "recover", real_recover)
     assert fu.stats()["skipped"].get("state") == 1
     assert all(p is not None for p in out)
     assert len(fu.states) >= n_states + 3  # the next states went in (one every 0.1 s of the 0.5 s)
     for st in fu.states:
-        assert fu._estimate.exists(X(st.index))
+        assert fu.estimate.exists(X(st.index))
     assert fu.keyframes().positions_m[-1, 0] == pytest.approx(0.1 * 199 * 0.005, abs=0.01)
 
 
@@ -237,8 +238,8 @@ def test_when_the_graph_cannot_be_rebuilt_the_smoother_restarts_at_the_newest_st
                 raise RuntimeError("Indeterminant linear system detected near variable 1 (Symbol: x5).")
             return self.isam.update(*args)
 
-    monkeypatch.setattr(fu, "_recover", recover_fails)
-    fu.isam = FailingTwice(fu._params)
+    monkeypatch.setattr(fu, "recover", recover_fails)
+    fu.isam = FailingTwice(fu.params)
     monkeypatch.setattr(gtsam, "ISAM2", FailingTwice)
     out = [fu.process(_nav(k * 5_000_000)) for k in range(100, 200)]
     monkeypatch.setattr(gtsam, "ISAM2", real_isam2)
@@ -246,7 +247,7 @@ def test_when_the_graph_cannot_be_rebuilt_the_smoother_restarts_at_the_newest_st
     assert stats["restarts"] == 1 and stats["skipped"]["state"] == 1
     assert all(p is not None for p in out)
     for st in fu.states[-3:]:
-        assert fu._estimate.exists(X(st.index))
+        assert fu.estimate.exists(X(st.index))
     # the motion goes on from where the restart put it
     assert fu.keyframes().positions_m[-1, 0] > x_before + 0.03
     assert out[-1].T_world_body[0, 3] == pytest.approx(0.1 * 199 * 0.005, abs=0.01)
@@ -263,7 +264,7 @@ def test_a_restart_at_the_newest_state_leaves_no_landmark_named_in_the_graph(mon
     from tests.synthetic import fly
 
     fu = Isam2Fusion(UCL_DRONE_BOTTOM.K, T_BODY_CAM_BOTTOM, Isam2Config())
-    real_isam2, real_recover, real_add_state = gtsam.ISAM2, fu._recover, fu._add_state
+    real_isam2, real_recover, real_add_state = gtsam.ISAM2, fu.recover, fu.make_state
     failures = {"armed": False, "n": 0}
 
     class FailingTwice:
@@ -289,17 +290,17 @@ def test_a_restart_at_the_newest_state_leaves_no_landmark_named_in_the_graph(mon
     def add_state(t_ns, frame):
         if frame is not None and len(fu.states) == 8 and not failures["armed"]:
             failures["armed"] = True
-            fu.isam = FailingTwice(fu._params)
+            fu.isam = FailingTwice(fu.params)
         return real_add_state(t_ns, frame)
 
     monkeypatch.setattr(gtsam, "ISAM2", FailingTwice)
-    monkeypatch.setattr(fu, "_recover", recover)
-    monkeypatch.setattr(fu, "_add_state", add_state)
+    monkeypatch.setattr(fu, "recover", recover)
+    monkeypatch.setattr(fu, "make_state", add_state)
     p_true = fly(fu, seconds=4.0)
     stats = fu.stats()
     assert failures["n"] == 2 and stats["restarts"] == 1 and stats["skipped"]["state"] == 1
     assert fu.recoveries == 0 and "visual-update" not in stats["skipped"]
-    assert fu.landmarks_in_graph and all(fu._estimate.exists(L(j)) for j in fu.landmarks_in_graph)
+    assert fu.landmarks_in_graph and all(fu.estimate.exists(L(j)) for j in fu.landmarks_in_graph)
     assert sum(st.has_vision for st in fu.states[-6:]) == 6
     assert np.linalg.norm(fu.keyframes().positions_m[-1] - p_true) < 0.02
 
@@ -366,7 +367,7 @@ def test_updates_iterate_while_the_newest_state_has_a_large_step_left():
         fu = Isam2Fusion(UCL_DRONE_BOTTOM.K, T_BODY_CAM_BOTTOM, Isam2Config(
             update_iterations_max=iterations, relinearize_threshold=1e-3))
         steps = []
-        update = fu._update
+        update = fu.update
 
         def recorded(values, new_state=False, fu=fu, update=update, steps=steps):
             update(values, new_state)
@@ -374,7 +375,7 @@ def test_updates_iterate_while_the_newest_state_has_a_large_step_left():
             newest = X(fu.states[-1].index)
             if new_state and delta.exists(newest):
                 steps.append(float(np.abs(delta.at(newest)).max()))
-        fu._update = recorded
+        fu.update = recorded
         p_true = fly(fu, seconds=4.0)
         runs[iterations] = (fu, np.array(steps), p_true)
     (fu1, steps1, p_true), (fu3, steps3, _) = runs[1], runs[3]
@@ -395,7 +396,7 @@ def test_fixed_lag_bounds_the_graph_and_keeps_the_trajectory(simulated_log):
     est, _ = run_estimator(reader, Isam2Config(window_s=4.0, window_rebase_every=8, window_catchup_steps=2))
     fu = est.fusion
     assert fu.name == "fixed-lag" and fu.rebases >= 2
-    in_window = [s for s in fu.states if fu._estimate.exists(X(s.index))]
+    in_window = [s for s in fu.states if fu.estimate.exists(X(s.index))]
     assert len(in_window) < len(fu.states)
     # the window, plus the states since the last rebase, plus those of a catch-up (2 chunks + the replay)
     assert (fu.states[-1].t_ns - in_window[0].t_ns) / 1e9 <= 4.0 + (8 + 3) * 0.5 + 0.1

@@ -50,7 +50,7 @@ def test_off_mode_rekeys_every_reobservation_and_drifts_more(runs):
     off, on = runs["off"], runs["verified"]
     st = off.stats()
     assert st["loop_kept"] == 0 and st["loop_rekeyed_landmarks"] == st["loop_reobserved"] > 50
-    assert any(j >= REKEY_BASE for j in off._landmarks_in_graph)
+    assert any(j >= REKEY_BASE for j in off.landmarks_in_graph)
     # back at the start: with the old landmarks the final state is closer to it than without
     end_on = np.linalg.norm(on.keyframes().positions_m[-1] - [0.0, 0.0, 1.0])
     end_off = np.linalg.norm(off.keyframes().positions_m[-1] - [0.0, 0.0, 1.0])

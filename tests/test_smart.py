@@ -62,8 +62,8 @@ def test_smart_fusion_tracks_flight_and_grows_factors_in_place(flown):
     assert st["smart_views"] > 2.5 * st["smart_factors"]
     # every smart factor's index in iSAM2 points at that very factor
     factors = fusion.isam.getFactorsUnsafe()
-    for j, i in list(fusion._smart_index.items())[:50]:
-        assert factors.at(i) is fusion._smart[j]
+    for j, i in list(fusion.vision.strategy.smart_index.items())[:50]:
+        assert factors.at(i) is fusion.vision.strategy.smart[j]
     final = fusion.keyframes().positions_m[-1]
     assert np.linalg.norm(final - p_true) < 0.03
 

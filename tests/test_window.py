@@ -143,11 +143,11 @@ def test_caught_up_window_matches_a_rebuild(steps):
         runs[n] = fusion
     batch, caught = runs[0], runs[steps]
     for fusion in runs.values():  # the index kept from the recorded parts is the one read back from the graph
-        fusion._factor_index.sync(fusion._all_factors)  # (a rebuilt window is read at its next update)
-        assert _entries(fusion._factor_index) == _entries(FactorIndex(fusion._all_factors))
+        fusion.window.index.sync(fusion.all_factors)  # (a rebuilt window is read at its next update)
+        assert _entries(fusion.window.index) == _entries(FactorIndex(fusion.all_factors))
     assert caught.rebases >= 2 and batch.rebases - 1 <= caught.rebases <= batch.rebases  # (the last may be underway)
-    assert len(caught.rebase_ms) > caught.rebases  # the work was spread over several keyframes
-    in_window = [s for s in caught.states if caught._estimate.exists(X(s.index))]
+    assert len(caught.window.rebase_ms) > caught.rebases  # the work was spread over several keyframes
+    in_window = [s for s in caught.states if caught.estimate.exists(X(s.index))]
     assert len(in_window) < len(caught.states)
     kb, kc = batch.keyframes(), caught.keyframes()
     assert len(kb) == len(kc) == len(caught.states)
@@ -162,7 +162,7 @@ def test_a_window_that_cannot_be_solved_at_its_hand_over_leaves_the_smoother_run
     and the flight goes on. (Before: the exception left the fusion half handed over and ended the replay.)"""
     fusion = Isam2Fusion(UCL_DRONE_BOTTOM.K, T_BODY_CAM_BOTTOM,
                          Isam2Config(window_s=1.5, window_rebase_every=6, window_catchup_steps=2))
-    real_start = fusion._start_catch_up
+    real_start = fusion.window._start_catch_up
     failed = {"n": 0}
 
     class FailingEstimate:
@@ -181,12 +181,12 @@ def test_a_window_that_cannot_be_solved_at_its_hand_over_leaves_the_smoother_run
     def start(plan):
         real_start(plan)
         if failed["n"] == 0:  # the first window only
-            fusion._catch_up.isam = FailingEstimate(fusion._catch_up.isam)
+            fusion.window.catch_up.isam = FailingEstimate(fusion.window.catch_up.isam)
 
-    monkeypatch.setattr(fusion, "_start_catch_up", start)
+    monkeypatch.setattr(fusion.window, "_start_catch_up", start)
     p_true = fly(fusion, seconds=6.0, bias=(0.0, 0.02, 0.0))
     assert failed["n"] == 1 and fusion.rebases >= 2 and fusion.recoveries == 0
-    in_window = [s for s in fusion.states if fusion._estimate.exists(X(s.index))]
+    in_window = [s for s in fusion.states if fusion.estimate.exists(X(s.index))]
     assert len(in_window) < len(fusion.states)
     assert np.linalg.norm(fusion.keyframes().positions_m[-1] - p_true) < 0.03
 

@@ -32,7 +32,9 @@ import gtsam
 import numpy as np
 
 from fgslam.backend.config import Isam2Config
-from fgslam.backend.isam2 import Isam2Fusion, _NavSample, _State
+from fgslam.backend.plugins.sonar import nearest
+from fgslam.backend.smoother.core import Smoother
+from fgslam.backend.smoother.state import NavSample, State
 from fgslam.errors import FgslamError
 from fgslam.factors.imu import ImuNoiseConfig, imu_factor, preintegrate, preintegration_params
 from fgslam.factors.keys import B, V, X
@@ -75,7 +77,7 @@ class ImuFusionConfig:
                 raise ConfigError(f"imu.{name}: must be positive, got {getattr(self, name)}")
 
 
-class ImuIsam2Fusion(Isam2Fusion):
+class ImuIsam2Fusion(Smoother):
     """Online IMU + vision + sonar + attitude fusion (see the module docstring). No I/O."""
 
     name = "isam2-imu"
@@ -106,19 +108,22 @@ class ImuIsam2Fusion(Isam2Fusion):
         if m.sensor is Sensor.NAVDATA:
             self._on_navdata_sample(m)
             return None
+        if m.sensor is Sensor.CAMERA:
+            self._on_frame(m)  # keyframes only, timed against the IMU (not the core's navdata-timed vision)
+            return None
         return super().process(m)
 
     def velocity(self) -> np.ndarray | None:
         """World velocity (m/s) of the latest state."""
         if not self.states:
             return None
-        return np.asarray(self._estimate.atVector(V(self.states[-1].index)), dtype=float)
+        return np.asarray(self.estimate.atVector(V(self.states[-1].index)), dtype=float)
 
     def bias(self) -> gtsam.imuBias.ConstantBias | None:
         """IMU bias estimate of the latest state."""
         if not self.states:
             return None
-        return self._estimate.atConstantBias(B(self.states[-1].index))
+        return self.estimate.atConstantBias(B(self.states[-1].index))
 
     def stats(self) -> dict[str, Any]:
         s = super().stats()
@@ -135,25 +140,26 @@ class ImuIsam2Fusion(Isam2Fusion):
         d = m.data
         vals = (d.vx_mps, d.vy_mps, d.vz_mps, d.roll_rad, d.pitch_rad, d.yaw_rad, d.altitude_m)
         if not all(math.isfinite(v) for v in vals):
-            self._skip("navdata", f"non-finite value at t_ns={m.t_ns}")
+            self.skip("navdata", f"non-finite value at t_ns={m.t_ns}")
             return
-        if self._last_nav_t is not None and m.t_ns <= self._last_nav_t:
-            self._skip("navdata", f"non-increasing timestamp {m.t_ns}")
+        if self.nav.last_t_ns is not None and m.t_ns <= self.nav.last_t_ns:
+            self.skip("navdata", f"non-increasing timestamp {m.t_ns}")
             return
-        self._last_nav_t = int(m.t_ns)
-        self._nav.append(_NavSample(int(m.t_ns), np.array(vals[:3]), np.array(vals[3:6]), float(d.altitude_m)))
-        while len(self._nav) > 2 and (m.t_ns - self._nav[0].t_ns) > self.config.navdata_buffer_s * 1e9 and \
-                (not self.states or self._nav[1].t_ns <= self.states[-1].t_ns):
-            self._nav.popleft()
+        self.nav.last_t_ns = int(m.t_ns)
+        self.nav.samples.append(NavSample(int(m.t_ns), np.array(vals[:3]), np.array(vals[3:6]), float(d.altitude_m)))
+        nav = self.nav.samples
+        while len(nav) > 2 and (m.t_ns - nav[0].t_ns) > self.config.navdata_buffer_s * 1e9 and \
+                (not self.states or nav[1].t_ns <= self.states[-1].t_ns):
+            nav.popleft()
 
     def _on_imu(self, m: Measurement) -> PoseEstimate | None:
         d = np.array(m.data[:6], dtype=float)
         t = int(m.t_ns)
         if not np.all(np.isfinite(d)):
-            self._skip("imu", f"non-finite value at t_ns={t}")
+            self.skip("imu", f"non-finite value at t_ns={t}")
             return None
         if self._last_imu_t is not None and t <= self._last_imu_t:
-            self._skip("imu", f"{'duplicate' if t == self._last_imu_t else 'out-of-order'} timestamp {t}")
+            self.skip("imu", f"{'duplicate' if t == self._last_imu_t else 'out-of-order'} timestamp {t}")
             return None
         prev = self._imu[-1] if self._imu else None
         self._imu.append((t, d))
@@ -172,40 +178,41 @@ class ImuIsam2Fusion(Isam2Fusion):
         while len(self._imu) > 2 and (t - self._imu[0][0]) > cfg.imu_buffer_s * 1e9 and \
                 self._imu[1][0] <= self.states[-1].t_ns:
             self._imu.popleft()
-        while self._waiting_keyframes and self._waiting_keyframes[0].t_ns <= t:
-            self._keyframe(self._waiting_keyframes.popleft())
-        no_camera = self.K is None or not self.config.use_vision or (
-            t - (self._last_frame_t if self._last_frame_t is not None else self.states[0].t_ns)
+        while self.vision.waiting and self.vision.waiting[0].t_ns <= t:
+            self.vision.frame(self.vision.waiting.popleft())
+        no_camera = not self.vision.active or (
+            t - (self.vision.last_frame_t if self.vision.last_frame_t is not None else self.states[0].t_ns)
             > self.config.camera_timeout_s * 1e9)
         if no_camera and (t - self.states[-1].t_ns) >= self.config.sensor_state_interval_s * 1e9:
-            self._add_state(t, frame=None)
+            self.make_state(t, frame=None)
         T = self._output_pose()
-        self._outputs_t.append(t)
-        self._outputs_T.append(T)
+        self.output.t_ns.append(t)
+        self.output.T.append(T)
         return PoseEstimate(t, T)
 
     def _on_frame(self, m: Measurement) -> None:
         fr = m.data
-        self.frames += 1
-        self._last_frame_t = int(m.t_ns) if self._last_frame_t is None else max(self._last_frame_t, int(m.t_ns))
+        self.vision.frames += 1
+        last = self.vision.last_frame_t
+        self.vision.last_frame_t = int(m.t_ns) if last is None else max(last, int(m.t_ns))
         for lm in (*fr.new_landmarks, *fr.updated_landmarks):
-            if lm.landmark_id not in self._landmarks_in_graph:
-                self._landmark_init[lm.landmark_id] = np.asarray(lm.p_world_m, dtype=float)
+            if lm.landmark_id not in self.vision.in_graph:
+                self.vision.init_positions[lm.landmark_id] = np.asarray(lm.p_world_m, dtype=float)
         if not fr.is_keyframe or not self.states:
             return
         if abs(fr.t_ns - self.states[-1].t_ns) <= self.config.same_state_tolerance_s * 1e9:
             if self.config.use_vision and self.K is not None:
                 values = gtsam.Values()
-                self._add_observations(self.states[-1], fr, values)
-                self._update(values)
+                self.vision.strategy.add_observations(self.states[-1], fr, values)
+                self.update(values)
             return
         if self._last_imu_t is None or fr.t_ns > self._last_imu_t + int(self.config.keyframe_wait_s * 1e9):
-            self._skip("keyframe", f"keyframe at {fr.t_ns} has no IMU up to its time")
+            self.skip("keyframe", f"keyframe at {fr.t_ns} has no IMU up to its time")
             return
-        if fr.t_ns > self._last_imu_t or self._waiting_keyframes:
-            self._waiting_keyframes.append(fr)
+        if fr.t_ns > self._last_imu_t or self.vision.waiting:
+            self.vision.waiting.append(fr)
             return
-        self._keyframe(fr)
+        self.vision.frame(fr)
 
     # -- graph building ----------------------------------------------------------------------------------
     def _imu_arrays(self) -> tuple[np.ndarray, np.ndarray]:
@@ -219,9 +226,9 @@ class ImuIsam2Fusion(Isam2Fusion):
         cfg, icfg = self.config, self.imu_config
         acc = d[:, 3:6].mean(axis=0)
         gyro = d[:, 0:3].mean(axis=0)
-        att = self._attitude_at(t0)
-        if self._T_world_body0 is not None:
-            T0 = np.asarray(self._T_world_body0, dtype=float)
+        att = self.attitude.attitude_at(t0)
+        if self.T_world_body0 is not None:
+            T0 = np.asarray(self.T_world_body0, dtype=float)
         else:
             if att is not None:
                 roll, pitch, yaw = (float(a) for a in att)
@@ -231,11 +238,11 @@ class ImuIsam2Fusion(Isam2Fusion):
                 yaw = 0.0
             T0 = np.eye(4)
             T0[:3, :3] = rot_from_euler(roll, pitch, yaw)
-            h = self._nearest(self._alt, t0, 0.5)
+            h = nearest(self.sonar.heights, t0, 0.5)
             T0[2, 3] = float(h) if h is not None else 0.0
-        st = _State(0, t0)
+        st = State(0, t0)
         self.states.append(st)
-        self._state_times.append(t0)
+        self.state_times.append(t0)
         # static start: the gyroscope reads its bias; the accelerometer reads gravity rotated into the body plus
         # its bias (with roll/pitch from the accelerometer itself only the part along gravity, the magnitude error,
         # is left: the rest went into the tilt)
@@ -245,31 +252,31 @@ class ImuIsam2Fusion(Isam2Fusion):
         values.insert(X(0), gtsam.Pose3(T0))
         values.insert(V(0), np.zeros(3))
         values.insert(B(0), bias0)
-        self._pending.add(gtsam.PriorFactorPose3(X(0), gtsam.Pose3(T0), diagonal(pose_sigmas(
+        self.pending.add(gtsam.PriorFactorPose3(X(0), gtsam.Pose3(T0), diagonal(pose_sigmas(
             np.array([icfg.init_tilt_sigma_rad, icfg.init_tilt_sigma_rad, cfg.prior_rotation_sigma_rad]),
             cfg.prior_position_sigma_m))))
-        self._pending.add(gtsam.PriorFactorVector(V(0), np.zeros(3),
+        self.pending.add(gtsam.PriorFactorVector(V(0), np.zeros(3),
                                                   gtsam.noiseModel.Isotropic.Sigma(3, icfg.velocity_prior_sigma_mps)))
-        self._pending.add(gtsam.PriorFactorConstantBias(B(0), bias0, diagonal(np.r_[
+        self.pending.add(gtsam.PriorFactorConstantBias(B(0), bias0, diagonal(np.r_[
             np.full(3, icfg.accel_bias_prior_sigma_mps2), np.full(3, icfg.gyro_bias_prior_sigma_radps)])))
-        self._attach_ahrs_bias(st, values)
-        self._attach_altitude(st)
-        self._attach_attitude(st)
-        self._update(values)
-        self._reanchor()
+        self.ahrs.on_state(st, None, values, None)
+        self.sonar.attach(st)
+        self.attitude.attach(st)
+        self.update(values)
+        self.reanchor()
         # the initialisation window's own samples are propagated to give the first outputs
         for t in t_arr[1:].tolist():
-            self._outputs_t.append(int(t))
+            self.output.t_ns.append(int(t))
         T_now = self._output_pose()
-        self._outputs_T.extend([T_now] * (len(t_arr) - 1))
+        self.output.T.extend([T_now] * (len(t_arr) - 1))
 
-    def _add_state(self, t_ns: int, frame: Any | None) -> None:
+    def make_state(self, t_ns: int, frame: Any | None) -> None:
         prev = self.states[-1]
-        st = _State(prev.index + 1, int(t_ns))
+        st = State(prev.index + 1, int(t_ns))
         t_arr, d = self._imu_arrays()
-        bias_prev = self._estimate.atConstantBias(B(prev.index))
+        bias_prev = self.estimate.atConstantBias(B(prev.index))
         pim = preintegrate(t_arr, d, prev.t_ns, int(t_ns), self._pim_params, bias_prev)
-        nav_prev = gtsam.NavState(self._estimate.atPose3(X(prev.index)), self._estimate.atVector(V(prev.index)))
+        nav_prev = gtsam.NavState(self.estimate.atPose3(X(prev.index)), self.estimate.atVector(V(prev.index)))
         pred = pim.predict(nav_prev, bias_prev)
         T_init = pred.pose()
         pose = getattr(frame, "pose", None) if frame is not None else None
@@ -279,44 +286,44 @@ class ImuIsam2Fusion(Isam2Fusion):
         values.insert(X(st.index), T_init)
         values.insert(V(st.index), np.asarray(pred.velocity(), dtype=float))
         values.insert(B(st.index), bias_prev)
-        self._pending.add(imu_factor(pim, X(prev.index), V(prev.index), X(st.index), V(st.index), B(prev.index),
+        self.pending.add(imu_factor(pim, X(prev.index), V(prev.index), X(st.index), V(st.index), B(prev.index),
                                      B(st.index)))
-        if self.imu_config.use_navdata and self._nav and self._nav[0].t_ns <= prev.t_ns and \
-                self._nav[-1].t_ns >= t_ns - int(self.config.navdata.max_gap_s * 1e9):
-            odo = self._integrate(prev.t_ns, int(t_ns))
-            self._pending.add(odo.factor(X(prev.index), X(st.index)))
+        if self.imu_config.use_navdata and self.nav.samples and self.nav.samples[0].t_ns <= prev.t_ns and \
+                self.nav.samples[-1].t_ns >= t_ns - int(self.config.navdata.max_gap_s * 1e9):
+            odo = self.nav.integrate(prev.t_ns, int(t_ns))
+            self.pending.add(odo.factor(X(prev.index), X(st.index)))
         self.states.append(st)
-        self._state_times.append(int(t_ns))
-        self._attach_ahrs_bias(st, values, prev)
-        self._attach_altitude(st)
-        self._attach_attitude(st)
+        self.state_times.append(int(t_ns))
+        self.ahrs.on_state(st, prev, values, None)
+        self.sonar.attach(st)
+        self.attitude.attach(st)
         if frame is not None and self.config.use_vision and self.K is not None:
             z = float(T_init.translation()[2])
-            if self._alt and z < self.config.min_vision_height_m:
-                self._skip("vision-low", f"no landmark factors at {z:.2f} m above the floor (t_ns={t_ns})")
+            if self.sonar.heights and z < self.config.min_vision_height_m:
+                self.skip("vision-low", f"no landmark factors at {z:.2f} m above the floor (t_ns={t_ns})")
             else:
-                self._add_observations(st, frame, values)
+                self.vision.strategy.add_observations(st, frame, values)
                 st.has_vision = len(frame.obs_ids) >= 10
-        self._update(values)
-        self._reanchor()
+        self.update(values)
+        self.reanchor()
 
     # -- solving -----------------------------------------------------------------------------------------
-    def _update(self, values: gtsam.Values, new_state: bool = False) -> None:
-        graph = self._pending
-        self._pending = gtsam.NonlinearFactorGraph()
+    def update(self, values: gtsam.Values, new_state: bool = False) -> None:
+        graph = self.pending
+        self.pending = gtsam.NonlinearFactorGraph()
         t0 = time.perf_counter()
         try:
             self.isam.update(graph, values)
-            self._estimate = self.isam.calculateEstimate()
+            self.estimate = self.isam.calculateEstimate()
             for i in range(graph.size()):
-                self._all_factors.add(graph.at(i))
+                self.all_factors.add(graph.at(i))
         except RuntimeError as exc:
             log.warning("iSAM2 update failed (%s); rebuilding with QR", " ".join(str(exc).split())[:160])
             self.recoveries += 1
-            full = gtsam.NonlinearFactorGraph(self._all_factors)
+            full = gtsam.NonlinearFactorGraph(self.all_factors)
             for i in range(graph.size()):
                 full.add(graph.at(i))
-            init = gtsam.Values(self._estimate)
+            init = gtsam.Values(self.estimate)
             init.insert(values)
             try:
                 init = gtsam.LevenbergMarquardtOptimizer(full, init, gtsam.LevenbergMarquardtParams()).optimize()
@@ -324,27 +331,27 @@ class ImuIsam2Fusion(Isam2Fusion):
                 qr.setRelinearizeThreshold(self.config.relinearize_threshold)
                 qr.relinearizeSkip = self.config.relinearize_skip
                 qr.setFactorization("QR")
-                self._params = qr
+                self.params = qr
                 self.isam = gtsam.ISAM2(qr)
                 self.isam.update(full, init)
-                self._estimate = self.isam.calculateEstimate()
-                self._all_factors = full
+                self.estimate = self.isam.calculateEstimate()
+                self.all_factors = full
             except RuntimeError as exc2:
                 raise FgslamError("the IMU factor graph cannot be solved even after recovery: "
                                   f"{' '.join(str(exc2).split())[:200]}") from exc2
         self.update_ms.append(1e3 * (time.perf_counter() - t0))
 
-    def _reanchor(self) -> None:
+    def reanchor(self) -> None:
         """Restart the high-rate output from the latest optimized state and re-integrate the IMU since."""
         st = self.states[-1]
-        bias = self._estimate.atConstantBias(B(st.index))
-        self._nav_out = gtsam.NavState(self._estimate.atPose3(X(st.index)), self._estimate.atVector(V(st.index)))
+        bias = self.estimate.atConstantBias(B(st.index))
+        self._nav_out = gtsam.NavState(self.estimate.atPose3(X(st.index)), self.estimate.atVector(V(st.index)))
         self._bias_out = bias
         last = self._last_imu_t if self._last_imu_t is not None else st.t_ns
         t_arr, d = self._imu_arrays()
         self._pim_out = preintegrate(t_arr, d, st.t_ns, max(last, st.t_ns), self._pim_params, bias)
         self._pim_out_t = max(last, st.t_ns)
-        self._pred_anchor = self._estimate.atPose3(X(st.index)).matrix()
+        self.output.anchor = self.estimate.atPose3(X(st.index)).matrix()
 
     def _output_pose(self) -> np.ndarray:
         assert self._pim_out is not None and self._nav_out is not None

@@ -32,7 +32,8 @@ import gtsam
 import numpy as np
 
 from fgslam.backend.config import Isam2Config
-from fgslam.backend.isam2 import Isam2Fusion, _State
+from fgslam.backend.plugins.vision import ExplicitLandmarks
+from fgslam.backend.smoother.core import Smoother
 from fgslam.errors import ConfigError
 from fgslam.factors.keys import L, X
 from fgslam.frontend.multiview import solve_pnp
@@ -45,17 +46,14 @@ LOOP_MODES = ("all", "verified", "off")
 REKEY_BASE = 1 << 40
 
 
-class LoopIsam2Fusion(Isam2Fusion):
-    """:class:`Isam2Fusion` with loop re-observations kept, PnP-verified or cut (see the module docstring)."""
+class LoopObservations(ExplicitLandmarks):
+    """Vision strategy: explicit landmarks with loop re-observations kept, PnP-verified or cut (module docstring)."""
 
-    def __init__(self, K_px: np.ndarray | None, T_body_cam: np.ndarray | None, config: Isam2Config | None = None,
-                 T_world_body0: np.ndarray | None = None, mode: str = "verified", min_age_s: float = 5.0,
-                 min_gap_s: float = 1.0, min_inliers: int = 12, reproj_px: float = 3.0, max_shift_m: float = 0.3,
-                 max_turn_deg: float = 10.0) -> None:
+    def __init__(self, mode: str = "verified", min_age_s: float = 5.0, min_gap_s: float = 1.0, min_inliers: int = 12,
+                 reproj_px: float = 3.0, max_shift_m: float = 0.3, max_turn_deg: float = 10.0) -> None:
         if mode not in LOOP_MODES:
             raise ConfigError(f"loop mode: must be one of {', '.join(LOOP_MODES)}, got {mode!r}")
-        super().__init__(K_px, T_body_cam, config, T_world_body0)
-        self.name = f"isam2-loop-{mode}"
+        self.name = f"loop-{mode}"
         self.mode = mode
         self.min_age_s, self.min_gap_s = min_age_s, min_gap_s
         self.min_inliers, self.reproj_px = min_inliers, reproj_px
@@ -67,7 +65,7 @@ class LoopIsam2Fusion(Isam2Fusion):
         self.loop_events: list[dict[str, Any]] = []
         self._event_open: dict[str, Any] | None = None
 
-    def _add_observations(self, st: _State, fr: Any, values: gtsam.Values) -> None:
+    def add_observations(self, st: Any, fr: Any, values: gtsam.Values) -> None:
         ids = np.asarray(fr.obs_ids, dtype=np.int64).copy()
         uv = np.asarray(fr.obs_uv_px, dtype=float).reshape(-1, 2)
         t = int(st.t_ns)
@@ -98,18 +96,20 @@ class LoopIsam2Fusion(Isam2Fusion):
         fr2 = copy.copy(fr)
         fr2.obs_ids = ids
         fr2.obs_uv_px = uv
-        super()._add_observations(st, fr2, values)
+        super().add_observations(st, fr2, values)
 
-    def _verify(self, ids: np.ndarray, uv: np.ndarray, st: _State, values: gtsam.Values,
+    def _verify(self, ids: np.ndarray, uv: np.ndarray, st: Any, values: gtsam.Values,
                 info: dict[str, Any]) -> np.ndarray:
         """Mask of the re-observations that PnP against the old landmarks' smoothed positions supports."""
+        v = self.vision
+        est = v.core.estimate
         ok = np.zeros(len(ids), bool)
         pos = []
         for j in ids.tolist():
-            if j in self._landmarks_in_graph and self._estimate.exists(L(j)):
-                pos.append(self._estimate.atPoint3(L(j)))
-            elif j in self._landmark_init:
-                pos.append(self._landmark_init[j])
+            if j in v.in_graph and est.exists(L(j)):
+                pos.append(est.atPoint3(L(j)))
+            elif j in v.init_positions:
+                pos.append(v.init_positions[j])
             else:
                 pos.append(np.full(3, np.nan))
         P = np.asarray(pos, dtype=float).reshape(-1, 3)
@@ -118,15 +118,15 @@ class LoopIsam2Fusion(Isam2Fusion):
         if good.sum() < self.min_inliers:
             info["verified"] = False
             return ok
-        Kmat = self.K.K()
+        Kmat = v.K.K()
         xy = (uv[good] - Kmat[:2, 2]) / np.array([Kmat[0, 0], Kmat[1, 1]])
         res = solve_pnp(P[good], xy, float(Kmat[0, 0]), self.reproj_px, self.min_inliers, 200, rng_seed=st.index)
         if res is None:
             info["verified"] = False
             return ok
-        T_body = res.T_world_cam @ inv_T(self.T_body_cam)
+        T_body = res.T_world_cam @ inv_T(v.T_body_cam)
         T_pred = values.atPose3(X(st.index)).matrix() if values.exists(X(st.index)) else \
-            self._estimate.atPose3(X(st.index)).matrix()
+            est.atPose3(X(st.index)).matrix()
         shift = float(np.linalg.norm(T_body[:3, 3] - T_pred[:3, 3]))
         dR = T_pred[:3, :3].T @ T_body[:3, :3]
         turn = math.degrees(math.acos(max(-1.0, min(1.0, (np.trace(dR) - 1) / 2))))
@@ -138,16 +138,34 @@ class LoopIsam2Fusion(Isam2Fusion):
         ok[np.flatnonzero(good)[res.inliers]] = True
         return ok
 
-    def _update(self, values: gtsam.Values, new_state: bool = False) -> None:
-        super()._update(values, new_state)
+    def after_update(self, result: Any, graph: gtsam.NonlinearFactorGraph) -> None:
         info, self._event_open = self._event_open, None
-        if info is not None and self._estimate.exists(X(info["state"])):
-            info["T_after"] = self._estimate.atPose3(X(info["state"])).matrix()  # after the closing update
+        est = self.vision.core.estimate
+        if info is not None and est.exists(X(info["state"])):
+            info["T_after"] = est.atPose3(X(info["state"])).matrix()  # after the closing update
+
+    def after_rebuild(self) -> None:
+        self.after_update(None, gtsam.NonlinearFactorGraph())
 
     def stats(self) -> dict[str, Any]:
-        s = super().stats()
-        s["loop_keyframes"] = len(self.loop_events)
-        s["loop_reobserved"] = int(sum(e["reobserved"] for e in self.loop_events))
-        s["loop_kept"] = int(sum(e["kept"] for e in self.loop_events))
-        s["loop_rekeyed_landmarks"] = len(self._alias)
-        return s
+        return {"loop_keyframes": len(self.loop_events),
+                "loop_reobserved": int(sum(e["reobserved"] for e in self.loop_events)),
+                "loop_kept": int(sum(e["kept"] for e in self.loop_events)),
+                "loop_rekeyed_landmarks": len(self._alias)}
+
+
+class LoopIsam2Fusion(Smoother):
+    """The smoother with the :class:`LoopObservations` vision strategy (a configuration, no overrides)."""
+
+    def __init__(self, K_px: np.ndarray | None, T_body_cam: np.ndarray | None, config: Isam2Config | None = None,
+                 T_world_body0: np.ndarray | None = None, mode: str = "verified", min_age_s: float = 5.0,
+                 min_gap_s: float = 1.0, min_inliers: int = 12, reproj_px: float = 3.0, max_shift_m: float = 0.3,
+                 max_turn_deg: float = 10.0) -> None:
+        strategy = LoopObservations(mode, min_age_s, min_gap_s, min_inliers, reproj_px, max_shift_m, max_turn_deg)
+        super().__init__(K_px, T_body_cam, config, T_world_body0, vision_strategy=strategy)
+        self.name = f"isam2-loop-{mode}"
+        self.mode = mode
+
+    @property
+    def loop_events(self) -> list[dict[str, Any]]:
+        return self.vision.strategy.loop_events

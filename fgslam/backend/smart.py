@@ -21,14 +21,13 @@ the landmark is triangulated inside the factor and eliminated (Schur complement)
 from __future__ import annotations
 
 import logging
-import time
 from typing import Any
 
 import gtsam
 import numpy as np
 
 from fgslam.backend.config import Isam2Config
-from fgslam.backend.isam2 import Isam2Fusion, _State
+from fgslam.backend.smoother.core import Smoother
 from fgslam.errors import ConfigError
 from fgslam.factors.keys import X
 
@@ -69,8 +68,138 @@ def smart_factor(K: gtsam.Cal3_S2, T_body_cam: np.ndarray, sigma_px: float,
                                                   gtsam.Pose3(np.asarray(T_body_cam, dtype=float)), params)
 
 
-class SmartIsam2Fusion(Isam2Fusion):
-    """:class:`Isam2Fusion` with one smart projection factor per landmark (see the module docstring)."""
+class SmartFactors:
+    """Vision strategy: one smart projection factor per landmark, grown in place (see the module docstring)."""
+
+    name = "smart"
+    iterate = False  # (an empty update() would relinearize grown factors with the stale affected keys)
+
+    def __init__(self, linearization: str = "hessian", degeneracy: str = "zero", outlier_px: float = 10.0) -> None:
+        self._smart_params = smart_params(linearization, degeneracy, outlier_px)
+        self.smart: dict[int, gtsam.SmartProjectionPoseFactorCal3_S2] = {}
+        self.smart_index: dict[int, int] = {}  # landmark id -> factor index in iSAM2
+        self._new_smart: list[int] = []  # landmark ids whose factor is pending
+        self._grown: dict[int, set[int]] = {}  # landmark id -> pose keys added this update
+        self._updating: tuple[list[int], dict[int, set[int]]] = ([], {})
+        self.smart_views = 0
+
+    def bind(self, vision: Any) -> None:
+        self.vision = vision
+
+    def add_observations(self, st: Any, fr: Any, values: gtsam.Values) -> None:
+        v, cfg = self.vision, self.vision.config
+        ids_all = np.asarray(fr.obs_ids)
+        uv_all = np.asarray(fr.obs_uv_px, dtype=float).reshape(-1, 2)
+        is_keyframe = bool(getattr(fr, "is_keyframe", True))
+        if not is_keyframe and len(ids_all):
+            # a non-keyframe state (a bootstrap state) observes known landmarks only
+            known = np.array([j in self.smart or j in v.pending for j in ids_all.tolist()])
+            ids_all, uv_all = ids_all[known], uv_all[known]
+        cap = cfg.max_observations_per_keyframe if is_keyframe else cfg.frame_state_max_observations
+        keep = v.select_observations(ids_all, uv_all, cap) if len(ids_all) else np.zeros(0, int)
+        for j, uv in zip(ids_all[keep].tolist(), uv_all[keep], strict=True):
+            f = self.smart.get(j)
+            if f is not None:
+                if X(st.index) in f.keys():
+                    continue
+                f.add(gtsam.Point2(*uv), X(st.index))
+                self.smart_views += 1
+                v.n_obs[j] = v.n_obs.get(j, 0) + 1
+                if j in self.smart_index:
+                    self._grown.setdefault(j, set()).add(X(st.index))
+                continue
+            obs = v.pending.setdefault(j, [])
+            if any(i == st.index for i, _ in obs):
+                continue
+            obs.append((st.index, uv))
+            if len(obs) < cfg.min_landmark_observations:
+                continue
+            f = smart_factor(v.K, v.T_body_cam, cfg.pixel_sigma_px, self._smart_params)
+            for idx, uv_k in obs:
+                f.add(gtsam.Point2(*uv_k), X(idx))
+            self.smart_views += len(obs)
+            self.smart[j] = f
+            v.core.add(f)
+            self._new_smart.append(j)
+            v.in_graph.add(j)
+            v.n_obs[j] = len(obs)
+            del v.pending[j]
+
+    def update_params(self) -> gtsam.ISAM2UpdateParams:
+        """The factors grown since the last update, as ``newAffectedKeys``."""
+        new_smart, self._new_smart = self._new_smart, []
+        grown, self._grown = self._grown, {}
+        self._updating = (new_smart, grown)
+        up = gtsam.ISAM2UpdateParams()
+        if grown:
+            up.newAffectedKeys = {self.smart_index[j]: keys for j, keys in grown.items()}
+        return up
+
+    def after_update(self, result: Any, graph: gtsam.NonlinearFactorGraph) -> None:
+        new_smart = self._updating[0]
+        if not new_smart:
+            return
+        idx = list(result.getNewFactorsIndices())
+        # new factors get indices in the order of ``graph``; the smart ones are found by identity
+        pos = {id(graph.at(i)): i for i in range(graph.size())}
+        for j in new_smart:
+            k = pos.get(id(self.smart[j]))
+            if k is None:
+                self.reindex()
+                break
+            self.smart_index[j] = int(idx[k])
+
+    def after_rebuild(self) -> None:
+        """After a recovery: the cache stays off (it may have switched to fresh QR parameters), indices anew."""
+        core = self.vision.core
+        if core.params.cacheLinearizedFactors:
+            core.params.cacheLinearizedFactors = False
+            core.isam = gtsam.ISAM2(core.params)
+            core.isam.update(core.all_factors, gtsam.Values(core.estimate))
+            core.estimate = core.isam.calculateEstimate()
+        self.reindex()
+
+    def reindex(self) -> None:
+        """Factor index of every smart factor, from iSAM2's own factor list (after a rebuild)."""
+        v = self.vision
+        by_sig: dict[tuple[Any, ...], int] = {}
+        factors = v.core.isam.getFactorsUnsafe()
+        for i in range(factors.size()):
+            f = factors.at(i)
+            if isinstance(f, gtsam.SmartProjectionPoseFactorCal3_S2):
+                by_sig[tuple(f.keys())[:2] + (i,)] = i
+        self.smart_index = {}
+        lookup: dict[tuple[int, ...], list[int]] = {}
+        for sig, i in by_sig.items():
+            lookup.setdefault(sig[:-1], []).append(i)
+        for j, f in self.smart.items():
+            cands = lookup.get(tuple(f.keys())[:2], [])
+            for i in cands:
+                g = factors.at(i)
+                if tuple(g.keys()) == tuple(f.keys()) and g.equals(f, 1e-9):
+                    self.smart_index[j] = i
+                    cands.remove(i)
+                    break
+            else:
+                # not in iSAM2 any more (dropped by a recovery): stop growing it
+                v.in_graph.discard(j)
+        self.smart = {j: f for j, f in self.smart.items() if j in self.smart_index}
+
+    def landmarks(self) -> dict[int, np.ndarray]:
+        """Landmark positions triangulated by their smart factors at the current estimate."""
+        out: dict[int, np.ndarray] = {}
+        for j, f in self.smart.items():
+            res = f.point(self.vision.core.estimate)
+            if res.valid():
+                out[j] = np.asarray(res.get(), dtype=float)
+        return out
+
+    def stats(self) -> dict[str, Any]:
+        return {"smart_factors": len(self.smart), "smart_views": self.smart_views}
+
+
+class SmartIsam2Fusion(Smoother):
+    """The smoother with the :class:`SmartFactors` vision strategy (a configuration, no overrides)."""
 
     name = "isam2-smart"
 
@@ -79,158 +208,17 @@ class SmartIsam2Fusion(Isam2Fusion):
                  degeneracy: str = "zero", outlier_px: float = 10.0) -> None:
         if config is not None and config.window_s > 0:
             raise ConfigError("backend.window_s: the smart-factor back-end has no fixed-lag variant (use 0)")
-        super().__init__(K_px, T_body_cam, config, T_world_body0)
+        super().__init__(K_px, T_body_cam, config, T_world_body0,
+                         vision_strategy=SmartFactors(linearization, degeneracy, outlier_px))
         self.name = "isam2-smart"
-        self._params.cacheLinearizedFactors = False
-        self.isam = gtsam.ISAM2(self._params)
-        self._smart_params = smart_params(linearization, degeneracy, outlier_px)
-        self._smart: dict[int, gtsam.SmartProjectionPoseFactorCal3_S2] = {}
-        self._smart_index: dict[int, int] = {}  # landmark id -> factor index in iSAM2
-        self._new_smart: list[int] = []  # landmark ids whose factor is in self._pending
-        self._grown: dict[int, set[int]] = {}  # landmark id -> pose keys added this update
-        self.smart_views = 0
-
-    # -- visual factors ----------------------------------------------------------------------------------
-    def _add_observations(self, st: _State, fr: Any, values: gtsam.Values) -> None:
-        cfg = self.config
-        ids_all = np.asarray(fr.obs_ids)
-        uv_all = np.asarray(fr.obs_uv_px, dtype=float).reshape(-1, 2)
-        is_keyframe = bool(getattr(fr, "is_keyframe", True))
-        if not is_keyframe and len(ids_all):
-            # a non-keyframe state (the base class's bootstrap states) observes known landmarks only
-            known = np.array([j in self._smart or j in self._landmark_obs for j in ids_all.tolist()])
-            ids_all, uv_all = ids_all[known], uv_all[known]
-        cap = cfg.max_observations_per_keyframe if is_keyframe else cfg.frame_state_max_observations
-        keep = self._select_observations(ids_all, uv_all, cap) if len(ids_all) else np.zeros(0, int)
-        for j, uv in zip(ids_all[keep].tolist(), uv_all[keep], strict=True):
-            f = self._smart.get(j)
-            if f is not None:
-                if X(st.index) in f.keys():
-                    continue
-                f.add(gtsam.Point2(*uv), X(st.index))
-                self.smart_views += 1
-                self._lm_nobs[j] = self._lm_nobs.get(j, 0) + 1
-                if j in self._smart_index:
-                    self._grown.setdefault(j, set()).add(X(st.index))
-                continue
-            obs = self._landmark_obs.setdefault(j, [])
-            if any(i == st.index for i, _ in obs):
-                continue
-            obs.append((st.index, uv))
-            if len(obs) < cfg.min_landmark_observations:
-                continue
-            f = smart_factor(self.K, self.T_body_cam, cfg.pixel_sigma_px, self._smart_params)
-            for idx, uv_k in obs:
-                f.add(gtsam.Point2(*uv_k), X(idx))
-            self.smart_views += len(obs)
-            self._smart[j] = f
-            self._pending.add(f)
-            self._new_smart.append(j)
-            self._landmarks_in_graph.add(j)
-            self._lm_nobs[j] = len(obs)
-            del self._landmark_obs[j]
-
-    # -- solving -----------------------------------------------------------------------------------------
-    def _update(self, values: gtsam.Values, new_state: bool = False) -> None:
-        graph = self._pending
-        self._pending = gtsam.NonlinearFactorGraph()
-        new_smart, self._new_smart = self._new_smart, []
-        grown, self._grown = self._grown, {}
-        t0 = time.perf_counter()
-        up = gtsam.ISAM2UpdateParams()
-        if grown:
-            up.newAffectedKeys = {self._smart_index[j]: keys for j, keys in grown.items()}
-        try:
-            result = self.isam.update(graph, values, up)
-            self._estimate = self.isam.calculateEstimate()
-            for i in range(graph.size()):
-                self._all_factors.add(graph.at(i))
-            if new_smart:
-                idx = list(result.getNewFactorsIndices())
-                # new factors get indices in the order of ``graph``; the smart ones are found by identity
-                pos = {id(graph.at(i)): i for i in range(graph.size())}
-                for j in new_smart:
-                    k = pos.get(id(self._smart[j]))
-                    if k is None:
-                        self._reindex()
-                        break
-                    self._smart_index[j] = int(idx[k])
-        except RuntimeError as exc:
-            log.warning("iSAM2 update failed (%s); rebuilding", " ".join(str(exc).split())[:160])
-            self._recover(graph, values, str(exc))
-            if self._params.cacheLinearizedFactors:
-                # the recovery may have switched to fresh (QR) parameters: the cache must stay off
-                self._params.cacheLinearizedFactors = False
-                self.isam = gtsam.ISAM2(self._params)
-                self.isam.update(self._all_factors, gtsam.Values(self._estimate))
-                self._estimate = self.isam.calculateEstimate()
-            self._reindex()
-        self.update_ms.append(1e3 * (time.perf_counter() - t0))
-
-    def _reindex(self) -> None:
-        """Factor index of every smart factor, from iSAM2's own factor list (after a rebuild)."""
-        by_sig: dict[tuple[Any, ...], int] = {}
-        factors = self.isam.getFactorsUnsafe()
-        for i in range(factors.size()):
-            f = factors.at(i)
-            if isinstance(f, gtsam.SmartProjectionPoseFactorCal3_S2):
-                by_sig[tuple(f.keys())[:2] + (i,)] = i
-        self._smart_index = {}
-        lookup: dict[tuple[int, ...], list[int]] = {}
-        for sig, i in by_sig.items():
-            lookup.setdefault(sig[:-1], []).append(i)
-        for j, f in self._smart.items():
-            cands = lookup.get(tuple(f.keys())[:2], [])
-            for i in cands:
-                g = factors.at(i)
-                if tuple(g.keys()) == tuple(f.keys()) and g.equals(f, 1e-9):
-                    self._smart_index[j] = i
-                    cands.remove(i)
-                    break
-            else:
-                # not in iSAM2 any more (dropped by a recovery): stop growing it
-                self._landmarks_in_graph.discard(j)
-        self._smart = {j: f for j, f in self._smart.items() if j in self._smart_index}
-
-    def stats(self) -> dict[str, Any]:
-        s = super().stats()
-        s["smart_factors"] = len(self._smart)
-        s["smart_views"] = self.smart_views
-        return s
-
-    def landmarks(self) -> dict[int, np.ndarray]:
-        """Landmark positions triangulated by their smart factors at the current estimate."""
-        out: dict[int, np.ndarray] = {}
-        for j, f in self._smart.items():
-            res = f.point(self._estimate)
-            if res.valid():
-                out[j] = np.asarray(res.get(), dtype=float)
-        return out
+        self.params.cacheLinearizedFactors = False
+        self.isam = gtsam.ISAM2(self.params)
 
 
 def run_estimator_with(reader: Any, fusion_factory: Any, backend: Isam2Config | None = None,
                        frontend: Any = None, use_camera: bool = True) -> tuple[Any, float]:
-    """:func:`~fgslam.backend.estimator.run_estimator` with another fusion class:
-    ``fusion_factory(K_px, T_body_cam, backend)`` builds it (e.g. ``SmartIsam2Fusion``)."""
-    from fgslam.backend.estimator import Estimator
-    from fgslam.frontend.camera import CameraModel
-    from fgslam.types import Sensor
+    """:func:`~fgslam.backend.estimator.run_estimator` with another smoother configuration:
+    ``fusion_factory(K_px, T_body_cam, backend, T_world_body0)`` builds it (e.g. ``SmartIsam2Fusion``)."""
+    from fgslam.backend.estimator import run_estimator
 
-    meta = getattr(reader, "meta", None)
-    camera = CameraModel.from_intrinsics(meta.camera) if use_camera and meta is not None and meta.camera else None
-    T_body_cam = meta.T_body_cam if meta is not None else None
-    target = None
-    if camera is not None and getattr(meta, "scenario", "") == "moving-target":
-        from fgslam.frontend.pipeline import target_image_for
-
-        target = target_image_for(reader)
-    est = Estimator(camera, T_body_cam, backend, frontend, target_image=target)
-    est.fusion = fusion_factory(camera.K if camera is not None else None, T_body_cam, backend)
-    t0 = time.perf_counter()
-    sensors = None if camera is not None else tuple(s for s in reader.streams
-                                                    if s not in (Sensor.CAMERA, Sensor.GROUND_TRUTH))
-    stream = reader.stream() if sensors is None else reader.stream(sensors=sensors)
-    for m in stream:
-        est.process(m)
-    est.fusion.finish()
-    return est, time.perf_counter() - t0
+    return run_estimator(reader, backend, frontend, use_camera=use_camera, fusion_factory=fusion_factory)
