@@ -63,7 +63,8 @@ class Estimator:
                  target_image: np.ndarray | None = None, T_world_body0: np.ndarray | None = None,
                  prior_map: Any = None, relocalise_min_inliers: int = RELOCALISE_MIN_INLIERS,
                  relocalise_timeout_s: float = RELOCALISE_TIMEOUT_S,
-                 map_landmark_sigma_m: float = MAP_LANDMARK_SIGMA_M, keep_frame_results: bool = True) -> None:
+                 map_landmark_sigma_m: float = MAP_LANDMARK_SIGMA_M, keep_frame_results: bool = True,
+                 fusion_factory: Any = Isam2Fusion) -> None:
         self.camera = camera
         self.T_body_cam = T_body_cam
         self.backend_config = backend or Isam2Config()
@@ -77,8 +78,10 @@ class Estimator:
         self._T_world_body0 = T_world_body0
         self.frontend = (Frontend(camera, T_body_cam, self.frontend_config, target_image=target_image)
                          if camera is not None and T_body_cam is not None else None)
-        self.fusion = Isam2Fusion(camera.K if camera is not None else None, T_body_cam, self.backend_config,
-                                  T_world_body0)
+        # the back-end: ``fusion_factory(K_px, T_body_cam, config, T_world_body0)`` (a smoother configuration)
+        self._fusion_factory = fusion_factory
+        self.fusion = fusion_factory(camera.K if camera is not None else None, T_body_cam, self.backend_config,
+                                     T_world_body0)
         # every frame's FrameResult (replays and tests read them; online, the step results carry them instead)
         self.keep_frame_results = keep_frame_results
         self.frame_results: list[FrameResult] = []
@@ -216,7 +219,7 @@ class Estimator:
                 cfg, prior_position_sigma_m=max(cfg.prior_position_sigma_m, RELOCALISED_PRIOR_POSITION_SIGMA_M),
                 prior_rotation_sigma_rad=max(cfg.prior_rotation_sigma_rad, RELOCALISED_PRIOR_YAW_SIGMA_RAD))
         assert self.camera is not None
-        self.fusion = Isam2Fusion(self.camera.K, self.T_body_cam, cfg, T_world_body0)
+        self.fusion = self._fusion_factory(self.camera.K, self.T_body_cam, cfg, T_world_body0)
         self._relocalising = False
         held, self._held = self._held, []
         for h in held:
@@ -412,10 +415,11 @@ class Estimator:
 
 def run_estimator(reader: Any, backend: Isam2Config | None = None, frontend: FrontendConfig | None = None,
                   use_camera: bool = True, prior_map: Any = None,
-                  viewer: Viewer = NULL_VIEWER) -> tuple[Estimator, float]:
+                  viewer: Viewer = NULL_VIEWER, fusion_factory: Any = Isam2Fusion) -> tuple[Estimator, float]:
     """Replay a log (any Driver with ``meta``) through an :class:`Estimator`; returns it and the wall time (s).
     ``prior_map`` (MapData): relocalise in that map first (see the module docstring). ``viewer.step(m, step,
-    estimator)`` is called after every measurement (:class:`~fgslam.viz.viewer.Viewer`; the caller closes it)."""
+    estimator)`` is called after every measurement (:class:`~fgslam.viz.viewer.Viewer`; the caller closes it).
+    ``fusion_factory``: the smoother configuration (e.g. ``SmartIsam2Fusion``), see :class:`Estimator`."""
     meta = getattr(reader, "meta", None)
     camera = CameraModel.from_intrinsics(meta.camera) if use_camera and meta is not None and meta.camera else None
     if prior_map is not None and camera is None:
@@ -425,7 +429,8 @@ def run_estimator(reader: Any, backend: Isam2Config | None = None, frontend: Fro
     if camera is not None and hasattr(reader, "target_image"):
         # the target template the log names (meta.yaml target_image), simulated or recorded; None without
         target = reader.target_image()
-    est = Estimator(camera, T_body_cam, backend, frontend, target_image=target, prior_map=prior_map)
+    est = Estimator(camera, T_body_cam, backend, frontend, target_image=target, prior_map=prior_map,
+                    fusion_factory=fusion_factory)
     t0 = time.perf_counter()
     sensors = None if camera is not None else tuple(s for s in reader.streams
                                                     if s not in (Sensor.CAMERA, Sensor.GROUND_TRUTH))
