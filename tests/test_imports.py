@@ -21,13 +21,8 @@ import pytest
 REPO = Path(__file__).resolve().parents[1]
 PACKAGE = REPO / "fgslam"
 
-# Arrows that close a cycle through a file being rewritten by another developer (issue 19). MethodOutput is
-# defined in fgslam/backend/run.py, which imports ekf.py and replace.py for their methods, and they import
-# MethodOutput back; it has to move out of run.py (e.g. into fgslam/backend/method.py) to break the cycle.
-PENDING_EDGES = {
-    ("fgslam.backend.ekf", "fgslam.backend.run"),
-    ("fgslam.backend.replace", "fgslam.backend.run"),
-}
+# arrows allowed to close a cycle (none: MethodOutput moved to fgslam/backend/method.py)
+PENDING_EDGES: set[tuple[str, str]] = set()
 
 # the parts that must not depend on the simulator (fgslam.online: the pipeline's new home)
 NO_SIM_PREFIXES = ("fgslam.backend", "fgslam.frontend", "fgslam.pipeline", "fgslam.online")
@@ -176,14 +171,6 @@ def test_no_import_cycles() -> None:
     cycles = strongly_connected(edges)
     assert not cycles, "import cycles in fgslam:\n" + "\n".join(
         f"  {', '.join(c)}: {_cycle_in(c, graph, edges)}" for c in cycles)
-
-
-@pytest.mark.xfail(strict=True, reason="MethodOutput still lives in fgslam/backend/run.py (being rewritten; "
-                                       "see PENDING_EDGES): once it moves, empty PENDING_EDGES")
-def test_no_pending_cycle_edges() -> None:
-    graph = import_graph()
-    left = sorted((a, b) for a, b in PENDING_EDGES if b in graph.get(a, {}))
-    assert not left, f"still imported: {left}"
 
 
 def _path_into_sim(graph: Graph, start: str) -> str | None:

@@ -34,7 +34,7 @@ from fgslam.geometry import make_T, rot_from_euler, wrap_angle
 from fgslam.types import PoseEstimate, Sensor
 
 if TYPE_CHECKING:
-    from fgslam.backend.run import MethodOutput
+    from fgslam.backend.method import MethodOutput
     from fgslam.config import Config
     from fgslam.frontend.vo2016 import VisualPose
     from fgslam.io.logformat import LogReader
@@ -356,7 +356,7 @@ def fuse_ekf(events: Sequence[tuple[int, Event]], config: EkfConfig | None = Non
 
 def run_ekf(reader: LogReader, config: Config, visual: Sequence[VisualPose] | None = None) -> MethodOutput:
     """The ``ekf`` method on a log: its visual poses (computed with ``config.vo`` unless given), navdata, sonar."""
-    from fgslam.backend.run import MethodOutput
+    from fgslam.backend.method import MethodOutput
     from fgslam.frontend.vo2016 import visual_poses
     from fgslam.io.tum import trajectory_from_poses
 

@@ -33,7 +33,7 @@ from fgslam.geometry import make_T, rot_from_euler, wrap_angle
 from fgslam.types import Navdata, PoseEstimate, Sensor
 
 if TYPE_CHECKING:
-    from fgslam.backend.run import MethodOutput
+    from fgslam.backend.method import MethodOutput
     from fgslam.config import Config
     from fgslam.frontend.vo2016 import VisualPose
     from fgslam.io.logformat import LogReader
@@ -172,7 +172,7 @@ def fuse_replace(nav_t_ns: np.ndarray, navdata: np.ndarray, visual: Sequence[Vis
 
 def run_replace(reader: LogReader, config: Config, visual: Sequence[VisualPose] | None = None) -> MethodOutput:
     """The ``replace`` method on a log: its visual poses (computed with ``config.vo`` unless given) and navdata."""
-    from fgslam.backend.run import MethodOutput
+    from fgslam.backend.method import MethodOutput
     from fgslam.frontend.vo2016 import visual_poses
     from fgslam.io.tum import trajectory_from_poses
 

@@ -12,29 +12,18 @@ from __future__ import annotations
 
 import time
 from collections.abc import Callable
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
+from fgslam.backend.method import MethodOutput
 from fgslam.config import Config
 from fgslam.errors import FgslamError
 from fgslam.io.logformat import LogReader
 from fgslam.types import Trajectory
 from fgslam.viz.viewer import NULL_VIEWER, Viewer
-
-
-@dataclass
-class MethodOutput:
-    """What a method returns: its trajectory (``T_world_body``) and its own figures for ``metrics.json``."""
-
-    trajectory: Trajectory
-    stats: dict[str, Any] = field(default_factory=dict)
-    # more trajectories written beside trajectory.tum as <name>.tum (e.g. keyframes) and scored under <name>
-    extra: dict[str, Trajectory] = field(default_factory=dict)
-    # the optimized map (fgslam.io.mapformat.MapData), written to RUN/map/ when present
-    map_data: Any = None
 
 
 @dataclass

@@ -1,10 +1,15 @@
-"""Navdata odometry: the motion model between states, the buffer the output integrates, the velocity bias.
+"""Navdata odometry: the default motion model (the heartbeat, the factor between states, the published output),
+the navdata buffer the other plug-ins read, and the velocity bias.
 
 Each sample is checked (finite, increasing time), its yaw re-references removed (``YawStepFilter``), and a vz of
 exactly 0 (none reported) replaced by the take-off climb from the IMU, else by the sonar's climb rate until
 tracking starts. Between two states the samples give a ``BetweenFactorPose3`` whose covariance grows with the
 interval. After each state the body-x/y velocity bias is re-estimated from the smoothed states of the last
 ``bias_window_s`` (it corrects the prediction and the next odometry factors).
+
+As the motion model (``Smoother(motion=...)``, the default) each sample is the heartbeat: the first one (after
+the alignment) makes the first state, each one may make a state without camera, and each publishes a pose.
+Beside another motion model (the IMU's) it only buffers the samples (``buffer_only``).
 """
 
 from __future__ import annotations
@@ -15,14 +20,16 @@ import math
 from collections import deque
 from typing import Any
 
+import gtsam
 import numpy as np
 
 from fgslam.backend.plugins.base import PluginBase
 from fgslam.backend.smoother.state import NavSample, State
 from fgslam.factors.keys import X
 from fgslam.factors.navdata import NavdataIntegrator, YawStepFilter
+from fgslam.factors.noise import diagonal, pose_sigmas
 from fgslam.geometry import rot_from_euler
-from fgslam.types import Measurement, Sensor
+from fgslam.types import Measurement, PoseEstimate, Sensor
 
 log = logging.getLogger(__name__)
 
@@ -30,6 +37,13 @@ log = logging.getLogger(__name__)
 class NavdataOdometry(PluginBase):
     name = "navdata"
     sensors = frozenset({Sensor.NAVDATA})
+    heartbeat = Sensor.NAVDATA  # as the motion model: the measurement that drives states and the output
+    tracks_frames = True  # tracking frames are refined on the graph's landmarks, predicted by the navdata
+    iterate = True  # updates may iterate (update_iterations_max)
+
+    def __init__(self, buffer_only: bool = False) -> None:
+        # buffer_only: beside another motion model, samples are kept as they come (no yaw or vz repair)
+        self.buffer_only = buffer_only
 
     def bind(self, core: Any) -> None:
         super().bind(core)
@@ -40,6 +54,8 @@ class NavdataOdometry(PluginBase):
 
     def accept(self, m: Measurement) -> NavSample | None:  # type: ignore[override]
         """The checked sample (appended to the buffer), or None if it was skipped."""
+        if self.buffer_only:
+            return self._buffer(m)
         d = m.data
         vals = (d.vx_mps, d.vy_mps, d.vz_mps, d.roll_rad, d.pitch_rad, d.yaw_rad, d.altitude_m)
         if not all(math.isfinite(v) for v in vals):
@@ -68,6 +84,101 @@ class NavdataOdometry(PluginBase):
                       vz_known=v[2] != 0.0 or self.config.navdata.vz_unreported_sigma_mps <= 0)
         self.samples.append(s)
         return s
+
+    def _buffer(self, m: Measurement) -> NavSample | None:
+        """A sample kept as it comes (beside another motion model), the buffer trimmed to ``navdata_buffer_s``."""
+        d = m.data
+        vals = (d.vx_mps, d.vy_mps, d.vz_mps, d.roll_rad, d.pitch_rad, d.yaw_rad, d.altitude_m)
+        if not all(math.isfinite(v) for v in vals):
+            self.core.skip("navdata", f"non-finite value at t_ns={m.t_ns}")
+            return None
+        if self.last_t_ns is not None and m.t_ns <= self.last_t_ns:
+            self.core.skip("navdata", f"non-increasing timestamp {m.t_ns}")
+            return None
+        self.last_t_ns = int(m.t_ns)
+        s = NavSample(int(m.t_ns), np.array(vals[:3]), np.array(vals[3:6]), float(d.altitude_m))
+        nav, states = self.samples, self.core.states
+        nav.append(s)
+        while len(nav) > 2 and (m.t_ns - nav[0].t_ns) > self.config.navdata_buffer_s * 1e9 and \
+                (not states or nav[1].t_ns <= states[-1].t_ns):
+            nav.popleft()
+        return s
+
+    # -- the motion model ----------------------------------------------------------------------------------
+    def on_heartbeat(self, m: Measurement) -> PoseEstimate | None:
+        """A navdata sample: the first state (after the alignment), states without camera, the published pose
+        (the sample that ends the alignment in the air returns the first state's pose, at its time)."""
+        s = self.accept(m)
+        if s is None:
+            return None
+        core, cfg = self.core, self.config
+        out, align = core.output, core.alignment
+        if not core.states:
+            if align.waiting_on_floor(s):
+                align.samples += 1
+                return None
+            self._first_state(s)
+        else:
+            if out.pred.started and s.t_ns > out.pred.t_last_ns:
+                out.pred.add(s.t_ns, *s.v, *s.rpy, vz_known=s.vz_known)
+            core.vision.on_time(s.t_ns)
+            core.attitude.on_navdata(s.t_ns)
+            self.trim(s.t_ns, core.states[-1].t_ns)
+            last_frame = core.vision.last_frame_t
+            no_camera = not core.vision.active or (
+                s.t_ns - (last_frame if last_frame is not None else core.states[0].t_ns)
+                > cfg.camera_timeout_s * 1e9)
+            if no_camera and (s.t_ns - core.states[-1].t_ns) >= cfg.sensor_state_interval_s * 1e9:
+                core.make_state(s.t_ns, frame=None)
+        if align.air_until is not None and s.t_ns >= align.air_until:
+            return align.finish_in_air(s.t_ns)
+        T = out.pose_now(s.t_ns)
+        out.publish(s.t_ns, T)
+        if align.air_until is not None:
+            align.samples += 1
+            return None  # aligning: a provisional pose, for the front-end's prediction only
+        return PoseEstimate(s.t_ns, T)
+
+    def _first_state(self, s: NavSample) -> None:
+        core, cfg = self.core, self.config
+        T0, core.ahrs.bias0, height_sigma_m = core.alignment.first_pose(s)
+        st = core.start_state(s.t_ns)
+        prior = gtsam.PriorFactorPose3(X(0), gtsam.Pose3(T0), diagonal(pose_sigmas(
+            np.array([cfg.prior_tilt_sigma_rad, cfg.prior_tilt_sigma_rad, cfg.prior_rotation_sigma_rad]),
+            np.array([cfg.prior_position_sigma_m, cfg.prior_position_sigma_m, height_sigma_m]))))
+        values = gtsam.Values()
+        values.insert(X(0), gtsam.Pose3(T0))
+        core.add(prior, (0,))
+        core.attach(st, None, values, None)
+        core.update(values)
+        self.reanchor()
+
+    def between(self, prev: State, st: State, frame: Any | None, values: gtsam.Values) -> None:
+        """The odometry factor of (prev, st] and the new state's initial pose (refined on the map by vision)."""
+        core = self.core
+        odo = self.integrate(prev.t_ns, st.t_ns)
+        st.raw_translation_m = odo.raw_translation_m()
+        st.interval_s = odo.duration_s
+        T_init = core.vision.initial_pose(frame, core.estimate.atPose3(X(prev.index)).compose(odo.delta()),
+                                          odo.sigmas())
+        values.insert(X(st.index), T_init)
+        core.add(odo.factor(X(prev.index), X(st.index)), (prev.index, st.index))
+
+    def after_state(self, st: State) -> None:
+        if self.config.estimate_velocity_bias:
+            self.estimate_velocity_bias()
+
+    def reanchor(self) -> None:
+        """Restart the output from the latest optimized state and re-integrate navdata since."""
+        core = self.core
+        st = core.states[-1]
+        last = self.samples[-1].t_ns if self.samples else st.t_ns
+        core.output.set_anchor(core.estimate.atPose3(X(st.index)).matrix(),
+                               self.integrate(st.t_ns, max(last, st.t_ns)))
+
+    def height_known(self) -> bool:
+        """The height is measured (navdata altitude, sonar): vision waits above ``min_vision_height_m``."""
+        return True
 
     def trim(self, t_now_ns: int, t_state_ns: int) -> None:
         """Drop samples older than ``navdata_buffer_s`` that lie before the newest state."""
@@ -116,14 +227,6 @@ class NavdataOdometry(PluginBase):
             if s.t_ns < t_ns:
                 break
         return None
-
-    # -- the motion model --------------------------------------------------------------------------------
-    def between(self, prev: State, st: State) -> NavdataIntegrator:
-        """The navdata of (prev, st]: its odometry factor is ``odo.factor(X(prev), X(st))``."""
-        odo = self.integrate(prev.t_ns, st.t_ns)
-        st.raw_translation_m = odo.raw_translation_m()
-        st.interval_s = odo.duration_s
-        return odo
 
     def estimate_velocity_bias(self) -> None:
         """Navdata velocity bias (body x, y) from the smoothed states of the last ``bias_window_s``.

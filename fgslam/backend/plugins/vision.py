@@ -148,6 +148,8 @@ class Vision(PluginBase):
         if not states or not (fr.is_keyframe or cfg.frame_state_interval_s > 0
                               or cfg.track_frames or cfg.bootstrap_state_interval_s > 0):
             return
+        if not fr.is_keyframe and not core.motion.tracks_frames:
+            return  # (a motion model that predicts no tracking frame: keyframes only)
         if fr.is_keyframe and abs(fr.t_ns - states[-1].t_ns) <= cfg.same_state_tolerance_s * 1e9:
             # a keyframe at the time of an existing state (the first image) observes from that state
             if cfg.use_vision and self.K is not None:
@@ -160,17 +162,17 @@ class Vision(PluginBase):
                     self.keep_solved(before)
                     core.skip("visual-update", f"first image's observations dropped: {exc}")
             return
-        last_nav = core.nav.last_t_ns
-        if last_nav is None or fr.t_ns > last_nav + int(cfg.keyframe_wait_s * 1e9):
-            core.skip("keyframe", f"keyframe at {fr.t_ns} has no navdata up to its time")
+        last_t = core.motion.last_t_ns
+        if last_t is None or fr.t_ns > last_t + int(cfg.keyframe_wait_s * 1e9):
+            core.skip("keyframe", f"keyframe at {fr.t_ns} has no {core.motion.name} up to its time")
             return
-        if fr.t_ns > last_nav or self.waiting:
+        if fr.t_ns > last_t or self.waiting:
             self.waiting.append(fr)
             return
         self.frame(fr)
 
-    def on_navdata(self, t_ns: int) -> None:
-        """Navdata now covers ``t_ns``: the keyframes waiting for it are processed."""
+    def on_time(self, t_ns: int) -> None:
+        """The motion model now covers ``t_ns``: the keyframes waiting for it are processed."""
         while self.waiting and self.waiting[0].t_ns <= t_ns:
             self.frame(self.waiting.popleft())
 
@@ -210,7 +212,7 @@ class Vision(PluginBase):
         if frame is None or not self.active:
             return
         z_init = float(values.atPose3(X(st.index)).translation()[2])
-        if z_init >= self.config.min_vision_height_m:
+        if z_init >= self.config.min_vision_height_m or not self.core.motion.height_known():
             self.strategy.add_observations(st, frame, values)
             st.has_vision = len(frame.obs_ids) >= 10
         else:

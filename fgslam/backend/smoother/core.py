@@ -1,11 +1,13 @@
 """The smoother core: states, the iSAM2 update, recovery and the published output; the sensors are plug-ins.
 
-``Smoother.process(m)`` takes measurements in any arrival order. Navdata is the heartbeat: each sample is
-checked by the odometry plug-in, the first one (after the alignment, :mod:`.alignment`) makes the first state,
-and each one publishes a pose (the last optimized state plus the navdata since, :mod:`.output`). Other
-measurements go to the plug-ins that accept them (:mod:`fgslam.backend.plugins`), which buffer them and add
-their factors when the core makes a state (``make_state``: at keyframes, or every ``sensor_state_interval_s``
-without a camera). A camera measurement carries the front-end's ``FrameResult``.
+``Smoother.process(m)`` takes measurements in any arrival order. The *motion model* (navdata odometry by
+default, :class:`~fgslam.backend.plugins.odometry.NavdataOdometry`; or IMU preintegration,
+:class:`~fgslam.backend.plugins.imu.ImuPreintegration`) takes its heartbeat measurement: it makes the first
+state (after the alignment, :mod:`.alignment`), the factor between consecutive states, and the published
+pose of each sample (the last optimized state plus the motion since, :mod:`.output`). Other measurements go to
+the plug-ins that accept them (:mod:`fgslam.backend.plugins`), which buffer them and add their factors when the
+core makes a state (``make_state``: at keyframes, or every ``sensor_state_interval_s`` without a camera). A
+camera measurement carries the front-end's ``FrameResult``.
 
 * ``update()`` runs one iSAM2 update, iterated while the touched variables' step exceeds the relinearization
   threshold (``update_iterations_max``); a failure is recovered from (:mod:`.recovery`), never retried.
@@ -28,12 +30,11 @@ from fgslam.backend.smoother import recovery
 from fgslam.backend.smoother.alignment import Alignment
 from fgslam.backend.smoother.fixed_lag import FixedLagWindow
 from fgslam.backend.smoother.output import Output, to_trajectory
-from fgslam.backend.smoother.state import NavSample, State
+from fgslam.backend.smoother.state import State
 from fgslam.backend.window import pose_boundary_model
 from fgslam.errors import FgslamError
 from fgslam.factors.keys import L, X
-from fgslam.factors.noise import diagonal, pose_sigmas
-from fgslam.types import Measurement, PoseEstimate, Sensor, Trajectory
+from fgslam.types import Measurement, PoseEstimate, Trajectory
 
 log = logging.getLogger(__name__)
 
@@ -41,8 +42,9 @@ log = logging.getLogger(__name__)
 class Smoother:
     """Online factor-graph fusion (see the module docstring). No I/O.
 
-    ``vision_strategy``: how landmark observations become factors (default: explicit landmarks);
-    ``extra_plugins``: more sensor plug-ins, called after the built-in ones at each new state.
+    ``motion``: the motion model (default: navdata odometry); ``vision_strategy``: how landmark observations
+    become factors (default: explicit landmarks); ``extra_plugins``: more sensor plug-ins, called after the
+    built-in ones at each new state.
     """
 
     name = "isam2"
@@ -50,10 +52,12 @@ class Smoother:
 
     def __init__(self, K_px: np.ndarray | None, T_body_cam: np.ndarray | None, config: Isam2Config | None = None,
                  T_world_body0: np.ndarray | None = None, vision_strategy: Any = None,
-                 extra_plugins: tuple[Any, ...] = ()) -> None:
+                 extra_plugins: tuple[Any, ...] = (), motion: Any = None) -> None:
         self.config = cfg = config or Isam2Config()
         self.T_world_body0 = T_world_body0
-        self.nav = NavdataOdometry()
+        # the navdata buffer (sonar gating, attitude fallback), and the motion model unless another is given
+        self.nav = NavdataOdometry(buffer_only=motion is not None)
+        self.motion = motion if motion is not None else self.nav
         self.alignment = Alignment()
         self.ahrs = AhrsBias()
         self.sonar = Sonar()
@@ -62,6 +66,8 @@ class Smoother:
         # the order in which a new state's factors enter the graph
         self.plugins = [self.nav, self.alignment, self.ahrs, self.sonar, self.attitude, self.vision,
                         *extra_plugins]
+        if self.motion is not self.nav:
+            self.plugins.insert(0, self.motion)
         self.params = self.make_params()
         self.isam = gtsam.ISAM2(self.params)
         self.states: list[State] = []
@@ -86,78 +92,38 @@ class Smoother:
 
     # -- measurements ------------------------------------------------------------------------------------
     def process(self, m: Measurement) -> PoseEstimate | None:
-        """Consume one measurement; returns the fused pose for navdata samples once initialised (the sample that
-        ends the alignment in the air returns the first state's pose, at its time: the first output)."""
-        if m.sensor is Sensor.NAVDATA:
-            s = self.nav.accept(m)
-            return None if s is None else self._on_navdata(s)
+        """Consume one measurement; returns the fused pose for the motion model's samples once initialised."""
+        if m.sensor is self.motion.heartbeat:
+            return self.motion.on_heartbeat(m)
         for p in self.plugins:
             if m.sensor in p.sensors:
                 p.accept(m)
         return None
 
-    def _on_navdata(self, s: NavSample) -> PoseEstimate | None:
-        cfg, out = self.config, self.output
-        if not self.states:
-            if self.alignment.waiting_on_floor(s):
-                self.alignment.samples += 1
-                return None
-            self._first_state(s)
-        else:
-            if out.pred.started and s.t_ns > out.pred.t_last_ns:
-                out.pred.add(s.t_ns, *s.v, *s.rpy, vz_known=s.vz_known)
-            self.vision.on_navdata(s.t_ns)
-            self.attitude.on_navdata(s.t_ns)
-            self.nav.trim(s.t_ns, self.states[-1].t_ns)
-            last_frame = self.vision.last_frame_t
-            no_camera = not self.vision.active or (
-                s.t_ns - (last_frame if last_frame is not None else self.states[0].t_ns)
-                > cfg.camera_timeout_s * 1e9)
-            if no_camera and (s.t_ns - self.states[-1].t_ns) >= cfg.sensor_state_interval_s * 1e9:
-                self.make_state(s.t_ns, frame=None)
-        if self.alignment.air_until is not None and s.t_ns >= self.alignment.air_until:
-            return self.alignment.finish_in_air(s.t_ns)
-        T = out.pose_now(s.t_ns)
-        out.publish(s.t_ns, T)
-        if self.alignment.air_until is not None:
-            self.alignment.samples += 1
-            return None  # aligning: a provisional pose, for the front-end's prediction only
-        return PoseEstimate(s.t_ns, T)
-
     # -- states --------------------------------------------------------------------------------------------
-    def _first_state(self, s: NavSample) -> None:
-        cfg = self.config
-        T0, self.ahrs.bias0, height_sigma_m = self.alignment.first_pose(s)
-        st = State(0, s.t_ns)
+    def start_state(self, t_ns: int) -> State:
+        """The first state (the motion model adds its priors and calls :meth:`attach`)."""
+        st = State(0, t_ns)
         self.states.append(st)
-        self.state_times.append(s.t_ns)
-        prior = gtsam.PriorFactorPose3(X(0), gtsam.Pose3(T0), diagonal(pose_sigmas(
-            np.array([cfg.prior_tilt_sigma_rad, cfg.prior_tilt_sigma_rad, cfg.prior_rotation_sigma_rad]),
-            np.array([cfg.prior_position_sigma_m, cfg.prior_position_sigma_m, height_sigma_m]))))
-        values = gtsam.Values()
-        values.insert(X(0), gtsam.Pose3(T0))
-        self.add(prior, (0,))
+        self.state_times.append(t_ns)
+        return st
+
+    def attach(self, st: State, prev: State | None, values: gtsam.Values, frame: Any | None) -> None:
+        """Every plug-in's factors (and variables) for the new state ``st``, in the plug-ins' order."""
         for p in self.plugins:
-            p.on_state(st, None, values, None)
-        self.update(values)
-        self.reanchor()
+            p.on_state(st, prev, values, frame)
 
     def make_state(self, t_ns: int, frame: Any | None) -> None:
         """A new state at ``t_ns`` (a keyframe's capture time, or a navdata sample's without a camera): the
         navdata odometry from the previous state, each plug-in's factors, one update."""
         prev = self.states[-1]
         st = State(prev.index + 1, t_ns)
-        odo = self.nav.between(prev, st)
-        T_init = self.vision.initial_pose(frame, self.estimate.atPose3(X(prev.index)).compose(odo.delta()),
-                                          odo.sigmas())
         values = gtsam.Values()
-        values.insert(X(st.index), T_init)
-        self.add(odo.factor(X(prev.index), X(st.index)), (prev.index, st.index))
+        self.motion.between(prev, st, frame, values)
         landmarks_before = set(self.vision.in_graph)
         self.states.append(st)
         self.state_times.append(t_ns)
-        for p in self.plugins:
-            p.on_state(st, prev, values, frame)
+        self.attach(st, prev, values, frame)
         try:
             self.update(values, new_state=True)
         except self.Unsolvable as exc:
@@ -169,19 +135,14 @@ class Smoother:
             self.skip("state", f"state at t_ns={t_ns} dropped: {exc}")
             self.reanchor()
             return
-        if self.config.estimate_velocity_bias:
-            self.nav.estimate_velocity_bias()
+        self.motion.after_state(st)
         if self.window is not None:
             self.window.step(st)
         self.reanchor()
 
     def reanchor(self) -> None:
-        """Restart the high-rate output from the latest optimized state and re-integrate navdata since."""
-        st = self.states[-1]
-        nav = self.nav.samples
-        last = nav[-1].t_ns if nav else st.t_ns
-        self.output.set_anchor(self.estimate.atPose3(X(st.index)).matrix(),
-                               self.nav.integrate(st.t_ns, max(last, st.t_ns)))
+        """Restart the high-rate output from the latest optimized state (the motion model's)."""
+        self.motion.reanchor()
 
     # -- the graph -----------------------------------------------------------------------------------------
     def add(self, factor: gtsam.NonlinearFactor, states: tuple[int, ...] = (),
@@ -206,7 +167,8 @@ class Smoother:
         try:
             up = strategy.update_params()
             result = self.isam.update(graph, values) if up is None else self.isam.update(graph, values, up)
-            touched = list(graph.keys()) if strategy.iterate and self.config.update_iterations_max > 1 else []
+            iterate = strategy.iterate and self.motion.iterate and self.config.update_iterations_max > 1
+            touched = list(graph.keys()) if iterate else []
             for _ in range(self.config.update_iterations_max - 1 if touched else 0):
                 # the linear step left after the update on the variables it touched: beyond the threshold they
                 # are relinearized by another (empty) update, which is what an extra Gauss-Newton iteration in

@@ -47,10 +47,19 @@ def without_key(graph: gtsam.NonlinearFactorGraph, values: gtsam.Values,
 
 
 def insert_copy(dst: gtsam.Values, src: gtsam.Values, key: int) -> None:
-    """Copy one value (pose, 3-D point, AHRS bias) between Values containers."""
+    """Copy one value (pose, 3-D point, AHRS bias, velocity, IMU bias, scalar) between Values containers."""
     chr_ = key_parts(int(key))[0]
     if chr_ == ord("a"):
         dst.insert(key, src.atPoint2(key))
+        return
+    if chr_ == ord("v"):
+        dst.insert(key, src.atVector(key))
+        return
+    if chr_ == ord("b"):
+        dst.insert(key, src.atConstantBias(key))
+        return
+    if chr_ == ord("p"):
+        dst.insert(key, src.atDouble(key))
         return
     try:
         dst.insert(key, src.atPose3(key))
