@@ -59,3 +59,19 @@ def test_a_barometer_plugin_gives_the_height_where_navdata_has_no_vz() -> None:
     stats = fused.stats()
     assert stats["barometer_factors"] >= 90 and abs(stats["barometer_bias_m"] - FIELD_M) < 0.5
     assert stats["skipped"]["barometer"] == 1  # the NaN reading: skipped, the run goes on
+
+
+def test_each_backend_setting_belongs_to_one_part() -> None:
+    """Every Isam2Config field is owned (``config_keys``) by exactly one part: the core, a plug-in, the window."""
+    import dataclasses
+
+    from fgslam.backend.smoother.fixed_lag import FixedLagWindow
+
+    fusion = Isam2Fusion(None, None, Isam2Config(), extra_plugins=(Barometer(),))
+    owners: dict[str, list[str]] = {}
+    for part in (fusion, FixedLagWindow, *fusion.plugins):
+        for key in part.config_keys:
+            owners.setdefault(key, []).append(getattr(part, "name", type(part).__name__))
+    fields = {f.name for f in dataclasses.fields(Isam2Config)}
+    assert set(owners) == fields, (sorted(fields - set(owners)), sorted(set(owners) - fields))
+    assert all(len(v) == 1 for v in owners.values()), {k: v for k, v in owners.items() if len(v) > 1}

@@ -24,6 +24,7 @@ from fgslam.types import Measurement, Sensor
 
 class AhrsBias(PluginBase):
     name = "ahrs-bias"
+    config_keys = ("estimate_ahrs_bias", "ahrs_bias_prior_sigma_rad", "ahrs_bias_walk_rad_per_sqrt_s")
 
     def bind(self, core: Any) -> None:
         super().bind(core)
@@ -63,6 +64,7 @@ class AhrsBias(PluginBase):
 class Attitude(PluginBase):
     name = "attitude"
     sensors = frozenset({Sensor.ATTITUDE})
+    config_keys = ("attitude_sigma_rad", "attitude_max_dt_s", "attitude_average_s")
 
     def bind(self, core: Any) -> None:
         super().bind(core)

@@ -1,9 +1,10 @@
 """The sensor plug-in interface of the smoother (:class:`~fgslam.backend.smoother.core.Smoother`).
 
 A plug-in says which measurements it accepts (``sensors``), buffers them itself (``accept``), and adds its
-factors, and any variables of its own, when the core makes a state (``on_state``). The core calls the plug-ins
-in the order it was given them, so the factors of one state enter the graph in that order. A plug-in reads its
-settings from the back-end config it is bound with, and what it adds to ``stats()`` is its own.
+factors, and any variables of its own, when the core makes a state (``on_state``). ``config_keys`` names the
+back-end settings it owns (each belongs to one part; tests/test_barometer_plugin.py checks it). The core calls
+the plug-ins in the order it was given them, so the factors of one state enter the graph in that order. What a
+plug-in adds to ``stats()`` is its own.
 """
 
 from __future__ import annotations
@@ -25,6 +26,7 @@ class SensorPlugin(Protocol):
 
     name: str
     sensors: frozenset[Sensor]
+    config_keys: tuple[str, ...]  # the backend settings (Isam2Config fields) it owns
 
     def bind(self, core: Smoother) -> None:
         """Called once by the core before any measurement: the plug-in keeps the core to add factors."""
@@ -44,6 +46,7 @@ class PluginBase:
 
     name = "plugin"
     sensors: frozenset[Sensor] = frozenset()
+    config_keys: tuple[str, ...] = ()
 
     def bind(self, core: Smoother) -> None:
         self.core = core

@@ -40,6 +40,10 @@ class NavdataOdometry(PluginBase):
     heartbeat = Sensor.NAVDATA  # as the motion model: the measurement that drives states and the output
     tracks_frames = True  # tracking frames are refined on the graph's landmarks, predicted by the navdata
     iterate = True  # updates may iterate (update_iterations_max)
+    # the settings it owns (backend.*; a test checks that each belongs to exactly one part)
+    config_keys = ("navdata", "navdata_buffer_s", "sensor_state_interval_s", "camera_timeout_s", "bias_window_s",
+                   "estimate_velocity_bias", "prior_position_sigma_m", "prior_height_sigma_m",
+                   "prior_rotation_sigma_rad", "prior_tilt_sigma_rad")
 
     def __init__(self, buffer_only: bool = False) -> None:
         # buffer_only: beside another motion model, samples are kept as they come (no yaw or vz repair)

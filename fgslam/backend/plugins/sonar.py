@@ -42,6 +42,9 @@ def nearest(buf: deque, t_ns: int, max_dt_s: float) -> Any | None:
 class Sonar(PluginBase):
     name = "sonar"
     sensors = frozenset({Sensor.ALTITUDE})
+    config_keys = ("sonar_sigma_m", "sonar_kernel", "sonar_k", "sonar_max_dt_s", "sonar_gate_m", "sonar_reaccept_s",
+                   "sonar_max_climb_mps", "sonar_min_range_m", "sonar_offset_m", "sonar_vz_window_s",
+                   "takeoff_imu_threshold_mps2", "takeoff_imu_max_s")
 
     def bind(self, core: Any) -> None:
         super().bind(core)

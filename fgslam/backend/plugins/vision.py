@@ -104,6 +104,13 @@ class ExplicitLandmarks:
 class Vision(PluginBase):
     name = "vision"
     sensors = frozenset({Sensor.CAMERA})
+    config_keys = ("pixel_sigma_px", "pixel_kernel", "pixel_k", "min_landmark_observations",
+                   "max_observations_per_keyframe", "landmark_floor_sigma_m", "landmark_floor_kernel",
+                   "landmark_floor_k", "floor_z_m", "landmark_prior_sigma_m", "floor_gate_m", "min_triangulation_deg",
+                   "same_state_tolerance_s", "keyframe_wait_s", "max_landmark_reproj_px", "frame_state_interval_s",
+                   "frame_state_min_observations", "frame_state_max_observations", "track_frames",
+                   "track_max_observations", "track_max_correction_m", "track_min_landmark_observations",
+                   "bootstrap_state_interval_s", "sync_frontend_map", "use_vision", "min_vision_height_m")
 
     def __init__(self, K_px: np.ndarray | None, T_body_cam: np.ndarray | None, strategy: Any = None) -> None:
         self.T_body_cam = np.eye(4) if T_body_cam is None else np.asarray(T_body_cam, dtype=float)

@@ -37,6 +37,7 @@ class Alignment(PluginBase):
 
     name = "alignment"
     sensors = frozenset({Sensor.IMU})
+    config_keys = ("static_alignment_s",)
 
     def bind(self, core: Any) -> None:
         super().bind(core)

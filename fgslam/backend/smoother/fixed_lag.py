@@ -27,6 +27,9 @@ log = logging.getLogger(__name__)
 
 
 class FixedLagWindow:
+    config_keys = ("window_s", "window_rebase_every", "window_catchup_steps", "window_boundary_sigma_m",
+                   "window_boundary_sigma_rad", "window_boundary_marginals")
+
     def __init__(self, core: Any) -> None:
         self.core = core
         self.config = core.config
