@@ -54,12 +54,12 @@ def crop(traj: Trajectory, t0: int, t1: int) -> Trajectory:
 
 
 def score(est, gt: Trajectory, wall_s: float, t_span: tuple[int, int] | None = None) -> dict[str, object]:
-    out_traj, kf_traj = est.fusion.trajectory(), est.fusion.keyframes()
+    out_traj, kf_traj = est.trajectory(), est.keyframes()
     if t_span is not None:
         out_traj, kf_traj = crop(out_traj, *t_span), crop(kf_traj, *t_span)
     m = trajectory_metrics(out_traj, gt)
     k = trajectory_metrics(kf_traj, gt) if len(kf_traj) > 2 else {}
-    st = est.fusion.stats()
+    st = est.stats()
     return {"ate_rmse_m": m["ate_rmse_m"], "ate_rmse_se3_m": m["ate_rmse_se3_m"],
             "final_position_error_m": m["final_position_error_m"], "path_length_m": m.get("path_length_m"),
             "keyframes_ate_rmse_m": k.get("ate_rmse_m"), "keyframes_ate_rmse_se3_m": k.get("ate_rmse_se3_m"),

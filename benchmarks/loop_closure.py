@@ -66,9 +66,9 @@ def main() -> int:
 
         est, wall_s = run_estimator_with(LogReader(log), factory)
         runs[mode] = est
-        print(f"{mode}: {est.fusion.stats()}", file=sys.stderr, flush=True)
+        print(f"{mode}: {est.stats()}", file=sys.stderr, flush=True)
     out: dict[str, object] = {"log": str(log), "scenario": args.scenario, "seed": args.seed, "modes": {}}
-    off_traj = runs["off"].fusion.trajectory()
+    off_traj = runs["off"].trajectory()
     frontend_loop_merged = runs["all"].frontend.loop_merged_tracks
     for mode, est in runs.items():
         f = est.fusion

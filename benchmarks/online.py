@@ -245,7 +245,7 @@ def _estimate(sim: Path, max_frames: int) -> dict[str, Any]:
     return {"frames": len(est.frontend_ms), "wall_s": wall,
             "frontend_ms_p50": float(np.percentile(est.frontend_ms, 50)),
             "frontend_ms_p95": float(np.percentile(est.frontend_ms, 95)),
-            "update_ms_p50": float(np.percentile(est.fusion.update_ms, 50)) if est.fusion.update_ms else None}
+            "update_ms_p50": est.stats()["update_ms_p50"] if est.stats()["keyframes"] else None}
 
 
 def _lateness(values: list[float]) -> dict[str, float]:

@@ -50,9 +50,9 @@ def run_one(log: Path, method: str, linearization: str) -> dict[str, object]:
     else:
         factory = Isam2Fusion
     est, wall_s = run_estimator_with(reader, factory)
-    fused = trajectory_metrics(est.fusion.trajectory(), gt)
-    kf = trajectory_metrics(est.fusion.keyframes(), gt)
-    st = est.fusion.stats()
+    fused = trajectory_metrics(est.trajectory(), gt)
+    kf = trajectory_metrics(est.keyframes(), gt)
+    st = est.stats()
     out: dict[str, object] = {k: fused[k] for k in KEYS}
     out.update({"keyframes_ate_rmse_m": kf["ate_rmse_m"], "keyframes_ate_rmse_se3_m": kf["ate_rmse_se3_m"],
                 "update_ms_p50": st["update_ms_p50"], "update_ms_p99": st["update_ms_p99"],

@@ -229,5 +229,5 @@ def test_sixty_second_flight_is_fast_and_measurements_merge() -> None:
     ms = short.measurements()
     assert len(ms) == 201 + 26 + 51 + 201 + 121
     assert all(a.t_ns <= b.t_ns for a, b in zip(ms, ms[1:], strict=False))
-    assert {m.sensor for m in ms} == set(Sensor) - {Sensor.CAMERA}
+    assert {m.sensor for m in ms} == set(Sensor) - {Sensor.CAMERA, Sensor.BAROMETER}  # (the simulator has no barometer)
     assert s.navdata.shape[0] == 12001
