@@ -19,6 +19,9 @@ import gtsam
 import numpy as np
 
 from fgslam.backend.config import NavdataNoiseConfig
+
+# the yaw re-reference filter lives with the dead reckoning (no gtsam), re-exported here for the odometry
+from fgslam.backend.dead_reckoning import YawStepFilter, remove_yaw_steps  # noqa: F401
 from fgslam.factors.noise import diagonal, pose_sigmas, robust
 from fgslam.geometry import rot_from_euler
 
@@ -131,43 +134,3 @@ def navdata_odometry_factor(key_i: int, key_j: int, T_i_j: gtsam.Pose3, sigmas: 
     if s.shape != (6,) or not all(math.isfinite(v) for v in s):
         raise ValueError(f"odometry sigmas must be 6 finite values, got {s}")
     return gtsam.BetweenFactorPose3(key_i, key_j, T_i_j, robust(diagonal(s), kernel, k))
-
-
-class YawStepFilter:
-    """Removes re-references of the navdata yaw: steps no rotation of the drone can explain.
-
-    The AR.Drone re-references its heading at take-off (on the TU Delft flight the yaw steps by -143 deg between
-    two samples 9 ms apart, the drone still on the ground). Integrated as it is, such a step turns every later
-    odometry by the same angle. A change between consecutive samples larger than
-    ``max(yaw_step_rad, max_yaw_rate_radps * dt)`` (wrapped to +-pi) is taken as a step: it is added to a
-    running offset, so the corrected yaw holds its last value across the step and follows the changes after it.
-    """
-
-    def __init__(self, noise: NavdataNoiseConfig | None = None) -> None:
-        self.noise = noise or NavdataNoiseConfig()
-        self.offset_rad = 0.0
-        self.steps = 0
-        self._last: tuple[int, float] | None = None
-
-    def __call__(self, t_ns: int, yaw_rad: float) -> float:
-        """The corrected yaw of the sample at ``t_ns`` (samples in time order)."""
-        n = self.noise
-        if n.yaw_step_rad > 0 and self._last is not None:
-            t_last, yaw_last = self._last
-            d = math.remainder(yaw_rad - yaw_last, 2 * math.pi)
-            dt_s = max(int(t_ns) - t_last, 0) / 1e9
-            if abs(d) > max(n.yaw_step_rad, n.max_yaw_rate_radps * dt_s):
-                self.offset_rad -= d
-                self.steps += 1
-        self._last = (int(t_ns), float(yaw_rad))
-        return yaw_rad + self.offset_rad
-
-
-def remove_yaw_steps(t_ns: np.ndarray, yaw_rad: np.ndarray, noise: NavdataNoiseConfig | None = None
-                     ) -> tuple[np.ndarray, int]:
-    """A recording's navdata yaw with its re-references removed (:class:`YawStepFilter` over the samples in time
-    order) and how many there were: what the AR.Drone readers give every method."""
-    f = YawStepFilter(noise)
-    out = np.array([f(int(t), float(y)) for t, y in zip(np.asarray(t_ns).tolist(), np.asarray(yaw_rad).tolist(),
-                                                       strict=True)])
-    return out, f.steps

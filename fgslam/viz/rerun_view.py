@@ -130,7 +130,7 @@ def _rot_zyx(roll: float, pitch: float, yaw: float) -> np.ndarray:
 
 
 class _NavdataDeadReckoning:
-    """Incremental :func:`fgslam.backend.navdata.integrate_navdata`: trapezoidal body velocities rotated by
+    """Incremental :func:`fgslam.backend.dead_reckoning.integrate_navdata`: trapezoidal body velocities rotated by
     the navdata attitude; z is the navdata altitude."""
 
     def __init__(self) -> None:
@@ -488,7 +488,7 @@ def log_replay(view: RerunView, log: str | Path, method: str, trajectory: Trajec
     if trajectory is not None:
         view.log_trajectory(method, trajectory)
     if method != "navdata" and Sensor.NAVDATA in reader.streams:
-        from fgslam.backend.navdata import integrate_navdata
+        from fgslam.backend.dead_reckoning import integrate_navdata
         from fgslam.io.tum import trajectory_from_poses
 
         t = reader.times(Sensor.NAVDATA)

@@ -23,10 +23,11 @@ from typing import Any
 import gtsam
 import numpy as np
 
+from fgslam.backend.dead_reckoning import YawStepFilter
 from fgslam.backend.plugins.base import PluginBase
 from fgslam.backend.smoother.state import NavSample, State
 from fgslam.factors.keys import X
-from fgslam.factors.navdata import NavdataIntegrator, YawStepFilter
+from fgslam.factors.navdata import NavdataIntegrator
 from fgslam.factors.noise import diagonal, pose_sigmas
 from fgslam.geometry import rot_from_euler
 from fgslam.types import Measurement, PoseEstimate, Sensor
