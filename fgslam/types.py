@@ -101,7 +101,9 @@ class CameraFrame(NamedTuple):
 
 
 class Navdata(NamedTuple):
-    """AR.Drone-style navdata: body-frame (FLU) velocities, onboard attitude and altitude estimate.
+    """Body-frame (FLU) velocity, onboard attitude and altitude: the AR.Drone's navdata, and what a MAVLink
+    autopilot's OPTICAL_FLOW(_RAD) + ATTITUDE + distance sensor give (``vz_mps`` 0 there: not reported). The
+    smoother's odometry plug-in integrates it whatever the source; the name stays the AR.Drone's, where it began.
 
     ``battery_pct`` and ``state`` are optional (NaN / -1 when a source does not report them).
     """
