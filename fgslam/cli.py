@@ -1,12 +1,16 @@
 """The ``fgslam`` command line (typer). Heavy imports happen inside the commands.
 
-Known errors (:class:`~fgslam.errors.FgslamError`) print one line on stderr and exit with code 1.
+Conventions of every command: known errors (:class:`~fgslam.errors.FgslamError`) and a bad choice value print one
+line on stderr and exit with code 1; ``--json`` prints one JSON document on stdout and nothing else there
+(progress, logs and warnings go to stderr); ``--quiet`` prints nothing but errors (and the ``--json`` document
+when both are given); progress bars (:mod:`fgslam.progress`) are drawn on stderr, only on a terminal.
 """
 
 from __future__ import annotations
 
 import functools
-import json
+import logging
+import re
 import sys
 from collections.abc import Callable
 from enum import StrEnum
@@ -14,18 +18,92 @@ from pathlib import Path
 from typing import Annotated, Any, TypeVar
 
 import typer
+from typer.core import TyperGroup
 
 from fgslam import __version__
+from fgslam.commands.common import JSON_HELP, QUIET_HELP, echo_json
 from fgslam.errors import FgslamError
 
 F = TypeVar("F", bound=Callable[..., Any])
 
+
+def _choice_error(exc: typer.BadParameter) -> str | None:
+    """The one-line message of a bad value for an enum option (``None``: not a choice option)."""
+    param = exc.param
+    if param is None:
+        return None
+    desc = getattr(param, "type_descriptor", None)
+    choices = getattr(desc, "choices", None) if desc is not None else None
+    if not choices:
+        return None
+    allowed = [str(getattr(c, "value", c)) for c in choices]
+    kind = type(choices[0])
+    # the enum's __what__ ("export format"), else its class name in words (RerunMode: "rerun mode")
+    what = getattr(kind, "__what__", None) or re.sub(r"(?<!^)(?=[A-Z])", " ", kind.__name__).lower()
+    # typer validates with pydantic: the rejected input is in the cause (a list option: the whole list)
+    bad: Any = None
+    cause = exc.__cause__
+    errors = getattr(cause, "errors", None)
+    if callable(errors):
+        try:
+            bad = errors()[0].get("input")
+        except (IndexError, TypeError, AttributeError):
+            bad = None
+    if isinstance(bad, list | tuple):
+        bad = next((b for b in bad if str(getattr(b, "value", b)) not in allowed), None)
+    opts = list(getattr(param, "opts", ()) or ())
+    opt = next((o for o in opts if o.startswith("--")), opts[0] if opts else what)
+    value = f" {str(bad)!r}" if bad is not None else ""
+    return f"fgslam: error: {opt}: unknown {what}{value} (known: {', '.join(allowed)})"
+
+
+def _plain_flag(param: Any) -> Any:
+    if param is not None and getattr(param, "is_flag", False) and param.metavar is None:
+        param.metavar = ""
+    return param
+
+
+def _plain_flags(cmd: Any) -> None:
+    """No ``<bool>`` type label beside flags in --help (they take no value), --help included (made on first use);
+    recursively for sub-groups."""
+    for param in getattr(cmd, "params", ()):
+        _plain_flag(param)
+    make_help = cmd.get_help_option
+    cmd.get_help_option = lambda ctx: _plain_flag(make_help(ctx))
+    for sub in getattr(cmd, "commands", {}).values():
+        _plain_flags(sub)
+
+
+class FgslamGroup(TyperGroup):
+    """The root command group: a bad value of a choice option is one line and exit 1, like every bad input."""
+
+    def __init__(self, *args: Any, **kwargs: Any) -> None:
+        super().__init__(*args, **kwargs)
+        _plain_flags(self)
+
+    def get_params(self, ctx: Any) -> list[Any]:
+        # typer adds --install-completion / --show-completion after __init__
+        return [_plain_flag(p) for p in super().get_params(ctx)]
+
+    def invoke(self, ctx: Any) -> Any:
+        try:
+            return super().invoke(ctx)
+        except typer.BadParameter as exc:
+            line = _choice_error(exc)
+            if line is None:
+                raise
+            typer.echo(line, err=True)
+            raise typer.Exit(1) from None
+
+
 app = typer.Typer(
     name="fgslam",
+    cls=FgslamGroup,
     help="Factor-graph state estimation for small drones: simulate, replay, compare, export.\n\n"
-    "Example: fgslam simulate --scenario translate-y-2m --out runs/ty2 && fgslam info runs/ty2",
+    "Example: fgslam simulate --scenario translate-y-2m --out runs/ty2 && fgslam info runs/ty2\n\n"
+    "Every command: --help for its options and examples; --json and --quiet where it prints results.",
     no_args_is_help=True,
-    add_completion=False,
+    add_completion=True,
     pretty_exceptions_enable=False,
     context_settings={"help_option_names": ["-h", "--help"]},
 )
@@ -34,10 +112,15 @@ app.add_typer(config_app, name="config")
 
 
 def known_errors(fn: F) -> F:
-    """Turn known errors into one line on stderr and exit code 1."""
+    """Turn known errors into one line on stderr and exit code 1; with ``quiet=True`` (the command's --quiet),
+    fgslam's log records below ERROR are not shown while the command runs."""
 
     @functools.wraps(fn)
     def wrapper(*args: Any, **kwargs: Any) -> Any:
+        logger = logging.getLogger("fgslam")
+        level = logger.level
+        if kwargs.get("quiet"):
+            logger.setLevel(logging.ERROR)
         try:
             return fn(*args, **kwargs)
         except FgslamError as exc:
@@ -46,6 +129,8 @@ def known_errors(fn: F) -> F:
         except KeyboardInterrupt:
             typer.echo("fgslam: interrupted", err=True)
             raise typer.Exit(130) from None
+        finally:
+            logger.setLevel(level)
 
     return wrapper  # type: ignore[return-value]
 
@@ -66,6 +151,7 @@ def _root(
 
 
 class CameraChoice(StrEnum):
+    __what__ = "camera"
     bottom = "bottom"
     front = "front"
 
@@ -89,13 +175,17 @@ def simulate(
     ] = None,
     overwrite: Annotated[bool, typer.Option("--overwrite", help="Replace an existing log in --out.")] = False,
     list_: Annotated[bool, typer.Option("--list", help="List the scenarios and exit.")] = False,
-    quiet: Annotated[bool, typer.Option("--quiet", "-q", help="No progress bar or summary.")] = False,
+    quiet: Annotated[bool, typer.Option("--quiet", "-q", help=QUIET_HELP)] = False,
+    as_json: Annotated[bool, typer.Option("--json", help=JSON_HELP)] = False,
     augment: Annotated[
         Path | None, typer.Option("--augment", help="Render a camera along this real log's ground truth instead, "
                                                     "keeping its real navdata, IMU, sonar and attitude.")
     ] = None,
 ) -> None:
     """Fly a simulated drone over a textured world and write a log with ground truth.
+
+    It flies a scenario (--scenario, see --list) or any TUM trajectory (--trajectory) over the simulated floor;
+    --augment renders a camera along a real log's ground truth instead, keeping its real sensors.
 
     Examples:
 
@@ -112,6 +202,10 @@ def simulate(
     from fgslam.sim.scenarios import SCENARIOS, get_scenario, scenario_from_trajectory_file
 
     if list_:
+        if as_json:
+            echo_json({name: {"duration_s": sc.duration_s, "description": sc.description}
+                       for name, sc in SCENARIOS.items()})
+            return
         width = max(len(n) for n in SCENARIOS)
         for name, sc in SCENARIOS.items():
             typer.echo(f"{name:<{width}}  {sc.duration_s:5.1f} s  {sc.description}")
@@ -145,7 +239,11 @@ def simulate(
     from fgslam.config import Config, dump_config
 
     dump_config(Config(sim=cfg), Path(out) / "config.yaml")
-    if not quiet:
+    if as_json:
+        echo_json({"path": str(res.path), "scenario": sc.name, "seed": seed, "duration_s": res.duration_s,
+                   "frames": res.frames, "counts": res.counts, "wall_s": res.wall_s,
+                   "render_ms_mean": res.render_ms_mean})
+    elif not quiet:
         counts = ", ".join(f"{k} {v}" for k, v in res.counts.items())
         typer.echo(f"wrote {res.path} ({sc.name}, seed {seed}, {res.duration_s:.1f} s): {counts}; "
                    f"{res.wall_s:.2f} s wall, {res.render_ms_mean:.1f} ms/frame render")
@@ -155,8 +253,9 @@ def simulate(
 @known_errors
 def info(
     log: Annotated[Path, typer.Argument(help="A log folder.")],
-    as_json: Annotated[bool, typer.Option("--json", help="Print JSON instead of a table.")] = False,
+    as_json: Annotated[bool, typer.Option("--json", help=JSON_HELP)] = False,
     lenient: Annotated[bool, typer.Option("--lenient", help="Skip bad rows/images instead of failing.")] = False,
+    quiet: Annotated[bool, typer.Option("--quiet", "-q", help=QUIET_HELP)] = False,
 ) -> None:
     """Print what a log holds: streams, counts, rates, time spans, ground-truth path length.
 
@@ -167,7 +266,9 @@ def info(
     reader = LogReader(log, strict=not lenient)
     summary = reader.summary()
     if as_json:
-        typer.echo(json.dumps(summary, indent=2))
+        echo_json(summary)
+        return
+    if quiet:
         return
     from rich.console import Console
     from rich.table import Table
@@ -189,7 +290,7 @@ def info(
     if "groundtruth_path_length_m" in summary:
         console.print(f"ground-truth path length: {summary['groundtruth_path_length_m']:.3f} m")
     for p in summary["problems"]:
-        console.print(f"[yellow]skipped:[/] {p}")
+        typer.echo(f"skipped: {p}", err=True)
 
 
 @config_app.command("dump")
@@ -197,10 +298,11 @@ def info(
 def config_dump(
     config: Annotated[Path | None, typer.Argument(help="A YAML file to resolve over the defaults.")] = None,
     section: Annotated[str | None, typer.Option("--section", help="Only this section (e.g. sim, sim.sensors).")] = None,
+    as_json: Annotated[bool, typer.Option("--json", help="Print it as JSON instead of YAML.")] = False,
 ) -> None:
     """Print the configuration (the defaults, or a file resolved over them) as YAML.
 
-    Example: fgslam config dump > my.yaml; edit; fgslam simulate --config my.yaml ...
+    Example: fgslam config dump > my.yaml; edit it; fgslam simulate --config my.yaml ...
     """
     from fgslam.config import dump_config, load_config
 
@@ -210,17 +312,38 @@ def config_dump(
             if not hasattr(cfg, part):
                 raise FgslamError(f"unknown config section {section!r}")
             cfg = getattr(cfg, part)
+    if as_json:
+        from fgslam.config import to_dict
+
+        echo_json(to_dict(cfg))
+        return
     sys.stdout.write(dump_config(cfg))
 
 
 @config_app.command("check")
 @known_errors
-def config_check(config: Annotated[Path, typer.Argument(help="A YAML config file.")]) -> None:
-    """Validate a config file; prints 'ok' or the bad key and exits 1."""
+def config_check(
+    config: Annotated[Path, typer.Argument(help="A YAML config file.")],
+    as_json: Annotated[bool, typer.Option("--json", help="Print {\"config\", \"ok\", \"error\"} as JSON.")] = False,
+    quiet: Annotated[bool, typer.Option("--quiet", "-q", help="Print nothing but the error; the exit code "
+                                                              "says whether the file is valid.")] = False,
+) -> None:
+    """Validate a config file; prints 'ok' or the bad key and exits 1.
+
+    Example: fgslam config check my.yaml
+    """
     from fgslam.config import load_config
 
-    load_config(config)
-    typer.echo(f"{config}: ok")
+    try:
+        load_config(config)
+    except FgslamError as exc:
+        if as_json:
+            echo_json({"config": str(config), "ok": False, "error": str(exc)})
+        raise
+    if as_json:
+        echo_json({"config": str(config), "ok": True, "error": None})
+    elif not quiet:
+        typer.echo(f"{config}: ok")
 
 
 def _register_command_modules() -> None:

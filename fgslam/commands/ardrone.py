@@ -6,13 +6,15 @@ Only typer and the standard library are imported here; the drivers load inside t
 from __future__ import annotations
 
 import json
-import sys
 from pathlib import Path
 from typing import Annotated, Any
 
 import typer
 
 from fgslam.cli import known_errors
+from fgslam.commands import driver_options as dopt
+from fgslam.commands.choices import PaveHeader
+from fgslam.commands.common import QUIET_HELP, echo_json
 
 
 def parse_driver_options(args: list[str]) -> dict[str, Any]:
@@ -156,8 +158,7 @@ def record_driver(driver_name: str, options: dict[str, Any], out: Path, duration
     return summary
 
 
-def _echo_json(obj: Any) -> None:
-    sys.stdout.write(json.dumps(obj, indent=2) + "\n")
+JSON_ONLY_HELP = "Print the result as JSON on stdout (the default and only form)."
 
 
 def register(app: typer.Typer) -> None:
@@ -171,6 +172,9 @@ def register(app: typer.Typer) -> None:
     def inspect_navdata(
         file: Annotated[Path, typer.Argument(help="A file holding one navdata UDP datagram.")],
         no_verify: Annotated[bool, typer.Option("--no-verify", help="Do not check the checksum.")] = False,
+        as_json: Annotated[bool, typer.Option("--json", help=JSON_ONLY_HELP, show_default=False)] = True,
+        quiet: Annotated[bool, typer.Option("--quiet", "-q", help="Print nothing but errors; the exit code says "
+                                                                  "whether the datagram decodes.")] = False,
     ) -> None:
         """Print a navdata datagram as JSON: header, state bits, sequence, every option, checksum, SI/FLU values.
 
@@ -183,7 +187,9 @@ def register(app: typer.Typer) -> None:
             data = file.read_bytes()
         except OSError as exc:
             raise DriverError(f"{file}: {exc.strerror}") from exc
-        _echo_json(decode_navdata(data, verify_checksum=not no_verify).to_json())
+        decoded = decode_navdata(data, verify_checksum=not no_verify).to_json()
+        if as_json and not quiet:
+            echo_json(decoded)
 
     @inspect_app.command("pave")
     @known_errors
@@ -191,6 +197,8 @@ def register(app: typer.Typer) -> None:
         file: Annotated[Path, typer.Argument(help="A raw capture of the TCP 5555 video stream.")],
         frames_out: Annotated[Path | None, typer.Option("--frames-out", help="Write decoded frames as PNG here.")
                               ] = None,
+        as_json: Annotated[bool, typer.Option("--json", help=JSON_ONLY_HELP, show_default=False)] = True,
+        quiet: Annotated[bool, typer.Option("--quiet", "-q", help=QUIET_HELP)] = False,
     ) -> None:
         """List the PaVE frames of a capture (number, type, size, timestamp) as JSON and decode the H.264.
 
@@ -221,26 +229,33 @@ def register(app: typer.Typer) -> None:
             if pics:
                 row["picture"] = list(pics[-1].shape)
             rows.append(row)
-        _echo_json({"file": str(file), "frames": len(rows), "decoded": sum(r["decoded"] for r in rows),
-                    "undecodable_before_first_idr": decoder.undecodable, "written": written, "frame_list": rows})
+        if as_json and not quiet:
+            echo_json({"file": str(file), "frames": len(rows), "decoded": sum(r["decoded"] for r in rows),
+                       "undecodable_before_first_idr": decoder.undecodable, "written": written, "frame_list": rows})
 
     @app.command("fake-drone")
     @known_errors
     def fake_drone(
-        scenario: Annotated[str | None, typer.Option("--scenario", "-s", help="Simulated scenario to fly.")] = None,
+        scenario: Annotated[str | None, typer.Option("--scenario", "-s", help="Simulated scenario to fly (see "
+                                                     "fgslam simulate --list).")] = None,
         log: Annotated[Path | None, typer.Option("--log", help="Serve an fgslam log instead.")] = None,
         host: Annotated[str, typer.Option("--host", help="Address to serve on.")] = "127.0.0.1",
         port_base: Annotated[int, typer.Option("--port-base", help="Navdata port; video +1, AT +2.")] = 5554,
         duration: Annotated[float | None, typer.Option("--duration", help="Serve this long (s); default: "
                                                        "the flight plus 1 s after the first client.")] = None,
         seed: Annotated[int, typer.Option("--seed", help="Simulation seed.")] = 0,
-        pave_header: Annotated[int, typer.Option("--pave-header", help="PaVE header size, 64 or 68.")] = 64,
+        pave_header: Annotated[PaveHeader, typer.Option("--pave-header", help="PaVE header size (bytes).")
+                               ] = PaveHeader.h64,
         wait_takeoff: Annotated[bool, typer.Option("--wait-takeoff", help="Start landed; fly after AT*REF "
                                                    "take-off.")] = False,
         report: Annotated[Path | None, typer.Option("--report", help="Write what it served/received (JSON).")
                           ] = None,
+        quiet: Annotated[bool, typer.Option("--quiet", "-q", help="No status lines (errors only).")] = False,
     ) -> None:
         """Serve a simulated AR.Drone 2.0 on the drone's ports (navdata, PaVE/H.264 video, AT commands).
+
+        It flies a scenario (simulated as it goes) or serves a log; point fgslam run or record --driver ardrone
+        at it with --host and --port-base.
 
         Examples:
 
@@ -255,14 +270,17 @@ def register(app: typer.Typer) -> None:
 
         if (scenario is None) == (log is None):
             raise FgslamError("give exactly one of --scenario NAME or --log LOG")
-        if pave_header not in (64, 68):
-            raise FgslamError(f"--pave-header must be 64 or 68, got {pave_header}")
         flight = flight_from_scenario(scenario, seed) if scenario is not None else flight_from_log(log)  # type: ignore[arg-type]
-        cfg = FakeDroneConfig.with_port_base(port_base, host=host, pave_header_size=pave_header,
+        cfg = FakeDroneConfig.with_port_base(port_base, host=host, pave_header_size=int(pave_header.value),
                                              airborne=not wait_takeoff, duration_s=duration)
         fake = FakeDrone(flight, cfg)
-        typer.echo(f"fake-drone: serving {flight.name} ({flight.duration_s:.1f} s) on {host} navdata "
-                   f"{cfg.navdata_port}, video {cfg.video_port}, AT {cfg.at_port}", err=True)
+
+        def say(line: str) -> None:
+            if not quiet:
+                typer.echo(line, err=True)
+
+        say(f"fake-drone: serving {flight.name} ({flight.duration_s:.1f} s) on {host} navdata "
+            f"{cfg.navdata_port}, video {cfg.video_port}, AT {cfg.at_port}")
         try:
             with fake:
                 if duration is not None:
@@ -277,23 +295,50 @@ def register(app: typer.Typer) -> None:
             if report is not None:
                 report.write_text(json.dumps(rep))
             s, r = rep["served"], rep["received"]
-            typer.echo(f"fake-drone: served {s['navdata_packets']} navdata packets ({s['navdata_rate_hz']:.1f} Hz) "
-                       f"+ {s['demo_packets']} demo, {s['frames']} frames ({s['video_rate_hz']:.1f} Hz); received "
-                       f"{r['at_commands']} AT commands {r['by_name']}", err=True)
+            say(f"fake-drone: served {s['navdata_packets']} navdata packets ({s['navdata_rate_hz']:.1f} Hz) "
+                f"+ {s['demo_packets']} demo, {s['frames']} frames ({s['video_rate_hz']:.1f} Hz); received "
+                f"{r['at_commands']} AT commands {r['by_name']}")
 
     @app.command("record", context_settings={"allow_extra_args": True, "ignore_unknown_options": True})
     @known_errors
     def record(
         ctx: typer.Context,
-        driver: Annotated[str, typer.Option("--driver", "-d", help="A registered driver (ardrone, mavlink, ...).")],
+        driver: dopt.Driver,
         out: Annotated[Path, typer.Option("--out", "-o", help="Log folder to write.")],
-        duration: Annotated[float | None, typer.Option("--duration", help="Stop after this many seconds.")] = None,
+        duration: Annotated[float | None, typer.Option("--duration", help="Stop after this many seconds (default: "
+                                                       "at the end of the stream, or Ctrl-C).")] = None,
         overwrite: Annotated[bool, typer.Option("--overwrite", help="Replace an existing log.")] = False,
-        quiet: Annotated[bool, typer.Option("--quiet", "-q", help="No summary.")] = False,
+        max_idle: Annotated[float, typer.Option("--max-idle", help="Stop after this many seconds without data.")
+                            ] = 10.0,
+        quiet: Annotated[bool, typer.Option("--quiet", "-q", help="No summary (errors only).")] = False,
+        as_json: Annotated[bool, typer.Option("--json", help="Print the summary as JSON on stdout (the default).",
+                                              show_default=False)] = True,
+        # the drivers' options, one help panel each (as fgslam run)
+        host: dopt.Host = dopt.ARDRONE_DEFAULTS["host"],
+        port_base: dopt.PortBase = None,
+        navdata_port: dopt.NavdataPort = dopt.ARDRONE_DEFAULTS["navdata_port"],
+        video_port: dopt.VideoPort = dopt.ARDRONE_DEFAULTS["video_port"],
+        at_port: dopt.AtPort = dopt.ARDRONE_DEFAULTS["at_port"],
+        video: dopt.Video = dopt.ARDRONE_DEFAULTS["video"],
+        navdata_demo: dopt.NavdataDemo = dopt.ARDRONE_DEFAULTS["navdata_demo"],
+        video_channel: dopt.Channel = None,
+        connect_timeout_s: dopt.ConnectTimeout = dopt.ARDRONE_DEFAULTS["connect_timeout_s"],
+        navdata_timeout_s: dopt.NavdataTimeout = dopt.ARDRONE_DEFAULTS["navdata_timeout_s"],
+        connection: dopt.Connection = dopt.MAVLINK_DEFAULTS["connection"],
+        baud: dopt.Baud = dopt.MAVLINK_DEFAULTS["baud"],
+        source_system: dopt.SourceSystem = dopt.MAVLINK_DEFAULTS["source_system"],
+        source_component: dopt.SourceComponent = dopt.MAVLINK_DEFAULTS["source_component"],
+        pose_message: dopt.PoseMsg = dopt.MAVLINK_DEFAULTS["pose_message"],
+        frame: dopt.Frame = dopt.MAVLINK_DEFAULTS["frame"],
+        heartbeat_timeout_s: dopt.HeartbeatTimeout = dopt.MAVLINK_DEFAULTS["heartbeat_timeout_s"],
+        idle_timeout_s: dopt.IdleTimeout = dopt.MAVLINK_DEFAULTS["idle_timeout_s"],
+        path: dopt.RecordingPath = None,
+        lenient: dopt.Lenient = False,
     ) -> None:
-        """Record every measurement of a live (or fake) vehicle into an fgslam log.
+        """Record every measurement of a live (or fake) vehicle into an fgslam log; print a summary (JSON).
 
-        Any other option goes to the driver as a keyword (``--host 127.0.0.1`` -> host="127.0.0.1").
+        The driver's options are below, one panel per driver; any other --name value goes to the driver as a
+        keyword (--reorder-s 0.2 -> reorder_s=0.2).
 
         Examples:
 
@@ -303,7 +348,8 @@ def register(app: typer.Typer) -> None:
 
           fgslam record --driver mavlink --connection udpin:0.0.0.0:14550 --out runs/px4
         """
-        summary = record_driver(driver, parse_driver_options(list(ctx.args)), out, duration_s=duration,
-                                overwrite=overwrite)
-        if not quiet:
-            typer.echo(json.dumps(summary, indent=2))
+        options = dopt.driver_kwargs(ctx, driver.value, list(ctx.args))
+        summary = record_driver(driver.value, options, out, duration_s=duration, overwrite=overwrite,
+                                max_idle_s=max_idle)
+        if as_json and not quiet:
+            echo_json(summary)

@@ -2,12 +2,15 @@
 
 from __future__ import annotations
 
-import json
+from contextlib import ExitStack
 from pathlib import Path
 from typing import Annotated
 
 import typer
 
+from fgslam.commands.choices import Method, ReaderFormat, listed
+from fgslam.commands.common import QUIET_HELP, echo_json
+from fgslam.commands.replay import FORMAT_HELP, LOG_HELP, enter_log
 from fgslam.viz import RerunMode
 
 
@@ -18,31 +21,32 @@ def register(app: typer.Typer) -> None:
     @app.command()
     @known_errors
     def compare(
-        log: Annotated[Path, typer.Argument(help="A log folder (fgslam simulate output or a recording), or any "
-                                                 "recording convert reads (EuRoC, TUM, KITTI, bag, .ulg, .tlog, "
-                                                 ".mat).")],
+        log: Annotated[Path, typer.Argument(help=LOG_HELP)],
         out: Annotated[Path, typer.Option("--out", "-o", help="Folder to write (one sub-folder per method).")],
         method: Annotated[
-            list[str] | None,
-            typer.Option("--method", "-m", help="A method to run (repeat): isam2, replace, ekf, vo, navdata, ... "
-                                                "Default: isam2, replace, ekf, vo, navdata."),
+            list[Method] | None,
+            typer.Option("--method", "-m", metavar="METHOD", help=f"A method to run (repeat the option): "
+                                                                  f"{listed(Method)}. Default: isam2, replace, ekf, "
+                                                                  "vo, navdata."),
         ] = None,
         config: Annotated[
             Path | None, typer.Option("--config", "-c", help="YAML config (see 'fgslam config dump').")
         ] = None,
-        fmt: Annotated[str | None, typer.Option("--format", "-f", help="Reader of a recording that is not a log "
-                                                                       "(see convert); guessed by default.")] = None,
+        fmt: Annotated[ReaderFormat | None, typer.Option("--format", "-f", metavar="READER", help=FORMAT_HELP)
+                       ] = None,
         lenient: Annotated[bool, typer.Option("--lenient", help="Skip unreadable parts of a recording.")] = False,
         plots: Annotated[bool, typer.Option("--plots/--no-plots", help="Draw the PNG plots.")] = True,
-        as_json: Annotated[bool, typer.Option("--json", help="Print compare.json instead of a table.")] = False,
+        as_json: Annotated[bool, typer.Option("--json", help="Print compare.json (stdout) instead of a table.")
+                           ] = False,
+        quiet: Annotated[bool, typer.Option("--quiet", "-q", help=QUIET_HELP)] = False,
         rerun: Annotated[RerunMode | None, typer.Option(
             "--rerun", help="Every method's trajectory and the ground truth in one rerun recording: save "
                             "(DIR/recording.rrd), spawn (a viewer), serve (gRPC + web viewer).")] = None,
     ) -> None:
-        """Run several fusion methods on the same log; write OUT/<method>/trajectory.tum + metrics.json,
-        OUT/compare.json and PNG plots, and print a table.
+        """Run several fusion methods on the same log and print a table of their errors.
 
-        The 2016 visual poses are computed once and shared by vo, replace and ekf.
+        Writes OUT/<method>/trajectory.tum + metrics.json, OUT/compare.json and PNG plots. The 2016 visual poses
+        are computed once and shared by vo, replace and ekf.
 
         Examples:
 
@@ -61,17 +65,26 @@ def register(app: typer.Typer) -> None:
         from rich.table import Table
 
         from fgslam.config import load_config
-        from fgslam.eval.compare import DEFAULT_METHODS, TABLE_COLUMNS, TABLE_HEADERS, table_rows
+        from fgslam.eval.compare import DEFAULT_METHODS, TABLE_COLUMNS, TABLE_HEADERS, VISUAL_METHODS, table_rows
         from fgslam.eval.compare import compare as run_compare
+        from fgslam.progress import progress_bar
 
-        console = Console(stderr=True, quiet=as_json)
+        console = Console(stderr=True, quiet=quiet)
         cfg = load_config(config)
-        from fgslam.io.convert import log_of
+        names = list(dict.fromkeys(m.value for m in method)) if method else list(DEFAULT_METHODS)
+        with ExitStack() as stack:
+            log_dir = enter_log(stack, log, fmt, lenient, quiet, console.print)
+            # compare announces each stage as it starts (the shared 2016 visual poses, each method, the plots),
+            # nothing finer: the bar counts stages, named as they start
+            total = len(names) + int(plots) + int(any(n in VISUAL_METHODS for n in names))
+            started = [0]
+            with progress_bar("compare", "", quiet, unit="stages") as bar:
+                def stage(msg: str) -> None:
+                    if bar is not None:
+                        bar(min(started[0], total), total, description=msg)
+                    started[0] += 1
 
-        with console.status("comparing") as status, log_of(log, fmt, strict=not lenient,
-                                                           announce=console.print) as log_dir:
-            res = run_compare(log_dir, method or list(DEFAULT_METHODS), out, cfg, plots=plots,
-                              progress=lambda msg: status.update(f"running {msg}"), source=log)
+                res = run_compare(log_dir, names, out, cfg, plots=plots, progress=stage, source=log)
         if rerun is not None:
             from fgslam.viz.rerun_view import log_compare, open_view, serve_until_interrupted
 
@@ -83,7 +96,9 @@ def register(app: typer.Typer) -> None:
             console.print(f"rerun: {view.path or view.url or 'viewer'} ({rerun.value})")
             serve_until_interrupted(view, console.print)
         if as_json:
-            typer.echo(json.dumps(res.to_json(), indent=2))
+            echo_json(res.to_json())
+            return
+        if quiet:
             return
         table = Table(title=f"fusion methods on {log}", caption=", ".join(
             f"{TABLE_HEADERS[c]} = {c}" for c in TABLE_COLUMNS))

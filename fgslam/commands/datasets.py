@@ -2,11 +2,15 @@
 
 from __future__ import annotations
 
-import json
 from pathlib import Path
 from typing import Annotated
 
 import typer
+
+from fgslam.commands.choices import ReaderFormat, listed
+from fgslam.commands.common import JSON_HELP, QUIET_HELP, echo_json
+
+FORMAT_HELP = f"Reader: {listed(ReaderFormat)}; guessed from the path by default."
 
 
 def register(app: typer.Typer) -> None:
@@ -19,13 +23,17 @@ def register(app: typer.Typer) -> None:
         path: Annotated[Path, typer.Argument(help="A recording: EuRoC/TUM/KITTI folder, ROS bag, .ulg, .tlog, .mat.")],
         out: Annotated[Path, typer.Option("--out", "-o", help="Output log folder.")],
         fmt: Annotated[
-            str | None, typer.Option("--format", "-f", help="Reader (euroc, tum, kitti, rosbag, ulog, mavlink, tud, "
-                                                             "log); guessed from the path by default.")
+            ReaderFormat | None, typer.Option("--format", "-f", metavar="READER", help=FORMAT_HELP)
         ] = None,
         lenient: Annotated[bool, typer.Option("--lenient", help="Skip unreadable parts instead of failing.")] = False,
         overwrite: Annotated[bool, typer.Option("--overwrite", help="Replace an existing log in --out.")] = False,
+        as_json: Annotated[bool, typer.Option("--json", help=JSON_HELP)] = False,
+        quiet: Annotated[bool, typer.Option("--quiet", "-q", help=QUIET_HELP)] = False,
     ) -> None:
         """Write a recording in the fgslam log format (images, ground truth and meta.yaml included).
+
+        Readers: EuRoC, TUM RGB-D, KITTI, ROS 1/2 bags, PX4 ULog, MAVLink .tlog and the TU Delft AR.Drone flight
+        (.mat); a recording's own estimate (an on-board odometry) is kept as reference.tum.
 
         Examples:
 
@@ -34,10 +42,20 @@ def register(app: typer.Typer) -> None:
           fgslam convert ../shared/datasets/euroc_v101_micro --out runs/euroc && fgslam info runs/euroc
         """
         from fgslam.io.convert import convert
+        from fgslam.progress import progress_counter
 
-        res = convert(path, out, fmt, strict=not lenient, overwrite=overwrite)
-        counts = ", ".join(f"{k} {v}" for k, v in res.counts.items())
-        typer.echo(f"wrote {res.path} ({res.driver}): {counts}" + (" + reference.tum" if res.reference else ""))
+        # the readers do not know their total: a counter of the measurements written
+        with progress_counter("convert", path.name or str(path), quiet, unit="measurements") as progress:
+            res = convert(path, out, fmt.value if fmt else None, strict=not lenient, overwrite=overwrite,
+                          progress=progress)
+        if as_json:
+            echo_json({"path": str(res.path), "reader": res.driver, "counts": res.counts, "dropped": res.dropped,
+                       "reference": res.reference, "problems": res.problems})
+        elif not quiet:
+            counts = ", ".join(f"{k} {v}" for k, v in res.counts.items())
+            typer.echo(f"wrote {res.path} ({res.driver}): {counts}" + (" + reference.tum" if res.reference else ""))
+        if quiet:
+            return
         for k, v in res.dropped.items():
             typer.echo(f"dropped {v} {k} samples with a repeated time stamp", err=True)
         for p in res.problems:
@@ -47,9 +65,12 @@ def register(app: typer.Typer) -> None:
     @known_errors
     def dataset_info(
         path: Annotated[Path, typer.Argument(help="A recording (any format convert reads).")],
-        fmt: Annotated[str | None, typer.Option("--format", "-f", help="Reader; guessed by default.")] = None,
-        as_json: Annotated[bool, typer.Option("--json", help="Print JSON instead of a table.")] = False,
+        fmt: Annotated[
+            ReaderFormat | None, typer.Option("--format", "-f", metavar="READER", help=FORMAT_HELP)
+        ] = None,
+        as_json: Annotated[bool, typer.Option("--json", help=JSON_HELP)] = False,
         lenient: Annotated[bool, typer.Option("--lenient", help="Skip unreadable parts instead of failing.")] = False,
+        quiet: Annotated[bool, typer.Option("--quiet", "-q", help=QUIET_HELP)] = False,
     ) -> None:
         """Print message counts, rates and time span per stream and per raw message type of a recording.
 
@@ -57,9 +78,11 @@ def register(app: typer.Typer) -> None:
         """
         from fgslam.io.convert import recording_summary
 
-        summary = recording_summary(path, fmt, strict=not lenient)
+        summary = recording_summary(path, fmt.value if fmt else None, strict=not lenient)
         if as_json:
-            typer.echo(json.dumps(summary, indent=2, default=str))
+            echo_json(summary)
+            return
+        if quiet:
             return
         typer.echo(f"{summary.get('path')}  format: {summary.get('format')}  source: {summary.get('source', '')}")
         for section in ("streams", "messages", "measurements"):
@@ -73,4 +96,4 @@ def register(app: typer.Typer) -> None:
                 typer.echo(f"  {name:<40} {s.get('count', 0):>8}  {rate or 0.0:9.2f} Hz"
                            + (f"  {span:9.3f} s" if span is not None else ""))
         for p in summary.get("problems", []):
-            typer.echo(f"skipped: {p}")
+            typer.echo(f"skipped: {p}", err=True)

@@ -2,11 +2,12 @@
 
 from __future__ import annotations
 
-import json
 from pathlib import Path
 from typing import Annotated
 
 import typer
+
+from fgslam.commands.common import QUIET_HELP, echo_json
 
 
 def register(app: typer.Typer) -> None:
@@ -19,7 +20,8 @@ def register(app: typer.Typer) -> None:
         connection: Annotated[
             str, typer.Option("--connection", help="pymavlink connection string to stream to.")
         ] = "udpout:127.0.0.1:14550",
-        scenario: Annotated[str, typer.Option("--scenario", "-s", help="Scenario to fly.")] = "translate-y-2m",
+        scenario: Annotated[str, typer.Option("--scenario", "-s", help="Scenario to fly (see fgslam simulate "
+                                                                      "--list).")] = "translate-y-2m",
         seed: Annotated[int, typer.Option("--seed", help="Seed of the simulated flight.")] = 0,
         duration: Annotated[
             float | None, typer.Option("--duration", help="Seconds of simulation to stream (default: the scenario's).")
@@ -28,6 +30,9 @@ def register(app: typer.Typer) -> None:
         record_odometry: Annotated[
             Path | None, typer.Option("--record-odometry", help="Write every ODOMETRY received to this JSON file.")
         ] = None,
+        as_json: Annotated[bool, typer.Option("--json", help="Print the summary as JSON on stdout (the default).",
+                                              show_default=False)] = True,
+        quiet: Annotated[bool, typer.Option("--quiet", "-q", help=QUIET_HELP)] = False,
     ) -> None:
         """A loopback MAVLink autopilot: streams a simulated flight and records the ODOMETRY it receives.
 
@@ -38,21 +43,35 @@ def register(app: typer.Typer) -> None:
 
         fake = FakeAutopilot(connection, scenario=scenario, seed=seed, duration_s=duration, speed=speed,
                              record_odometry=record_odometry)
-        typer.echo(f"fake-autopilot: {scenario} ({fake.duration_s:.1f} s at x{speed:g}) -> {connection}", err=True)
+        if not quiet:
+            typer.echo(f"fake-autopilot: {scenario} ({fake.duration_s:.1f} s at x{speed:g}) -> {connection}",
+                       err=True)
         summary = fake.run()
-        typer.echo(json.dumps(summary, indent=2))
+        if as_json and not quiet:
+            echo_json(summary)
 
     @app.command("inspect-tlog")
     @known_errors
     def inspect_tlog(
         tlog: Annotated[Path, typer.Argument(help="A MAVLink telemetry log (.tlog).")],
-        strict: Annotated[bool, typer.Option("--strict", help="Fail on the first bad record.")] = False,
+        lenient: Annotated[bool, typer.Option(
+            "--lenient/--strict", help="Skip bad records and count them (the default), or fail on the first one.")
+                           ] = True,
+        as_json: Annotated[bool, typer.Option("--json", help="Print the summary as JSON on stdout (the default).",
+                                              show_default=False)] = True,
+        quiet: Annotated[bool, typer.Option("--quiet", "-q", help="Print nothing but errors; the exit code says "
+                                                                  "whether the file reads.")] = False,
     ) -> None:
         """Print a .tlog's message counts, rates, time span and decoded streams as JSON.
+
+        Unlike the other readers, it is lenient by default (a telemetry log often has a few damaged records,
+        which the summary counts); --strict fails on the first one.
 
         Example: fgslam inspect-tlog ../shared/datasets/mavlink_tlog_sitl_vtol/vtol.tlog
         """
         from fgslam.drivers.mavlink import MavlinkLogReader
 
-        with MavlinkLogReader(tlog, strict=strict) as reader:
-            typer.echo(json.dumps(reader.summary(), indent=2))
+        with MavlinkLogReader(tlog, strict=not lenient) as reader:
+            summary = reader.summary()
+        if as_json and not quiet:
+            echo_json(summary)

@@ -14,6 +14,12 @@ from typing import Annotated, Any
 import typer
 
 from fgslam.cli import known_errors
+from fgslam.commands import driver_options as dopt  # the driver options, shared with fgslam record
+from fgslam.commands.choices import BagStorage
+from fgslam.viz import RerunMode
+
+CAMERA_PANEL = "Camera"
+OUTPUT_PANEL = "Outputs and views"
 
 
 def register(app: typer.Typer) -> None:
@@ -23,32 +29,68 @@ def register(app: typer.Typer) -> None:
     @known_errors
     def run(
         ctx: typer.Context,
-        driver: Annotated[str, typer.Option("--driver", "-d", help="A registered driver: ardrone, mavlink, log.")],
+        driver: dopt.Driver,
         out: Annotated[Path, typer.Option("--out", "-o", help="RUN folder to write.")] = Path("runs/online"),
-        duration: Annotated[float | None, typer.Option("--duration", help="Stop after this many seconds.")] = None,
+        duration: Annotated[float | None, typer.Option("--duration", help="Stop after this many seconds (default: "
+                                                       "at the end of the stream, or Ctrl-C).")] = None,
         config: Annotated[Path | None, typer.Option("--config", "-c", help="YAML configuration file.")] = None,
-        speed: Annotated[float | None, typer.Option("--speed", help="Pace a recorded stream (1 = real time); "
-                                                    "default: as fast as it is read, every frame fused.")] = None,
-        camera_from: Annotated[Path | None, typer.Option("--camera-from", help="Take the camera intrinsics and "
-                                                         "T_body_cam from this log's meta.yaml.")] = None,
-        camera_source: Annotated[str | None, typer.Option("--camera", help="Use this camera instead of the "
-                                                          "driver's video: a V4L2 index or /dev/videoN, an "
-                                                          "rtsp/http URL, a video file or a log folder; stamped "
-                                                          "on the driver's clock when grabbed (intrinsics: "
-                                                          "--camera-from).")] = None,
-        overwrite: Annotated[bool, typer.Option("--overwrite", help="Replace an existing RUN folder.")] = False,
+        overwrite: Annotated[bool, typer.Option("--overwrite", help="Replace an existing RUN folder (and "
+                                                "--rosbag2 bag).")] = False,
         max_idle: Annotated[float, typer.Option("--max-idle", help="Stop after this many seconds without data.")
                             ] = 10.0,
-        quiet: Annotated[bool, typer.Option("--quiet", "-q", help="No status line, no summary.")] = False,
-        rerun: Annotated[str | None, typer.Option("--rerun", help="Live rerun view: save (RUN/recording.rrd), "
-                                                  "spawn (start a viewer), serve (gRPC + web viewer).")] = None,
         prior_map: Annotated[Path | None, typer.Option("--map", help="Relocalise in this saved map (a RUN/map "
                                                        "folder) first and estimate in its frame.")] = None,
+        quiet: Annotated[bool, typer.Option("--quiet", "-q", help="No status line, no summary (errors only).")
+                         ] = False,
+        # accepted as on every command: the summary is JSON anyway
+        as_json: Annotated[bool, typer.Option("--json", help="Print the summary as JSON on stdout (the default; the "
+                                              "status line goes to stderr).", show_default=False)] = True,
+        # the drivers' options, one help panel each
+        host: dopt.Host = dopt.ARDRONE_DEFAULTS["host"],
+        port_base: dopt.PortBase = None,
+        navdata_port: dopt.NavdataPort = dopt.ARDRONE_DEFAULTS["navdata_port"],
+        video_port: dopt.VideoPort = dopt.ARDRONE_DEFAULTS["video_port"],
+        at_port: dopt.AtPort = dopt.ARDRONE_DEFAULTS["at_port"],
+        video: dopt.Video = dopt.ARDRONE_DEFAULTS["video"],
+        navdata_demo: dopt.NavdataDemo = dopt.ARDRONE_DEFAULTS["navdata_demo"],
+        video_channel: dopt.Channel = None,
+        connect_timeout_s: dopt.ConnectTimeout = dopt.ARDRONE_DEFAULTS["connect_timeout_s"],
+        navdata_timeout_s: dopt.NavdataTimeout = dopt.ARDRONE_DEFAULTS["navdata_timeout_s"],
+        connection: dopt.Connection = dopt.MAVLINK_DEFAULTS["connection"],
+        baud: dopt.Baud = dopt.MAVLINK_DEFAULTS["baud"],
+        source_system: dopt.SourceSystem = dopt.MAVLINK_DEFAULTS["source_system"],
+        source_component: dopt.SourceComponent = dopt.MAVLINK_DEFAULTS["source_component"],
+        pose_message: dopt.PoseMsg = dopt.MAVLINK_DEFAULTS["pose_message"],
+        frame: dopt.Frame = dopt.MAVLINK_DEFAULTS["frame"],
+        heartbeat_timeout_s: dopt.HeartbeatTimeout = dopt.MAVLINK_DEFAULTS["heartbeat_timeout_s"],
+        idle_timeout_s: dopt.IdleTimeout = dopt.MAVLINK_DEFAULTS["idle_timeout_s"],
+        path: dopt.RecordingPath = None,
+        lenient: dopt.Lenient = False,
+        speed: Annotated[float | None, typer.Option(
+            "--speed", help="Pace the recording (1 = real time, 2 = twice as fast); default: as fast as it is "
+                            "read, every frame fused.", rich_help_panel=dopt.RECORDING_PANEL)] = None,
+        camera_source: Annotated[str | None, typer.Option(
+            "--camera", help="Use this camera instead of the driver's video: a V4L2 index or /dev/videoN, an "
+                             "rtsp/http URL, a video file or a log folder; stamped on the driver's clock when "
+                             "grabbed (intrinsics: --camera-from).", rich_help_panel=CAMERA_PANEL)] = None,
+        camera_from: Annotated[Path | None, typer.Option(
+            "--camera-from", help="Take the camera intrinsics and T_body_cam from this log's meta.yaml.",
+            rich_help_panel=CAMERA_PANEL)] = None,
+        rosbag2: Annotated[Path | None, typer.Option(
+            "--rosbag2", help="Also record the fused pose live into this ROS 2 bag (/fgslam/odometry, /tf), and "
+                              "at the end the keyframe path and the map cloud (as fgslam export --format rosbag2).",
+            rich_help_panel=OUTPUT_PANEL)] = None,
+        rosbag2_storage: Annotated[BagStorage, typer.Option(
+            "--rosbag2-storage", help="Storage of the --rosbag2 bag.", rich_help_panel=OUTPUT_PANEL)
+                                   ] = BagStorage.sqlite3,
+        rerun: Annotated[RerunMode | None, typer.Option(
+            "--rerun", help="Live rerun view: save (RUN/recording.rrd), spawn (start a viewer), serve (gRPC + web "
+                            "viewer).", rich_help_panel=OUTPUT_PANEL)] = None,
     ) -> None:
         """Run the estimator online: record RUN/log, fuse, send poses back, write the RUN folder at the end.
 
-        Any other option goes to the driver as a keyword (``--host 127.0.0.1`` -> host="127.0.0.1"); the log
-        driver takes the log folder as ``--path``. Ctrl-C or SIGTERM stops cleanly (log flushed, map written).
+        The driver's options are below, one panel per driver; any other --name value goes to the driver as a
+        keyword (--reorder-s 0.2 -> reorder_s=0.2). Ctrl-C or SIGTERM stops cleanly (log flushed, map written).
 
         Examples:
 
@@ -58,7 +100,7 @@ def register(app: typer.Typer) -> None:
 
           fgslam run --driver ardrone --host 127.0.0.1 --port-base 47554 --camera-from runs/sim --out runs/fake
 
-          fgslam run --driver mavlink --connection udpin:0.0.0.0:14550 --out runs/px4
+          fgslam run --driver mavlink --connection udpin:0.0.0.0:14550 --out runs/px4 --rosbag2 runs/px4-bag
 
           fgslam run --driver mavlink --camera /dev/video0 --camera-from runs/calib --out runs/px4-cam
 
@@ -66,70 +108,103 @@ def register(app: typer.Typer) -> None:
 
           fgslam run --driver log --path runs/bf --map runs/ty2-online/map --out runs/bf-in-map
         """
-        from fgslam.commands.ardrone import parse_driver_options
-        from fgslam.config import Config, load_config
-        from fgslam.drivers import open_driver
-        from fgslam.online import Pipeline
+        options = dopt.driver_kwargs(ctx, driver.value, list(ctx.args))
+        online(driver.value, options, out, duration=duration, config=config, speed=speed, camera_from=camera_from,
+               camera_source=camera_source, overwrite=overwrite, max_idle=max_idle, quiet=quiet,
+               rerun=rerun.value if rerun is not None else None, prior_map=prior_map, rosbag2=rosbag2,
+               rosbag2_storage=rosbag2_storage.value)
 
-        options: dict[str, Any] = parse_driver_options(list(ctx.args))
-        cfg = load_config(config) if config is not None else Config()
-        drv = open_driver(driver, **options)
 
-        def status(line: str) -> None:
-            if not quiet:
-                sys.stderr.write(line + "\n")
-                sys.stderr.flush()
+def online(driver: str, options: dict[str, Any], out: Path, *, duration: float | None, config: Path | None,
+           speed: float | None, camera_from: Path | None, camera_source: str | None, overwrite: bool,
+           max_idle: float, quiet: bool, rerun: str | None, prior_map: Path | None, rosbag2: Path | None,
+           rosbag2_storage: str) -> None:
+    """What ``fgslam run`` does once its options are read: open the driver, run the pipeline, print the summary."""
+    from fgslam.config import Config, load_config
+    from fgslam.drivers import open_driver
+    from fgslam.online import Pipeline
 
-        camera, T_body_cam = None, None
-        if camera_from is not None:
-            from fgslam.errors import FgslamError
-            from fgslam.io.logformat import LogReader
+    cfg = load_config(config) if config is not None else Config()
+    drv = open_driver(driver, **options)
 
-            cam_meta = LogReader(camera_from, load_images=False).meta
-            if cam_meta.camera is None:
-                raise FgslamError(f"{camera_from}: the log has no camera")
-            camera, T_body_cam = cam_meta.camera, cam_meta.T_body_cam
-        source = None
-        if camera_source is not None:
-            from fgslam.drivers.camera import CameraSource
-            from fgslam.errors import FgslamError
-
-            if camera is None and driver != "ardrone":
-                raise FgslamError("--camera needs the camera's intrinsics: --camera-from LOG")
-            source = CameraSource(camera_source)
-        map_data = None
-        if prior_map is not None:
-            from fgslam.io.mapformat import read_map
-
-            map_data = read_map(prior_map)
-        pipeline = Pipeline(drv, cfg, out, camera=camera, T_body_cam=T_body_cam, status=status, replay_speed=speed,
-                            overwrite=overwrite, max_idle_s=max_idle, prior_map=map_data, camera_source=source)
-        view = None
-        if rerun is not None:  # the live view replaces the null viewer once the RUN folder is accepted
-            from fgslam.viz.rerun_view import open_view
-
-            pipeline.viewer = view = open_view(rerun, out)
-
-        def on_signal(signum: int, frame: object) -> None:
-            name = signal.Signals(signum).name
-            status(f"run: {name}, stopping")
-            pipeline.stop(name)
-
-        previous = {s: signal.signal(s, on_signal) for s in (signal.SIGINT, signal.SIGTERM)}
-        try:
-            metrics = pipeline.run(duration_s=duration)
-        finally:
-            for s, handler in previous.items():
-                signal.signal(s, handler)
+    def status(line: str) -> None:
         if not quiet:
-            keys = ("end_reason", "wall_s", "outputs", "output_rate_hz", "frames_received", "frames_processed",
-                    "frames_dropped", "latency_ms_p50", "latency_ms_p95", "keyframes", "landmarks",
-                    "ate_rmse_m", "ate_rmse_se3_m", "relocalised_at_s", "navdata_latency_ms_p50",
-                    "navdata_latency_ms_p95", "frames_dropped_in_driver", "video_stall_count", "navdata_gap_count",
-                    "log_ok", "log_error", "log_frames_dropped")
-            typer.echo(json.dumps({k: metrics[k] for k in keys if k in metrics}, indent=2))
-        if view is not None:
-            from fgslam.viz.rerun_view import serve_until_interrupted
+            sys.stderr.write(line + "\n")
+            sys.stderr.flush()
 
-            status(f"rerun: {view.path or view.url or 'viewer'} ({rerun}); view cost {view.stats()}")
-            serve_until_interrupted(view, status)
+    camera, T_body_cam = None, None
+    if camera_from is not None:
+        from fgslam.errors import FgslamError
+        from fgslam.io.logformat import LogReader
+
+        cam_meta = LogReader(camera_from, load_images=False).meta
+        if cam_meta.camera is None:
+            raise FgslamError(f"{camera_from}: the log has no camera")
+        camera, T_body_cam = cam_meta.camera, cam_meta.T_body_cam
+    source = None
+    if camera_source is not None:
+        from fgslam.drivers.camera import CameraSource
+        from fgslam.errors import FgslamError
+
+        if camera is None and driver != "ardrone":
+            raise FgslamError("--camera needs the camera's intrinsics: --camera-from LOG")
+        source = CameraSource(camera_source)
+    map_data = None
+    if prior_map is not None:
+        from fgslam.io.mapformat import read_map
+
+        map_data = read_map(prior_map)
+    pipeline = Pipeline(drv, cfg, out, camera=camera, T_body_cam=T_body_cam, status=status, replay_speed=speed,
+                        overwrite=overwrite, max_idle_s=max_idle, prior_map=map_data, camera_source=source)
+    bag = None
+    if rosbag2 is not None:  # one more pose sink, beside the driver's (send_pose to the autopilot)
+        from fgslam.io.rosbag2_export import Rosbag2Sink
+        from fgslam.online.sinks import QueuedSink
+
+        # on a thread of its own: the sqlite3 storage is bound to the thread that opened it, and the
+        # estimator thread (which writes the poses) should not wait on the disk
+        bag = QueuedSink(lambda: Rosbag2Sink(rosbag2, rosbag2_storage, overwrite=overwrite,
+                                             T_body_cam=pipeline.T_body_cam), name="rosbag2")
+        pipeline.sinks.append(bag)
+
+    view = None
+    if rerun is not None:  # the live view replaces the null viewer once the RUN folder is accepted
+        from fgslam.viz.rerun_view import open_view
+
+        try:
+            pipeline.viewer = view = open_view(rerun, out)
+        except BaseException:
+            if bag is not None:
+                bag.abort()
+            raise
+
+    def on_signal(signum: int, frame: object) -> None:
+        name = signal.Signals(signum).name
+        status(f"run: {name}, stopping")
+        pipeline.stop(name)
+
+    previous = {s: signal.signal(s, on_signal) for s in (signal.SIGINT, signal.SIGTERM)}
+    try:
+        metrics = pipeline.run(duration_s=duration)
+    except BaseException:
+        if bag is not None:  # the pipeline closed its sinks, unless it failed before it started: no bag then
+            bag.abort()
+        raise
+    finally:
+        for s, handler in previous.items():
+            signal.signal(s, handler)
+    if bag is not None:
+        b = bag.sink
+        status(f"rosbag2: {b.path} ({b.storage}): " + ", ".join(f"{t} {n}" for t, n in b.counts.items()))
+    if not quiet:
+        keys = ("end_reason", "wall_s", "outputs", "output_rate_hz", "frames_received", "frames_processed",
+                "frames_dropped", "latency_ms_p50", "latency_ms_p95", "keyframes", "landmarks",
+                "ate_rmse_m", "ate_rmse_se3_m", "relocalised_at_s", "navdata_latency_ms_p50",
+                "navdata_latency_ms_p95", "frames_dropped_in_driver", "video_stall_count", "navdata_gap_count",
+                "log_ok", "log_error", "log_frames_dropped")
+        typer.echo(json.dumps({k: metrics[k] for k in keys if k in metrics}, indent=2))
+    if view is not None:
+        from fgslam.viz.rerun_view import serve_until_interrupted
+
+        status(f"rerun: {view.path or view.url or 'viewer'} ({rerun}); view cost {view.stats()}")
+        serve_until_interrupted(view, status)

@@ -31,6 +31,9 @@ Faults (each reported in the status line and ``metrics.json``, none ends the run
 - the log cannot be written (full disk, file-size limit): recording stops, a :class:`~fgslam.errors.LogWriteError`
   is logged and shown, estimation continues, ``metrics["log_error"]`` says what and when.
 
+The sinks are closed last: after the RUN folder is written, a :class:`~fgslam.online.sinks.MapSink` (a ROS 2
+bag, ``fgslam run --rosbag2``) also gets the bundle-adjusted keyframe path and the map's landmark cloud.
+
 ``camera_source`` (a :class:`~fgslam.drivers.camera.CameraSource`) replaces the driver's video with another
 camera (a V4L2 device, a stream, a video file or an image log); its frames are stamped on the driver's clock when
 they are grabbed (a file or log is played at its own frame times) and merged like the driver's frames.
@@ -65,7 +68,7 @@ from fgslam.io.run_folder import RunFolder
 from fgslam.online.faults import FaultWatch
 from fgslam.online.queues import FRAME_QUEUE_SIZE, SENSOR_QUEUE_SIZE, FrameQueue, LatencyHistogram, percentile
 from fgslam.online.recorder import Recorder
-from fgslam.online.sinks import DriverPoseSink, PoseSink
+from fgslam.online.sinks import DriverPoseSink, MapSink, PoseSink
 from fgslam.types import CameraIntrinsics, Measurement, PoseEstimate, Sensor, Trajectory
 from fgslam.viz.viewer import NULL_VIEWER, Viewer
 
@@ -199,6 +202,7 @@ class Pipeline:
         est_thread = threading.Thread(target=self._estimator_loop, name="pipeline-estimator", daemon=True)
         cam_thread = (threading.Thread(target=self._camera_loop, name="pipeline-camera", daemon=True)
                       if self.camera_source is not None else None)
+        failed = True
         try:
             recorder.start(t_start)
             driver_thread.start()
@@ -221,6 +225,7 @@ class Pipeline:
                 if now >= next_status:
                     self.status(self._status_line(now - t_start))
                     next_status += 1.0
+            failed = False
         finally:
             self.stop("stream ended")
             self.driver.close()
@@ -231,11 +236,20 @@ class Pipeline:
             est_thread.join()
             self.faults.watch(time.perf_counter(), self.outputs, final=True)
             recorder.close(self._rates(), time.perf_counter() - t_start)
-            for sink in self.sinks:
-                sink.close()
+            if failed:  # no end of the run to hand over: the sinks close now
+                self._close_sinks()
             self.viewer.close()
         wall_s = time.perf_counter() - t_start
-        metrics = self._finish(wall_s, self._stop_reason or "stream ended")
+        try:
+            metrics = self._finish(wall_s, self._stop_reason or "stream ended")
+        except BaseException:
+            self._close_sinks()
+            raise
+        error = self._close_sinks()
+        if error is not None and not self._errors:
+            if isinstance(error, FgslamError):
+                raise error
+            raise FgslamError(f"closing a pose sink failed: {type(error).__name__}: {error}") from error
         if self._errors:
             first = self._errors[0]
             if isinstance(first, FgslamError):
@@ -458,6 +472,45 @@ class Pipeline:
         for sink in self.sinks:
             sink.write(pose)
 
+    def _close_sinks(self) -> BaseException | None:
+        """Close every sink, even when one fails; the first failure (logged) is returned."""
+        first: BaseException | None = None
+        for sink in self.sinks:
+            try:
+                sink.close()
+            except Exception as exc:  # noqa: BLE001 - the other sinks still close; the caller decides
+                log.error("closing pose sink %s failed: %s", type(sink).__name__, exc)
+                first = first or exc
+        return first
+
+    def _map_to_sinks(self, traj: Trajectory, keyframes: Trajectory, with_map: bool) -> None:
+        """The keyframe path and the map's landmarks (as ``RUN/map`` holds them, coloured from the recorded log's
+        images when it can be read, as ``fgslam export --format rosbag2`` does) to the sinks that take them,
+        stamped with the run's last time."""
+        targets = [s for s in self.sinks if isinstance(s, MapSink)]
+        ends = [int(t.t_ns[-1]) for t in (traj, keyframes) if len(t)]
+        if not targets or not ends:
+            return
+        t_end = max(ends)
+        points: np.ndarray | None = None
+        colours: np.ndarray | None = None
+        if with_map:  # RUN/map was written by this run
+            from fgslam.io.export import landmark_colours, load_run_map
+
+            m = load_run_map(self.out)
+            if len(m.landmark_ids):
+                points = m.landmark_xyz_m
+                try:
+                    rgb, source = landmark_colours(m)
+                    colours = rgb if source == "image" else None
+                except (FgslamError, OSError, ValueError) as exc:  # colours are a nicety, the cloud is not
+                    log.warning("map colours for the pose sinks: %s", exc)
+        for sink in targets:
+            if len(keyframes):
+                sink.write_path(t_end, keyframes)
+            if points is not None:
+                sink.write_cloud(t_end, points, colours)
+
     # -- figures -----------------------------------------------------------------------------------------
     def _output_rate_hz(self) -> float | None:
         if self.outputs < 2 or self._first_output_wall is None or self._last_output_wall is None:
@@ -542,7 +595,8 @@ class Pipeline:
             except FgslamError as exc:
                 metrics["ate_error"] = str(exc)
         self.run_folder.write(traj, extra, map_data, metrics, self.config, camera=self.camera)
+        self._map_to_sinks(traj, extra.get("keyframes_ba", keyframes), with_map=map_data is not None)
         return metrics
 
 
-__all__ = ["DriverPoseSink", "Pipeline", "PoseSink"]
+__all__ = ["DriverPoseSink", "MapSink", "Pipeline", "PoseSink"]
