@@ -6,7 +6,8 @@
   latency histogram;
 - :mod:`~fgslam.online.recorder`: the ``RUN/log`` writer thread (a full disk stops the recording, not the run);
 - :mod:`~fgslam.online.faults`: the fault watch (vehicle silent, video stalled);
-- :mod:`~fgslam.online.sinks`: the pose sinks (``write(pose)``, ``close()``; ``send_pose`` to the autopilot).
+- :mod:`~fgslam.online.sinks`: the pose sinks (``write(pose)``, ``close()``; ``send_pose`` to the autopilot; a
+  ROS 2 bag through :class:`QueuedSink`).
 
 The RUN folder's files are written by :class:`~fgslam.io.run_folder.RunFolder` (shared with ``fgslam replay``);
 the viewer protocol is :class:`~fgslam.viz.viewer.Viewer`.
@@ -16,7 +17,7 @@ from __future__ import annotations
 
 from fgslam.online.pipeline import Pipeline
 from fgslam.online.queues import FRAME_QUEUE_SIZE, SENSOR_QUEUE_SIZE, FrameQueue, LatencyHistogram
-from fgslam.online.sinks import DriverPoseSink, PoseSink
+from fgslam.online.sinks import DriverPoseSink, MapSink, PoseSink, QueuedSink
 
-__all__ = ["FRAME_QUEUE_SIZE", "SENSOR_QUEUE_SIZE", "DriverPoseSink", "FrameQueue", "LatencyHistogram", "Pipeline",
-           "PoseSink"]
+__all__ = ["FRAME_QUEUE_SIZE", "SENSOR_QUEUE_SIZE", "DriverPoseSink", "FrameQueue", "LatencyHistogram", "MapSink",
+           "Pipeline", "PoseSink", "QueuedSink"]
