@@ -66,6 +66,10 @@ class Isam2Config:
     sonar_min_range_m: float = 0.1
     # added to every sonar range: 0, the simulator has none; per vehicle (TU Delft: datasets/tud_ardrone2.yaml)
     sonar_offset_m: float = 0.0
+    # prior sigma of the sonar's bias variable O(i) (range + offset = z + bias): 0 = no variable, the offset fixed
+    sonar_bias_prior_sigma_m: float = 0.0
+    # random walk of the sonar bias between states (speed of sound: 0.18 %/K; a few K over a flight at 1 m)
+    sonar_bias_walk_m_per_sqrt_s: float = 5e-4
     # until tracking has landmarks, a vz of exactly 0 is the sonar heights' slope over this (0 = keep): take-off
     sonar_vz_window_s: float = 0.2
     # IMU take-off climb starts when vertical specific force tops its rest median by this (0 = off): 13x its noise

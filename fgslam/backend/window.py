@@ -23,7 +23,7 @@ from typing import Any
 import gtsam
 import numpy as np
 
-from fgslam.factors.keys import A, L, X
+from fgslam.factors.keys import A, L, O, X
 
 _CHR_SHIFT = 56
 _INDEX_MASK = (1 << _CHR_SHIFT) - 1
@@ -158,6 +158,8 @@ def insert_state(dst: gtsam.Values, src: gtsam.Values, index: int) -> None:
         dst.insert(X(index), src.atPose3(X(index)))
     if src.exists(A(index)):
         dst.insert(A(index), src.atPoint2(A(index)))
+    if src.exists(O(index)):
+        dst.insert(O(index), src.atDouble(O(index)))
 
 
 def boundary_priors(plan: WindowPlan, estimate: gtsam.Values, pose_model: Any, point_model: Any,
@@ -167,6 +169,9 @@ def boundary_priors(plan: WindowPlan, estimate: gtsam.Values, pose_model: Any, p
     state = [gtsam.PriorFactorPose3(X(plan.first), estimate.atPose3(X(plan.first)), pose_model)]
     if bias_model is not None and estimate.exists(A(plan.first)):
         state.append(gtsam.PriorFactorPoint2(A(plan.first), estimate.atPoint2(A(plan.first)), bias_model))
+    if estimate.exists(O(plan.first)):  # the sonar bias, held as the pose's position is
+        state.append(gtsam.PriorFactorDouble(O(plan.first), estimate.atDouble(O(plan.first)),
+                                             gtsam.noiseModel.Isotropic.Sigma(1, point_model.sigmas()[0])))
     points = {j: gtsam.PriorFactorPoint3(L(j), estimate.atPoint3(L(j)), point_model) for j in plan.boundary
               if estimate.exists(L(j))}
     return state, points
@@ -304,7 +309,7 @@ class WindowCatchUp:
         src = self.values
         keys = [L(j) for j in new_lms]
         for s in new_states:
-            keys.extend(k for k in (X(s), A(s)) if src.exists(k))
+            keys.extend(k for k in (X(s), A(s), O(s)) if src.exists(k))
         values = src.extract(keys)
         for j in new_lms:
             prior = self.point_priors.get(j)

@@ -28,3 +28,30 @@ def altitude_factor(key: int, z_m: float, sigma_m: float, kernel: str | None = "
         raise ValueError(f"altitude factor needs finite z and positive sigma, got z={z_m}, sigma={sigma_m}")
     model = gtsam.noiseModel.Diagonal.Precisions(np.array([0.0, 0.0, 1.0 / sigma_m**2]))
     return gtsam.PoseTranslationPrior3D(key, np.array([0.0, 0.0, z_m]), robust(model, kernel, k))
+
+
+# GTSAM's BarometricFactor is the native "z + bias = h" factor; it takes h as a pressure (kPa) whose standard-
+# atmosphere height is h. A sonar height with a bias variable goes in as that pressure (no Python CustomFactor).
+_HEIGHT_OF = gtsam.BarometricFactor(0, 1, 101.29, gtsam.noiseModel.Isotropic.Sigma(1, 1.0)).heightOut
+
+
+def pressure_of_height_kpa(h_m: float) -> float:
+    """The pressure whose height in GTSAM's standard atmosphere (``BarometricFactor.heightOut``) is ``h_m``
+    (Newton on heightOut from the barometric formula's value; within 1e-9 m)."""
+    p = 101.29 * (1.0 - h_m / 44330.0) ** 5.255
+    for _ in range(6):
+        dh = _HEIGHT_OF(p) - h_m
+        if abs(dh) < 1e-10:
+            break
+        slope = (_HEIGHT_OF(p + 1e-4) - _HEIGHT_OF(p - 1e-4)) / 2e-4
+        p -= dh / slope
+    return p
+
+
+def biased_altitude_factor(key: int, bias_key: int, z_m: float, sigma_m: float, kernel: str | None = "huber",
+                           k: float | None = 1.345) -> gtsam.NonlinearFactor:
+    """Factor on ``z(key) + bias(bias_key) = z_m`` (the sonar's height with its bias a variable, in m)."""
+    if not (math.isfinite(z_m) and math.isfinite(sigma_m)) or sigma_m <= 0:
+        raise ValueError(f"altitude factor needs finite z and positive sigma, got z={z_m}, sigma={sigma_m}")
+    model = robust(gtsam.noiseModel.Isotropic.Sigma(1, sigma_m), kernel, k)
+    return gtsam.BarometricFactor(key, bias_key, pressure_of_height_kpa(z_m), model)

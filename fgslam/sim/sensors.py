@@ -113,6 +113,8 @@ class SensorModelConfig:
     altitude_rate_hz: float = 25.0
     # sonar range noise std: about altd's error std against OptiTrack on the TU Delft flight (1.1 cm)
     sonar_noise_std_m: float = 0.01
+    # constant error of every sonar range (m): a mounting offset or the speed of sound; 0 by default
+    sonar_bias_m: float = 0.0
     # share of sonar readings that are outliers (echoes; initial value)
     sonar_outlier_probability: float = 0.01
     # shortest sonar range; below it the sonar reads nothing (initial value)
@@ -160,7 +162,7 @@ class SensorModelConfig:
             value = getattr(self, name)
             if not (value > 0.0 and math.isfinite(value)):
                 raise ValueError(f"{name} must be positive and finite, got {value}")
-        signed = {"gravity_mps2", "navdata_altitude_offset_m", "navdata_battery_start_pct"}
+        signed = {"gravity_mps2", "navdata_altitude_offset_m", "navdata_battery_start_pct", "sonar_bias_m"}
         for name, value in vars(self).items():
             if isinstance(value, float) and name not in signed and not value >= 0.0:
                 raise ValueError(f"{name} must be a non-negative number, got {value}")
@@ -359,7 +361,7 @@ def simulate_sensors(traj: SimTrajectory, surface_height: SurfaceHeightFn, confi
     alt_t, alt_t_ns = sample_times(traj.duration_s, config.altitude_rate_hz)
     m = len(alt_t)
     true_range = sonar_range(traj, surface_height, alt_t)
-    meas = true_range + sonar_rng.standard_normal(m) * config.sonar_noise_std_m
+    meas = true_range + config.sonar_bias_m + sonar_rng.standard_normal(m) * config.sonar_noise_std_m
     outlier = sonar_rng.random(m) < config.sonar_outlier_probability
     short = sonar_rng.random(m) < 0.5
     u = sonar_rng.random(m)

@@ -5,6 +5,10 @@ the last accepted height moved by the navdata's own climb since (a box top or a 
 ``sonar_reaccept_s`` of rejections the reference resets (a real change of floor level). While navdata reports
 no vz, the IMU's take-off climb (:mod:`fgslam.backend.climb`) stands in until the sonar reads, and then the
 sonar's climb rate until tracking starts.
+
+With ``sonar_bias_prior_sigma_m`` > 0 the sonar's bias is estimated in the graph instead of fixed: each state
+has a variable ``O(i)`` (range + ``sonar_offset_m`` = z + bias), a random walk from the previous state's, and
+its sonar factor is ``z + O(i) = h`` (GTSAM's native ``BarometricFactor``, :func:`biased_altitude_factor`).
 """
 
 from __future__ import annotations
@@ -20,8 +24,8 @@ import numpy as np
 from fgslam.backend.climb import TakeOffClimb
 from fgslam.backend.plugins.base import PluginBase
 from fgslam.backend.smoother.state import State
-from fgslam.factors.altitude import altitude_factor, sonar_height_m
-from fgslam.factors.keys import X
+from fgslam.factors.altitude import altitude_factor, biased_altitude_factor, sonar_height_m
+from fgslam.factors.keys import O, X
 from fgslam.types import Measurement, Sensor
 
 log = logging.getLogger(__name__)
@@ -44,7 +48,8 @@ class Sonar(PluginBase):
     sensors = frozenset({Sensor.ALTITUDE})
     config_keys = ("sonar_sigma_m", "sonar_kernel", "sonar_k", "sonar_max_dt_s", "sonar_gate_m", "sonar_reaccept_s",
                    "sonar_max_climb_mps", "sonar_min_range_m", "sonar_offset_m", "sonar_vz_window_s",
-                   "takeoff_imu_threshold_mps2", "takeoff_imu_max_s")
+                   "takeoff_imu_threshold_mps2", "takeoff_imu_max_s", "sonar_bias_prior_sigma_m",
+                   "sonar_bias_walk_m_per_sqrt_s")
 
     def bind(self, core: Any) -> None:
         super().bind(core)
@@ -85,7 +90,29 @@ class Sonar(PluginBase):
                 self.attach(st)
 
     def on_state(self, st: State, prev: State | None, values: gtsam.Values, frame: Any | None) -> None:
+        if self.config.sonar_bias_prior_sigma_m > 0:
+            self._bias_variable(st, prev, values)
         self.attach(st)
+
+    def _bias_variable(self, st: State, prev: State | None, values: gtsam.Values) -> None:
+        """The state's sonar bias ``O(i)``: a random walk from the previous state's, else a prior at 0."""
+        cfg, core = self.config, self.core
+        if prev is not None and core.estimate.exists(O(prev.index)):
+            values.insert(O(st.index), core.estimate.atDouble(O(prev.index)))
+            sigma = cfg.sonar_bias_walk_m_per_sqrt_s * math.sqrt(max((st.t_ns - prev.t_ns) / 1e9, 1e-3))
+            core.add(gtsam.BetweenFactorDouble(O(prev.index), O(st.index), 0.0,
+                                               gtsam.noiseModel.Isotropic.Sigma(1, sigma)), (prev.index, st.index))
+        else:
+            values.insert(O(st.index), 0.0)
+            core.add(gtsam.PriorFactorDouble(O(st.index), 0.0, gtsam.noiseModel.Isotropic.Sigma(
+                1, cfg.sonar_bias_prior_sigma_m)), (st.index,))
+
+    def bias_m(self) -> float | None:
+        """The newest state's sonar bias estimate (None without ``sonar_bias_prior_sigma_m``)."""
+        states, est = self.core.states, self.core.estimate
+        if not states or not est.exists(O(states[-1].index)):
+            return None
+        return float(est.atDouble(O(states[-1].index)))
 
     def attach(self, st: State) -> None:
         """Sonar factor from the plausible sonar height nearest the state's time (if close enough)."""
@@ -94,7 +121,16 @@ class Sonar(PluginBase):
             return
         cfg = self.config
         st.has_altitude = True
-        self.core.add(altitude_factor(X(st.index), h, cfg.sonar_sigma_m, cfg.sonar_kernel, cfg.sonar_k), (st.index,))
+        if cfg.sonar_bias_prior_sigma_m > 0:
+            self.core.add(biased_altitude_factor(X(st.index), O(st.index), h, cfg.sonar_sigma_m, cfg.sonar_kernel,
+                                                 cfg.sonar_k), (st.index,))
+        else:
+            self.core.add(altitude_factor(X(st.index), h, cfg.sonar_sigma_m, cfg.sonar_kernel, cfg.sonar_k),
+                          (st.index,))
+
+    def stats(self) -> dict[str, Any]:
+        b = self.bias_m()
+        return {} if b is None else {"sonar_bias_m": round(b, 5)}
 
     def _plausible(self, t_ns: int, h_m: float) -> bool:
         """Is this sonar height the floor's? (see the module docstring)"""

@@ -58,7 +58,7 @@ def insert_copy(dst: gtsam.Values, src: gtsam.Values, key: int) -> None:
     if chr_ == ord("b"):
         dst.insert(key, src.atConstantBias(key))
         return
-    if chr_ == ord("p"):
+    if chr_ in (ord("p"), ord("o")):
         dst.insert(key, src.atDouble(key))
         return
     try:
