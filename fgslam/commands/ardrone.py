@@ -15,49 +15,7 @@ from fgslam.cli import known_errors
 from fgslam.commands import driver_options as dopt
 from fgslam.commands.choices import PaveHeader
 from fgslam.commands.common import QUIET_HELP, echo_json
-
-
-def parse_driver_options(args: list[str]) -> dict[str, Any]:
-    """``--key value``, ``--key=value``, ``--flag`` and ``--no-flag`` to driver kwargs (dashes -> underscores).
-
-    Values read as int, then float, then ``true``/``false``, else stay strings (``udpin:0.0.0.0:14550``).
-    """
-    from fgslam.errors import FgslamError
-
-    out: dict[str, Any] = {}
-    i = 0
-    while i < len(args):
-        tok = args[i]
-        if not tok.startswith("--") or len(tok) < 3:
-            raise FgslamError(f"unexpected argument {tok!r} (driver options are --name value)")
-        key, eq, val = tok[2:].partition("=")
-        value: Any
-        if eq:
-            value = val
-        elif i + 1 < len(args) and not args[i + 1].startswith("--"):
-            value = args[i + 1]
-            i += 1
-        elif key.startswith("no-"):
-            key, value = key[3:], False
-        else:
-            value = True
-        if isinstance(value, str):
-            value = _coerce(value)
-        out[key.replace("-", "_")] = value
-        i += 1
-    return out
-
-
-def _coerce(text: str) -> Any:
-    for conv in (int, float):
-        try:
-            return conv(text)
-        except ValueError:
-            pass
-    low = text.lower()
-    if low in ("true", "false"):
-        return low == "true"
-    return text
+from fgslam.commands.driver_options import parse_driver_options  # noqa: F401  (the undeclared options)
 
 
 def record_driver(driver_name: str, options: dict[str, Any], out: Path, duration_s: float | None = None,

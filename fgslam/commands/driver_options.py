@@ -4,7 +4,7 @@ per driver.
 The defaults shown are the drivers' own (tests/test_cli.py checks them against ArdroneConfig and MavlinkDriver);
 only the options given on the command line reach the driver (:func:`driver_kwargs`), so a driver's own default
 applies otherwise and an option of another driver is an error. Options not declared here (``--reorder-s``,
-``--queue-size`` ...) still go to the driver as keywords (:func:`fgslam.commands.ardrone.parse_driver_options`).
+``--queue-size`` ...) still go to the driver as keywords (:func:`parse_driver_options`).
 """
 
 from __future__ import annotations
@@ -97,7 +97,6 @@ def driver_kwargs(ctx: typer.Context, driver: str, extra: list[str]) -> dict[str
     """The keywords to open ``driver`` with: the declared driver options given on the command line (read from
     ``ctx.params``), then the undeclared ``extra`` ones. Raises FgslamError for an option of another driver, or a
     recording driver without --path."""
-    from fgslam.commands.ardrone import parse_driver_options
     from fgslam.errors import FgslamError
 
     out: dict[str, Any] = {}
@@ -125,3 +124,46 @@ def driver_kwargs(ctx: typer.Context, driver: str, extra: list[str]) -> dict[str
 
 __all__ = ["ARDRONE_DEFAULTS", "ARDRONE_PANEL", "MAVLINK_DEFAULTS", "MAVLINK_PANEL", "RECORDING_DRIVERS",
            "RECORDING_PANEL", "driver_kwargs"]
+
+
+def parse_driver_options(args: list[str]) -> dict[str, Any]:
+    """``--key value``, ``--key=value``, ``--flag`` and ``--no-flag`` to driver kwargs (dashes -> underscores).
+
+    Values read as int, then float, then ``true``/``false``, else stay strings (``udpin:0.0.0.0:14550``).
+    """
+    from fgslam.errors import FgslamError
+
+    out: dict[str, Any] = {}
+    i = 0
+    while i < len(args):
+        tok = args[i]
+        if not tok.startswith("--") or len(tok) < 3:
+            raise FgslamError(f"unexpected argument {tok!r} (driver options are --name value)")
+        key, eq, val = tok[2:].partition("=")
+        value: Any
+        if eq:
+            value = val
+        elif i + 1 < len(args) and not args[i + 1].startswith("--"):
+            value = args[i + 1]
+            i += 1
+        elif key.startswith("no-"):
+            key, value = key[3:], False
+        else:
+            value = True
+        if isinstance(value, str):
+            value = _coerce(value)
+        out[key.replace("-", "_")] = value
+        i += 1
+    return out
+
+
+def _coerce(text: str) -> Any:
+    for conv in (int, float):
+        try:
+            return conv(text)
+        except ValueError:
+            pass
+    low = text.lower()
+    if low in ("true", "false"):
+        return low == "true"
+    return text
