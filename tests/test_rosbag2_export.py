@@ -151,6 +151,35 @@ def test_mcap_storage_reads_back(run_and_log: tuple[Path, Path], tmp_path: Path)
                                    for _, m in odo], traj.positions_m)
 
 
+def test_mcap_bag_reads_with_the_mcap_reader(run_and_log: tuple[Path, Path], tmp_path: Path) -> None:
+    """The MCAP file read by the ``mcap`` package's own reader (not rosbags): the topics with their ROS 2 schemas,
+    one odometry message per fused pose with the log time of its stamp, and the CDR payload decoding to it."""
+    reader_mod = pytest.importorskip("mcap.reader")
+    from fgslam.io.rosbag import make_typestore
+
+    out = tmp_path / "mcap-bag"
+    export_map(run_and_log[0], "rosbag2", out, storage="mcap")
+    traj = read_tum(run_and_log[0] / "trajectory.tum")
+    counts: dict[str, int] = {}
+    schemas: dict[str, str] = {}
+    odo_t, odo_xyz = [], []
+    store = make_typestore()
+    with (out / "mcap-bag.mcap").open("rb") as f:
+        for schema, channel, message in reader_mod.make_reader(f).iter_messages():
+            counts[channel.topic] = counts.get(channel.topic, 0) + 1
+            schemas[channel.topic] = schema.name
+            if channel.topic == "/fgslam/odometry":
+                msg = store.deserialize_cdr(message.data, schema.name)
+                odo_t.append(message.log_time)
+                odo_xyz.append([msg.pose.pose.position.x, msg.pose.pose.position.y, msg.pose.pose.position.z])
+    assert set(counts) == TOPICS - {"/camera/image_raw", "/camera/camera_info"}
+    assert schemas["/fgslam/odometry"] == "nav_msgs/msg/Odometry" and schemas["/tf"] == "tf2_msgs/msg/TFMessage"
+    assert schemas["/fgslam/map"] == "sensor_msgs/msg/PointCloud2" and schemas["/fgslam/path"] == "nav_msgs/msg/Path"
+    assert counts["/fgslam/odometry"] == len(traj)
+    np.testing.assert_array_equal(odo_t, traj.t_ns)
+    np.testing.assert_array_equal(odo_xyz, traj.positions_m)
+
+
 def test_export_convert_round_trip(run_and_log: tuple[Path, Path], bag: Path, tmp_path: Path) -> None:
     """convert reads fgslam's odometry as the log's reference.tum: the run's trajectory to 1 ns / 1e-9 m; the
     images, camera (with distortion) and T_body_cam come back too."""
