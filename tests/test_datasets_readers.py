@@ -315,3 +315,12 @@ def test_simulate_augment_keeps_real_streams(tmp_path: Path) -> None:
     np.testing.assert_allclose(kept.positions_m, [[0, 0, 1], [0.25, 0, 1]])
     res = CliRunner().invoke(app, ["simulate", "--augment", str(tmp_path / "nope"), "--out", str(tmp_path / "x")])
     assert res.exit_code == 1
+
+
+def test_ulog_without_pyulog_says_which_extra(datasets_dir: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    """pyulog is an optional dependency (``fgslam[ulog]``): without it, reading a .ulg is a one-line typed error."""
+    import sys
+
+    monkeypatch.setitem(sys.modules, "pyulog", None)  # (import pyulog then raises ImportError)
+    with pytest.raises(DatasetError, match=r"pip install 'fgslam\[ulog\]'"):
+        open_driver("ulog", datasets_dir / "px4_ulog_samples/sample.ulg")

@@ -71,7 +71,10 @@ class UlogReader(RecordingReader):
 
     def __init__(self, path: str | Path, strict: bool = True) -> None:
         super().__init__(path, strict)
-        from pyulog import ULog
+        try:
+            from pyulog import ULog
+        except ImportError as exc:  # an optional dependency (the [ulog] extra)
+            raise DatasetError(self.path, "reading PX4 ULog needs pyulog: pip install 'fgslam[ulog]'") from exc
 
         if not self.path.is_file():
             raise DatasetError(self.path, "missing file")
