@@ -59,17 +59,12 @@ class NavdataOdometry(PluginBase):
 
     def accept(self, m: Measurement) -> NavSample | None:  # type: ignore[override]
         """The checked sample (appended to the buffer), or None if it was skipped."""
+        vals = self._checked(m)
+        if vals is None:
+            return None
         if self.buffer_only:
-            return self._buffer(m)
+            return self._buffer(m, vals)
         d = m.data
-        vals = (d.vx_mps, d.vy_mps, d.vz_mps, d.roll_rad, d.pitch_rad, d.yaw_rad, d.altitude_m)
-        if not all(math.isfinite(v) for v in vals):
-            self.core.skip("navdata", f"non-finite value at t_ns={m.t_ns}")
-            return None
-        if self.last_t_ns is not None and m.t_ns <= self.last_t_ns:
-            kind = "duplicate" if m.t_ns == self.last_t_ns else "out-of-order"
-            self.core.skip("navdata", f"{kind} timestamp {m.t_ns}")
-            return None
         if self.last_t_ns is not None and m.t_ns - self.last_t_ns > self.config.navdata.max_gap_s * 1e9:
             log.warning("navdata gap of %.3f s before t_ns=%d: velocity held for %.2f s only",
                         (m.t_ns - self.last_t_ns) / 1e9, m.t_ns, self.config.navdata.max_gap_s)
@@ -90,18 +85,23 @@ class NavdataOdometry(PluginBase):
         self.samples.append(s)
         return s
 
-    def _buffer(self, m: Measurement) -> NavSample | None:
-        """A sample kept as it comes (beside another motion model), the buffer trimmed to ``navdata_buffer_s``."""
+    def _checked(self, m: Measurement) -> tuple[float, ...] | None:
+        """The sample's values if they are finite and its time is after the last one's (else skipped: None)."""
         d = m.data
         vals = (d.vx_mps, d.vy_mps, d.vz_mps, d.roll_rad, d.pitch_rad, d.yaw_rad, d.altitude_m)
         if not all(math.isfinite(v) for v in vals):
             self.core.skip("navdata", f"non-finite value at t_ns={m.t_ns}")
             return None
         if self.last_t_ns is not None and m.t_ns <= self.last_t_ns:
-            self.core.skip("navdata", f"non-increasing timestamp {m.t_ns}")
+            kind = "duplicate" if m.t_ns == self.last_t_ns else "out-of-order"
+            self.core.skip("navdata", f"{kind} timestamp {m.t_ns}")
             return None
+        return vals
+
+    def _buffer(self, m: Measurement, vals: tuple[float, ...]) -> NavSample:
+        """A sample kept as it comes (beside another motion model), the buffer trimmed to ``navdata_buffer_s``."""
         self.last_t_ns = int(m.t_ns)
-        s = NavSample(int(m.t_ns), np.array(vals[:3]), np.array(vals[3:6]), float(d.altitude_m))
+        s = NavSample(int(m.t_ns), np.array(vals[:3]), np.array(vals[3:6]), float(vals[6]))
         nav, states = self.samples, self.core.states
         nav.append(s)
         while len(nav) > 2 and (m.t_ns - nav[0].t_ns) > self.config.navdata_buffer_s * 1e9 and \
