@@ -295,7 +295,7 @@ class Estimator:
     def status(self) -> EstimatorStatus:
         """Keyframes, landmarks, tracking state and relocalisation progress, for a status line."""
         fr = self._newest_frame
-        return EstimatorStatus(self.fusion.n_states, len(self.fusion.landmarks_in_graph),
+        return EstimatorStatus(self.fusion.n_states, self.fusion.n_landmarks,
                                fr.state.value if fr is not None else "no frames", self._relocalising,
                                self.relocalise_attempts)
 

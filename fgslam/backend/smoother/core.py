@@ -290,6 +290,11 @@ class Smoother:
         return frozenset(self.vision.in_graph)
 
     @property
+    def n_landmarks(self) -> int:
+        """How many landmarks are variables of the graph (no copy: the status of every step reads it)."""
+        return len(self.vision.in_graph)
+
+    @property
     def n_states(self) -> int:
         return len(self.states)
 
