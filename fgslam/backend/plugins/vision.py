@@ -85,8 +85,7 @@ class ExplicitLandmarks:
             v.init_positions.pop(j, None)  # its value is in the graph now
 
     def landmarks(self) -> dict[int, np.ndarray]:
-        est = self.vision.core.estimate
-        return {j: est.atPoint3(L(j)) for j in self.vision.in_graph if est.exists(L(j))}
+        return self.vision.landmark_estimates()
 
     def update_params(self) -> gtsam.ISAM2UpdateParams | None:
         return None

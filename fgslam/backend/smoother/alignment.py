@@ -15,6 +15,7 @@ import math
 from collections import deque
 from typing import Any
 
+import gtsam
 import numpy as np
 
 from fgslam.backend.climb import G_MPS2
@@ -141,7 +142,7 @@ class Alignment(PluginBase):
                      (st0.index,))
             core.attitude.attach_now(st0)
             try:
-                core.update(core.new_values())
+                core.update(gtsam.Values())
             except core.Unsolvable as exc:
                 core.skip("alignment", f"the first state's aligned height was not fused: {exc}")
         log.info("aligned in the air over %.2f s: first height %.3f m from %d navdata altitudes",

@@ -156,10 +156,6 @@ class Smoother:
         if self.window is not None:
             self._pending_parts.append((states, landmarks))
 
-    @staticmethod
-    def new_values() -> gtsam.Values:
-        return gtsam.Values()
-
     def update(self, values: gtsam.Values, new_state: bool = False) -> None:
         """One iSAM2 update with the pending factors and ``values``; raises ``Unsolvable`` (the smoother is then
         back on the graph before it) if even the recovery cannot solve it."""
