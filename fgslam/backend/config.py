@@ -174,8 +174,16 @@ class Isam2Config:
     window_boundary_marginals: bool = False
     # the navdata velocity bias is estimated from the smoothed states of this last stretch (initial value)
     bias_window_s: float = 3.0
-    # estimate that bias and subtract it from prediction and later odometry (in the graph: a Python CustomFactor)
-    estimate_velocity_bias: bool = True
+    # estimate that bias outside the graph and subtract it from later odometry (counts vision twice: superseded)
+    estimate_velocity_bias: bool = False
+    # navdata velocity calibration N(i) (scale x, y; bias x, y) a graph variable of every state (a CustomFactor)
+    navdata_calibration: bool = True
+    # prior sigma of the scale: wide, the AR.Drone scales its optical flow by its own altitude (unknown error)
+    navdata_scale_prior_sigma: float = 0.3
+    # random walk of the scale: nearly constant, it is the flow camera's focal length and the altitude's scale
+    navdata_scale_walk_per_sqrt_s: float = 1e-3
+    # random walk of the bias (prior: navdata.vel_bias_x/y_mps): the thesis's 6 cm/s drift over about a minute
+    navdata_bias_walk_mps_per_sqrt_s: float = 0.008
     # the AHRS roll/pitch bias as a variable of every state: the tilt prior is tight, the AHRS bias is not zero
     estimate_ahrs_bias: bool = True
     # prior on the first AHRS bias: about twice the simulated AHRS bias std (0.3 deg)

@@ -23,7 +23,7 @@ from typing import Any
 import gtsam
 import numpy as np
 
-from fgslam.factors.keys import A, L, O, X
+from fgslam.factors.keys import A, L, N, O, X
 
 _CHR_SHIFT = 56
 _INDEX_MASK = (1 << _CHR_SHIFT) - 1
@@ -39,7 +39,7 @@ class FactorIndex:
     """The state indices and landmark ids of every factor of one graph, as plain ints, kept in step with the
     graph as factors are appended; a different graph object starts it afresh.
 
-    Keys other than landmarks (``X``, ``V``, ``B``, ``A``) count as the state of their index. The entries come
+    Keys other than landmarks (``X``, ``V``, ``B``, ``A``, ``O``, ``N``) count as the state of their index. The entries come
     from whoever made the factors (:meth:`extend`: ~0.3 us a factor) or, where nobody recorded them, are read
     back from the graph (:meth:`sync`: ~2 us a factor through pybind).
     """
@@ -77,7 +77,8 @@ class FactorIndex:
             for k in (f.keys() if f is not None else ()):
                 c, idx = key_parts(int(k))
                 (lms if c == _LANDMARK_CHR else states).append(idx)
-            self.append(states, lms)
+            # (a state's several variables in one factor, e.g. X(i), X(j), N(i), count as its index once)
+            self.append(list(dict.fromkeys(states)), lms)
 
     def append(self, states: Sequence[int], landmarks: Sequence[int]) -> None:
         """The entry of the graph's next factor: its state indices and landmark ids."""
@@ -160,18 +161,28 @@ def insert_state(dst: gtsam.Values, src: gtsam.Values, index: int) -> None:
         dst.insert(A(index), src.atPoint2(A(index)))
     if src.exists(O(index)):
         dst.insert(O(index), src.atDouble(O(index)))
+    if src.exists(N(index)):
+        dst.insert(N(index), src.atVector(N(index)))
 
 
 def boundary_priors(plan: WindowPlan, estimate: gtsam.Values, pose_model: Any, point_model: Any,
-                    bias_model: Any = None) -> tuple[list[gtsam.NonlinearFactor], dict[int, gtsam.NonlinearFactor]]:
+                    bias_model: Any = None, calibration_sigmas: dict[str, Any] | None = None
+                    ) -> tuple[list[gtsam.NonlinearFactor], dict[int, gtsam.NonlinearFactor]]:
     """The priors on the oldest kept state (its pose, and its AHRS bias if it has one and ``bias_model`` is
-    given) and one per boundary landmark, at their current estimate."""
+    given; its sonar bias and navdata calibration with ``calibration_sigmas`` "sonar" / "navdata", else as the
+    pose's position) and one per boundary landmark, at their current estimate."""
+    sig = calibration_sigmas or {}
     state = [gtsam.PriorFactorPose3(X(plan.first), estimate.atPose3(X(plan.first)), pose_model)]
     if bias_model is not None and estimate.exists(A(plan.first)):
         state.append(gtsam.PriorFactorPoint2(A(plan.first), estimate.atPoint2(A(plan.first)), bias_model))
-    if estimate.exists(O(plan.first)):  # the sonar bias, held as the pose's position is
+    if estimate.exists(O(plan.first)):
         state.append(gtsam.PriorFactorDouble(O(plan.first), estimate.atDouble(O(plan.first)),
-                                             gtsam.noiseModel.Isotropic.Sigma(1, point_model.sigmas()[0])))
+                                             gtsam.noiseModel.Isotropic.Sigma(1, sig.get("sonar",
+                                                                                         point_model.sigmas()[0]))))
+    if estimate.exists(N(plan.first)):
+        sn = sig.get("navdata", np.full(4, point_model.sigmas()[0]))
+        state.append(gtsam.PriorFactorVector(N(plan.first), estimate.atVector(N(plan.first)),
+                                             gtsam.noiseModel.Diagonal.Sigmas(np.asarray(sn, dtype=float))))
     points = {j: gtsam.PriorFactorPoint3(L(j), estimate.atPoint3(L(j)), point_model) for j in plan.boundary
               if estimate.exists(L(j))}
     return state, points
@@ -309,7 +320,7 @@ class WindowCatchUp:
         src = self.values
         keys = [L(j) for j in new_lms]
         for s in new_states:
-            keys.extend(k for k in (X(s), A(s), O(s)) if src.exists(k))
+            keys.extend(k for k in (X(s), A(s), O(s), N(s)) if src.exists(k))
         values = src.extract(keys)
         for j in new_lms:
             prior = self.point_priors.get(j)

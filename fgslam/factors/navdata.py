@@ -36,6 +36,12 @@ class NavdataIntegrator:
         self._p = np.zeros(3)
         self._p_raw = np.zeros(3)
         self._bias = np.zeros(3)
+        self._scale = np.ones(3)
+        # for the calibrated factor: columns sum_k R_ik[:, a] v_a dt (per body axis a), and sum_k R_ik dt
+        self._P_axes = np.zeros((3, 3))
+        self._R_dt = np.zeros((3, 3))
+        self._p_fixed = np.zeros(3)
+        self.horizontal_motion = False
         self._t0_ns: int | None = None
         self._t_last_ns: int | None = None
         self._v_last = np.zeros(3)
@@ -43,12 +49,19 @@ class NavdataIntegrator:
         self.samples = 0
 
     def reset(self, t_ns: int, roll_rad: float, pitch_rad: float, yaw_rad: float,
-              vel_bias_mps: np.ndarray | None = None) -> None:
+              vel_bias_mps: np.ndarray | None = None, vel_scale: np.ndarray | None = None) -> None:
         """Start a new interval at state time ``t_ns`` with the AHRS attitude there.
 
-        ``vel_bias_mps`` (body frame) is subtracted from every velocity of the interval (an estimated bias).
+        Every velocity ``v`` of the interval becomes ``scale * v - bias`` (body frame; ``vel_scale`` for body x, y,
+        ``vel_bias_mps`` for x, y, z: an estimated calibration).
         """
         self._bias = np.zeros(3) if vel_bias_mps is None else np.asarray(vel_bias_mps, dtype=float).reshape(3)
+        self._scale = np.ones(3)
+        if vel_scale is not None:
+            self._scale[:2] = np.asarray(vel_scale, dtype=float).reshape(2)
+        self._P_axes = np.zeros((3, 3))
+        self._R_dt = np.zeros((3, 3))
+        self.horizontal_motion = False
         self._p_raw = np.zeros(3)
         self._R_i = rot_from_euler(roll_rad, pitch_rad, yaw_rad)
         self._R_last = self._R_i
@@ -73,9 +86,10 @@ class NavdataIntegrator:
         return (self._t_last_ns - self._t0_ns) / 1e9
 
     def add(self, t_ns: int, vx_mps: float, vy_mps: float, vz_mps: float, roll_rad: float, pitch_rad: float,
-            yaw_rad: float, vz_known: bool = True) -> None:
+            yaw_rad: float, vz_known: bool = True, airborne: bool = True) -> None:
         """Add one navdata sample (zero-order hold of its velocity back to the previous sample). ``vz_known``
-        False: the sample reports no vertical velocity (``vz_mps`` is a placeholder), see :meth:`sigmas`."""
+        False: the sample reports no vertical velocity (``vz_mps`` is a placeholder), see :meth:`sigmas`.
+        ``airborne`` False: a landed drone's flow (no altitude to scale it), taken as is, without calibration."""
         if self._t_last_ns is None:
             raise RuntimeError("NavdataIntegrator.add before reset")
         t_ns = int(t_ns)
@@ -86,8 +100,15 @@ class NavdataIntegrator:
         R_k = rot_from_euler(roll_rad, pitch_rad, yaw_rad)
         R_ik = self._R_i.T @ R_k
         v = np.array([vx_mps, vy_mps, vz_mps])
-        self._p += R_ik @ (v - self._bias) * dt
         self._p_raw += R_ik @ v * dt
+        if airborne:
+            self._p += R_ik @ (self._scale * v - self._bias) * dt
+            self._P_axes += R_ik * (v * dt)
+            self._R_dt += R_ik * dt
+            self.horizontal_motion = True
+        else:
+            self._p += R_ik @ v * dt
+            self._p_fixed += R_ik @ v * dt
         if not vz_known:
             self._vz_unknown_s += dt
         self._R_last = R_k
@@ -108,12 +129,14 @@ class NavdataIntegrator:
         """Relative pose ``T_i_j`` of the interval so far."""
         return gtsam.Pose3(gtsam.Rot3(self._R_i.T @ self._R_last), self._p.copy())
 
-    def sigmas(self) -> np.ndarray:
+    def sigmas(self, calibrated: bool = False) -> np.ndarray:
         """Pose3 sigmas ``[rot, trans]`` of :meth:`delta`; the vertical one also grows by
-        ``vz_unreported_sigma_mps`` per second of samples without a vz."""
+        ``vz_unreported_sigma_mps`` per second of samples without a vz. ``calibrated``: the x/y velocity bias is a
+        graph variable (:func:`calibrated_odometry_factor`), so only white noise (and z's bias) remain."""
         n = self.noise
         T = max(self.duration_s, 1e-3)
-        bias = np.array([n.vel_bias_x_mps, n.vel_bias_y_mps, n.vel_bias_z_mps])
+        bias = np.array([0.0 if calibrated else n.vel_bias_x_mps, 0.0 if calibrated else n.vel_bias_y_mps,
+                         n.vel_bias_z_mps])
         trans = np.sqrt(n.vel_noise_density_m2ps * T + (bias * T) ** 2)
         if self._vz_unknown_s > 0.0:
             trans[2] = math.hypot(trans[2], n.vz_unreported_sigma_mps * self._vz_unknown_s)
@@ -125,6 +148,57 @@ class NavdataIntegrator:
         """The odometry factor between ``key_i`` (the anchor) and ``key_j`` (now)."""
         return navdata_odometry_factor(key_i, key_j, self.delta(), self.sigmas(), self.noise.robust_kernel,
                                        self.noise.robust_k)
+
+
+    def calibrated_factor(self, key_i: int, key_j: int, key_c: int) -> gtsam.NonlinearFactor:
+        """The odometry factor with the velocity calibration ``key_c`` (scale x, y; bias x, y) a variable."""
+        return calibrated_odometry_factor(key_i, key_j, key_c, self._R_i.T @ self._R_last, self._P_axes, self._R_dt,
+                                          self.sigmas(), self.noise.robust_kernel, self.noise.robust_k,
+                                          p_fixed=self._p_fixed)
+
+
+def calibration_translation(c: np.ndarray, P_axes: np.ndarray, R_dt: np.ndarray,
+                            p_fixed: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """Translation of an interval under calibration ``c`` = (scale x, scale y, bias x, bias y) of the body
+    velocities (``v_true = scale * v - bias``), plus ``p_fixed`` (samples without calibration), and its Jacobian
+    (3 x 4): it is linear in ``c``."""
+    J = np.column_stack([P_axes[:, 0], P_axes[:, 1], -R_dt[:, 0], -R_dt[:, 1]])
+    p = J @ c + P_axes[:, 2]
+    return (p if p_fixed is None else p + p_fixed), J
+
+
+def calibrated_odometry_factor(key_i: int, key_j: int, key_c: int, R_i_j: np.ndarray, P_axes: np.ndarray,
+                               R_dt: np.ndarray, sigmas: np.ndarray, kernel: str | None = None,
+                               k: float | None = None, p_fixed: np.ndarray | None = None) -> gtsam.NonlinearFactor:
+    """Between ``key_i`` and ``key_j`` as :func:`navdata_odometry_factor`, its translation a function of the
+    navdata calibration ``key_c`` (a 4-vector, :func:`calibration_translation`); error ``Local(delta(c), T_ij)``."""
+    s = np.asarray(sigmas, dtype=float)
+    if s.shape != (6,) or not all(math.isfinite(v) for v in s):
+        raise ValueError(f"odometry sigmas must be 6 finite values, got {s}")
+    R = gtsam.Rot3(np.asarray(R_i_j, dtype=float))
+    Rt = np.asarray(R_i_j, dtype=float).T
+    P_axes = np.array(P_axes, dtype=float)
+    R_dt = np.array(R_dt, dtype=float)
+    p_fixed = np.zeros(3) if p_fixed is None else np.array(p_fixed, dtype=float)
+
+    def error(this: gtsam.CustomFactor, values: gtsam.Values, H: list[np.ndarray] | None) -> np.ndarray:
+        keys = this.keys()
+        Xi, Xj = values.atPose3(keys[0]), values.atPose3(keys[1])
+        p, J = calibration_translation(values.atVector(keys[2]), P_axes, R_dt, p_fixed)
+        delta = gtsam.Pose3(R, p)
+        if H is None:
+            return delta.localCoordinates(Xi.between(Xj))
+        Hi, Hj = np.zeros((6, 6), order="F"), np.zeros((6, 6), order="F")
+        Hd, Ht = np.zeros((6, 6), order="F"), np.zeros((6, 6), order="F")
+        T_ij = Xi.between(Xj, Hi, Hj)
+        e = delta.localCoordinates(T_ij, Hd, Ht)
+        H[0] = Ht @ Hi
+        H[1] = Ht @ Hj
+        # a translation change dp of delta is the tangent step (0, R^T dp) at delta
+        H[2] = Hd[:, 3:] @ (Rt @ J)
+        return e
+
+    return gtsam.CustomFactor(robust(diagonal(s), kernel, k), [key_i, key_j, key_c], error)
 
 
 def navdata_odometry_factor(key_i: int, key_j: int, T_i_j: gtsam.Pose3, sigmas: np.ndarray,

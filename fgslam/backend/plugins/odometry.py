@@ -3,9 +3,12 @@ the navdata buffer the other plug-ins read, and the velocity bias.
 
 Each sample is checked (finite, increasing time), its yaw re-references removed (``YawStepFilter``), and a vz of
 exactly 0 (none reported) replaced by the take-off climb from the IMU, else by the sonar's climb rate until
-tracking starts. Between two states the samples give a ``BetweenFactorPose3`` whose covariance grows with the
-interval. After each state the body-x/y velocity bias is re-estimated from the smoothed states of the last
-``bias_window_s`` (it corrects the prediction and the next odometry factors).
+tracking starts. Between two states the samples give an odometry factor whose covariance grows with the
+interval. With ``navdata_calibration`` (the default) each state has a variable ``N(i)`` = (scale x, scale y,
+bias x, bias y) of the body velocities (``v_true = scale * v - bias``), a random walk between states, and the
+odometry factor of (i, j] is a function of ``N(i)``; the newest estimate corrects the prediction. Without it, the
+factor is a ``BetweenFactorPose3`` and (``estimate_velocity_bias``) the bias is re-estimated outside the graph
+from the smoothed states of the last ``bias_window_s``.
 
 As the motion model (``Smoother(motion=...)``, the default) each sample is the heartbeat: the first one (after
 the alignment) makes the first state, each one may make a state without camera, and each publishes a pose.
@@ -26,7 +29,7 @@ import numpy as np
 from fgslam.backend.dead_reckoning import YawStepFilter
 from fgslam.backend.plugins.base import PluginBase
 from fgslam.backend.smoother.state import NavSample, State
-from fgslam.factors.keys import X
+from fgslam.factors.keys import N, X
 from fgslam.factors.navdata import NavdataIntegrator
 from fgslam.factors.noise import diagonal, pose_sigmas
 from fgslam.geometry import rot_from_euler
@@ -43,7 +46,9 @@ class NavdataOdometry(PluginBase):
     iterate = True  # updates may iterate (update_iterations_max)
     # the settings it owns (backend.*; a test checks that each belongs to exactly one part)
     config_keys = ("navdata", "navdata_buffer_s", "sensor_state_interval_s", "camera_timeout_s", "bias_window_s",
-                   "estimate_velocity_bias", "prior_position_sigma_m", "prior_height_sigma_m",
+                   "estimate_velocity_bias", "navdata_calibration", "navdata_scale_prior_sigma",
+                   "navdata_scale_walk_per_sqrt_s", "navdata_bias_walk_mps_per_sqrt_s",
+                   "prior_position_sigma_m", "prior_height_sigma_m",
                    "prior_rotation_sigma_rad", "prior_tilt_sigma_rad")
 
     def __init__(self, buffer_only: bool = False) -> None:
@@ -56,6 +61,7 @@ class NavdataOdometry(PluginBase):
         self.last_t_ns: int | None = None
         self.yaw_filter = YawStepFilter(self.config.navdata)
         self.vel_bias_mps = np.zeros(3)
+        self.vel_scale = np.ones(2)
 
     def accept(self, m: Measurement) -> NavSample | None:  # type: ignore[override]
         """The checked sample (appended to the buffer), or None if it was skipped."""
@@ -125,7 +131,7 @@ class NavdataOdometry(PluginBase):
             self._first_state(s)
         else:
             if out.pred.started and s.t_ns > out.pred.t_last_ns:
-                out.pred.add(s.t_ns, *s.v, *s.rpy, vz_known=s.vz_known)
+                out.pred.add(s.t_ns, *s.v, *s.rpy, vz_known=s.vz_known, airborne=self.airborne(s))
             core.vision.on_time(s.t_ns)
             core.attitude.on_navdata(s.t_ns)
             self.trim(s.t_ns, core.states[-1].t_ns)
@@ -154,6 +160,13 @@ class NavdataOdometry(PluginBase):
         values = gtsam.Values()
         values.insert(X(0), gtsam.Pose3(T0))
         core.add(prior, (0,))
+        if cfg.navdata_calibration:
+            c0 = np.array([1.0, 1.0, 0.0, 0.0])
+            values.insert(N(0), c0)
+            n = cfg.navdata
+            core.add(gtsam.PriorFactorVector(N(0), c0, diagonal(np.array([
+                cfg.navdata_scale_prior_sigma, cfg.navdata_scale_prior_sigma, n.vel_bias_x_mps, n.vel_bias_y_mps]))),
+                (0,))
         core.attach(st, None, values, None)
         core.update(values)
         self.reanchor()
@@ -167,11 +180,41 @@ class NavdataOdometry(PluginBase):
         T_init = core.vision.initial_pose(frame, core.estimate.atPose3(X(prev.index)).compose(odo.delta()),
                                           odo.sigmas())
         values.insert(X(st.index), T_init)
-        core.add(odo.factor(X(prev.index), X(st.index)), (prev.index, st.index))
+        cfg = self.config
+        if cfg.navdata_calibration and core.estimate.exists(N(prev.index)):
+            # (an interval of exactly zero vx, vy is a landed drone: it did not move, whatever the calibration)
+            core.add(odo.calibrated_factor(X(prev.index), X(st.index), N(prev.index)) if odo.horizontal_motion
+                     else odo.factor(X(prev.index), X(st.index)), (prev.index, st.index))
+            values.insert(N(st.index), core.estimate.atVector(N(prev.index)))
+            dt = max(odo.duration_s, 1e-3)
+            walk = np.array([cfg.navdata_scale_walk_per_sqrt_s] * 2 + [cfg.navdata_bias_walk_mps_per_sqrt_s] * 2)
+            core.add(gtsam.BetweenFactorVector(N(prev.index), N(st.index), np.zeros(4),
+                                               diagonal(walk * math.sqrt(dt))), (prev.index, st.index))
+        else:
+            core.add(odo.factor(X(prev.index), X(st.index)), (prev.index, st.index))
 
     def after_state(self, st: State) -> None:
-        if self.config.estimate_velocity_bias:
+        if self.config.navdata_calibration:
+            self.read_calibration()
+        elif self.config.estimate_velocity_bias:
             self.estimate_velocity_bias()
+
+    def read_calibration(self) -> None:
+        """The prediction's velocity scale and bias from the newest state's ``N`` (kept if it has none)."""
+        st = self.core.states[-1] if self.core.states else None
+        if st is None or not self.core.estimate.exists(N(st.index)):
+            return
+        c = np.asarray(self.core.estimate.atVector(N(st.index)), dtype=float)
+        if np.all(np.isfinite(c)):
+            self.vel_scale = c[:2].copy()
+            self.vel_bias_mps = np.array([c[2], c[3], 0.0])
+
+    def calibration(self) -> np.ndarray | None:
+        """The newest navdata calibration estimate (scale x, scale y, bias x m/s, bias y m/s), or None."""
+        st = self.core.states[-1] if self.core.states else None
+        if st is None or not self.core.estimate.exists(N(st.index)):
+            return None
+        return np.asarray(self.core.estimate.atVector(N(st.index)), dtype=float)
 
     def reanchor(self) -> None:
         """Restart the output from the latest optimized state and re-integrate navdata since."""
@@ -199,14 +242,19 @@ class NavdataOdometry(PluginBase):
         samples = list(self.samples)
         times = [s.t_ns for s in samples]
         i0 = max(bisect.bisect_right(times, t_from) - 1, 0)
-        integ.reset(t_from, *samples[i0].rpy, vel_bias_mps=self.vel_bias_mps)
+        integ.reset(t_from, *samples[i0].rpy, vel_bias_mps=self.vel_bias_mps, vel_scale=self.vel_scale)
         for s in samples[i0 + 1:]:
             if s.t_ns > t_to:
                 break
             if s.t_ns > t_from:
-                integ.add(s.t_ns, *s.v, *s.rpy, vz_known=s.vz_known)
+                integ.add(s.t_ns, *s.v, *s.rpy, vz_known=s.vz_known, airborne=self.airborne(s))
         integ.extend_to(t_to)
         return integ
+
+    def airborne(self, s: NavSample) -> bool:
+        """In the air, so the velocity calibration applies: the altitude reads (a landed AR.Drone's flow has no
+        altitude to scale it); always without calibration in the graph."""
+        return not self.config.navdata_calibration or s.altitude_m >= self.config.sonar_min_range_m
 
     def climb_m(self, t_from: int, t_to: int) -> float:
         """Vertical displacement (world z) integrated from navdata velocities over (t_from, t_to]."""
@@ -262,4 +310,9 @@ class NavdataOdometry(PluginBase):
             self.vel_bias_mps = np.array([bias[0], bias[1], 0.0])
 
     def stats(self) -> dict[str, Any]:
-        return {"yaw_steps": self.yaw_filter.steps}
+        out: dict[str, Any] = {"yaw_steps": self.yaw_filter.steps}
+        c = self.calibration()
+        if c is not None:
+            out["navdata_scale"] = [round(float(v), 4) for v in c[:2]]
+            out["navdata_bias_mps"] = [round(float(v), 4) for v in c[2:]]
+        return out

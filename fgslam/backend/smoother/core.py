@@ -18,6 +18,7 @@ camera measurement carries the front-end's ``FrameResult``.
 from __future__ import annotations
 
 import logging
+import math
 import time
 from typing import Any
 
@@ -221,6 +222,14 @@ class Smoother:
         return (pose_boundary_model(cfg.window_boundary_sigma_rad, cfg.window_boundary_sigma_m),
                 gtsam.noiseModel.Isotropic.Sigma(3, cfg.window_boundary_sigma_m),
                 gtsam.noiseModel.Isotropic.Sigma(2, cfg.window_boundary_sigma_rad))
+
+    def calibration_sigmas(self) -> dict[str, Any]:
+        """Boundary (and restart) prior sigmas of the slowly varying calibrations: what each may walk over one
+        window (10 s for the full smoother), not the position's sigma (a re-centred 1 cm prior let them wander)."""
+        cfg = self.config
+        span = math.sqrt(cfg.window_s if cfg.window_s > 0 else 10.0)
+        walk = np.array([cfg.navdata_scale_walk_per_sqrt_s] * 2 + [cfg.navdata_bias_walk_mps_per_sqrt_s] * 2)
+        return {"sonar": cfg.sonar_bias_walk_m_per_sqrt_s * span, "navdata": walk * span}
 
     def on_restart(self, index: int) -> None:
         """The smoother restarted at state ``index`` alone (recovery): the window starts there."""

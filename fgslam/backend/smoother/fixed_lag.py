@@ -100,7 +100,8 @@ class FixedLagWindow:
         try:
             if self.config.window_boundary_marginals:
                 pose_model = gtsam.noiseModel.Gaussian.Covariance(core.isam.marginalCovariance(X(plan.first)))
-            state_priors, point_priors = boundary_priors(plan, core.estimate, pose_model, point_model, bias_model)
+            state_priors, point_priors = boundary_priors(plan, core.estimate, pose_model, point_model, bias_model,
+                                                         core.calibration_sigmas())
             for prior in state_priors:
                 graph.add(prior)
             for j, prior in point_priors.items():
@@ -132,7 +133,8 @@ class FixedLagWindow:
         chunks = split_window(self.index, plan, core.states[-1].index, cfg.window_catchup_steps,
                               cfg.min_landmark_observations)
         pose_model, point_model, bias_model = core.boundary_models()
-        state_priors, point_priors = boundary_priors(plan, core.estimate, pose_model, point_model, bias_model)
+        state_priors, point_priors = boundary_priors(plan, core.estimate, pose_model, point_model, bias_model,
+                                                         core.calibration_sigmas())
         self.catch_up = WindowCatchUp(plan, chunks, core.all_factors, core.estimate, state_priors,
                                       point_priors, point_model, gtsam.ISAM2(core.params))
 

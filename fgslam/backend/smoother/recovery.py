@@ -162,7 +162,7 @@ def restart_at_newest_state(core: Any, new_state: bool) -> None:
     # the kept state alone, held where it was (its pose and AHRS bias), as at a window boundary
     pose_model, point_model, bias_model = core.boundary_models()
     state_priors, _ = boundary_priors(WindowPlan(keep.index, [], set(), set()), old, pose_model, point_model,
-                                      bias_model)
+                                      bias_model, core.calibration_sigmas())
     for prior in state_priors:
         graph.add(prior)
     values = gtsam.Values()
