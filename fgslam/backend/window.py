@@ -39,7 +39,8 @@ class FactorIndex:
     """The state indices and landmark ids of every factor of one graph, as plain ints, kept in step with the
     graph as factors are appended; a different graph object starts it afresh.
 
-    Keys other than landmarks (``X``, ``V``, ``B``, ``A``, ``O``, ``N``) count as the state of their index. The entries come
+    Keys other than landmarks (``X``, ``V``, ``B``, ``A``, ``O``, ``N``) count as the state of their
+    index. The entries come
     from whoever made the factors (:meth:`extend`: ~0.3 us a factor) or, where nobody recorded them, are read
     back from the graph (:meth:`sync`: ~2 us a factor through pybind).
     """

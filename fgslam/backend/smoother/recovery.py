@@ -52,7 +52,7 @@ def insert_copy(dst: gtsam.Values, src: gtsam.Values, key: int) -> None:
     if chr_ == ord("a"):
         dst.insert(key, src.atPoint2(key))
         return
-    if chr_ == ord("v"):
+    if chr_ in (ord("v"), ord("n")):  # IMU velocity, navdata calibration
         dst.insert(key, src.atVector(key))
         return
     if chr_ == ord("b"):
