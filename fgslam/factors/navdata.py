@@ -41,6 +41,7 @@ class NavdataIntegrator:
         self._P_axes = np.zeros((3, 3))
         self._R_dt = np.zeros((3, 3))
         self._p_fixed = np.zeros(3)
+        # some sample of the interval was airborne, so the calibration applies to it
         self.horizontal_motion = False
         self._t0_ns: int | None = None
         self._t_last_ns: int | None = None

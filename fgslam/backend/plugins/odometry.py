@@ -201,11 +201,8 @@ class NavdataOdometry(PluginBase):
 
     def read_calibration(self) -> None:
         """The prediction's velocity scale and bias from the newest state's ``N`` (kept if it has none)."""
-        st = self.core.states[-1] if self.core.states else None
-        if st is None or not self.core.estimate.exists(N(st.index)):
-            return
-        c = np.asarray(self.core.estimate.atVector(N(st.index)), dtype=float)
-        if np.all(np.isfinite(c)):
+        c = self.calibration()
+        if c is not None and np.all(np.isfinite(c)):
             self.vel_scale = c[:2].copy()
             self.vel_bias_mps = np.array([c[2], c[3], 0.0])
 
