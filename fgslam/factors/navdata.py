@@ -151,6 +151,11 @@ class NavdataIntegrator:
                                        self.noise.robust_k)
 
 
+    def calibrated_delta(self, c: np.ndarray) -> gtsam.Pose3:
+        """Relative pose ``T_i_j`` of the interval so far under calibration ``c`` (:func:`calibration_translation`)."""
+        p, _ = calibration_translation(np.asarray(c, dtype=float), self._P_axes, self._R_dt, self._p_fixed)
+        return gtsam.Pose3(gtsam.Rot3(self._R_i.T @ self._R_last), p)
+
     def calibrated_factor(self, key_i: int, key_j: int, key_c: int) -> gtsam.NonlinearFactor:
         """The odometry factor with the velocity calibration ``key_c`` (scale x, y; bias x, y) a variable."""
         return calibrated_odometry_factor(key_i, key_j, key_c, self._R_i.T @ self._R_last, self._P_axes, self._R_dt,

@@ -177,11 +177,13 @@ class NavdataOdometry(PluginBase):
         odo = self.integrate(prev.t_ns, st.t_ns)
         st.raw_translation_m = odo.raw_translation_m()
         st.interval_s = odo.duration_s
-        T_init = core.vision.initial_pose(frame, core.estimate.atPose3(X(prev.index)).compose(odo.delta()),
-                                          odo.sigmas())
-        values.insert(X(st.index), T_init)
         cfg = self.config
-        if cfg.navdata_calibration and core.estimate.exists(N(prev.index)):
+        calibrated = cfg.navdata_calibration and core.estimate.exists(N(prev.index))
+        # the prediction under the current navdata calibration (the raw delta is 13-20 % short on a real AR.Drone)
+        delta = odo.calibrated_delta(core.estimate.atVector(N(prev.index))) if calibrated else odo.delta()
+        T_init = core.vision.initial_pose(frame, core.estimate.atPose3(X(prev.index)).compose(delta), odo.sigmas())
+        values.insert(X(st.index), T_init)
+        if calibrated:
             # (an interval of exactly zero vx, vy is a landed drone: it did not move, whatever the calibration)
             core.add(odo.calibrated_factor(X(prev.index), X(st.index), N(prev.index)) if odo.horizontal_motion
                      else odo.factor(X(prev.index), X(st.index)), (prev.index, st.index))

@@ -233,7 +233,10 @@ class Vision(PluginBase):
         pose = getattr(frame, "pose", None)
         if refined is not None:
             return refined
-        if pose is not None and np.linalg.norm(pose.T_world_body[:3, 3] - T_init.translation()) < 0.5:
+        # the PnP pose (the front-end's own map) only within 3 sigma of the odometry's prediction: a map that drifted
+        # in height would start the state, and every landmark initialised from it, off the graph
+        gate_m = 3.0 * float(np.linalg.norm(np.asarray(sigmas, dtype=float)[3:]))
+        if pose is not None and np.linalg.norm(pose.T_world_body[:3, 3] - T_init.translation()) <= gate_m:
             return gtsam.Pose3(pose.T_world_body)
         return T_init
 
