@@ -48,6 +48,13 @@ class FrontendError(FgslamError):
     """Bad input to the visual front-end: an image of the wrong size or type, a bad calibration file."""
 
 
+class FrontendProcessError(FgslamError):
+    """The front-end's child process (``frontend.process``) could not be started, died, or stopped answering.
+
+    Not a :class:`FrontendError`: it is no bad frame to skip, the front-end is gone.
+    """
+
+
 class DriverError(FgslamError):
     """A vehicle driver cannot connect, lost its link, or was given bad options."""
 

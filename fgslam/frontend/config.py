@@ -96,6 +96,8 @@ class FrontendConfig:
     target_detect_features: int = 1500
     # floor height for landmarks placed without an altitude: the world origin is on the floor
     floor_z_m: float = 0.0
+    # track in a child process, one frame ahead of the smoother (its map one frame stale): uses a second core
+    process: bool = False
 
     def __post_init__(self) -> None:
         if self.features not in ("orb", "sift"):

@@ -1,0 +1,318 @@
+"""The visual front-end in a child process, so that tracking and the smoother run on two cores.
+
+``FrontendProcess(camera, T_body_cam, config, target_image)`` owns a :class:`~fgslam.frontend.frontend.Frontend` in
+a child process (the ``spawn`` start method: the parent has gtsam and OpenCV loaded, a forked copy of their thread
+pools is not safe) and exposes its methods. ``track`` is split in two: :meth:`FrontendProcess.submit` sends a frame
+and returns at once, :meth:`FrontendProcess.result` waits for its ``FrameResult``; the caller works in between.
+
+One pipe carries the requests, which the child serves strictly in order, one reply each. Requests whose reply
+nobody waits for (``set_landmark_positions``, ``drop_tracks``) are *posted*: their replies are read, and their errors
+raised, with the next reply that is waited for. The order of the requests alone decides what the child computes, so
+a run is the same on a loaded or an idle machine.
+
+Errors: an exception raised in the child comes back as the same type with the same message (the child's
+traceback as a note); a child that dies or cannot start raises :class:`~fgslam.errors.FrontendProcessError`. The
+child ignores SIGINT (the parent decides when to stop) and exits when its pipe closes; :meth:`close`, garbage
+collection and interpreter exit stop it (asked, then terminated, then killed) and reap it.
+"""
+
+from __future__ import annotations
+
+import collections
+import importlib
+import multiprocessing
+import multiprocessing.connection
+import pickle
+import signal
+import traceback
+import weakref
+from typing import Any
+
+import numpy as np
+
+from fgslam.errors import FrontendProcessError
+from fgslam.frontend.camera import CameraModel
+from fgslam.frontend.config import FrontendConfig
+from fgslam.frontend.frontend import FrameResult, PnpPose
+
+# how long close() waits for the child to exit when asked, then after SIGTERM (s)
+CLOSE_TIMEOUT_S = 2.0
+# how long a reply may take before the child is declared hung (s): a frame takes tens of ms
+REPLY_TIMEOUT_S = 120.0
+
+
+def _positions_to_arrays(positions_m: dict[int, np.ndarray]) -> tuple[np.ndarray, np.ndarray]:
+    """A landmark dict as two arrays (ids (N,), positions (N, 3)): one buffer each through the pipe, not N."""
+    ids = np.fromiter(positions_m.keys(), dtype=np.int64, count=len(positions_m))
+    pos = (np.stack([np.asarray(p, dtype=float) for p in positions_m.values()]) if positions_m
+           else np.zeros((0, 3)))
+    return ids, pos
+
+
+def _pack_error(exc: BaseException) -> tuple[Any, ...]:
+    """An exception for the pipe: pickled when it survives a round trip, else its type's name and message."""
+    tb = "".join(traceback.format_exception(exc))
+    try:
+        blob: bytes | None = pickle.dumps(exc)
+        pickle.loads(blob)  # e.g. an __init__ with extra arguments does not unpickle
+    except Exception:  # noqa: BLE001 - the fallback below carries type and message
+        blob = None
+    return type(exc).__module__, type(exc).__qualname__, str(exc), tb, blob
+
+
+def _unpack_error(packed: tuple[Any, ...]) -> BaseException:
+    """The child's exception in the parent: the same type and message, the child's traceback as a note."""
+    module, qualname, message, tb, blob = packed
+    exc: BaseException | None = None
+    if blob is not None:
+        try:
+            exc = pickle.loads(blob)
+        except Exception:  # noqa: BLE001 - rebuilt from the name below
+            exc = None
+    if exc is None:
+        try:
+            cls: Any = importlib.import_module(module)
+            for part in qualname.split("."):
+                cls = getattr(cls, part)
+            if not (isinstance(cls, type) and issubclass(cls, Exception)):
+                raise TypeError(qualname)
+            exc = cls.__new__(cls)
+            exc.args = (message,)
+        except Exception:  # noqa: BLE001 - an unknown type: named in a typed error
+            exc = FrontendProcessError(f"the front-end process raised {qualname}: {message}")
+    exc.add_note("raised in the front-end process:\n" + tb.rstrip())
+    return exc
+
+
+def _serve(conn: multiprocessing.connection.Connection, args: tuple[Any, ...]) -> None:
+    """The child: build the front-end, then serve requests in order until ``close`` or the pipe closes."""
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    from fgslam.frontend.frontend import Frontend
+
+    frontend: Any = None
+    while True:
+        try:
+            op, payload = conn.recv()
+        except (EOFError, OSError):
+            return  # the parent is gone
+        if op == "close":
+            return
+        try:
+            if op == "init":
+                frontend = Frontend(*args)
+                value: Any = None
+            elif op == "track":
+                value = frontend.track(*payload)
+            elif op == "set_landmark_positions":
+                ids, pos, keep_method = payload
+                value = frontend.set_landmark_positions(dict(zip(ids.tolist(), pos, strict=True)),
+                                                        keep_method=keep_method)
+            elif op == "get":
+                value = getattr(frontend, payload)
+            else:  # a method by name: seed_map, relocalise_in_map, drop_tracks, landmark_descriptors
+                value = getattr(frontend, op)(*payload)
+            reply: tuple[Any, ...] = ("ok", value)
+        except Exception as exc:  # noqa: BLE001 - every error goes back to the parent, typed
+            reply = ("err", _pack_error(exc))
+        try:
+            conn.send(reply)
+        except (EOFError, OSError):
+            return
+
+
+def _stop_child(proc: Any, conn: multiprocessing.connection.Connection) -> None:
+    """Ask the child to exit, then terminate, then kill it; reap it (no zombie) and close the pipe."""
+    if proc.is_alive():
+        try:
+            conn.send(("close", None))
+        except (OSError, ValueError):
+            pass
+        proc.join(CLOSE_TIMEOUT_S)
+    if proc.is_alive():
+        proc.terminate()
+        proc.join(CLOSE_TIMEOUT_S)
+    if proc.is_alive():
+        proc.kill()
+    proc.join()
+    conn.close()
+
+
+class FrontendProcess:
+    """A :class:`~fgslam.frontend.frontend.Frontend` in a child process (see the module docstring).
+
+    The constructor starts the child (its start-up, about a second of imports, overlaps the caller's work until
+    the first reply is needed). At most one frame is in flight: :meth:`submit`, then :meth:`result`.
+    """
+
+    def __init__(self, camera: CameraModel, T_body_cam: np.ndarray, config: FrontendConfig | None = None,
+                 target_image: np.ndarray | None = None) -> None:
+        self.config = config or FrontendConfig()
+        ctx = multiprocessing.get_context("spawn")
+        self._conn, child_conn = ctx.Pipe(duplex=True)
+        args = (camera, np.asarray(T_body_cam, dtype=float), self.config, target_image)
+        self._proc = ctx.Process(target=_serve, args=(child_conn, args), name="fgslam-frontend", daemon=True)
+        try:
+            self._proc.start()
+        except Exception as exc:
+            raise FrontendProcessError(f"the front-end process could not start: {type(exc).__name__}: {exc}") from exc
+        child_conn.close()
+        self._finalizer = weakref.finalize(self, _stop_child, self._proc, self._conn)
+        self._pending: collections.deque[str] = collections.deque()  # ops sent whose replies are unread
+        self._in_flight = False
+        self._closed = False
+        self._post("init")
+
+    # -- the protocol ------------------------------------------------------------------------------------
+    @property
+    def pid(self) -> int | None:
+        """The child's process id."""
+        return self._proc.pid
+
+    def _died(self) -> FrontendProcessError:
+        self._proc.join(0.5)
+        code = self._proc.exitcode
+        if code is None:
+            how = "stopped answering"
+        elif code < 0:
+            try:
+                how = f"was killed by {signal.Signals(-code).name}"
+            except ValueError:
+                how = f"was killed by signal {-code}"
+        else:
+            how = f"exited with code {code}"
+        pid = self._proc.pid
+        self.close()
+        return FrontendProcessError(f"the front-end process (pid {pid}) {how}")
+
+    def _send(self, op: str, payload: Any = None) -> None:
+        if self._closed:
+            raise FrontendProcessError("the front-end process is closed")
+        try:
+            self._conn.send((op, payload))
+        except (OSError, ValueError) as exc:
+            raise self._died() from exc
+        self._pending.append(op)
+
+    def _post(self, op: str, payload: Any = None) -> None:
+        """Send a request whose reply is read (and its error raised) with the next one waited for."""
+        self._send(op, payload)
+
+    def _recv_one(self) -> tuple[str, Any]:
+        ready = multiprocessing.connection.wait([self._conn, self._proc.sentinel], REPLY_TIMEOUT_S)
+        if self._conn not in ready:
+            raise self._died()
+        try:
+            reply = self._conn.recv()
+        except (EOFError, OSError) as exc:
+            raise self._died() from exc
+        self._pending.popleft()
+        return reply  # type: ignore[no-any-return]
+
+    def _drain(self, until: int) -> Any:
+        """Read replies up to the ``until``-th pending one (0-based); its value, or the first error among them."""
+        first_error: BaseException | None = None
+        value: Any = None
+        for _ in range(until + 1):
+            kind, v = self._recv_one()
+            if kind == "err" and first_error is None:
+                first_error = _unpack_error(v)
+            value = v
+        if first_error is not None:
+            raise first_error
+        return value
+
+    def _call(self, op: str, *payload: Any) -> Any:
+        if self._in_flight:
+            raise RuntimeError(f"{op}: a frame is in flight, collect it with result() first")
+        self._send(op, payload)
+        return self._drain(len(self._pending) - 1)
+
+    # -- tracking ----------------------------------------------------------------------------------------
+    @property
+    def in_flight(self) -> bool:
+        """True between :meth:`submit` and :meth:`result`."""
+        return self._in_flight
+
+    def submit(self, t_ns: int, image: np.ndarray, T_world_body_pred: np.ndarray | None = None,
+               altitude_m: float | None = None) -> None:
+        """Send one frame to be tracked (``Frontend.track``'s arguments); returns without waiting."""
+        if self._in_flight:
+            raise RuntimeError("submit: a frame is already in flight, collect it with result() first")
+        self._send("track", (t_ns, image, T_world_body_pred, altitude_m))
+        self._in_flight = True
+
+    def result(self) -> FrameResult:
+        """Wait for the submitted frame's result; raises what ``Frontend.track`` raised (e.g. FrontendError)."""
+        if not self._in_flight:
+            raise RuntimeError("result: no frame in flight")
+        self._in_flight = False
+        return self._drain(self._pending.index("track"))  # type: ignore[no-any-return]
+
+    def track(self, t_ns: int, image: np.ndarray, T_world_body_pred: np.ndarray | None = None,
+              altitude_m: float | None = None) -> FrameResult:
+        """``submit`` then ``result``: a drop-in for ``Frontend.track``."""
+        self.submit(t_ns, image, T_world_body_pred, altitude_m)
+        return self.result()
+
+    # -- the rest of the Frontend ------------------------------------------------------------------------
+    def set_landmark_positions(self, positions_m: dict[int, np.ndarray], keep_method: bool = False) -> None:
+        """Posted (no wait, and no count returned): applied before the next frame submitted after it."""
+        ids, pos = _positions_to_arrays(positions_m)
+        self._post("set_landmark_positions", (ids, pos, bool(keep_method)))
+
+    def drop_tracks(self) -> None:
+        """Posted, like :meth:`set_landmark_positions`."""
+        self._post("drop_tracks", ())
+
+    def seed_map(self, ids: np.ndarray, positions_m: np.ndarray, descriptors: np.ndarray) -> None:
+        self._call("seed_map", ids, positions_m, descriptors)
+
+    def relocalise_in_map(self, t_ns: int, image: np.ndarray, min_inliers: int) -> PnpPose | None:
+        return self._call("relocalise_in_map", t_ns, image, min_inliers)  # type: ignore[no-any-return]
+
+    def landmark_descriptors(self, ids: np.ndarray) -> np.ndarray:
+        return self._call("landmark_descriptors", ids)  # type: ignore[no-any-return]
+
+    def reset(self) -> None:
+        """A fresh front-end in the same child (what ``Frontend(...)`` anew would be, without a second start-up)."""
+        self._call("init")
+
+    @property
+    def landmarks(self) -> dict[int, np.ndarray]:
+        return self._call("get", "landmarks")  # type: ignore[no-any-return]
+
+    @property
+    def keyframes(self) -> list[Any]:
+        return self._call("get", "keyframes")  # type: ignore[no-any-return]
+
+    @property
+    def loop_merged_tracks(self) -> int:
+        return self._call("get", "loop_merged_tracks")  # type: ignore[no-any-return]
+
+    @property
+    def forgotten_landmarks(self) -> int:
+        return self._call("get", "forgotten_landmarks")  # type: ignore[no-any-return]
+
+    @property
+    def feature_type(self) -> str:
+        """``orb`` or ``sift`` (from the config, no round trip)."""
+        return self.config.features
+
+    # -- lifetime ----------------------------------------------------------------------------------------
+    def wait_ready(self) -> None:
+        """Block until the child has built its front-end (raises its error if it could not)."""
+        if self._pending and not self._in_flight:
+            self._drain(len(self._pending) - 1)
+
+    def close(self) -> None:
+        """Stop the child and reap it; idempotent. A frame still in flight is dropped."""
+        self._closed = True
+        self._in_flight = False
+        self._pending.clear()
+        self._finalizer()
+
+    def __enter__(self) -> FrontendProcess:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
