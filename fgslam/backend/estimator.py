@@ -6,6 +6,16 @@ fusion's current pose as the prediction and its height as the floor distance), a
 measurement goes to the fusion directly. A frame the front-end rejects (wrong size, corrupt) is logged and
 skipped; the estimator keeps running.
 
+**Front-end in a child process** (``frontend.process``, :class:`~fgslam.frontend.process.FrontendProcess`): the
+front-end tracks one frame ahead of the fusion, on the other core. When frame k arrives: (a) frame k-1's result is
+collected from the child, (b) the map of the graph's updates so far has already been posted to the child (after each
+update, as without the child), (c) frame k is submitted with the prediction ``fusion.predict(t_k)``, (d) frame k-1's
+result goes to the fusion, whose update runs while the child tracks frame k. So frame k is tracked in a map one
+update staler and with a prediction that has not seen frame k-1; each step's ``frame`` is the previous image's
+(``StepResult.frame_image``), and :meth:`Estimator.finish` fuses the last one. The child serves its requests in the
+order they were sent, so a log gives the same trajectory however loaded the machine is. :meth:`Estimator.close`
+stops the child (the front-end's final map stays readable).
+
 **Relocalising in a saved map** (``prior_map``, a :class:`~fgslam.io.mapformat.MapData` with descriptors, e.g.
 ``read_map("RUN/map")``): the front-end is seeded with the map's landmarks (ids, world positions, descriptors).
 Until a frame is relocalised, each frame's fresh features are matched against the whole map (descriptors, then
@@ -76,8 +86,7 @@ class Estimator:
                                                        map_window_s=3.0 * self.backend_config.window_s)
         self._target_image = target_image
         self._T_world_body0 = T_world_body0
-        self.frontend = (Frontend(camera, T_body_cam, self.frontend_config, target_image=target_image)
-                         if camera is not None and T_body_cam is not None else None)
+        self.frontend: Any = self._new_frontend()
         # the back-end: ``fusion_factory(K_px, T_body_cam, config, T_world_body0)`` (a smoother configuration)
         self._fusion_factory = fusion_factory
         self.fusion = fusion_factory(camera.K if camera is not None else None, T_body_cam, self.backend_config,
@@ -88,6 +97,10 @@ class Estimator:
         self._newest_frame: FrameResult | None = None
         self._last_frame: FrameResult | None = None
         self._last_frame_pred: np.ndarray | None = None
+        self._last_frame_image: np.ndarray | None = None
+        # frontend.process: the frame the child is tracking (t_ns, prediction, image), and the waits for results
+        self._in_flight: tuple[int, np.ndarray, np.ndarray] | None = None
+        self.frontend_wait_ms: list[float] = []
         self.frontend_ms: list[float] = []
         self.frames_rejected = 0
         self.frames_before_navdata = 0
@@ -110,6 +123,30 @@ class Estimator:
         self._map_anchored: set[int] = set()
         if prior_map is not None:
             self._seed(prior_map)
+
+    def _new_frontend(self) -> Any:
+        """The front-end the config asks for: in this process, or in a child (``frontend.process``); None without
+        a camera."""
+        if self.camera is None or self.T_body_cam is None:
+            return None
+        if self.frontend_config.process:
+            from fgslam.frontend.process import FrontendProcess
+
+            return FrontendProcess(self.camera, self.T_body_cam, self.frontend_config,
+                                   target_image=self._target_image)
+        return Frontend(self.camera, self.T_body_cam, self.frontend_config, target_image=self._target_image)
+
+    def close(self) -> None:
+        """Release the front-end (stops its child process with ``frontend.process``); idempotent. The estimate and
+        the front-end's final map (``map_data``, ``stats``) stay readable; call :meth:`finish` first."""
+        if self.frontend is not None:
+            self.frontend.close()
+
+    def __enter__(self) -> Estimator:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
 
     # -- prior map ---------------------------------------------------------------------------------------
     def _seed(self, m: Any) -> None:
@@ -233,7 +270,8 @@ class Estimator:
             log.warning("no frame relocalised in the map within %.1f s: starting without it (a new map in the "
                         "frame of the first pose)", self.relocalise_timeout_s)
         assert self.camera is not None and self.T_body_cam is not None
-        self.frontend = Frontend(self.camera, self.T_body_cam, self.frontend_config, target_image=self._target_image)
+        self.frontend.close()
+        self.frontend = self._new_frontend()
         self._map_pos = {}
         self._start(self._T_world_body0, relocalised=False)
 
@@ -272,6 +310,7 @@ class Estimator:
         n_rejected, n_skipped = self.frames_rejected, self.fusion.n_skipped
         self._last_frame = None
         self._last_frame_pred = None
+        self._last_frame_image = None
         if self._relocalising:
             pose = self._hold_or_relocalise(m)
         else:
@@ -290,7 +329,7 @@ class Estimator:
             skipped = "rejected by the back-end (see stats()['skipped'])"
         return StepResult(int(m.t_ns), m.sensor, pose, self._last_frame, self._last_frame_pred,
                           keyframe=fusion_new or self.fusion.n_states != n_states, updated=updated,
-                          skipped=skipped, status=self.status())
+                          skipped=skipped, status=self.status(), frame_image=self._last_frame_image)
 
     def status(self) -> EstimatorStatus:
         """Keyframes, landmarks, tracking state and relocalisation progress, for a status line."""
@@ -337,7 +376,9 @@ class Estimator:
             self.frontend.set_landmark_positions(self.fusion.pending_floor_points(), keep_method=True)
 
     def _track(self, m: Measurement) -> PoseEstimate | None:
-        if self.frontend is None or m.data.image is None:
+        assert isinstance(m.data, CameraFrame)
+        image = m.data.image
+        if self.frontend is None or image is None:
             return None
         pred = self.fusion.predict(m.t_ns)
         if pred is None:
@@ -346,27 +387,60 @@ class Estimator:
             if self.frames_before_navdata == 1:
                 log.warning("frame at t_ns=%d skipped: no navdata yet to place it", m.t_ns)
             return None
+        if not self.frontend_config.process:
+            try:
+                fr = self.frontend.track(m.t_ns, image, pred, float(pred[2, 3]))
+            except FrontendError as exc:
+                self.frames_rejected += 1
+                log.warning("frame at t_ns=%d skipped: %s", m.t_ns, exc)
+                return None
+            return self._fuse_frame(int(m.t_ns), fr, pred, image)
+        # one frame ahead (see the module docstring): (a) collect frame k-1; (b) the map went to the child after
+        # each update; (c) submit frame k; (d) fuse frame k-1 while the child tracks frame k
+        prev = self._collect_frame()
+        self.frontend.submit(m.t_ns, image, pred, float(pred[2, 3]))
+        self._in_flight = (int(m.t_ns), pred, image)
+        return self._fuse_frame(*prev) if prev is not None else None
+
+    def _collect_frame(self) -> tuple[int, FrameResult, np.ndarray, np.ndarray] | None:
+        """The result of the frame in flight in the child (None without one, or when the front-end rejected it)."""
+        if self._in_flight is None:
+            return None
+        t_ns, pred, image = self._in_flight
+        self._in_flight = None
+        t0 = time.perf_counter()
         try:
-            fr = self.frontend.track(m.t_ns, m.data.image, pred, float(pred[2, 3]))
+            fr = self.frontend.result()
         except FrontendError as exc:
             self.frames_rejected += 1
-            log.warning("frame at t_ns=%d skipped: %s", m.t_ns, exc)
+            log.warning("frame at t_ns=%d skipped: %s", t_ns, exc)
             return None
+        finally:
+            self.frontend_wait_ms.append(1e3 * (time.perf_counter() - t0))
+        return t_ns, fr, pred, image
+
+    def _fuse_frame(self, t_ns: int, fr: FrameResult, pred: np.ndarray, image: np.ndarray) -> PoseEstimate | None:
+        """A tracked frame into the fusion (with the map's landmarks announced and anchored); the step reports it."""
         self.frontend_ms.append(fr.ms)
         self._newest_frame = self._last_frame = fr
         self._last_frame_pred = pred
+        self._last_frame_image = image
         if self.keep_frame_results:
             self.frame_results.append(fr)
         self._announce_map_landmarks(fr)
-        out = self.fusion.process(Measurement(m.t_ns, Sensor.CAMERA, fr))
+        out = self.fusion.process(Measurement(t_ns, Sensor.CAMERA, fr))
         self._anchor_map_landmarks(fr)
         return out
 
     def finish(self) -> None:
-        """End of the stream: a run still relocalising starts without the map; the fusion flushes."""
+        """End of the stream: a run still relocalising starts without the map; the frame still in the front-end's
+        child is fused; the fusion flushes."""
         if self._relocalising:
             self._give_up(at_end=True)
         n_updates = self.fusion.n_updates
+        prev = self._collect_frame()
+        if prev is not None:
+            self._fuse_frame(*prev)
         self.fusion.finish()
         if self.fusion.n_updates != n_updates:
             self._sync_frontend_map()
@@ -376,6 +450,11 @@ class Estimator:
         if self.frontend_ms:
             s["frontend_ms_p50"] = float(np.percentile(self.frontend_ms, 50))
             s["frontend_ms_p95"] = float(np.percentile(self.frontend_ms, 95))
+        if self.frontend_wait_ms:
+            # frontend.process: how long the fusion waited for the child's result (the part not overlapped)
+            s["frontend_wait_ms_p50"] = float(np.percentile(self.frontend_wait_ms, 50))
+            s["frontend_wait_ms_p95"] = float(np.percentile(self.frontend_wait_ms, 95))
+            s["frontend_wait_s"] = float(np.sum(self.frontend_wait_ms) / 1e3)
         s["frames_rejected"] = self.frames_rejected
         s["frames_before_navdata"] = self.frames_before_navdata
         if self.frontend is not None:
@@ -435,7 +514,10 @@ def run_estimator(reader: Any, backend: Isam2Config | None = None, frontend: Fro
     sensors = None if camera is not None else tuple(s for s in reader.streams
                                                     if s not in (Sensor.CAMERA, Sensor.GROUND_TRUTH))
     stream = reader.stream() if sensors is None else reader.stream(sensors=sensors)
-    for m in stream:
-        viewer.step(m, est.step(m), est)
-    est.finish()
+    try:
+        for m in stream:
+            viewer.step(m, est.step(m), est)
+        est.finish()
+    finally:
+        est.close()  # the front-end's child, if any; its final map stays readable
     return est, time.perf_counter() - t0

@@ -37,7 +37,8 @@ class StepResult:
     front-end's result of a camera image, with ``T_world_body_frame`` the pose it was placed at (the fused
     prediction at its capture time); ``keyframe``: a new graph state was made; ``updated``: the graph's estimate
     changed (an iSAM2 update ran); ``skipped``: the measurement was rejected (bad value, corrupt image), with
-    the reason.
+    the reason. ``frame_image``: the image ``frame`` was tracked on; with ``frontend.process`` the frame of a
+    camera step is the previous image's (``frame.t_ns`` its time), not ``m``'s.
     """
 
     t_ns: int
@@ -49,6 +50,7 @@ class StepResult:
     updated: bool = False
     skipped: str | None = None
     status: EstimatorStatus | None = None
+    frame_image: np.ndarray | None = None
 
 
 class EstimateQueries(Protocol):

@@ -241,6 +241,9 @@ class Frontend:
             n += 1
         return n
 
+    def close(self) -> None:
+        """Nothing to release here (:class:`~fgslam.frontend.process.FrontendProcess` stops its child)."""
+
     def drop_tracks(self) -> None:
         """Forget every active track (e.g. after a relocalisation the caller rejects)."""
         self._keep(np.zeros(len(self._ids), bool))

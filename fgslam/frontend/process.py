@@ -52,8 +52,9 @@ def _positions_to_arrays(positions_m: dict[int, np.ndarray]) -> tuple[np.ndarray
 def _pack_error(exc: BaseException) -> tuple[Any, ...]:
     """An exception for the pipe: pickled when it survives a round trip, else its type's name and message."""
     tb = "".join(traceback.format_exception(exc))
+    blob: bytes | None
     try:
-        blob: bytes | None = pickle.dumps(exc)
+        blob = pickle.dumps(exc)
         pickle.loads(blob)  # e.g. an __init__ with extra arguments does not unpickle
     except Exception:  # noqa: BLE001 - the fallback below carries type and message
         blob = None
@@ -87,7 +88,11 @@ def _unpack_error(packed: tuple[Any, ...]) -> BaseException:
 def _serve(conn: multiprocessing.connection.Connection, args: tuple[Any, ...]) -> None:
     """The child: build the front-end, then serve requests in order until ``close`` or the pipe closes."""
     signal.signal(signal.SIGINT, signal.SIG_IGN)
+    import cv2
+
     from fgslam.frontend.frontend import Frontend
+
+    cv2.setNumThreads(1)  # one core for the front-end, the other for the smoother (no oversubscription)
 
     frontend: Any = None
     while True:
@@ -109,6 +114,8 @@ def _serve(conn: multiprocessing.connection.Connection, args: tuple[Any, ...]) -
                                                         keep_method=keep_method)
             elif op == "get":
                 value = getattr(frontend, payload)
+            elif op == "snapshot":
+                value = _Snapshot.of(frontend)
             else:  # a method by name: seed_map, relocalise_in_map, drop_tracks, landmark_descriptors
                 value = getattr(frontend, op)(*payload)
             reply: tuple[Any, ...] = ("ok", value)
@@ -118,6 +125,30 @@ def _serve(conn: multiprocessing.connection.Connection, args: tuple[Any, ...]) -
             conn.send(reply)
         except (EOFError, OSError):
             return
+
+
+class _Snapshot:
+    """What a closed :class:`FrontendProcess` still answers: the front-end's final map and counts."""
+
+    def __init__(self, landmarks: dict[int, np.ndarray], descriptors: dict[int, np.ndarray], empty_desc: np.ndarray,
+                 keyframes: list[Any], loop_merged_tracks: int, forgotten_landmarks: int) -> None:
+        self.landmarks = landmarks
+        self.descriptors = descriptors
+        self.empty_desc = empty_desc
+        self.keyframes = keyframes
+        self.loop_merged_tracks = loop_merged_tracks
+        self.forgotten_landmarks = forgotten_landmarks
+
+    @classmethod
+    def of(cls, fe: Any) -> _Snapshot:
+        ids = np.fromiter(fe.landmarks.keys(), dtype=np.int64)
+        desc = fe.landmark_descriptors(ids)
+        return cls(fe.landmarks, dict(zip(ids.tolist(), desc, strict=True)), desc[:0].copy(), fe.keyframes,
+                   fe.loop_merged_tracks, fe.forgotten_landmarks)
+
+    def landmark_descriptors(self, ids: np.ndarray) -> np.ndarray:
+        rows = [self.descriptors[int(i)] for i in np.asarray(ids).tolist()]
+        return np.stack(rows) if rows else self.empty_desc.copy()
 
 
 def _stop_child(proc: Any, conn: multiprocessing.connection.Connection) -> None:
@@ -160,6 +191,7 @@ class FrontendProcess:
         self._pending: collections.deque[str] = collections.deque()  # ops sent whose replies are unread
         self._in_flight = False
         self._closed = False
+        self._final: _Snapshot | None = None  # the front-end's final map, read at close()
         self._post("init")
 
     # -- the protocol ------------------------------------------------------------------------------------
@@ -181,7 +213,9 @@ class FrontendProcess:
         else:
             how = f"exited with code {code}"
         pid = self._proc.pid
-        self.close()
+        self._closed, self._in_flight = True, False
+        self._pending.clear()
+        self._finalizer()
         return FrontendProcessError(f"the front-end process (pid {pid}) {how}")
 
     def _send(self, op: str, payload: Any = None) -> None:
@@ -222,6 +256,11 @@ class FrontendProcess:
         return value
 
     def _call(self, op: str, *payload: Any) -> Any:
+        if self._closed and self._final is not None and op in ("get", "landmark_descriptors"):
+            # closed: the final map answers the read-only queries
+            if op == "get":
+                return getattr(self._final, payload[0])
+            return self._final.landmark_descriptors(*payload)
         if self._in_flight:
             raise RuntimeError(f"{op}: a frame is in flight, collect it with result() first")
         self._send(op, payload)
@@ -305,7 +344,19 @@ class FrontendProcess:
             self._drain(len(self._pending) - 1)
 
     def close(self) -> None:
-        """Stop the child and reap it; idempotent. A frame still in flight is dropped."""
+        """Read the front-end's final map (``landmarks``, ``landmark_descriptors``, the counts stay readable), then
+        stop the child and reap it; idempotent. A frame still in flight is dropped."""
+        if not self._closed and self._proc.is_alive():
+            try:
+                if self._in_flight:
+                    self._in_flight = False
+                    self._drain(self._pending.index("track"))
+            except Exception:  # noqa: BLE001 - a dropped frame's error does not matter any more
+                pass
+            try:
+                self._final = self._call("snapshot")
+            except Exception:  # noqa: BLE001 - a child that cannot answer is stopped all the same
+                self._final = None
         self._closed = True
         self._in_flight = False
         self._pending.clear()

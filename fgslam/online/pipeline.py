@@ -50,6 +50,7 @@ more per frame (within the noise of a shared machine) and delay that loop by ~1-
 
 from __future__ import annotations
 
+import collections
 import logging
 import queue
 import threading
@@ -238,6 +239,8 @@ class Pipeline:
             recorder.close(self._rates(), time.perf_counter() - t_start)
             if failed:  # no end of the run to hand over: the sinks close now
                 self._close_sinks()
+                if self.estimator is not None:
+                    self.estimator.close()
             self.viewer.close()
         wall_s = time.perf_counter() - t_start
         try:
@@ -391,6 +394,8 @@ class Pipeline:
         assert est is not None
         held: tuple[Measurement, float] | None = None
         waiting_latency: list[float] = []
+        # (t_ns, arrival) of the frames stepped: with frontend.process a step's frame is an earlier image's
+        frame_arrivals: collections.deque[tuple[int, float]] = collections.deque()
         try:
             while True:
                 self._wake.clear()
@@ -420,10 +425,15 @@ class Pipeline:
                         continue
                 if frame is not None:
                     m, arrival = self._frame_q.pop()
+                    frame_arrivals.append((int(m.t_ns), arrival))
                     step = self._step(m)
                     if step is not None:
                         if step.frame is not None:  # the front-end tracked it (not rejected, not before navdata)
                             self.frames_processed += 1
+                            while frame_arrivals and frame_arrivals[0][0] < step.frame.t_ns:
+                                frame_arrivals.popleft()
+                            if frame_arrivals and frame_arrivals[0][0] == step.frame.t_ns:
+                                arrival = frame_arrivals.popleft()[1]
                             waiting_latency.append(arrival)
                             self.faults.on_frame(step.frame)
                         self.viewer.step(m, step, est)
@@ -544,7 +554,10 @@ class Pipeline:
         """Final bundle adjustment and every file of the RUN folder; returns the metrics."""
         est, recorder = self.estimator, self.recorder
         assert est is not None and recorder is not None
-        est.finish()
+        try:
+            est.finish()
+        finally:
+            est.close()  # the front-end's child process, if any; its final map stays readable for map_data
         traj = est.trajectory()
         keyframes = est.keyframes()
         metrics: dict[str, Any] = {"driver": getattr(self.driver, "name", ""), "end_reason": end_reason,

@@ -268,7 +268,9 @@ class RerunView:
                 if p is not None:
                     self._navdata.add(self, m.t_ns, p)
             elif step.frame is not None:
-                self._on_frame(m, step.frame, estimate)
+                # the frame's own time and image: with frontend.process they are the previous image's, not m's
+                image = step.frame_image if step.frame_image is not None else getattr(m.data, "image", None)
+                self._on_frame(step.frame.t_ns, image, step.frame, estimate)
                 self.frame_ms.append(1e3 * (time.perf_counter() - t0))
         except Exception as exc:  # noqa: BLE001 - the view must never stop the estimator
             self._failed(m.sensor.value, exc)
@@ -338,13 +340,13 @@ class RerunView:
             self._state = fr.state
             rec.log("log/tracking", rr.TextLog(f"tracking {fr.state.value}"))
 
-    def _on_frame(self, m: Measurement, fr: FrameResult, estimate: ViewerQueries) -> None:
+    def _on_frame(self, t_ns: int, image: np.ndarray | None, fr: FrameResult, estimate: ViewerQueries) -> None:
         rr, rec = self.rr, self.rec
         mount = estimate.camera_mount()
         if mount is None:
             return  # a frame without a camera model (cannot happen: the front-end needs one)
         camera, T_bc = mount
-        rec.set_time(TIMELINE, duration=_ns(m.t_ns))
+        rec.set_time(TIMELINE, duration=_ns(t_ns))
         if not self._camera_logged:
             self._K = np.asarray(camera.K, dtype=float)
             self._size = (int(camera.width), int(camera.height))
@@ -352,11 +354,10 @@ class RerunView:
                                                camera_xyz=rr.ViewCoordinates.RDF, image_plane_distance=0.3),
                     static=True)
             self._camera_logged = True
-        T_wb = estimate.pose_at(m.t_ns)  # after the step: a keyframe's re-anchored pose
+        T_wb = estimate.pose_at(t_ns)  # after the step: a keyframe's re-anchored pose
         if T_wb is not None:
             T_wc = T_wb @ T_bc
             rec.log("world/camera", rr.Transform3D(translation=T_wc[:3, 3], mat3x3=T_wc[:3, :3]))
-        image = getattr(m.data, "image", None)
         if image is not None and self._frames_seen % self.image_every == 0:
             self._log_image(image, fr)
         self._log_tracks(fr)
@@ -364,9 +365,9 @@ class RerunView:
         rec.log("plots/frontend/tracks", rr.Scalars(float(len(fr.track_ids))))
         rec.log("plots/frontend/observations", rr.Scalars(float(len(fr.obs_ids))))
         if fr.pose is not None:
-            self._visual.add(self, m.t_ns, np.asarray(fr.pose.T_world_body)[:3, 3])
+            self._visual.add(self, t_ns, np.asarray(fr.pose.T_world_body)[:3, 3])
         if fr.is_keyframe:
-            self._on_keyframe(m.t_ns, fr, estimate, T_wb, T_bc)
+            self._on_keyframe(t_ns, fr, estimate, T_wb, T_bc)
 
     def _on_keyframe(self, t_ns: int, fr: FrameResult, estimate: ViewerQueries, T_wb: np.ndarray | None,
                      T_bc: np.ndarray) -> None:
