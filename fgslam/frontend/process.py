@@ -5,6 +5,10 @@ a child process (the ``spawn`` start method: the parent has gtsam and OpenCV loa
 pools is not safe) and exposes its methods. ``track`` is split in two: :meth:`FrontendProcess.submit` sends a frame
 and returns at once, :meth:`FrontendProcess.result` waits for its ``FrameResult``; the caller works in between.
 
+Images go through a shared-memory slot (the pipe carries its name): a 640x360 frame through the pipe costs
+several ms of blocked writes and wake-ups on a loaded machine, the copy into the slot tens of µs. The slot is
+written only when the child is idle (lock-step), and the child copies the image out before tracking it.
+
 One pipe carries the requests, which the child serves strictly in order, one reply each. Requests whose reply
 nobody waits for (``set_landmark_positions``, ``drop_tracks``) are *posted*: their replies are read, and their errors
 raised, with the next reply that is waited for. The order of the requests alone decides what the child computes, so
@@ -22,10 +26,15 @@ import collections
 import importlib
 import multiprocessing
 import multiprocessing.connection
+import os
 import pickle
 import signal
+import socket
+import time
 import traceback
 import weakref
+from dataclasses import dataclass
+from multiprocessing import shared_memory
 from typing import Any
 
 import numpy as np
@@ -39,6 +48,18 @@ from fgslam.frontend.frontend import FrameResult, PnpPose
 CLOSE_TIMEOUT_S = 2.0
 # how long a reply may take before the child is declared hung (s): a frame takes tens of ms
 REPLY_TIMEOUT_S = 120.0
+# the parent's pipe send buffer asked for (bytes; the kernel caps it at net.core.wmem_max): posted map updates
+# then do not block while the child is tracking
+SEND_BUFFER_BYTES = 4 << 20
+
+
+@dataclass(frozen=True)
+class _SharedImage:
+    """An image in the shared-memory slot ``name``."""
+
+    name: str
+    shape: tuple[int, ...]
+    dtype: str
 
 
 def _positions_to_arrays(positions_m: dict[int, np.ndarray]) -> tuple[np.ndarray, np.ndarray]:
@@ -50,7 +71,8 @@ def _positions_to_arrays(positions_m: dict[int, np.ndarray]) -> tuple[np.ndarray
 
 
 def _pack_error(exc: BaseException) -> tuple[Any, ...]:
-    """An exception for the pipe: pickled when it survives a round trip, else its type's name and message."""
+    """An exception for the pipe: pickled when it survives a round trip, else its type's name, message and
+    attributes (e.g. ``LogFormatError.line``)."""
     tb = "".join(traceback.format_exception(exc))
     blob: bytes | None
     try:
@@ -58,12 +80,16 @@ def _pack_error(exc: BaseException) -> tuple[Any, ...]:
         pickle.loads(blob)  # e.g. an __init__ with extra arguments does not unpickle
     except Exception:  # noqa: BLE001 - the fallback below carries type and message
         blob = None
-    return type(exc).__module__, type(exc).__qualname__, str(exc), tb, blob
+    try:
+        attrs: dict[str, Any] = pickle.loads(pickle.dumps(dict(vars(exc))))
+    except Exception:  # noqa: BLE001 - type and message still go
+        attrs = {}
+    return type(exc).__module__, type(exc).__qualname__, str(exc), tb, blob, attrs
 
 
 def _unpack_error(packed: tuple[Any, ...]) -> BaseException:
     """The child's exception in the parent: the same type and message, the child's traceback as a note."""
-    module, qualname, message, tb, blob = packed
+    module, qualname, message, tb, blob, attrs = packed
     exc: BaseException | None = None
     if blob is not None:
         try:
@@ -79,14 +105,44 @@ def _unpack_error(packed: tuple[Any, ...]) -> BaseException:
                 raise TypeError(qualname)
             exc = cls.__new__(cls)
             exc.args = (message,)
+            vars(exc).update(attrs)
         except Exception:  # noqa: BLE001 - an unknown type: named in a typed error
             exc = FrontendProcessError(f"the front-end process raised {qualname}: {message}")
     exc.add_note("raised in the front-end process:\n" + tb.rstrip())
     return exc
 
 
+class _ImageSlots:
+    """The child's side of the shared-memory slot: the image, copied out (the front-end keeps it as the previous
+    frame, the parent writes the next one there)."""
+
+    def __init__(self) -> None:
+        self._shm: shared_memory.SharedMemory | None = None
+
+    def get(self, image: Any) -> Any:
+        if not isinstance(image, _SharedImage):
+            return image
+        if self._shm is None or self._shm.name != image.name:
+            if self._shm is not None:
+                self._shm.close()
+            self._shm = shared_memory.SharedMemory(name=image.name)
+        return np.ndarray(image.shape, np.dtype(image.dtype), buffer=self._shm.buf).copy()
+
+    def close(self) -> None:
+        if self._shm is not None:
+            self._shm.close()
+
+
 def _serve(conn: multiprocessing.connection.Connection, args: tuple[Any, ...]) -> None:
     """The child: build the front-end, then serve requests in order until ``close`` or the pipe closes."""
+    slots = _ImageSlots()
+    try:
+        _serve_requests(conn, args, slots)
+    finally:
+        slots.close()
+
+
+def _serve_requests(conn: multiprocessing.connection.Connection, args: tuple[Any, ...], slots: _ImageSlots) -> None:
     signal.signal(signal.SIGINT, signal.SIG_IGN)
     import cv2
 
@@ -107,16 +163,20 @@ def _serve(conn: multiprocessing.connection.Connection, args: tuple[Any, ...]) -
                 frontend = Frontend(*args)
                 value: Any = None
             elif op == "track":
-                value = frontend.track(*payload)
+                t_ns, image, pred, alt = payload
+                value = frontend.track(t_ns, slots.get(image), pred, alt)
+            elif op == "relocalise_in_map":
+                t_ns, image, min_inliers = payload
+                value = frontend.relocalise_in_map(t_ns, slots.get(image), min_inliers)
             elif op == "set_landmark_positions":
                 ids, pos, keep_method = payload
                 value = frontend.set_landmark_positions(dict(zip(ids.tolist(), pos, strict=True)),
                                                         keep_method=keep_method)
             elif op == "get":
-                value = getattr(frontend, payload)
+                value = getattr(frontend, payload[0])
             elif op == "snapshot":
                 value = _Snapshot.of(frontend)
-            else:  # a method by name: seed_map, relocalise_in_map, drop_tracks, landmark_descriptors
+            else:  # a method by name: seed_map, drop_tracks, landmark_descriptors
                 value = getattr(frontend, op)(*payload)
             reply: tuple[Any, ...] = ("ok", value)
         except Exception as exc:  # noqa: BLE001 - every error goes back to the parent, typed
@@ -151,8 +211,9 @@ class _Snapshot:
         return np.stack(rows) if rows else self.empty_desc.copy()
 
 
-def _stop_child(proc: Any, conn: multiprocessing.connection.Connection) -> None:
-    """Ask the child to exit, then terminate, then kill it; reap it (no zombie) and close the pipe."""
+def _stop_child(proc: Any, conn: multiprocessing.connection.Connection,
+                shm: list[shared_memory.SharedMemory]) -> None:
+    """Ask the child to exit, then terminate, then kill it; reap it (no zombie); close the pipe, free the slot."""
     if proc.is_alive():
         try:
             conn.send(("close", None))
@@ -166,6 +227,10 @@ def _stop_child(proc: Any, conn: multiprocessing.connection.Connection) -> None:
         proc.kill()
     proc.join()
     conn.close()
+    for seg in shm:
+        seg.close()
+        seg.unlink()
+    shm.clear()
 
 
 class FrontendProcess:
@@ -187,7 +252,14 @@ class FrontendProcess:
         except Exception as exc:
             raise FrontendProcessError(f"the front-end process could not start: {type(exc).__name__}: {exc}") from exc
         child_conn.close()
-        self._finalizer = weakref.finalize(self, _stop_child, self._proc, self._conn)
+        try:
+            with socket.socket(fileno=os.dup(self._conn.fileno())) as sock:
+                sock.setsockopt(socket.SOL_SOCKET, socket.SO_SNDBUF, SEND_BUFFER_BYTES)
+        except OSError:
+            pass  # the default buffer: posted updates may wait for the child, nothing else changes
+        self._shm: list[shared_memory.SharedMemory] = []  # the image slot (a list: the finalizer frees it)
+        self._finalizer = weakref.finalize(self, _stop_child, self._proc, self._conn, self._shm)
+        self.send_s = 0.0  # time spent sending requests (blocked writes included)
         self._pending: collections.deque[str] = collections.deque()  # ops sent whose replies are unread
         self._in_flight = False
         self._closed = False
@@ -221,11 +293,30 @@ class FrontendProcess:
     def _send(self, op: str, payload: Any = None) -> None:
         if self._closed:
             raise FrontendProcessError("the front-end process is closed")
+        t0 = time.perf_counter()
         try:
             self._conn.send((op, payload))
         except (OSError, ValueError) as exc:
             raise self._died() from exc
+        finally:
+            self.send_s += time.perf_counter() - t0
         self._pending.append(op)
+
+    def _share(self, image: Any) -> Any:
+        """Copy an image into the slot (a bigger one when it does not fit); only while the child is idle. What is
+        no plain array goes through the pipe as it is (the front-end rejects it, typed)."""
+        if not isinstance(image, np.ndarray) or image.dtype.hasobject:
+            return image
+        image = np.ascontiguousarray(image)
+        if not self._shm or self._shm[0].size < image.nbytes:
+            seg = shared_memory.SharedMemory(create=True, size=max(int(image.nbytes), 1))
+            for old in self._shm:  # the child closes its mapping when it sees the new name
+                old.close()
+                old.unlink()
+            self._shm[:] = [seg]
+        seg = self._shm[0]
+        np.ndarray(image.shape, image.dtype, buffer=seg.buf)[...] = image
+        return _SharedImage(seg.name, tuple(image.shape), image.dtype.str)
 
     def _post(self, op: str, payload: Any = None) -> None:
         """Send a request whose reply is read (and its error raised) with the next one waited for."""
@@ -277,7 +368,7 @@ class FrontendProcess:
         """Send one frame to be tracked (``Frontend.track``'s arguments); returns without waiting."""
         if self._in_flight:
             raise RuntimeError("submit: a frame is already in flight, collect it with result() first")
-        self._send("track", (t_ns, image, T_world_body_pred, altitude_m))
+        self._send("track", (t_ns, self._share(image), T_world_body_pred, altitude_m))
         self._in_flight = True
 
     def result(self) -> FrameResult:
@@ -307,7 +398,9 @@ class FrontendProcess:
         self._call("seed_map", ids, positions_m, descriptors)
 
     def relocalise_in_map(self, t_ns: int, image: np.ndarray, min_inliers: int) -> PnpPose | None:
-        return self._call("relocalise_in_map", t_ns, image, min_inliers)  # type: ignore[no-any-return]
+        if self._in_flight:
+            raise RuntimeError("relocalise_in_map: a frame is in flight, collect it with result() first")
+        return self._call("relocalise_in_map", t_ns, self._share(image), min_inliers)  # type: ignore[no-any-return]
 
     def landmark_descriptors(self, ids: np.ndarray) -> np.ndarray:
         return self._call("landmark_descriptors", ids)  # type: ignore[no-any-return]
