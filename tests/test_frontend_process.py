@@ -80,6 +80,27 @@ def test_the_child_gives_the_same_frame_results_as_an_in_process_frontend(ty2):
         assert remote.loop_merged_tracks == local.loop_merged_tracks
 
 
+def test_relocalising_in_a_seeded_map_gives_the_same_pose_in_the_child(ty2):
+    reader, camera, predict, frames = ty2
+    mapper = Frontend(camera, reader.meta.T_body_cam)
+    for t_ns, img, alt in frames[:20]:
+        mapper.track(t_ns, img, predict(t_ns), alt)
+    ids = np.array(sorted(mapper.landmarks))
+    xyz = np.array([mapper.landmarks[j] for j in ids.tolist()])
+    desc = mapper.landmark_descriptors(ids)
+    local = Frontend(camera, reader.meta.T_body_cam)
+    local.seed_map(ids, xyz, desc)
+    with FrontendProcess(camera, reader.meta.T_body_cam) as remote:
+        remote.seed_map(ids, xyz, desc)
+        t_ns, img, _ = frames[30]
+        a, b = local.relocalise_in_map(t_ns, img, 25), remote.relocalise_in_map(t_ns, img, 25)
+        assert a is not None and b is not None and _same(dataclasses.asdict(a), dataclasses.asdict(b))
+        remote.drop_tracks()
+        local.drop_tracks()
+        with pytest.raises(FrontendError, match="already started"):  # the child's error, typed
+            remote.seed_map(ids, xyz, desc)
+
+
 def test_a_frontend_error_in_the_child_comes_back_with_its_type_and_message(ty2):
     reader, camera, predict, frames = ty2
     t_ns, img, alt = frames[0]
