@@ -202,3 +202,19 @@ def test_estimator_with_the_child_is_deterministic_and_close_to_the_in_process_o
         assert trajectory_metrics(traj, gt)["ate_rmse_m"] < 0.01
     # the front-end's final map is still readable after close (map_data, stats)
     assert len(runs["child"].frontend.landmarks) > 100 and runs["child"].stats()["loop_merged_tracks"] >= 0
+
+
+def test_online_pipeline_with_the_child_fuses_the_frames_and_closes_it(simulated_log, tmp_path):
+    from fgslam.config import Config
+    from fgslam.drivers import open_driver
+    from fgslam.online import Pipeline
+    from fgslam.types import Sensor
+
+    log = simulated_log("translate-y-2m")
+    n_frames = sum(1 for m in LogReader(log).stream() if m.sensor is Sensor.CAMERA)
+    metrics = Pipeline(open_driver("log", log), Config(frontend=FrontendConfig(process=True)), tmp_path / "run").run()
+    # a step reports the previous frame; the last one is fused by finish(), after the last step
+    assert metrics["frames_processed"] == n_frames - 1 and metrics["frames_dropped"] == 0
+    assert metrics["ate_rmse_m"] < 0.02 and metrics["frontend_wait_ms_p50"] >= 0.0
+    assert (tmp_path / "run" / "map" / "meta.yaml").is_file()  # map_data read the closed child's final map
+    assert not multiprocessing.active_children()
