@@ -38,6 +38,14 @@ bag, ``fgslam run --rosbag2``) also gets the bundle-adjusted keyframe path and t
 camera (a V4L2 device, a stream, a video file or an image log); its frames are stamped on the driver's clock when
 they are grabbed (a file or log is played at its own frame times) and merged like the driver's frames.
 
+What the run costs (``metrics.json``, :mod:`fgslam.online.usage`): the process CPU over the run (``cpu_process_s``,
+children included once ended), as a fraction of the wall time (``cpu_utilisation``), each core's busy fraction
+(``cpu_per_core_utilisation``, the whole machine's, Linux), the estimator and driver threads' own CPU
+(``cpu_estimator_thread_s``, ``cpu_driver_thread_s``) and the resident memory (``rss_mb_end``, ``rss_mb_peak``).
+``per_minute`` holds one record per minute of the run (``minute_s``; the last one may be shorter, see its
+``span_s``): that minute's latency p50/p95/max, frames received/dropped/processed, outputs, CPU and the resident
+memory at its end, so that a long flight shows whether latency or memory drift.
+
 Memory: the queues are bounded, latencies go to fixed-size histograms and the estimator keeps no front-end
 results (``keep_frame_results=False``: each step carries its own); what still grows with the flight is the
 estimator's own (the front-end's keyframes and landmarks, the fusion's pose per navdata sample and its graph;
@@ -69,6 +77,7 @@ from fgslam.online.faults import FaultWatch
 from fgslam.online.queues import FRAME_QUEUE_SIZE, SENSOR_QUEUE_SIZE, FrameQueue, LatencyHistogram, percentile
 from fgslam.online.recorder import Recorder
 from fgslam.online.sinks import DriverPoseSink, MapSink, PoseSink
+from fgslam.online.usage import CpuSnapshot, peak_rss_mb, rss_mb
 from fgslam.types import CameraIntrinsics, Measurement, PoseEstimate, Sensor, Trajectory
 from fgslam.viz.viewer import NULL_VIEWER, Viewer
 
@@ -78,6 +87,8 @@ log = logging.getLogger(__name__)
 MAX_CONSECUTIVE_ERRORS = 200
 # a frame of a separate camera source waits up to this long for the navdata up to its time
 CAMERA_SOURCE_HOLD_S = 0.3
+# the span of one metrics["per_minute"] record
+MINUTE_S = 60.0
 
 
 class Pipeline:
@@ -94,14 +105,14 @@ class Pipeline:
     the estimator: no frame is dropped). A run also ends after
     ``max_idle_s`` without any measurement (a live vehicle that went silent).
     ``camera_source`` (a :class:`~fgslam.drivers.camera.CameraSource`) replaces the driver's own video; give its
-    intrinsics with ``camera``.
+    intrinsics with ``camera``. ``minute_s`` is the span of one ``metrics["per_minute"]`` record (tests shorten it).
     """
 
     def __init__(self, driver: Any, config: Config | None, out: str | Path, sinks: Sequence[PoseSink] | None = None,
                  camera: CameraIntrinsics | None = None, T_body_cam: np.ndarray | None = None,
                  status: Callable[[str], None] | None = None, replay_speed: float | None = None,
                  overwrite: bool = False, max_idle_s: float | None = 10.0, camera_source: Any = None,
-                 prior_map: Any = None, viewer: Viewer = NULL_VIEWER) -> None:
+                 prior_map: Any = None, viewer: Viewer = NULL_VIEWER, minute_s: float = MINUTE_S) -> None:
         self.driver = driver
         self.config = config or Config()
         self.run_folder = RunFolder(out, overwrite, hint=" (use --overwrite)")
@@ -135,6 +146,14 @@ class Pipeline:
         self.frames_processed = 0
         self.latency_ms = LatencyHistogram()  # frame arrival -> the first pose output after it was processed
         self.nav_latency_ms = LatencyHistogram()  # navdata arrival -> its pose output
+        # the current minute's frame latencies (swapped by the main thread: a sample added during the swap may be
+        # counted in either minute)
+        self._minute_latency_ms = LatencyHistogram()
+        self.minute_s = float(minute_s)
+        self.per_minute: list[dict[str, Any]] = []
+        self._minute_start: tuple[CpuSnapshot, dict[str, int]] | None = None
+        self._thread_cpu_s: dict[str, float] = {}  # each pipeline thread's own CPU time, when it ends
+        self._cpu_run: dict[str, Any] = {}  # the run's CPU figures (CpuSnapshot.since), set when it ends
         self._first_output_wall: float | None = None
         self._last_output_wall: float | None = None
         self._estimator_status: EstimatorStatus | None = None  # of the last step, for the status line
@@ -198,6 +217,8 @@ class Pipeline:
                 self.driver.close()
                 raise
         t_start = self.faults.t_start = time.perf_counter()
+        cpu_start = CpuSnapshot.now()
+        self._minute_start = (cpu_start, self._minute_counts())
         driver_thread = threading.Thread(target=self._driver_loop, name="pipeline-driver", daemon=True)
         est_thread = threading.Thread(target=self._estimator_loop, name="pipeline-estimator", daemon=True)
         cam_thread = (threading.Thread(target=self._camera_loop, name="pipeline-camera", daemon=True)
@@ -210,6 +231,7 @@ class Pipeline:
             if cam_thread is not None:
                 cam_thread.start()
             next_status = t_start + 1.0
+            next_minute = t_start + self.minute_s
             while est_thread.is_alive():
                 est_thread.join(timeout=0.05)
                 now = time.perf_counter()
@@ -225,6 +247,9 @@ class Pipeline:
                 if now >= next_status:
                     self.status(self._status_line(now - t_start))
                     next_status += 1.0
+                if now >= next_minute:
+                    self._close_minute(t_start)
+                    next_minute += self.minute_s
             failed = False
         finally:
             self.stop("stream ended")
@@ -240,6 +265,8 @@ class Pipeline:
                 self._close_sinks()
             self.viewer.close()
         wall_s = time.perf_counter() - t_start
+        self._close_minute(t_start, last=True)
+        self._cpu_run = CpuSnapshot.now().since(cpu_start)
         try:
             metrics = self._finish(wall_s, self._stop_reason or "stream ended")
         except BaseException:
@@ -267,6 +294,7 @@ class Pipeline:
         # what it already received, which is recorded and fused (the log keeps everything the vehicle sent)
         recording = hasattr(self.driver, "meta")
         lossless = recording and self.replay_speed is None  # nothing to keep up with: every frame is fused
+        cpu0_s = time.thread_time()
         try:
             for m in self.driver.stream():
                 if self._stop.is_set() and recording:
@@ -316,6 +344,7 @@ class Pipeline:
             self._errors.append(exc)
             self.stop(f"driver error: {exc}")
         finally:
+            self._thread_cpu_s["driver"] = time.thread_time() - cpu0_s
             self._driver_done.set()
             self._wake.set()
 
@@ -391,6 +420,7 @@ class Pipeline:
         assert est is not None
         held: tuple[Measurement, float] | None = None
         waiting_latency: list[float] = []
+        cpu0_s = time.thread_time()
         try:
             while True:
                 self._wake.clear()
@@ -436,6 +466,8 @@ class Pipeline:
         except BaseException as exc:
             self._errors.append(exc)
             self.stop(f"estimator error: {exc}")
+        finally:
+            self._thread_cpu_s["estimator"] = time.thread_time() - cpu0_s
 
     def _step(self, m: Measurement) -> StepResult | None:
         """One measurement through the estimator; an error on it is logged and the measurement skipped (None).
@@ -463,7 +495,9 @@ class Pipeline:
     def _output(self, pose: PoseEstimate, waiting_latency: list[float]) -> None:
         now = time.perf_counter()
         for arrival in waiting_latency:
-            self.latency_ms.add(1e3 * (now - arrival))
+            ms = 1e3 * (now - arrival)
+            self.latency_ms.add(ms)
+            self._minute_latency_ms.add(ms)
         waiting_latency.clear()
         self.outputs += 1
         if self._first_output_wall is None:
@@ -512,6 +546,30 @@ class Pipeline:
                 sink.write_cloud(t_end, points, colours)
 
     # -- figures -----------------------------------------------------------------------------------------
+    def _minute_counts(self) -> dict[str, int]:
+        return {"frames_received": self.counts.get("cam0", 0), "frames_dropped": self._frame_q.dropped,
+                "frames_processed": self.frames_processed, "outputs": self.outputs}
+
+    def _close_minute(self, t_start: float, last: bool = False) -> None:
+        """Append the ``per_minute`` record of the span since the previous one (the last, shorter one only when it
+        lasted a second or more) and start the next."""
+        assert self._minute_start is not None
+        cpu0, counts0 = self._minute_start
+        cpu1, counts1 = CpuSnapshot.now(), self._minute_counts()
+        hist, self._minute_latency_ms = self._minute_latency_ms, LatencyHistogram()
+        self._minute_start = (cpu1, counts1)
+        span_s = cpu1.wall_s - cpu0.wall_s
+        if last and span_s < 1.0:
+            return
+        cpu = cpu1.since(cpu0)
+        self.per_minute.append({
+            "minute": len(self.per_minute) + 1, "t_s": cpu1.wall_s - t_start, "span_s": span_s,
+            "latency_ms_p50": percentile(hist, 50), "latency_ms_p95": percentile(hist, 95),
+            "latency_ms_max": hist.max_ms if len(hist) else None, "latency_samples": len(hist),
+            **{k: counts1[k] - counts0[k] for k in counts1},
+            "cpu_utilisation": cpu["cpu_utilisation"], "rss_mb": rss_mb(),
+        })
+
     def _output_rate_hz(self) -> float | None:
         if self.outputs < 2 or self._first_output_wall is None or self._last_output_wall is None:
             return None
@@ -544,10 +602,13 @@ class Pipeline:
         """Final bundle adjustment and every file of the RUN folder; returns the metrics."""
         est, recorder = self.estimator, self.recorder
         assert est is not None and recorder is not None
+        cpu_finish0 = CpuSnapshot.now()
         est.finish()
         traj = est.trajectory()
         keyframes = est.keyframes()
+        window_s = self.config.backend.window_s
         metrics: dict[str, Any] = {"driver": getattr(self.driver, "name", ""), "end_reason": end_reason,
+                                   "method": "fixed-lag" if window_s > 0 else "isam2", "window_s": window_s,
                                    "wall_s": wall_s, **est.stats()}
         metrics.update({
             "counts": dict(self.counts), "outputs": self.outputs, "frames_received": self.counts.get("cam0", 0),
@@ -561,6 +622,8 @@ class Pipeline:
             "navdata_latency_ms_p95": percentile(self.nav_latency_ms, 95),
             "navdata_latency_ms_max": self.nav_latency_ms.max_ms if len(self.nav_latency_ms) else None,
             **recorder.metrics(), **self.faults.metrics(),
+            **self._cpu_run, "cpu_estimator_thread_s": self._thread_cpu_s.get("estimator"),
+            "cpu_driver_thread_s": self._thread_cpu_s.get("driver"), "per_minute": self.per_minute,
         })
         drv_stats = getattr(self.driver, "stats", None)
         if drv_stats is not None:
@@ -594,6 +657,8 @@ class Pipeline:
                 metrics.update(trajectory_metrics(traj, gt))
             except FgslamError as exc:
                 metrics["ate_error"] = str(exc)
+        metrics.update({"cpu_finish_s": CpuSnapshot.now().cpu_s - cpu_finish0.cpu_s,  # final BA, map
+                        "rss_mb_end": rss_mb(), "rss_mb_peak": peak_rss_mb()})
         self.run_folder.write(traj, extra, map_data, metrics, self.config, camera=self.camera)
         self._map_to_sinks(traj, extra.get("keyframes_ba", keyframes), with_map=map_data is not None)
         return metrics
