@@ -135,7 +135,7 @@ def test_a_bad_choice_is_one_line_naming_the_allowed_values(tmp_path: Path):
 def test_the_choices_are_the_library_registries():
     import inspect
 
-    from fgslam.backend.run import METHODS
+    from fgslam.backend.run import METHODS, ONLINE_METHODS
     from fgslam.commands import choices as ch
     from fgslam.commands.driver_options import ARDRONE_DEFAULTS, MAVLINK_DEFAULTS, RECORDING_DRIVERS
     from fgslam.drivers import DRIVERS
@@ -146,6 +146,7 @@ def test_the_choices_are_the_library_registries():
     from fgslam.io.rosbag2_export import STORAGES
 
     assert [m.value for m in ch.Method] == list(METHODS)
+    assert tuple(m.value for m in ch.OnlineMethod) == ONLINE_METHODS
     assert {d.value for d in ch.DriverName} == set(DRIVERS)
     assert {r.value for r in ch.ReaderFormat} == set(DRIVERS) - {"ardrone"} == set(RECORDING_DRIVERS) | {"mavlink"}
     assert tuple(f.value for f in ch.ExportFormat) == FORMATS

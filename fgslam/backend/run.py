@@ -18,6 +18,7 @@ from typing import Any
 
 import numpy as np
 
+from fgslam.backend.config import Isam2Config
 from fgslam.backend.method import MethodOutput
 from fgslam.config import Config
 from fgslam.errors import FgslamError
@@ -50,15 +51,9 @@ def _run_vo(reader: LogReader, config: Config) -> MethodOutput:
 
 def _run_isam2(reader: LogReader, config: Config, fixed_lag: bool = False, viewer: Viewer = NULL_VIEWER,
                prior_map: Any = None) -> MethodOutput:
-    import dataclasses
-
     from fgslam.backend.estimator import run_estimator
 
-    backend = config.backend
-    if fixed_lag and backend.window_s <= 0:
-        backend = dataclasses.replace(backend, window_s=FIXED_LAG_DEFAULT_WINDOW_S)
-    if not fixed_lag and backend.window_s > 0:
-        backend = dataclasses.replace(backend, window_s=0.0)
+    backend = method_backend(config.backend, "fixed-lag" if fixed_lag else "isam2")
     est, wall_s = run_estimator(reader, backend, config.frontend, viewer=viewer, prior_map=prior_map)
     stats = est.stats()
     stats["method_wall_s"] = wall_s
@@ -78,6 +73,36 @@ def _run_isam2(reader: LogReader, config: Config, fixed_lag: bool = False, viewe
 
 # the window of the fixed-lag method when the config leaves backend.window_s at 0
 FIXED_LAG_DEFAULT_WINDOW_S = 10.0
+# the smoothers of fgslam run (and of replay's estimator methods); fgslam run's default is the first
+ONLINE_METHODS = ("fixed-lag", "isam2")
+
+
+def method_backend(backend: Isam2Config, method: str) -> Isam2Config:
+    """The back-end settings of ``method``: ``isam2`` is the full smoother (``window_s`` 0); ``fixed-lag`` keeps the
+    config's ``window_s``, or :data:`FIXED_LAG_DEFAULT_WINDOW_S` when it is 0."""
+    import dataclasses
+
+    if method not in ONLINE_METHODS:
+        raise FgslamError(f"unknown smoother {method!r} (known: {', '.join(ONLINE_METHODS)})")
+    if method == "fixed-lag" and backend.window_s <= 0:
+        return dataclasses.replace(backend, window_s=FIXED_LAG_DEFAULT_WINDOW_S)
+    if method == "isam2" and backend.window_s > 0:
+        return dataclasses.replace(backend, window_s=0.0)
+    return backend
+
+
+def online_config(config: Config, method: str | None, user_backend: dict[str, Any]) -> Config:
+    """The configuration ``fgslam run`` uses: ``method`` when one is given; else the config's own
+    ``backend.window_s`` when the user's file sets it (an explicit 0 keeps the full smoother); else fixed-lag.
+
+    ``user_backend`` is the ``backend`` section of the user's YAML as written (what it sets explicitly)."""
+    import dataclasses
+
+    if method is None:
+        if "window_s" in user_backend:
+            return config
+        method = ONLINE_METHODS[0]
+    return dataclasses.replace(config, backend=method_backend(config.backend, method))
 
 
 def _run_fixed_lag(reader: LogReader, config: Config) -> MethodOutput:
@@ -200,4 +225,5 @@ def replay(log: str | Path, method: str, out: str | Path, config: Config | None 
     return RunResult(run.path, result.trajectory, metrics)
 
 
-__all__ = ["METHODS", "MethodOutput", "RunResult", "replay"]
+__all__ = ["FIXED_LAG_DEFAULT_WINDOW_S", "METHODS", "ONLINE_METHODS", "MethodOutput", "RunResult", "method_backend",
+           "online_config", "replay"]

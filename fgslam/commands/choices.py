@@ -30,6 +30,14 @@ class Method(StrEnum):
     isam2_smart = "isam2-smart"
 
 
+class OnlineMethod(StrEnum):
+    """The smoothers of fgslam run (fgslam.backend.run.ONLINE_METHODS)."""
+
+    __what__ = "method"
+    fixed_lag = "fixed-lag"
+    isam2 = "isam2"
+
+
 class ReaderFormat(StrEnum):
     """The recording readers of fgslam.io.convert.open_recording (fgslam.drivers.DRIVERS but the live ardrone)."""
 

@@ -15,7 +15,7 @@ import typer
 
 from fgslam.cli import known_errors
 from fgslam.commands import driver_options as dopt  # the driver options, shared with fgslam record
-from fgslam.commands.choices import BagStorage
+from fgslam.commands.choices import BagStorage, OnlineMethod
 from fgslam.viz import RerunMode
 
 CAMERA_PANEL = "Camera"
@@ -34,6 +34,11 @@ def register(app: typer.Typer) -> None:
         duration: Annotated[float | None, typer.Option("--duration", help="Stop after this many seconds (default: "
                                                        "at the end of the stream, or Ctrl-C).")] = None,
         config: Annotated[Path | None, typer.Option("--config", "-c", help="YAML configuration file.")] = None,
+        method: Annotated[OnlineMethod | None, typer.Option(
+            "--method", "-m", help="The smoother: fixed-lag (the config's backend.window_s, 10 s when it is 0) or "
+                                   "isam2 (the full smoother, cost growing with the flight). Default: fixed-lag, "
+                                   "unless the --config file sets backend.window_s (0 = isam2).",
+            show_default=False)] = None,
         overwrite: Annotated[bool, typer.Option("--overwrite", help="Replace an existing RUN folder (and "
                                                 "--rosbag2 bag).")] = False,
         max_idle: Annotated[float, typer.Option("--max-idle", help="Stop after this many seconds without data.")
@@ -91,6 +96,9 @@ def register(app: typer.Typer) -> None:
 
         The driver's options are below, one panel per driver; any other --name value goes to the driver as a
         keyword (--reorder-s 0.2 -> reorder_s=0.2). Ctrl-C or SIGTERM stops cleanly (log flushed, map written).
+        The smoother is fixed-lag (a 10 s window: its cost per frame stays bounded over a flight) unless --method
+        isam2 or the config's backend.window_s says otherwise; the final bundle adjustment refines the window,
+        the states that left it keep their fixed-lag estimate.
 
         Examples:
 
@@ -106,25 +114,32 @@ def register(app: typer.Typer) -> None:
 
           fgslam run --driver log --path runs/ty2 --speed 1 --out runs/ty2-online
 
+          fgslam run --driver log --path runs/ty2 --speed 1 --method isam2 --out runs/ty2-online-full
+
           fgslam run --driver log --path runs/bf --map runs/ty2-online/map --out runs/bf-in-map
         """
         options = dopt.driver_kwargs(ctx, driver.value, list(ctx.args))
-        online(driver.value, options, out, duration=duration, config=config, speed=speed, camera_from=camera_from,
+        online(driver.value, options, out, duration=duration, config=config,
+               method=method.value if method is not None else None, speed=speed, camera_from=camera_from,
                camera_source=camera_source, overwrite=overwrite, max_idle=max_idle, quiet=quiet,
                rerun=rerun.value if rerun is not None else None, prior_map=prior_map, rosbag2=rosbag2,
                rosbag2_storage=rosbag2_storage.value)
 
 
 def online(driver: str, options: dict[str, Any], out: Path, *, duration: float | None, config: Path | None,
-           speed: float | None, camera_from: Path | None, camera_source: str | None, overwrite: bool,
+           speed: float | None, method: str | None = None, camera_from: Path | None, camera_source: str | None, overwrite: bool,
            max_idle: float, quiet: bool, rerun: str | None, prior_map: Path | None, rosbag2: Path | None,
            rosbag2_storage: str) -> None:
-    """What ``fgslam run`` does once its options are read: open the driver, run the pipeline, print the summary."""
-    from fgslam.config import Config, load_config
+    """What ``fgslam run`` does once its options are read: open the driver, run the pipeline, print the summary.
+
+    ``method`` (fixed-lag, isam2 or None) picks the smoother as :func:`fgslam.backend.run.online_config` does."""
+    from fgslam.backend.run import online_config
+    from fgslam.config import Config, load_config, user_section
     from fgslam.drivers import open_driver
     from fgslam.online import Pipeline
 
     cfg = load_config(config) if config is not None else Config()
+    cfg = online_config(cfg, method, user_section(config, "backend") if config is not None else {})
     drv = open_driver(driver, **options)
 
     def status(line: str) -> None:
@@ -197,11 +212,12 @@ def online(driver: str, options: dict[str, Any], out: Path, *, duration: float |
         b = bag.sink
         status(f"rosbag2: {b.path} ({b.storage}): " + ", ".join(f"{t} {n}" for t, n in b.counts.items()))
     if not quiet:
-        keys = ("end_reason", "wall_s", "outputs", "output_rate_hz", "frames_received", "frames_processed",
+        keys = ("end_reason", "method", "window_s", "wall_s", "outputs", "output_rate_hz", "frames_received", "frames_processed",
                 "frames_dropped", "latency_ms_p50", "latency_ms_p95", "keyframes", "landmarks",
                 "ate_rmse_m", "ate_rmse_se3_m", "relocalised_at_s", "navdata_latency_ms_p50",
                 "navdata_latency_ms_p95", "frames_dropped_in_driver", "video_stall_count", "navdata_gap_count",
-                "log_ok", "log_error", "log_frames_dropped")
+                "log_ok", "log_error", "log_frames_dropped", "cpu_process_s", "cpu_utilisation",
+                "cpu_per_core_utilisation", "rss_mb_peak")
         typer.echo(json.dumps({k: metrics[k] for k in keys if k in metrics}, indent=2))
     if view is not None:
         from fgslam.viz.rerun_view import serve_until_interrupted

@@ -368,7 +368,10 @@ class Smoother:
     def batch_optimize(self, max_iterations: int = 50) -> tuple[Trajectory, dict[int, np.ndarray], dict[str, Any]]:
         """Bundle adjustment at the end of a run: Levenberg-Marquardt over every keyframe, landmark and factor,
         started from the iSAM2 estimate. Returns the keyframe trajectory, the landmarks and the solver's figures
-        (the online estimate is left as it is)."""
+        (the online estimate is left as it is).
+
+        With a fixed-lag window the graph holds the window only: the adjustment refines it, and the states and
+        landmarks that left it are returned at their last estimate (``ba_states`` counts the adjusted ones)."""
         graph, init = self.factor_graph()
         params = gtsam.LevenbergMarquardtParams()
         params.setMaxIterations(max_iterations)
@@ -378,11 +381,18 @@ class Smoother:
         stats = {"ba_wall_s": time.perf_counter() - t0, "ba_iterations": int(opt.iterations()),
                  "ba_error_before": float(graph.error(init)), "ba_error_after": float(graph.error(result))}
         ts, Ts = [], []
+        n_adjusted = 0
         for st in self.states:
             if result.exists(X(st.index)):
                 ts.append(st.t_ns)
                 Ts.append(result.atPose3(X(st.index)).matrix())
-        points = {j: result.atPoint3(L(j)) for j in self.vision.in_graph if result.exists(L(j))}
+                n_adjusted += 1
+            elif self.window is not None and st.index in self.frozen_poses:
+                ts.append(st.t_ns)
+                Ts.append(self.frozen_poses[st.index])
+        points = dict(self.vision.frozen) if self.window is not None else {}
+        points.update({j: result.atPoint3(L(j)) for j in self.vision.in_graph if result.exists(L(j))})
+        stats["ba_states"] = n_adjusted
         return to_trajectory(ts, Ts, "isam2-ba"), points, stats
 
     def map_data(self, keyframes: Trajectory, landmarks: dict[int, np.ndarray], source: str = "") -> Any:
