@@ -165,6 +165,9 @@ def simulate(
         Path | None, typer.Option("--trajectory", "-t", help="Fly this TUM trajectory (t x y z qx qy qz qw, s).")
     ] = None,
     seed: Annotated[int, typer.Option("--seed", help="Seed of every random draw (world, sensors, noise).")] = 0,
+    repeat: Annotated[int, typer.Option("--repeat", min=1, help="Fly the scenario or trajectory this many times back "
+                                                                "to back (one that ends where it starts, at rest; "
+                                                                "e.g. a long soak flight).")] = 1,
     camera: Annotated[CameraChoice | None, typer.Option("--camera", help="Camera: bottom (default) or front.")] = None,
     distortion: Annotated[
         bool, typer.Option("--distortion", help="Render with the real AR.Drone lens distortion.")
@@ -197,6 +200,8 @@ def simulate(
 
       fgslam simulate --trajectory my_flight.tum --out runs/mine
 
+      fgslam simulate --scenario back-and-forth-y-2m --repeat 40 --out runs/bf-10min
+
       fgslam simulate --augment runs/tud --out runs/tud-cam
     """
     from fgslam.sim.scenarios import SCENARIOS, get_scenario, scenario_from_trajectory_file
@@ -213,6 +218,8 @@ def simulate(
     if out is None:
         raise FgslamError("--out is required (the folder to write the log to)")
     if augment is not None:
+        if repeat != 1:
+            raise FgslamError("--repeat flies a --scenario or --trajectory again, not an --augment log")
         from fgslam.sim.augment import augment_command
 
         augment_command(augment, out, seed=seed, config_path=config, camera=camera.value if camera else None,
@@ -221,6 +228,7 @@ def simulate(
     if (scenario is None) == (trajectory is None):
         raise FgslamError("give exactly one of --scenario NAME or --trajectory FILE")
     sc = get_scenario(scenario) if scenario is not None else scenario_from_trajectory_file(trajectory)  # type: ignore[arg-type]
+    sc = sc.repeated(repeat)
 
     from fgslam.config import SimConfig, merge, user_section
     from fgslam.progress import progress_bar

@@ -42,7 +42,7 @@ What the run costs (``metrics.json``, :mod:`fgslam.online.usage`): the process C
 children included once ended), as a fraction of the wall time (``cpu_utilisation``), each core's busy fraction
 (``cpu_per_core_utilisation``, the whole machine's, Linux), the estimator and driver threads' own CPU
 (``cpu_estimator_thread_s``, ``cpu_driver_thread_s``) and the resident memory (``rss_mb_end``, ``rss_mb_peak``).
-``per_minute`` holds one record per minute of the run (``minute_s``; the last one may be shorter, see its
+``per_minute`` holds one record per minute of the run (``minute_s``; the last one is shorter, see its
 ``span_s``): that minute's latency p50/p95/max, frames received/dropped/processed, outputs, CPU and the resident
 memory at its end, so that a long flight shows whether latency or memory drift.
 
@@ -551,15 +551,15 @@ class Pipeline:
                 "frames_processed": self.frames_processed, "outputs": self.outputs}
 
     def _close_minute(self, t_start: float, last: bool = False) -> None:
-        """Append the ``per_minute`` record of the span since the previous one (the last, shorter one only when it
-        lasted a second or more) and start the next."""
+        """Append the ``per_minute`` record of the span since the previous one (the last, shorter one unless nothing
+        happened in it) and start the next."""
         assert self._minute_start is not None
         cpu0, counts0 = self._minute_start
         cpu1, counts1 = CpuSnapshot.now(), self._minute_counts()
         hist, self._minute_latency_ms = self._minute_latency_ms, LatencyHistogram()
         self._minute_start = (cpu1, counts1)
         span_s = cpu1.wall_s - cpu0.wall_s
-        if last and span_s < 1.0:
+        if last and counts1 == counts0 and not len(hist):
             return
         cpu = cpu1.since(cpu0)
         self.per_minute.append({

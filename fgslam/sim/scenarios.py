@@ -44,6 +44,25 @@ class Scenario:
         rng = seed if isinstance(seed, np.random.Generator) else np.random.default_rng(seed)
         return self.build_trajectory(rng)
 
+    def repeated(self, n: int) -> Scenario:
+        """This scenario flown ``n`` times back to back (``NAME-xN``), for a flight long enough to soak the online
+        pipeline; only a scenario that ends where it starts, at rest, can be repeated (ScenarioError when it is
+        built otherwise; see :meth:`~fgslam.sim.trajectory.SimTrajectory.repeated`)."""
+        if n < 1:
+            raise ScenarioError(f"--repeat must be at least 1, got {n}")
+        if n == 1:
+            return self
+        build_one = self.build_trajectory
+
+        def build(rng: np.random.Generator) -> SimTrajectory:
+            try:
+                return build_one(rng).repeated(n)
+            except ValueError as exc:
+                raise ScenarioError(f"scenario {self.name!r} cannot be repeated: {exc}") from None
+
+        return dataclasses.replace(self, name=f"{self.name}-x{n}", duration_s=n * self.duration_s,
+                                   description=f"{self.description} (flown {n} times)", build_trajectory=build)
+
     def sensor_config(self, base: SensorModelConfig | None = None) -> SensorModelConfig:
         """``base`` (default config when None) with this scenario's ``sensor_overrides`` applied."""
         base = base if base is not None else SensorModelConfig()

@@ -15,6 +15,7 @@ angles, accelerating forward (+x) gives a *positive* pitch (nose down) with
 
 from __future__ import annotations
 
+import copy
 import math
 from collections.abc import Sequence
 from dataclasses import dataclass
@@ -47,6 +48,7 @@ class SimTrajectory:
         self._acc = position_spline.derivative(2)
         self._rot = rotation_spline
         self._duration_s = float(duration_s)
+        self._period_s: float | None = None  # a repeated trajectory: the splines cover one lap of this length
         self.name = name
 
     # ------------------------------------------------------------------ constructors
@@ -121,7 +123,36 @@ class SimTrajectory:
         return self._duration_s
 
     def _clamp(self, t_s: np.ndarray | float) -> np.ndarray:
-        return np.clip(np.asarray(t_s, dtype=float), 0.0, self._duration_s)
+        t = np.clip(np.asarray(t_s, dtype=float), 0.0, self._duration_s)
+        if self._period_s is None:
+            return t
+        lap_t = np.mod(t, self._period_s)
+        return np.where((lap_t == 0.0) & (t > 0.0), self._period_s, lap_t)  # a lap's end is its end, not 0
+
+    def repeated(self, n: int) -> SimTrajectory:
+        """This trajectory flown ``n`` times back to back (``n * duration_s`` long), e.g. for a long soak flight.
+
+        It must end where it starts and at rest (within :data:`CLOSED_POSITION_TOLERANCE_M`,
+        :data:`CLOSED_ANGLE_TOLERANCE_RAD` and :data:`CLOSED_SPEED_TOLERANCE_MPS`), or the laps would jump:
+        ValueError otherwise.
+        """
+        if n < 1:
+            raise ValueError(f"repeat count must be at least 1, got {n}")
+        if self._period_s is not None:
+            raise ValueError("the trajectory is already repeated")
+        d = self._duration_s
+        gap_m = float(np.linalg.norm(self._pos(d) - self._pos(0.0)))
+        gap_rad = float((self._rot(d) * self._rot(0.0).inv()).magnitude())
+        speed_mps = max(float(np.linalg.norm(self._vel(t))) for t in (0.0, d))
+        if gap_m > CLOSED_POSITION_TOLERANCE_M or gap_rad > CLOSED_ANGLE_TOLERANCE_RAD or \
+                speed_mps > CLOSED_SPEED_TOLERANCE_MPS:
+            raise ValueError(f"only a closed trajectory can be repeated: it ends {gap_m:.3f} m and "
+                             f"{math.degrees(gap_rad):.2f} deg from its start, moving at up to {speed_mps:.3f} m/s")
+        out = copy.copy(self)
+        out._duration_s = n * d
+        out._period_s = d
+        out.name = f"{self.name} x{n}" if n > 1 else self.name
+        return out
 
     def position(self, t_s: np.ndarray | float) -> np.ndarray:
         """Body origin in the world frame (m), shape ``t.shape + (3,)``."""
@@ -178,6 +209,12 @@ class SimTrajectory:
         """Length of the position path sampled at ``rate_hz`` (m)."""
         p = self.position(self.sample_times_s(rate_hz))
         return float(np.linalg.norm(np.diff(p, axis=0), axis=1).sum())
+
+
+# a trajectory repeated by SimTrajectory.repeated must end this close to its start, this slow
+CLOSED_POSITION_TOLERANCE_M = 0.01
+CLOSED_ANGLE_TOLERANCE_RAD = math.radians(1.0)
+CLOSED_SPEED_TOLERANCE_MPS = 0.01
 
 
 # ---------------------------------------------------------------------- builders
