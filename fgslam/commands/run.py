@@ -127,9 +127,9 @@ def register(app: typer.Typer) -> None:
 
 
 def online(driver: str, options: dict[str, Any], out: Path, *, duration: float | None, config: Path | None,
-           speed: float | None, method: str | None = None, camera_from: Path | None, camera_source: str | None, overwrite: bool,
-           max_idle: float, quiet: bool, rerun: str | None, prior_map: Path | None, rosbag2: Path | None,
-           rosbag2_storage: str) -> None:
+           speed: float | None, method: str | None = None, camera_from: Path | None, camera_source: str | None,
+           overwrite: bool, max_idle: float, quiet: bool, rerun: str | None, prior_map: Path | None,
+           rosbag2: Path | None, rosbag2_storage: str) -> None:
     """What ``fgslam run`` does once its options are read: open the driver, run the pipeline, print the summary.
 
     ``method`` (fixed-lag, isam2 or None) picks the smoother as :func:`fgslam.backend.run.online_config` does."""
@@ -212,8 +212,8 @@ def online(driver: str, options: dict[str, Any], out: Path, *, duration: float |
         b = bag.sink
         status(f"rosbag2: {b.path} ({b.storage}): " + ", ".join(f"{t} {n}" for t, n in b.counts.items()))
     if not quiet:
-        keys = ("end_reason", "method", "window_s", "wall_s", "outputs", "output_rate_hz", "frames_received", "frames_processed",
-                "frames_dropped", "latency_ms_p50", "latency_ms_p95", "keyframes", "landmarks",
+        keys = ("end_reason", "method", "window_s", "wall_s", "outputs", "output_rate_hz", "frames_received",
+                "frames_processed", "frames_dropped", "latency_ms_p50", "latency_ms_p95", "keyframes", "landmarks",
                 "ate_rmse_m", "ate_rmse_se3_m", "relocalised_at_s", "navdata_latency_ms_p50",
                 "navdata_latency_ms_p95", "frames_dropped_in_driver", "video_stall_count", "navdata_gap_count",
                 "log_ok", "log_error", "log_frames_dropped", "cpu_process_s", "cpu_utilisation",
