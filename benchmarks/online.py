@@ -3,6 +3,8 @@
     python benchmarks/online.py ardrone --work runs/online-bench      # fgslam run --driver ardrone vs fake-drone
     python benchmarks/online.py mavlink --work runs/online-bench      # fgslam run --driver mavlink vs fake-autopilot
     python benchmarks/online.py gil --work runs/online-bench          # front-end in a thread vs alone
+    python benchmarks/online.py tud --work runs/online-bench --seeds 0 1  # the real TU Delft flight, online vs replay
+    python benchmarks/online.py soak --minutes 10 --work runs/online-bench  # a 10-minute flight: memory, latency
     python benchmarks/online.py all --work runs/online-bench --json results/online.json
 
 ``ardrone``: ``fgslam fake-drone --scenario S`` and ``fgslam run --driver ardrone --host 127.0.0.1`` as two
@@ -18,6 +20,22 @@ offline, and both are scored against the same ground truth; the offline replay o
 the autopilot's LOCAL_POSITION_NED (the fake sends the true position), recorded in RUN/log/groundtruth.csv and
 scored by the run itself and by the replay; the fake also scores the ODOMETRY it received.
 
+``tud``: the real AR.Drone 2 flight of the TU Delft OptiTrack set (``getExpData10_29_25.mat``, 73 s): ``fgslam
+convert`` to a log, ``fgslam simulate --augment`` renders a camera along its ground truth (per seed; both cached in
+the work folder), then ``fgslam run --driver log --speed 1`` (real time, the online defaults) and ``fgslam replay
+--method fixed-lag`` (offline, every frame). One JSON line per seed: the online run's frames dropped (count, %),
+latency p50/p95/max, output rate and CPU; the online and the replay ATE (``ate_rmse_posyaw_m``) and their ratio;
+the replay's wall time over the flight's duration and its ``update_ms_p99``.
+
+``soak``: ``fgslam simulate --scenario back-and-forth-y-2m --repeat N`` (N laps of 15 s, at least ``--minutes``)
+through ``fgslam run --driver log --speed 1 --duration`` for ``--minutes``, its resident memory sampled from
+``/proc/PID/status`` every few seconds; one JSON line per minute from the run's own ``metrics["per_minute"]``
+(resident memory, latency p50/p95, frames dropped) and the largest sampled memory of that minute, then one line:
+the memory growth after the first minute and whether latency p95 is steady (max/min over the full minutes after
+the first).
+
+Both report the online run in the shape of ``ardrone``'s ``summary`` (:func:`online_summary`).
+
 ``gil``: the front-end + iSAM2 on a simulated log alone in the main thread, then the same in a thread while the
 main thread does the driver thread's work at 200 Hz (decode a real navdata datagram, convert it, write its CSV
 row); front-end ms per frame and the lateness of the 200 Hz loop, each alone and together.
@@ -27,6 +45,8 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
+import os
 import random
 import shutil
 import socket
@@ -40,10 +60,30 @@ from typing import Any
 import numpy as np
 
 FGSLAM = [sys.executable, "-m", "fgslam.cli"]
+DATASETS = Path(os.environ.get("FGSLAM_DATASETS", Path(__file__).resolve().parents[2] / "shared" / "datasets"))
+TUD_FLIGHT = DATASETS / "ardrone2_tud_optitrack" / "getExpData10_29_25.mat"
+SOAK_SCENARIO, SOAK_LAP_S = "back-and-forth-y-2m", 15.0
+# a p95 that varies less than this (max/min over the minutes after the first) is called steady
+STEADY_P95_RATIO = 1.5
 KEYS = ("end_reason", "wall_s", "outputs", "output_rate_hz", "counts", "frames_received", "frames_processed",
         "frames_dropped", "latency_ms_p50", "latency_ms_p95", "latency_ms_max", "navdata_latency_ms_p50",
         "navdata_latency_ms_p95", "navdata_latency_ms_max", "frontend_ms_p50", "frontend_ms_p95", "update_ms_p50",
         "update_ms_p99", "keyframes", "landmarks", "estimator_errors", "ate_rmse_m", "ate_rmse_se3_m")
+
+
+def online_summary(metrics: dict[str, Any]) -> dict[str, Any]:
+    """An online run's figures, the same for every mode: frames dropped (count, % of those received), latency
+    p50/p95/max, output rate, CPU (process, utilisation, per core, estimator thread), the smoother."""
+    received = metrics.get("frames_received") or 0
+    dropped = metrics.get("frames_dropped") or 0
+    out = {"method": metrics.get("method"), "frames_received": received, "frames_dropped": dropped,
+           "frames_dropped_pct": 100.0 * dropped / received if received else None}
+    if metrics.get("frames_dropped_in_driver") is not None:  # a live driver's own drops (AR.Drone video)
+        out["frames_dropped_in_driver"] = metrics["frames_dropped_in_driver"]
+    out.update({k: metrics.get(k) for k in (
+        "latency_ms_p50", "latency_ms_p95", "latency_ms_max", "output_rate_hz", "cpu_process_s", "cpu_utilisation",
+        "cpu_per_core_utilisation", "cpu_estimator_thread_s", "rss_mb_peak")})
+    return out
 
 
 def free_port_base(n: int = 3) -> int:
@@ -134,7 +174,7 @@ def bench_ardrone(work: Path, scenario: str, seed: int) -> dict[str, Any]:
         _run_cli(["replay", str(sim), "--method", "isam2", "--out", str(sim_replay)])
     status = [line for line in res.stderr.splitlines() if line.startswith("run")]
     return {
-        "scenario": scenario, "seed": seed, "command_wall_s": wall,
+        "scenario": scenario, "seed": seed, "command_wall_s": wall, "summary": online_summary(metrics),
         "online": {k: metrics.get(k) for k in KEYS}, "online_vs_truth": _score(run / "trajectory.tum", gt),
         "online_keyframes_ba_vs_truth": _score(run / "keyframes_ba.tum", gt),
         "replay_of_run_log_vs_truth": _score(replay / "trajectory.tum", gt),
@@ -190,6 +230,117 @@ def bench_mavlink(work: Path, scenario: str, seed: int) -> dict[str, Any]:
         "driver_stats": {k: (metrics.get("driver_stats") or {}).get(k) for k in (
             "measurements", "errors", "late_reordered", "poses_sent", "end_reason")},
     }
+
+
+# --- the TU Delft flight, online vs replay -----------------------------------------------------------------------
+
+def _tud_log(work: Path, seed: int) -> Path:
+    """The TU Delft flight converted (once) and augmented with a rendered camera (once per seed)."""
+    log, aug = work / "tud-log", work / f"tud-aug{seed}"
+    if not (log / "meta.yaml").is_file():
+        if not TUD_FLIGHT.is_file():
+            raise RuntimeError(f"{TUD_FLIGHT} not found (set FGSLAM_DATASETS)")
+        shutil.rmtree(log, ignore_errors=True)
+        _run_cli(["convert", str(TUD_FLIGHT), "--out", str(log)])
+    if not (aug / "meta.yaml").is_file():
+        shutil.rmtree(aug, ignore_errors=True)
+        _run_cli(["simulate", "--augment", str(log), "--out", str(aug), "--seed", str(seed), "--quiet"])
+    return aug
+
+
+def _flight_s(log: Path) -> float:
+    from fgslam.io.logformat import LogReader
+    from fgslam.types import Sensor
+
+    t = LogReader(log, load_images=False).times(Sensor.NAVDATA)
+    return float(t[-1] - t[0]) / 1e9
+
+
+def bench_tud(work: Path, seed: int) -> dict[str, Any]:
+    work.mkdir(parents=True, exist_ok=True)
+    aug = _tud_log(work, seed)
+    run, replay = work / f"tud-run{seed}", work / f"tud-replay{seed}"
+    _run_cli(["run", "--driver", "log", "--path", str(aug), "--speed", "1", "--out", str(run), "--overwrite",
+              "--quiet"])
+    shutil.rmtree(replay, ignore_errors=True)
+    _run_cli(["replay", str(aug), "--method", "fixed-lag", "--out", str(replay), "--quiet"])
+    online = json.loads((run / "metrics.json").read_text())
+    offline = json.loads((replay / "metrics.json").read_text())
+    flight_s = _flight_s(aug)
+    ate_on, ate_off = online.get("ate_rmse_posyaw_m"), offline.get("ate_rmse_posyaw_m")
+    return {
+        "bench": "tud", "seed": seed, "flight_s": flight_s, **online_summary(online),
+        "online_ate_rmse_posyaw_m": ate_on, "replay_ate_rmse_posyaw_m": ate_off,
+        "ate_online_over_replay": ate_on / ate_off if ate_on is not None and ate_off else None,
+        "replay_wall_s": offline.get("wall_s"),
+        "replay_wall_over_flight": offline["wall_s"] / flight_s if offline.get("wall_s") else None,
+        "replay_update_ms_p99": offline.get("update_ms_p99"),
+    }
+
+
+# --- soak: a long flight through the online pipeline -----------------------------------------------------------
+
+def _rss_mb(pid: int) -> float | None:
+    """Resident memory (MB) of process ``pid`` from ``/proc/PID/status``; None when it cannot be read."""
+    try:
+        for line in Path(f"/proc/{pid}/status").read_text().splitlines():
+            if line.startswith("VmRSS:"):
+                return int(line.split()[1]) / 1024.0
+    except (OSError, ValueError, IndexError):
+        return None
+    return None
+
+
+def bench_soak(work: Path, minutes: float, seed: int, sample_s: float = 5.0) -> dict[str, Any]:
+    work.mkdir(parents=True, exist_ok=True)
+    laps = math.ceil(minutes * 60.0 / SOAK_LAP_S)
+    sim, run = work / f"soak-{SOAK_SCENARIO}-x{laps}-seed{seed}", work / "soak-run"
+    if not (sim / "meta.yaml").is_file():
+        shutil.rmtree(sim, ignore_errors=True)
+        _run_cli(["simulate", "--scenario", SOAK_SCENARIO, "--repeat", str(laps), "--seed", str(seed), "--out",
+                  str(sim), "--quiet"])
+    proc = _cli(["run", "--driver", "log", "--path", str(sim), "--speed", "1", "--duration", str(minutes * 60.0),
+                 "--out", str(run), "--overwrite", "--quiet"], stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+    t0 = time.perf_counter()
+    samples: list[tuple[float, float]] = []  # (s since start, RSS MB)
+    while proc.poll() is None:
+        rss = _rss_mb(proc.pid)
+        if rss is not None:
+            samples.append((time.perf_counter() - t0, rss))
+        try:
+            proc.wait(timeout=sample_s)
+        except subprocess.TimeoutExpired:
+            pass
+    err = proc.stderr.read() if proc.stderr is not None else ""
+    if proc.returncode != 0:
+        raise RuntimeError(f"fgslam run failed: {err[-2000:]}")
+    metrics = json.loads((run / "metrics.json").read_text())
+    rows = []
+    for rec in metrics["per_minute"]:
+        t_hi, t_lo = rec["t_s"], rec["t_s"] - rec["span_s"]
+        sampled = [mb for t, mb in samples if t_lo <= t < t_hi + 1.0]  # (the process starts ~1 s before the run)
+        rows.append({"minute": rec["minute"], "span_s": rec["span_s"], "rss_mb": rec["rss_mb"],
+                     "rss_mb_sampled_max": max(sampled) if sampled else None,
+                     "latency_ms_p50": rec["latency_ms_p50"], "latency_ms_p95": rec["latency_ms_p95"],
+                     "frames_received": rec["frames_received"], "frames_dropped": rec["frames_dropped"],
+                     "cpu_utilisation": rec["cpu_utilisation"]})
+    full = [r for r in rows if r["span_s"] >= 0.9 * 60.0]  # the last, shorter record is left out of the verdict
+    later = [r for r in full[1:] if r["latency_ms_p95"] is not None]
+    growth = (full[-1]["rss_mb"] - full[0]["rss_mb"]
+              if len(full) > 1 and full[0]["rss_mb"] is not None and full[-1]["rss_mb"] is not None else None)
+    p95 = [r["latency_ms_p95"] for r in later]
+    ratio = max(p95) / min(p95) if p95 and min(p95) > 0 else None
+    verdict = {
+        "bench": "soak", "minutes": minutes, "laps": laps, "full_minutes": len(full),
+        "rss_mb_minute_1": full[0]["rss_mb"] if full else None, "rss_mb_last": full[-1]["rss_mb"] if full else None,
+        "memory_growth_after_minute_1_mb": growth,
+        "memory_growth_mb_per_minute": growth / (len(full) - 1) if growth is not None else None,
+        "rss_mb_sampled_max": max((mb for _, mb in samples), default=None),
+        "latency_ms_p95_max_over_min_after_minute_1": ratio,
+        "latency_p95_steady": ratio is not None and ratio < STEADY_P95_RATIO,
+        **online_summary(metrics),
+    }
+    return {"per_minute": rows, "summary": verdict}
 
 
 # --- GIL ------------------------------------------------------------------------------------------------------
@@ -287,13 +438,25 @@ def bench_gil(work: Path, scenario: str, seed: int, frames: int = 150, driver_s:
 
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    ap.add_argument("what", choices=("ardrone", "mavlink", "gil", "all"))
+    ap.add_argument("what", choices=("ardrone", "mavlink", "gil", "tud", "soak", "all"))
     ap.add_argument("--work", type=Path, default=Path("runs/online-bench"))
     ap.add_argument("--scenario", default="back-and-forth-y-2m")
     ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--seeds", type=int, nargs="+", default=[0], help="tud: the seeds of the rendered camera.")
+    ap.add_argument("--minutes", type=float, default=10.0, help="soak: how long to fly.")
     ap.add_argument("--json", type=Path, default=None, help="Also write the results here.")
     args = ap.parse_args(argv)
     out: dict[str, Any] = {}
+    if args.what in ("tud", "all"):
+        out["tud"] = []
+        for seed in args.seeds:
+            out["tud"].append(bench_tud(args.work, seed))
+            print(json.dumps(out["tud"][-1], default=str), flush=True)
+    if args.what == "soak":  # (not in all: it takes --minutes)
+        out["soak"] = bench_soak(args.work, args.minutes, args.seed)
+        for row in out["soak"]["per_minute"]:
+            print(json.dumps(row, default=str), flush=True)
+        print(json.dumps(out["soak"]["summary"], default=str), flush=True)
     if args.what in ("ardrone", "all"):
         out["ardrone"] = bench_ardrone(args.work, args.scenario, args.seed)
     if args.what in ("mavlink", "all"):
@@ -301,7 +464,8 @@ def main(argv: list[str] | None = None) -> int:
     if args.what in ("gil", "all"):
         out["gil"] = bench_gil(args.work, args.scenario, args.seed)
     text = json.dumps(out, indent=2, default=str)
-    print(text)
+    if args.what not in ("tud", "soak"):  # (those printed their lines)
+        print(text)
     if args.json is not None:
         args.json.parent.mkdir(parents=True, exist_ok=True)
         args.json.write_text(text + "\n")
