@@ -291,7 +291,8 @@ def _rss_mb(pid: int) -> float | None:
     return None
 
 
-def bench_soak(work: Path, minutes: float, seed: int, sample_s: float = 5.0) -> dict[str, Any]:
+def bench_soak(work: Path, minutes: float, seed: int, sample_s: float = 5.0, keep_log: bool = False
+               ) -> dict[str, Any]:
     work.mkdir(parents=True, exist_ok=True)
     laps = math.ceil(minutes * 60.0 / SOAK_LAP_S)
     sim, run = work / f"soak-{SOAK_SCENARIO}-x{laps}-seed{seed}", work / "soak-run"
@@ -315,8 +316,12 @@ def bench_soak(work: Path, minutes: float, seed: int, sample_s: float = 5.0) -> 
     if proc.returncode != 0:
         raise RuntimeError(f"fgslam run failed: {err[-2000:]}")
     metrics = json.loads((run / "metrics.json").read_text())
+    if not keep_log:
+        shutil.rmtree(run / "log", ignore_errors=True)  # what the run recorded: the simulated log again, ~270 MB/min
     rows = []
     for rec in metrics["per_minute"]:
+        if rec["span_s"] < 1.0:
+            continue  # the run's last moments after its last full minute (the BA's start, the final poses)
         t_hi, t_lo = rec["t_s"], rec["t_s"] - rec["span_s"]
         sampled = [mb for t, mb in samples if t_lo <= t < t_hi + 1.0]  # (the process starts ~1 s before the run)
         rows.append({"minute": rec["minute"], "span_s": rec["span_s"], "rss_mb": rec["rss_mb"],
@@ -444,6 +449,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--seeds", type=int, nargs="+", default=[0], help="tud: the seeds of the rendered camera.")
     ap.add_argument("--minutes", type=float, default=10.0, help="soak: how long to fly.")
+    ap.add_argument("--keep", action="store_true", help="soak: keep the run's recorded RUN/log.")
     ap.add_argument("--json", type=Path, default=None, help="Also write the results here.")
     args = ap.parse_args(argv)
     out: dict[str, Any] = {}
@@ -453,7 +459,7 @@ def main(argv: list[str] | None = None) -> int:
             out["tud"].append(bench_tud(args.work, seed))
             print(json.dumps(out["tud"][-1], default=str), flush=True)
     if args.what == "soak":  # (not in all: it takes --minutes)
-        out["soak"] = bench_soak(args.work, args.minutes, args.seed)
+        out["soak"] = bench_soak(args.work, args.minutes, args.seed, keep_log=args.keep)
         for row in out["soak"]["per_minute"]:
             print(json.dumps(row, default=str), flush=True)
         print(json.dumps(out["soak"]["summary"], default=str), flush=True)
