@@ -25,7 +25,8 @@ convert`` to a log, ``fgslam simulate --augment`` renders a camera along its gro
 the work folder), then ``fgslam run --driver log --speed 1`` (real time, the online defaults) and ``fgslam replay
 --method fixed-lag`` (offline, every frame). One JSON line per seed: the online run's frames dropped (count, %),
 latency p50/p95/max, output rate and CPU; the online and the replay ATE (``ate_rmse_posyaw_m``) and their ratio;
-the replay's wall time over the flight's duration and its ``update_ms_p99``.
+the replay's wall time over the flight's duration and its ``update_ms_p99``. ``--config`` (e.g.
+``datasets/tud_ardrone2.yaml``, the flight's own settings) goes to both; the default is none, the online defaults.
 
 ``soak``: ``fgslam simulate --scenario back-and-forth-y-2m --repeat N`` (N laps of 15 s, at least ``--minutes``)
 through ``fgslam run --driver log --speed 1 --duration`` for ``--minutes``, its resident memory sampled from
@@ -256,20 +257,22 @@ def _flight_s(log: Path) -> float:
     return float(t[-1] - t[0]) / 1e9
 
 
-def bench_tud(work: Path, seed: int) -> dict[str, Any]:
+def bench_tud(work: Path, seed: int, config: Path | None = None) -> dict[str, Any]:
     work.mkdir(parents=True, exist_ok=True)
     aug = _tud_log(work, seed)
     run, replay = work / f"tud-run{seed}", work / f"tud-replay{seed}"
+    cfg = ["--config", str(config)] if config is not None else []  # e.g. datasets/tud_ardrone2.yaml, to both
     _run_cli(["run", "--driver", "log", "--path", str(aug), "--speed", "1", "--out", str(run), "--overwrite",
-              "--quiet"])
+              "--quiet", *cfg])
     shutil.rmtree(replay, ignore_errors=True)
-    _run_cli(["replay", str(aug), "--method", "fixed-lag", "--out", str(replay), "--quiet"])
+    _run_cli(["replay", str(aug), "--method", "fixed-lag", "--out", str(replay), "--quiet", *cfg])
     online = json.loads((run / "metrics.json").read_text())
     offline = json.loads((replay / "metrics.json").read_text())
     flight_s = _flight_s(aug)
     ate_on, ate_off = online.get("ate_rmse_posyaw_m"), offline.get("ate_rmse_posyaw_m")
     return {
-        "bench": "tud", "seed": seed, "flight_s": flight_s, **online_summary(online),
+        "bench": "tud", "seed": seed, "config": str(config) if config is not None else None, "flight_s": flight_s,
+        **online_summary(online),
         "online_ate_rmse_posyaw_m": ate_on, "replay_ate_rmse_posyaw_m": ate_off,
         "ate_online_over_replay": ate_on / ate_off if ate_on is not None and ate_off else None,
         "replay_wall_s": offline.get("wall_s"),
@@ -448,6 +451,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--scenario", default="back-and-forth-y-2m")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--seeds", type=int, nargs="+", default=[0], help="tud: the seeds of the rendered camera.")
+    ap.add_argument("--config", type=Path, default=None, help="tud: a config for the run and the replay (e.g. "
+                                                            "datasets/tud_ardrone2.yaml; default: none, the defaults).")
     ap.add_argument("--minutes", type=float, default=10.0, help="soak: how long to fly.")
     ap.add_argument("--keep", action="store_true", help="soak: keep the run's recorded RUN/log.")
     ap.add_argument("--json", type=Path, default=None, help="Also write the results here.")
@@ -456,7 +461,7 @@ def main(argv: list[str] | None = None) -> int:
     if args.what in ("tud", "all"):
         out["tud"] = []
         for seed in args.seeds:
-            out["tud"].append(bench_tud(args.work, seed))
+            out["tud"].append(bench_tud(args.work, seed, args.config))
             print(json.dumps(out["tud"][-1], default=str), flush=True)
     if args.what == "soak":  # (not in all: it takes --minutes)
         out["soak"] = bench_soak(args.work, args.minutes, args.seed, keep_log=args.keep)
