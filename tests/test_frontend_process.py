@@ -218,3 +218,32 @@ def test_online_pipeline_with_the_child_fuses_the_frames_and_closes_it(simulated
     assert metrics["ate_rmse_m"] < 0.02 and metrics["frontend_wait_ms_p50"] >= 0.0
     assert (tmp_path / "run" / "map" / "meta.yaml").is_file()  # map_data read the closed child's final map
     assert not multiprocessing.active_children()
+
+
+def test_online_the_tracked_frame_is_fused_as_soon_as_the_child_has_it(simulated_log):
+    from fgslam.backend.estimator import Estimator
+    from fgslam.types import Sensor
+
+    reader = LogReader(simulated_log("translate-y-2m"))
+    camera = CameraModel.from_intrinsics(reader.meta.camera)
+    est = Estimator(camera, reader.meta.T_body_cam, frontend=FrontendConfig(process=True))
+    fused, frames = [], 0
+    try:
+        for m in _Head(reader, 2.0).stream():
+            step = est.step(m)
+            if m.sensor is not Sensor.CAMERA:
+                continue
+            frames += 1
+            assert step.frame is None  # the previous frame was fused already: nothing was left in flight
+            deadline = time.monotonic() + 10.0
+            ready = est.step_ready_frame()
+            while ready is None and est._in_flight is not None and time.monotonic() < deadline:
+                time.sleep(0.002)
+                ready = est.step_ready_frame()
+            if ready is not None:
+                assert ready.frame is not None and ready.frame.t_ns == m.t_ns and ready.sensor is Sensor.CAMERA
+                fused.append(ready.frame.t_ns)
+        assert est.step_ready_frame() is None  # nothing in flight
+    finally:
+        est.close()
+    assert frames > 30 and len(fused) >= frames - 1

@@ -305,19 +305,37 @@ class Estimator:
 
     def step(self, m: Measurement) -> StepResult:
         """Consume one measurement; returns what happened (:class:`~fgslam.backend.step.StepResult`)."""
+        return self._stepped(int(m.t_ns), m.sensor, lambda: self._consume(m))
+
+    def step_ready_frame(self) -> StepResult | None:
+        """Online with ``frontend.process``: the frame in the child fused as soon as it is tracked, instead of
+        when the next frame comes (which costs a frame period of latency); None when there is none or it is not
+        ready. Replay never calls it, so its lock-step (and determinism) is unchanged."""
+        ready = getattr(self.frontend, "result_ready", None)
+        if self._in_flight is None or ready is None or not ready():
+            return None
+
+        def fuse() -> PoseEstimate | None:
+            prev = self._collect_frame()
+            return self._fuse_frame(*prev) if prev is not None else None
+        return self._stepped(self._in_flight[0], Sensor.CAMERA, fuse)
+
+    def _consume(self, m: Measurement) -> PoseEstimate | None:
+        if self._relocalising:
+            return self._hold_or_relocalise(m)
+        if m.sensor is Sensor.CAMERA and isinstance(m.data, CameraFrame):
+            return self._track(m)
+        return self.fusion.process(m)
+
+    def _stepped(self, t_ns: int, sensor: Sensor, run: Any) -> StepResult:
+        """``run()`` (one measurement's work) with the bookkeeping of what it did."""
         fusion_before = self.fusion
         n_states, n_updates = self.fusion.n_states, self.fusion.n_updates
         n_rejected, n_skipped = self.frames_rejected, self.fusion.n_skipped
         self._last_frame = None
         self._last_frame_pred = None
         self._last_frame_image = None
-        if self._relocalising:
-            pose = self._hold_or_relocalise(m)
-        else:
-            if m.sensor is Sensor.CAMERA and isinstance(m.data, CameraFrame):
-                pose = self._track(m)
-            else:
-                pose = self.fusion.process(m)
+        pose = run()
         fusion_new = self.fusion is not fusion_before  # the fusion started (relocalised, or gave up)
         updated = fusion_new or self.fusion.n_updates != n_updates
         if updated and not self._relocalising and not fusion_new:
@@ -327,7 +345,7 @@ class Estimator:
             skipped = "frame rejected by the front-end"
         elif not fusion_new and self.fusion.n_skipped != n_skipped:
             skipped = "rejected by the back-end (see stats()['skipped'])"
-        return StepResult(int(m.t_ns), m.sensor, pose, self._last_frame, self._last_frame_pred,
+        return StepResult(t_ns, sensor, pose, self._last_frame, self._last_frame_pred,
                           keyframe=fusion_new or self.fusion.n_states != n_states, updated=updated,
                           skipped=skipped, status=self.status(), frame_image=self._last_frame_image)
 

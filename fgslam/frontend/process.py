@@ -261,6 +261,7 @@ class FrontendProcess:
         self._finalizer = weakref.finalize(self, _stop_child, self._proc, self._conn, self._shm)
         self.send_s = 0.0  # time spent sending requests (blocked writes included)
         self._pending: collections.deque[str] = collections.deque()  # ops sent whose replies are unread
+        self._ready_replies: collections.deque[tuple[str, Any]] = collections.deque()  # read, not yet consumed
         self._in_flight = False
         self._closed = False
         self._final: _Snapshot | None = None  # the front-end's final map, read at close()
@@ -287,6 +288,7 @@ class FrontendProcess:
         pid = self._proc.pid
         self._closed, self._in_flight = True, False
         self._pending.clear()
+        self._ready_replies.clear()
         self._finalizer()
         return FrontendProcessError(f"the front-end process (pid {pid}) {how}")
 
@@ -323,6 +325,9 @@ class FrontendProcess:
         self._send(op, payload)
 
     def _recv_one(self) -> tuple[str, Any]:
+        if self._ready_replies:  # read ahead by result_ready()
+            self._pending.popleft()
+            return self._ready_replies.popleft()
         ready = multiprocessing.connection.wait([self._conn, self._proc.sentinel], REPLY_TIMEOUT_S)
         if self._conn not in ready:
             raise self._died()
@@ -370,6 +375,17 @@ class FrontendProcess:
             raise RuntimeError("submit: a frame is already in flight, collect it with result() first")
         self._send("track", (t_ns, self._share(image), T_world_body_pred, altitude_m))
         self._in_flight = True
+
+    def result_ready(self) -> bool:
+        """True when the frame in flight has been tracked: :meth:`result` then returns without waiting."""
+        if not self._in_flight:
+            return False
+        try:
+            while self._conn.poll(0):
+                self._ready_replies.append(self._conn.recv())
+        except (EOFError, OSError) as exc:
+            raise self._died() from exc
+        return len(self._ready_replies) > self._pending.index("track")
 
     def result(self) -> FrameResult:
         """Wait for the submitted frame's result; raises what ``Frontend.track`` raised (e.g. FrontendError)."""
@@ -453,6 +469,7 @@ class FrontendProcess:
         self._closed = True
         self._in_flight = False
         self._pending.clear()
+        self._ready_replies.clear()
         self._finalizer()
 
     def __enter__(self) -> FrontendProcess:

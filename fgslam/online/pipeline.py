@@ -79,7 +79,7 @@ from fgslam.online.queues import FRAME_QUEUE_SIZE, SENSOR_QUEUE_SIZE, FrameQueue
 from fgslam.online.recorder import Recorder
 from fgslam.online.sinks import DriverPoseSink, MapSink, PoseSink
 from fgslam.online.usage import CpuSnapshot, peak_rss_mb, rss_mb
-from fgslam.types import CameraIntrinsics, Measurement, PoseEstimate, Sensor, Trajectory
+from fgslam.types import CameraFrame, CameraIntrinsics, Measurement, PoseEstimate, Sensor, Trajectory
 from fgslam.viz.viewer import NULL_VIEWER, Viewer
 
 log = logging.getLogger(__name__)
@@ -431,6 +431,12 @@ class Pipeline:
                 self._wake.clear()
                 # the frame first: every sensor sample before it in the stream is already queued
                 frame = self._frame_q.peek()
+                if frame is None:
+                    # not behind: the frame the front-end's child has tracked is fused now, not with the next one
+                    ready = est.step_ready_frame()
+                    if ready is not None:
+                        self._frame_stepped(ready, frame_arrivals, waiting_latency)
+                        continue
                 if held is None:
                     try:
                         held = self._sensor_q.get_nowait()
@@ -458,15 +464,7 @@ class Pipeline:
                     frame_arrivals.append((int(m.t_ns), arrival))
                     step = self._step(m)
                     if step is not None:
-                        if step.frame is not None:  # the front-end tracked it (not rejected, not before navdata)
-                            self.frames_processed += 1
-                            while frame_arrivals and frame_arrivals[0][0] < step.frame.t_ns:
-                                frame_arrivals.popleft()
-                            if frame_arrivals and frame_arrivals[0][0] == step.frame.t_ns:
-                                arrival = frame_arrivals.popleft()[1]
-                            waiting_latency.append(arrival)
-                            self.faults.on_frame(step.frame)
-                        self.viewer.step(m, step, est)
+                        self._frame_stepped(step, frame_arrivals, waiting_latency, m, arrival)
                     continue
                 if self._driver_done.is_set() and (self.camera_source is None or self._camera_done.is_set()):
                     if self._sensor_q.empty() and len(self._frame_q) == 0:
@@ -478,6 +476,23 @@ class Pipeline:
             self.stop(f"estimator error: {exc}")
         finally:
             self._thread_cpu_s["estimator"] = time.thread_time() - cpu0_s
+
+    def _frame_stepped(self, step: StepResult, frame_arrivals: collections.deque[tuple[int, float]],
+                       waiting_latency: list[float], m: Measurement | None = None,
+                       arrival: float | None = None) -> None:
+        """Bookkeeping of a step that fused a frame (``step.frame``: with ``frontend.process`` an earlier one)."""
+        if step.frame is not None:  # the front-end tracked it (not rejected, not before navdata)
+            self.frames_processed += 1
+            while frame_arrivals and frame_arrivals[0][0] < step.frame.t_ns:
+                frame_arrivals.popleft()
+            if frame_arrivals and frame_arrivals[0][0] == step.frame.t_ns:
+                arrival = frame_arrivals.popleft()[1]
+            if arrival is not None:
+                waiting_latency.append(arrival)
+            self.faults.on_frame(step.frame)
+        if m is None:
+            m = Measurement(step.t_ns, Sensor.CAMERA, CameraFrame(image=step.frame_image))
+        self.viewer.step(m, step, self.estimator)
 
     def _step(self, m: Measurement) -> StepResult | None:
         """One measurement through the estimator; an error on it is logged and the measurement skipped (None).

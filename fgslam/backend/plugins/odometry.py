@@ -259,12 +259,16 @@ class NavdataOdometry(PluginBase):
         """Vertical displacement (world z) integrated from navdata velocities over (t_from, t_to]."""
         dz = 0.0
         prev_t = None
-        for s in self.samples:
+        # the interval is recent: walk back from the newest sample instead of through the whole buffer
+        seg: list[NavSample] = []
+        for s in reversed(self.samples):
+            if s.t_ns > t_to:
+                continue
             if s.t_ns <= t_from:
                 prev_t = s.t_ns
-                continue
-            if s.t_ns > t_to:
                 break
+            seg.append(s)
+        for s in reversed(seg):
             if prev_t is not None:
                 R = rot_from_euler(*s.rpy)
                 dz += float(R[2] @ s.v) * min((s.t_ns - prev_t) / 1e9, self.config.navdata.max_gap_s)
