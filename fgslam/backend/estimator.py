@@ -307,6 +307,11 @@ class Estimator:
         """Consume one measurement; returns what happened (:class:`~fgslam.backend.step.StepResult`)."""
         return self._stepped(int(m.t_ns), m.sensor, lambda: self._consume(m))
 
+    @property
+    def frame_in_flight(self) -> bool:
+        """A frame is being tracked in the front-end's child (``frontend.process``), not fused yet."""
+        return self._in_flight is not None
+
     def step_ready_frame(self) -> StepResult | None:
         """Online with ``frontend.process``: the frame in the child fused as soon as it is tracked, instead of
         when the next frame comes (which costs a frame period of latency); None when there is none or it is not

@@ -470,7 +470,8 @@ class Pipeline:
                     if self._sensor_q.empty() and len(self._frame_q) == 0:
                         break
                     continue
-                self._wake.wait(0.1)
+                # nothing wakes the loop when the child finishes a frame: poll for it while one is in flight
+                self._wake.wait(0.002 if est.frame_in_flight else 0.1)
         except BaseException as exc:
             self._errors.append(exc)
             self.stop(f"estimator error: {exc}")
