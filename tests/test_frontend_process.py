@@ -59,6 +59,32 @@ def ty2(simulated_log):
     return reader, camera, make_predictor(reader, "groundtruth"), list(iter_log_frames(reader))[:40]
 
 
+def test_frames_ahead_come_back_in_order_with_the_same_results(ty2):
+    # three frames in flight, each in its own shared-memory slot: the results, oldest first, are the in-process
+    # front-end's; a fourth submit before a result is collected is refused
+    reader, camera, predict, frames = ty2
+    local = Frontend(camera, reader.meta.T_body_cam, FrontendConfig())
+    expected = [_result_dict(local.track(t_ns, img, predict(t_ns), alt)) for t_ns, img, alt in frames]
+    got = []
+    with FrontendProcess(camera, reader.meta.T_body_cam, FrontendConfig(), frames_ahead=3) as remote:
+        for t_ns, img, alt in frames:
+            if remote.in_flight == 3:
+                with pytest.raises(RuntimeError, match="in flight"):
+                    remote.submit(t_ns, img, predict(t_ns), alt)
+                got.append(_result_dict(remote.result()))
+            remote.submit(t_ns, img.copy(), predict(t_ns), alt)
+        while remote.in_flight:
+            got.append(_result_dict(remote.result()))
+    assert len(got) == len(expected) and all(_same(a, b) for a, b in zip(expected, got, strict=True))
+
+
+def test_frames_ahead_out_of_range_is_a_config_error():
+    from fgslam.errors import ConfigError
+
+    with pytest.raises(ConfigError, match="process_frames_ahead"):
+        FrontendConfig(process_frames_ahead=0)
+
+
 def test_the_child_gives_the_same_frame_results_as_an_in_process_frontend(ty2):
     reader, camera, predict, frames = ty2
     local = Frontend(camera, reader.meta.T_body_cam, FrontendConfig())
@@ -213,8 +239,8 @@ def test_online_pipeline_with_the_child_fuses_the_frames_and_closes_it(simulated
     log = simulated_log("translate-y-2m")
     n_frames = sum(1 for m in LogReader(log).stream() if m.sensor is Sensor.CAMERA)
     metrics = Pipeline(open_driver("log", log), Config(frontend=FrontendConfig(process=True)), tmp_path / "run").run()
-    # a step reports the previous frame; the last one is fused by finish(), after the last step
-    assert metrics["frames_processed"] == n_frames - 1 and metrics["frames_dropped"] == 0
+    # a step reports an earlier frame; the run waits for the child's last frames and steps them too
+    assert metrics["frames_processed"] == n_frames and metrics["frames_dropped"] == 0
     assert metrics["ate_rmse_m"] < 0.02 and metrics["frontend_wait_ms_p50"] >= 0.0
     assert (tmp_path / "run" / "map" / "meta.yaml").is_file()  # map_data read the closed child's final map
     assert not multiprocessing.active_children()

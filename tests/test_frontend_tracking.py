@@ -219,3 +219,43 @@ def test_klt_prewarp_by_the_rotation_homography_tracks_a_fast_turn() -> None:
     err_warped = np.linalg.norm(warped[ok_warped] - truth[ok_warped], axis=1)
     assert ok_warped.mean() > 0.8 and ok_plain.mean() > 0.8
     assert np.median(err_warped) < 0.5 * np.median(err_plain)
+
+
+def test_parallax_keyframes_need_translation_not_rotation() -> None:
+    # the same floor features seen again after a pure 6-degree tilt (more image motion than the 40 px rule) and
+    # after a 50 px translation: only the translation is baseline
+    from fgslam.frontend.frontend import _Landmark
+    from fgslam.frontend.keyframes import Keyframe
+    from fgslam.geometry import rot_from_euler
+
+    cam = CameraModel.from_intrinsics(UCL_DRONE_BOTTOM)
+    fx = float(cam.K[0, 0])
+    rng = np.random.default_rng(0)
+    p_w = np.column_stack([rng.uniform(-0.6, 0.6, 80), rng.uniform(-0.4, 0.4, 80), np.zeros(80)])
+    ids = np.arange(80)
+
+    def view(T_world_cam: np.ndarray) -> np.ndarray:
+        T = np.linalg.inv(T_world_cam)
+        p_c = p_w @ T[:3, :3].T + T[:3, 3]
+        return p_c[:, :2] / p_c[:, 2:3]
+
+    T_kf = np.eye(4)
+    T_kf[:3, :3] = np.diag([1.0, -1.0, -1.0])  # looking down from 1 m
+    T_kf[2, 3] = 1.0
+    turn = np.eye(4)
+    turn[:3, :3] = rot_from_euler(np.radians(6.0), 0.0, 0.0)
+    shift = np.eye(4)
+    shift[0, 3] = 50.0 / fx  # 50 px of image motion at 1 m
+
+    def reason(T_cur: np.ndarray, derotate: bool) -> str | None:
+        fe = Frontend(cam, T_BODY_CAM_BOTTOM, FrontendConfig(kf_parallax_derotate=derotate))
+        xy_kf = view(T_kf)
+        fe._keyframes = [Keyframe(0, 0, T_kf, ids, cam.normalized_to_pixels(xy_kf), xy_kf, None)]
+        fe._landmarks = {int(j): _Landmark(p_w[j], np.zeros(32, np.uint8), "floor", [], []) for j in ids}
+        fe._ids = ids.copy()
+        fe._uv = cam.normalized_to_pixels(view(T_cur)).astype(np.float32)
+        return fe._keyframe_reason(int(0.3e9), False, T_cur)
+
+    assert reason(T_kf @ turn, derotate=False) == "parallax"  # the pixels alone: the tilt looks like baseline
+    assert reason(T_kf @ turn, derotate=True) is None
+    assert reason(shift @ T_kf, derotate=True) == "parallax"

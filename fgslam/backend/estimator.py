@@ -7,12 +7,13 @@ measurement goes to the fusion directly. A frame the front-end rejects (wrong si
 skipped; the estimator keeps running.
 
 **Front-end in a child process** (``frontend.process``, :class:`~fgslam.frontend.process.FrontendProcess`): the
-front-end tracks one frame ahead of the fusion, on the other core. When frame k arrives: (a) frame k-1's result is
-collected from the child, (b) the map of the graph's updates so far has already been posted to the child (after each
-update, as without the child), (c) frame k is submitted with the prediction ``fusion.predict(t_k)``, (d) frame k-1's
-result goes to the fusion, whose update runs while the child tracks frame k. So frame k is tracked in a map one
-update staler and with a prediction that has not seen frame k-1; each step's ``frame`` is the previous image's
-(``StepResult.frame_image``), and :meth:`Estimator.finish` fuses the last one. The child serves its requests in the
+front-end tracks D = ``frontend.process_frames_ahead`` frames ahead of the fusion, on the other core. When frame k
+arrives: (a) frame k-D's result is collected from the child (once D frames are in flight), (b) the map of the
+graph's updates so far has already been posted to the child (after each update, as without the child), (c) frame k
+is submitted with the prediction ``fusion.predict(t_k)``, (d) frame k-D's result goes to the fusion, whose update
+runs while the child tracks frames k-D+1..k. So frame k is tracked in a map up to D updates staler and with a
+prediction that has not seen frames k-D..k-1; each step's ``frame`` is an earlier image's
+(``StepResult.frame_image``), and :meth:`Estimator.finish` fuses the last ones. The child serves its requests in the
 order they were sent, so a log gives the same trajectory however loaded the machine is. :meth:`Estimator.close`
 stops the child (the front-end's final map stays readable).
 
@@ -34,6 +35,7 @@ vision (its frames were all spent on relocalisation attempts).
 
 from __future__ import annotations
 
+import collections
 import dataclasses
 import logging
 import time
@@ -120,7 +122,7 @@ class Estimator:
         self._last_frame_pred: np.ndarray | None = None
         self._last_frame_image: np.ndarray | None = None
         # frontend.process: the frame the child is tracking (t_ns, prediction, image), and the waits for results
-        self._in_flight: tuple[int, np.ndarray, np.ndarray] | None = None
+        self._in_flight: collections.deque[tuple[int, np.ndarray, np.ndarray]] = collections.deque()
         self.frontend_wait_ms: list[float] = []
         self.frontend_ms: list[float] = []
         self.frames_rejected = 0
@@ -154,7 +156,8 @@ class Estimator:
             from fgslam.frontend.process import FrontendProcess
 
             return FrontendProcess(self.camera, self.T_body_cam, self.frontend_config,
-                                   target_image=self._target_image)
+                                   target_image=self._target_image,
+                                   frames_ahead=self.frontend_config.process_frames_ahead)
         return Frontend(self.camera, self.T_body_cam, self.frontend_config, target_image=self._target_image)
 
     def close(self) -> None:
@@ -331,20 +334,20 @@ class Estimator:
     @property
     def frame_in_flight(self) -> bool:
         """A frame is being tracked in the front-end's child (``frontend.process``), not fused yet."""
-        return self._in_flight is not None
+        return bool(self._in_flight)
 
     def step_ready_frame(self) -> StepResult | None:
         """Online with ``frontend.process``: the frame in the child fused as soon as it is tracked, instead of
         when the next frame comes (which costs a frame period of latency); None when there is none or it is not
         ready. Replay never calls it, so its lock-step (and determinism) is unchanged."""
         ready = getattr(self.frontend, "result_ready", None)
-        if self._in_flight is None or ready is None or not ready():
+        if not self._in_flight or ready is None or not ready():
             return None
 
         def fuse() -> PoseEstimate | None:
             prev = self._collect_frame()
             return self._fuse_frame(*prev) if prev is not None else None
-        return self._stepped(self._in_flight[0], Sensor.CAMERA, fuse)
+        return self._stepped(self._in_flight[0][0], Sensor.CAMERA, fuse)
 
     def _consume(self, m: Measurement) -> PoseEstimate | None:
         if self._relocalising:
@@ -444,19 +447,19 @@ class Estimator:
                 log.warning("frame at t_ns=%d skipped: %s", m.t_ns, exc)
                 return None
             return self._fuse_frame(int(m.t_ns), fr, pred, image)
-        # one frame ahead (see the module docstring): (a) collect frame k-1; (b) the map went to the child after
-        # each update; (c) submit frame k; (d) fuse frame k-1 while the child tracks frame k
-        prev = self._collect_frame()
+        # D = process_frames_ahead frames ahead (see the module docstring): (a) collect frame k-D; (b) the map
+        # went to the child after each update; (c) submit frame k; (d) fuse frame k-D while the child tracks
+        prev = self._collect_frame() if len(self._in_flight) >= self.frontend_config.process_frames_ahead else None
         self.frontend.submit(m.t_ns, image, pred, float(pred[2, 3]))
-        self._in_flight = (int(m.t_ns), pred, image)
+        self._in_flight.append((int(m.t_ns), pred, image))
         return self._fuse_frame(*prev) if prev is not None else None
 
     def _collect_frame(self) -> tuple[int, FrameResult, np.ndarray, np.ndarray] | None:
-        """The result of the frame in flight in the child (None without one, or when the front-end rejected it)."""
-        if self._in_flight is None:
+        """The result of the oldest frame in flight in the child (None without one, or when the front-end rejected
+        it)."""
+        if not self._in_flight:
             return None
-        t_ns, pred, image = self._in_flight
-        self._in_flight = None
+        t_ns, pred, image = self._in_flight.popleft()
         t0 = time.perf_counter()
         try:
             fr = self.frontend.result()
@@ -487,9 +490,10 @@ class Estimator:
         if self._relocalising:
             self._give_up(at_end=True)
         n_updates = self.fusion.n_updates
-        prev = self._collect_frame()
-        if prev is not None:
-            self._fuse_frame(*prev)
+        while self._in_flight:
+            prev = self._collect_frame()
+            if prev is not None:
+                self._fuse_frame(*prev)
         self.fusion.finish()
         if self.fusion.n_updates != n_updates:
             self._sync_frontend_map()

@@ -46,6 +46,9 @@ class FrontendConfig:
     kf_min_tracked_ratio: float = 0.6
     # keyframe when the median feature displacement since the last one exceeds this: fewer cost accuracy
     kf_parallax_px: float = 40.0
+    # the parallax rule measures feature motion with the camera's rotation since the keyframe taken out (the
+    # translation baseline that triangulation needs; rotation-compensated parallax as in VINS-Mono)
+    kf_parallax_derotate: bool = True
     # a keyframe at least this often: bounds how long the fused output runs on navdata alone
     kf_max_interval_s: float = 0.5
     # the ratio and parallax rules wait this long after a keyframe (initial value)
@@ -96,8 +99,11 @@ class FrontendConfig:
     target_detect_features: int = 1500
     # floor height for landmarks placed without an altitude: the world origin is on the floor
     floor_z_m: float = 0.0
-    # track in a child process, one frame ahead of the smoother (its map one frame stale): uses a second core
+    # track in a child process, ahead of the smoother (its map that many frames stale): uses a second core
     process: bool = False
+    # frames the child may track before the smoother fuses the first of them (process: true): more absorb the
+    # smoother's keyframe updates (initial value)
+    process_frames_ahead: int = 1
 
     def __post_init__(self) -> None:
         if self.features not in ("orb", "sift"):
@@ -111,6 +117,8 @@ class FrontendConfig:
             raise ConfigError(f"frontend.min_tracks: must be in 0..max_features, got {self.min_tracks}")
         if not 0.0 < self.kf_min_tracked_ratio <= 1.0:
             raise ConfigError(f"frontend.kf_min_tracked_ratio: must be in (0, 1], got {self.kf_min_tracked_ratio}")
+        if not 1 <= self.process_frames_ahead <= 16:
+            raise ConfigError(f"frontend.process_frames_ahead: must be in 1..16, got {self.process_frames_ahead}")
         if self.klt_window_px % 2 == 0:
             raise ConfigError(f"frontend.klt_window_px: must be odd, got {self.klt_window_px}")
         if not 0.0 < self.match_ratio <= 1.0:

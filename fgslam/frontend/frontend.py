@@ -335,7 +335,7 @@ class Frontend:
             n_new = self._redetect(gray, frame_feats, target_poly, T_cam)
 
         # 6. Keyframe decision, landmark creation, loop candidates.
-        kf_reason = self._keyframe_reason(t_ns, was_lost and pose is not None)
+        kf_reason = self._keyframe_reason(t_ns, was_lost and pose is not None, T_cam)
         new_lms: list[NewLandmark] = []
         updated: list[NewLandmark] = []
         loops: list[LoopCandidate] = []
@@ -628,7 +628,7 @@ class Frontend:
                 taken.add(lid)
         return ids
 
-    def _keyframe_reason(self, t_ns: int, recovered: bool) -> str | None:
+    def _keyframe_reason(self, t_ns: int, recovered: bool, T_cam: np.ndarray | None = None) -> str | None:
         last = self._keyframes[-1] if self._keyframes else None
         if last is None:
             return self.policy.decide(t_ns, None, 0, 0, 0.0, recovered, len(self._ids))
@@ -636,9 +636,17 @@ class Frontend:
         common, ia, ib = np.intersect1d(last.landmark_ids, self._ids, return_indices=True)
         n_kf_tracked = int(np.isin(last.landmark_ids[kf_lm], self._ids).sum())
         if len(common):
-            a = self.camera.normalized_to_pixels(last.xy_norm[ia])
+            xy = last.xy_norm[ia]
+            if self.config.kf_parallax_derotate and T_cam is not None and last.T_world_cam is not None:
+                # the keyframe's rays turned into this frame's camera: a rotation moves every feature but gives
+                # no baseline to triangulate from (the AR.Drone's hover wobble alone moves them ~30 px)
+                R_cur_kf = T_cam[:3, :3].T @ last.T_world_cam[:3, :3]
+                rays = np.column_stack([xy, np.ones(len(xy))]) @ R_cur_kf.T
+                ahead = rays[:, 2] > 1e-6
+                xy, ib = rays[ahead, :2] / rays[ahead, 2:3], ib[ahead]
+            a = self.camera.normalized_to_pixels(xy)
             b = self.camera.undistort_pixels(self._uv[ib])
-            parallax = float(np.median(np.linalg.norm(a - b, axis=1)))
+            parallax = float(np.median(np.linalg.norm(a - b, axis=1))) if len(ib) else 0.0
         else:
             parallax = 0.0
         return self.policy.decide(t_ns, last.t_ns, n_kf_tracked, int(kf_lm.sum()), parallax, recovered,

@@ -5,9 +5,11 @@ a child process (the ``spawn`` start method: the parent has gtsam and OpenCV loa
 pools is not safe) and exposes its methods. ``track`` is split in two: :meth:`FrontendProcess.submit` sends a frame
 and returns at once, :meth:`FrontendProcess.result` waits for its ``FrameResult``; the caller works in between.
 
-Images go through a shared-memory slot (the pipe carries its name): a 640x360 frame through the pipe costs
-several ms of blocked writes and wake-ups on a loaded machine, the copy into the slot tens of µs. The slot is
-written only when the child is idle (lock-step), and the child copies the image out before tracking it.
+Up to ``frames_ahead`` frames may be in flight (submitted, their results not collected yet); results come back in
+the order the frames were sent. Images go through shared-memory slots, one per frame in flight (the pipe carries
+the slot's name): a 640x360 frame through the pipe costs several ms of blocked writes and wake-ups on a loaded
+machine, the copy into a slot tens of µs. A slot is written again only after the result of the frame it held was
+collected, and the child copies the image out before tracking it.
 
 One pipe carries the requests, which the child serves strictly in order, one reply each. Requests whose reply
 nobody waits for (``set_landmark_positions``, ``drop_tracks``) are *posted*: their replies are read, and their errors
@@ -51,6 +53,8 @@ REPLY_TIMEOUT_S = 120.0
 # the parent's pipe send buffer asked for (bytes; the kernel caps it at net.core.wmem_max): posted map updates
 # then do not block while the child is tracking
 SEND_BUFFER_BYTES = 4 << 20
+# frames in flight at most (frontend.process_frames_ahead is checked against it)
+MAX_FRAMES_AHEAD = 16
 
 
 @dataclass(frozen=True)
@@ -117,20 +121,22 @@ class _ImageSlots:
     frame, the parent writes the next one there)."""
 
     def __init__(self) -> None:
-        self._shm: shared_memory.SharedMemory | None = None
+        self._shm: dict[str, shared_memory.SharedMemory] = {}
 
     def get(self, image: Any) -> Any:
         if not isinstance(image, _SharedImage):
             return image
-        if self._shm is None or self._shm.name != image.name:
-            if self._shm is not None:
-                self._shm.close()
-            self._shm = shared_memory.SharedMemory(name=image.name)
-        return np.ndarray(image.shape, np.dtype(image.dtype), buffer=self._shm.buf).copy()
+        seg = self._shm.get(image.name)
+        if seg is None:
+            if len(self._shm) >= 2 * MAX_FRAMES_AHEAD:  # slots the parent replaced (bigger images): let them go
+                self.close()
+            seg = self._shm[image.name] = shared_memory.SharedMemory(name=image.name)
+        return np.ndarray(image.shape, np.dtype(image.dtype), buffer=seg.buf).copy()
 
     def close(self) -> None:
-        if self._shm is not None:
-            self._shm.close()
+        for seg in self._shm.values():
+            seg.close()
+        self._shm.clear()
 
 
 def _serve(conn: multiprocessing.connection.Connection, args: tuple[Any, ...]) -> None:
@@ -237,12 +243,16 @@ class FrontendProcess:
     """A :class:`~fgslam.frontend.frontend.Frontend` in a child process (see the module docstring).
 
     The constructor starts the child (its start-up, about a second of imports, overlaps the caller's work until
-    the first reply is needed). At most one frame is in flight: :meth:`submit`, then :meth:`result`.
+    the first reply is needed). Up to ``frames_ahead`` frames are in flight: :meth:`submit`, then :meth:`result`
+    for the oldest.
     """
 
     def __init__(self, camera: CameraModel, T_body_cam: np.ndarray, config: FrontendConfig | None = None,
-                 target_image: np.ndarray | None = None) -> None:
+                 target_image: np.ndarray | None = None, frames_ahead: int = 1) -> None:
         self.config = config or FrontendConfig()
+        if not 1 <= int(frames_ahead) <= MAX_FRAMES_AHEAD:
+            raise ValueError(f"frames_ahead: must be in 1..{MAX_FRAMES_AHEAD}, got {frames_ahead}")
+        self.frames_ahead = int(frames_ahead)
         ctx = multiprocessing.get_context("spawn")
         self._conn, child_conn = ctx.Pipe(duplex=True)
         args = (camera, np.asarray(T_body_cam, dtype=float), self.config, target_image)
@@ -257,12 +267,14 @@ class FrontendProcess:
                 sock.setsockopt(socket.SOL_SOCKET, socket.SO_SNDBUF, SEND_BUFFER_BYTES)
         except OSError:
             pass  # the default buffer: posted updates may wait for the child, nothing else changes
-        self._shm: list[shared_memory.SharedMemory] = []  # the image slot (a list: the finalizer frees it)
+        self._shm: list[shared_memory.SharedMemory] = []  # the image slots' segments (the finalizer frees them)
+        self._slots: list[shared_memory.SharedMemory | None] = [None] * self.frames_ahead
+        self._submitted = 0
         self._finalizer = weakref.finalize(self, _stop_child, self._proc, self._conn, self._shm)
         self.send_s = 0.0  # time spent sending requests (blocked writes included)
         self._pending: collections.deque[str] = collections.deque()  # ops sent whose replies are unread
         self._ready_replies: collections.deque[tuple[str, Any]] = collections.deque()  # read, not yet consumed
-        self._in_flight = False
+        self._in_flight = 0  # frames submitted whose results are not collected
         self._closed = False
         self._final: _Snapshot | None = None  # the front-end's final map, read at close()
         self._post("init")
@@ -286,7 +298,7 @@ class FrontendProcess:
         else:
             how = f"exited with code {code}"
         pid = self._proc.pid
-        self._closed, self._in_flight = True, False
+        self._closed, self._in_flight = True, 0
         self._pending.clear()
         self._ready_replies.clear()
         self._finalizer()
@@ -304,19 +316,21 @@ class FrontendProcess:
             self.send_s += time.perf_counter() - t0
         self._pending.append(op)
 
-    def _share(self, image: Any) -> Any:
-        """Copy an image into the slot (a bigger one when it does not fit); only while the child is idle. What is
-        no plain array goes through the pipe as it is (the front-end rejects it, typed)."""
+    def _share(self, image: Any, slot: int = 0) -> Any:
+        """Copy an image into slot ``slot`` (a bigger one when it does not fit); only when no frame in flight
+        uses that slot. What is no plain array goes through the pipe as it is (the front-end rejects it, typed)."""
         if not isinstance(image, np.ndarray) or image.dtype.hasobject:
             return image
         image = np.ascontiguousarray(image)
-        if not self._shm or self._shm[0].size < image.nbytes:
+        seg = self._slots[slot]
+        if seg is None or seg.size < image.nbytes:
+            if seg is not None:  # the child lets its mapping go when it holds too many
+                self._shm.remove(seg)
+                seg.close()
+                seg.unlink()
             seg = shared_memory.SharedMemory(create=True, size=max(int(image.nbytes), 1))
-            for old in self._shm:  # the child closes its mapping when it sees the new name
-                old.close()
-                old.unlink()
-            self._shm[:] = [seg]
-        seg = self._shm[0]
+            self._shm.append(seg)
+            self._slots[slot] = seg
         np.ndarray(image.shape, image.dtype, buffer=seg.buf)[...] = image
         return _SharedImage(seg.name, tuple(image.shape), image.dtype.str)
 
@@ -364,20 +378,22 @@ class FrontendProcess:
 
     # -- tracking ----------------------------------------------------------------------------------------
     @property
-    def in_flight(self) -> bool:
-        """True between :meth:`submit` and :meth:`result`."""
+    def in_flight(self) -> int:
+        """The frames submitted whose results are not collected (0 is false)."""
         return self._in_flight
 
     def submit(self, t_ns: int, image: np.ndarray, T_world_body_pred: np.ndarray | None = None,
                altitude_m: float | None = None) -> None:
         """Send one frame to be tracked (``Frontend.track``'s arguments); returns without waiting."""
-        if self._in_flight:
-            raise RuntimeError("submit: a frame is already in flight, collect it with result() first")
-        self._send("track", (t_ns, self._share(image), T_world_body_pred, altitude_m))
-        self._in_flight = True
+        if self._in_flight >= self.frames_ahead:
+            raise RuntimeError(f"submit: {self._in_flight} frames already in flight, collect one with result() first")
+        slot = self._submitted % self.frames_ahead
+        self._send("track", (t_ns, self._share(image, slot), T_world_body_pred, altitude_m))
+        self._submitted += 1
+        self._in_flight += 1
 
     def result_ready(self) -> bool:
-        """True when the frame in flight has been tracked: :meth:`result` then returns without waiting."""
+        """True when the oldest frame in flight has been tracked: :meth:`result` then returns without waiting."""
         if not self._in_flight:
             return False
         try:
@@ -388,10 +404,11 @@ class FrontendProcess:
         return len(self._ready_replies) > self._pending.index("track")
 
     def result(self) -> FrameResult:
-        """Wait for the submitted frame's result; raises what ``Frontend.track`` raised (e.g. FrontendError)."""
+        """Wait for the oldest submitted frame's result; raises what ``Frontend.track`` raised (e.g.
+        FrontendError)."""
         if not self._in_flight:
             raise RuntimeError("result: no frame in flight")
-        self._in_flight = False
+        self._in_flight -= 1
         return self._drain(self._pending.index("track"))  # type: ignore[no-any-return]
 
     def track(self, t_ns: int, image: np.ndarray, T_world_body_pred: np.ndarray | None = None,
@@ -402,7 +419,8 @@ class FrontendProcess:
 
     # -- the rest of the Frontend ------------------------------------------------------------------------
     def set_landmark_positions(self, positions_m: dict[int, np.ndarray], keep_method: bool = False) -> None:
-        """Posted (no wait, and no count returned): applied before the next frame submitted after it."""
+        """Posted (no wait, and no count returned): applied before the next frame submitted after it (the frames
+        already in flight are tracked without it)."""
         ids, pos = _positions_to_arrays(positions_m)
         self._post("set_landmark_positions", (ids, pos, bool(keep_method)))
 
@@ -457,8 +475,8 @@ class FrontendProcess:
         stop the child and reap it; idempotent. A frame still in flight is dropped."""
         if not self._closed and self._proc.is_alive():
             try:
-                if self._in_flight:
-                    self._in_flight = False
+                while self._in_flight:
+                    self._in_flight -= 1
                     self._drain(self._pending.index("track"))
             except Exception:  # noqa: BLE001 - a dropped frame's error does not matter any more
                 pass
@@ -467,7 +485,7 @@ class FrontendProcess:
             except Exception:  # noqa: BLE001 - a child that cannot answer is stopped all the same
                 self._final = None
         self._closed = True
-        self._in_flight = False
+        self._in_flight = 0
         self._pending.clear()
         self._ready_replies.clear()
         self._finalizer()

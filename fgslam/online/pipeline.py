@@ -493,9 +493,10 @@ class Pipeline:
                         self._frame_stepped(step, frame_arrivals, waiting_latency, m, arrival)
                     continue
                 if self._driver_done.is_set() and (self.camera_source is None or self._camera_done.is_set()):
-                    if self._sensor_q.empty() and len(self._frame_q) == 0:
-                        break
-                    continue
+                    if not (self._sensor_q.empty() and len(self._frame_q) == 0):
+                        continue
+                    if not est.frame_in_flight:
+                        break  # (the frames still in the front-end's child were stepped first, as they came)
                 # nothing wakes the loop when the child finishes a frame: poll for it while one is in flight
                 self._wake.wait(0.002 if est.frame_in_flight else 0.1)
         except BaseException as exc:
