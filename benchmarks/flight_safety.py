@@ -3,6 +3,8 @@
     python benchmarks/flight_safety.py commands --tries 50 --loss 0.3   # take-off / land confirmations
     python benchmarks/flight_safety.py sigint --work runs/safety         # fgslam run --takeoff, Ctrl-C, fake's state
     python benchmarks/flight_safety.py faults --work runs/safety         # clean vs faulty: ardrone and mavlink
+    python benchmarks/flight_safety.py mavlink --work runs/safety --repeats 3   # mavlink clean vs faulty, 3 seeds
+    python benchmarks/flight_safety.py mavlink --variants loss reorder jitter jump   # one fault at a time
 
 ``commands``: a fake drone (real 1 s take-off / landing transitions) with ``--loss`` on every datagram (navdata and
 the AT commands it receives); per try, the time from ``takeoff()`` to the navdata's FLY bit and from ``land()`` to
@@ -150,7 +152,35 @@ def _mavlink_run(work: Path, name: str, fault_args: list[str]) -> dict[str, Any]
             "log_rows_equal_accepted": metrics["log_rows"] == metrics["driver_accepted"],
             "reset_counter_changes": last["reset_counter_changes"], "fake_state": last["state"],
             "injected": last["injected"], "clock_jumps": last["clock_jumps"],
-            "driver_skipped": metrics["driver_stats"]["skipped"]}
+            "driver_skipped": metrics["driver_stats"]["skipped"],
+            "late_reordered": metrics["driver_stats"].get("late_reordered"),
+            "clock_resets": metrics["driver_stats"].get("clock_resets"),
+            "log_frames_dropped": metrics.get("log_frames_dropped")}
+
+
+# one fault at a time (the FAULT_ARGS value of each), to find which one costs the accuracy
+FAULT_VARIANTS: dict[str, list[str]] = {
+    "clean": [], "faults": FAULT_ARGS, "loss": ["--loss", "0.05"], "reorder": ["--reorder", "0.05"],
+    "duplicate": ["--duplicate", "0.01"], "jitter": ["--jitter-ms", "20"],
+    "jump": ["--clock-jump-s", "2", "--clock-jump-at-s", "5"],
+}
+
+
+def bench_mavlink(work: Path, variants: list[str], repeats: int) -> dict[str, Any]:
+    """``reference_ate_rmse_m`` of each fault variant over ``repeats`` runs (fault seeds 0..repeats-1)."""
+    work.mkdir(parents=True, exist_ok=True)
+    out: dict[str, Any] = {}
+    for name in variants:
+        runs = [_mavlink_run(work, f"mavlink-{name}-{k}", [*FAULT_VARIANTS[name], "--fault-seed", str(k)])
+                for k in range(repeats)]
+        ate = [r["reference_ate_rmse_m"] for r in runs]
+        out[name] = {"reference_ate_rmse_m": ate, "mean": float(np.mean(ate)), "min": min(ate), "max": max(ate),
+                     "outputs": [r["outputs"] for r in runs], "late_reordered": [r["late_reordered"] for r in runs],
+                     "clock_resets": [r["clock_resets"] for r in runs],
+                     "log_rows_equal_accepted": [r["log_rows_equal_accepted"] for r in runs]}
+    if "clean" in out:
+        out["ratio_to_clean"] = {k: v["mean"] / out["clean"]["mean"] for k, v in out.items() if k != "clean"}
+    return out
 
 
 def bench_faults(work: Path) -> dict[str, Any]:
@@ -171,7 +201,9 @@ def bench_faults(work: Path) -> dict[str, Any]:
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("mode", choices=["commands", "sigint", "faults"])
+    ap.add_argument("mode", choices=["commands", "sigint", "faults", "mavlink"])
+    ap.add_argument("--variants", nargs="+", default=["clean", "faults"], choices=sorted(FAULT_VARIANTS))
+    ap.add_argument("--repeats", type=int, default=3)
     ap.add_argument("--tries", type=int, default=50)
     ap.add_argument("--loss", type=float, default=0.3)
     ap.add_argument("--work", type=Path, default=Path("runs/safety"))
@@ -180,6 +212,8 @@ def main() -> None:
         res = bench_commands(a.tries, a.loss)
     elif a.mode == "sigint":
         res = bench_sigint(a.work)
+    elif a.mode == "mavlink":
+        res = bench_mavlink(a.work, a.variants, a.repeats)
     else:
         res = bench_faults(a.work)
     print(json.dumps(res, indent=1, default=str))

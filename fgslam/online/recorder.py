@@ -1,138 +1,499 @@
-"""The recorder: writes every raw measurement of an online run to ``RUN/log/`` in its own thread.
+"""The recorder: writes every raw measurement of an online run to ``RUN/log/`` in a child process of its own.
 
-The driver (and camera) threads hand measurements to :meth:`Recorder.record`; the writer thread encodes the
-frames (PNG) and writes the rows, so that disk writes never hold up the estimator. Sensor rows are never dropped
-(the caller waits when the queue is full); a frame of a live run is not recorded when
-:data:`LOG_FRAMES_PENDING_MAX` already wait (counted in ``log_frames_dropped``), a recording waits instead.
+The driver (and camera) threads hand measurements to :meth:`Recorder.record`, which only copies: a frame's image
+into a shared-memory ring (:data:`LOG_BUFFER_MB`), a sensor row into a list. A sender thread passes them in
+batches through a pipe to a spawned child process that owns the :class:`~fgslam.io.logformat.LogWriter`: it encodes
+the PNGs and writes the files with a GIL of its own, so an estimator that holds the parent's GIL (gtsam does,
+through a ~250 ms iSAM2 update) cannot starve the recording. Sensor rows are never dropped (the caller waits
+when :data:`LOG_QUEUE_SIZE` rows are pending); a frame of a live run is left out only when the ring is full
+(counted in ``log_frames_dropped``, one warning), a recording waits instead.
 
 A write failure (full disk, file-size limit) stops the recording, never the run: a
-:class:`~fgslam.errors.LogWriteError` is logged and shown, and the rows that follow are counted as lost.
+:class:`~fgslam.errors.LogWriteError` is logged and shown, and the rows that follow are counted as lost. A child
+that dies is the same failure (its rows not confirmed written are counted lost); it never hangs the run. The
+child ignores SIGINT and SIGTERM (the parent, which handles them, closes the log), and closes the log and exits
+when its pipe closes (the parent gone); :meth:`Recorder.close` and interpreter exit stop and reap it.
 """
 
 from __future__ import annotations
 
+import atexit
+import collections
 import logging
-import queue
+import multiprocessing
+import multiprocessing.connection
+import signal
 import threading
 import time
+import weakref
 from collections.abc import Callable
+from multiprocessing import shared_memory
 from pathlib import Path
 from typing import Any
+
+import numpy as np
 
 from fgslam.errors import LogFormatError, LogWriteError
 from fgslam.types import Measurement, Sensor
 
 log = logging.getLogger(__name__)
 
-# measurements waiting for the log writer thread (sensor rows are never dropped: the driver thread waits)
+# sensor rows waiting for the log writer (they are never dropped: the driver thread waits beyond this)
 LOG_QUEUE_SIZE = 100_000
-# frames waiting for the log writer (PNG encoding) of a live run; a frame beyond this is not recorded (counted)
-LOG_FRAMES_PENDING_MAX = 30
+# shared memory for frames waiting for the log writer (MB): 6 s of the AR.Drone's 640x360 BGR video at 30 Hz
+# (21 MB/s), a disk that stalls for seconds; a frame of a live run is left out only when it is full
+LOG_BUFFER_MB = 128.0
+# rows per message to the writer process (one pickle and one pipe write for many rows)
+BATCH_MAX = 512
+# bad records reported one by one at most (the rest only counted in log_rows_lost)
+WARNINGS_MAX = 20
+# how long stop()/close() wait for the writer process without it making progress before it is declared hung (s)
+PROGRESS_TIMEOUT_S = 30.0
+# how long the writer process has to exit when asked, then after SIGKILL (s)
+EXIT_TIMEOUT_S = 5.0
+
+_SENSORS = tuple(Sensor)
+_SENSOR_INDEX = {s: i for i, s in enumerate(_SENSORS)}
+# the shared counters (int64): bytes of the ring consumed, items processed, items lost, then rows per sensor
+_H_CONSUMED, _H_PROCESSED, _H_LOST, _H_ROWS = 0, 1, 2, 3
+_HEADER_LEN = _H_ROWS + len(_SENSORS)
+
+
+# -- the child ---------------------------------------------------------------------------------------------------
+def _child_main(conn: multiprocessing.connection.Connection, path: str, meta: Any, ring_name: str,
+                header_name: str) -> None:
+    """The writer process: items in order from the pipe to the LogWriter, until ``close`` or the pipe closes."""
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    signal.signal(signal.SIGTERM, signal.SIG_IGN)
+    if hasattr(signal, "SIGXFSZ"):
+        signal.signal(signal.SIGXFSZ, signal.SIG_IGN)  # a file-size limit fails the write (EFBIG), not the process
+    import cv2
+
+    cv2.setNumThreads(1)
+    ring = shared_memory.SharedMemory(name=ring_name)
+    header_shm = shared_memory.SharedMemory(name=header_name)
+    header = np.ndarray((_HEADER_LEN,), np.int64, buffer=header_shm.buf)
+    try:
+        _child_serve(conn, Path(path), meta, ring, header)
+    finally:
+        del header
+        ring.close()
+        header_shm.close()
+
+
+def _child_serve(conn: multiprocessing.connection.Connection, path: Path, meta: Any,
+                 ring: shared_memory.SharedMemory, header: np.ndarray) -> None:
+    from fgslam.io.logformat import LogWriter
+    from fgslam.types import CameraFrame
+
+    failed = False
+    warnings = 0
+    writer: Any = LogWriter(path, meta, overwrite=True)  # the parent has checked and made the folder
+    ring_arr = np.ndarray((ring.size,), np.uint8, buffer=ring.buf)
+
+    def fail(exc: BaseException, what: str) -> None:
+        nonlocal failed
+        failed = True
+        conn.send(("error", f"{path}: recording stopped ({what}): {type(exc).__name__}: {exc}"))
+
+    try:
+        while True:
+            try:
+                op, payload = conn.recv()
+            except (EOFError, OSError):
+                op, payload = "close", None  # the parent is gone: close the log with what it has
+            if op == "batch":
+                for item in payload:
+                    si, t_ns, values, frame = item
+                    sensor = _SENSORS[si]
+                    try:
+                        if failed:
+                            header[_H_LOST] += 1
+                            continue
+                        if frame is not None:  # (offset, shape, dtype, end): the image in the ring
+                            off, shape, dtype, _ = frame
+                            n = int(np.prod(shape)) * np.dtype(dtype).itemsize
+                            image = ring_arr[off:off + n].view(np.dtype(dtype)).reshape(shape)
+                            m = Measurement(t_ns, sensor, CameraFrame(image, "cam0"))  # type: ignore[arg-type]
+                        elif sensor is Sensor.CAMERA:
+                            m = Measurement(t_ns, sensor, CameraFrame(None, "cam0"))  # type: ignore[arg-type]
+                        else:
+                            m = Measurement(t_ns, sensor, values)
+                        try:
+                            writer.write(m)
+                            header[_H_ROWS + si] += 1
+                        except (OSError, LogFormatError) as exc:
+                            header[_H_LOST] += 1
+                            fail(exc, f"{sensor.value} at t_ns={t_ns}")
+                        except Exception as exc:  # noqa: BLE001 - a bad record must not stop the recording of the rest
+                            header[_H_LOST] += 1
+                            warnings += 1
+                            if warnings <= WARNINGS_MAX:  # the replies must not fill the pipe
+                                conn.send(("warning", f"log: {sensor.value} at t_ns={t_ns} not recorded: {exc}"))
+                    finally:
+                        if frame is not None:
+                            header[_H_CONSUMED] = frame[3]  # the ring's bytes up to the end of this frame are free
+                        header[_H_PROCESSED] += 1
+            elif op == "sync":
+                conn.send(("synced", payload))
+            elif op == "close":
+                meta_update = payload
+                if meta_update is not None:
+                    writer.meta.rates_hz = meta_update["rates_hz"]
+                    writer.meta.extra.update(meta_update["extra"])
+                err: str | None = None
+                try:
+                    writer.close()
+                except (OSError, LogFormatError) as exc:
+                    err = f"{path}: recording stopped (closing the log): {type(exc).__name__}: {exc}"
+                try:
+                    conn.send(("closed", err))
+                except (OSError, ValueError):
+                    pass
+                return
+    except (EOFError, OSError, BrokenPipeError):
+        try:
+            writer.close()
+        except (OSError, LogFormatError):
+            pass
+
+
+# -- the parent --------------------------------------------------------------------------------------------------
+def _stop_child(proc: Any, conn: multiprocessing.connection.Connection,
+                shm: list[shared_memory.SharedMemory]) -> None:
+    """Close the pipe (the child closes the log and exits), then SIGKILL if it does not; reap it; free the memory."""
+    try:
+        conn.close()
+    except OSError:
+        pass
+    if proc.pid is not None:
+        proc.join(EXIT_TIMEOUT_S)
+        if proc.is_alive():
+            proc.kill()
+            proc.join(EXIT_TIMEOUT_S)
+    for seg in shm:
+        try:
+            seg.close()
+            seg.unlink()
+        except (OSError, BufferError):
+            pass
+    shm.clear()
 
 
 class Recorder:
-    """The ``RUN/log`` writer of a run: :class:`~fgslam.io.logformat.LogWriter` behind a queue and a thread.
+    """The ``RUN/log`` writer of a run: :class:`~fgslam.io.logformat.LogWriter` in a child process.
 
-    ``live``: the source is a live vehicle (frames may be left out when the writer is behind); ``status``
-    receives the failure line; ``aborted()`` tells a waiting :meth:`record` that the run has failed.
+    ``live``: the source is a live vehicle (frames may be left out when the frame buffer is full); ``status``
+    receives the failure line; ``aborted()`` tells a waiting :meth:`record` that the run has failed;
+    ``buffer_mb``: the shared memory for frames (:data:`LOG_BUFFER_MB`).
     """
 
     def __init__(self, path: Path, meta: Any, overwrite: bool, live: bool,
-                 status: Callable[[str], None], aborted: Callable[[], bool]) -> None:
-        from fgslam.io.logformat import LogWriter
-
+                 status: Callable[[str], None], aborted: Callable[[], bool], buffer_mb: float = LOG_BUFFER_MB) -> None:
         self.path = Path(path)
         self.meta = meta
         self.live = live
         self._status = status
         self._aborted = aborted
-        try:
-            self._writer = LogWriter(self.path, meta, overwrite=overwrite)
-        except OSError as exc:
-            raise LogWriteError(f"{self.path}: cannot start the log: {exc}") from exc
-        self._q: queue.Queue[Measurement | None] = queue.Queue(LOG_QUEUE_SIZE)
-        self._frames_lock = threading.Lock()
-        self._frames_pending = 0
-        self._thread = threading.Thread(target=self._loop, name="pipeline-log", daemon=True)
+        self.buffer_bytes = max(int(buffer_mb * 1e6), 1)
         self._t_start = time.perf_counter()
         self.log_frames_dropped = 0
         self.log_error: str | None = None
         self.log_error_at_s: float | None = None
-        self.log_rows_lost = 0
-        self.log_rows: dict[str, int] = {}  # rows written, per stream
+        self._lost_here = 0  # rows lost in this process (after a failure, or never sent to a dead child)
+        self._lock = threading.Condition()
+        self._pending: collections.deque[tuple[int, int, Any, Any]] = collections.deque()
+        self._head = 0  # ring bytes handed out (the child's consumed counter trails it)
+        self._sent = 0  # items sent to the child
+        self._stopping = False
+        self._closed = False
+        self._sender: threading.Thread | None = None
+        self._sync_seen = -1
+        self._close_reply: tuple[bool, str | None] | None = None
 
+        from fgslam.io.logformat import LogWriter
+
+        try:
+            # the folder is checked (exists, not empty) and made here, at once; the child writes into it
+            LogWriter(self.path, meta, overwrite=overwrite)
+        except OSError as exc:
+            raise LogWriteError(f"{self.path}: cannot start the log: {exc}") from exc
+        try:
+            self._shm: list[shared_memory.SharedMemory] = [
+                shared_memory.SharedMemory(create=True, size=self.buffer_bytes),
+                shared_memory.SharedMemory(create=True, size=_HEADER_LEN * 8)]
+        except OSError as exc:
+            raise LogWriteError(f"{self.path}: cannot allocate the log's {buffer_mb:g} MB frame buffer: {exc}") from exc
+        self._ring: np.ndarray | None = np.ndarray((self.buffer_bytes,), np.uint8, buffer=self._shm[0].buf)
+        self._header: np.ndarray | None = np.ndarray((_HEADER_LEN,), np.int64, buffer=self._shm[1].buf)
+        self._header[:] = 0
+        self._final_rows: dict[str, int] = {}
+        self._final_lost = 0
+        ctx = multiprocessing.get_context("spawn")
+        self._conn, child_conn = ctx.Pipe(duplex=True)
+        self._proc = ctx.Process(target=_child_main, name="fgslam-log-writer", daemon=True,
+                                 args=(child_conn, str(self.path), meta, self._shm[0].name, self._shm[1].name))
+        self._finalizer = weakref.finalize(self, _stop_child, self._proc, self._conn, self._shm)
+        # before multiprocessing's own exit handler (registered earlier, so run later), which would wait for a
+        # child that ignores SIGTERM: the pipe closes, the child closes the log and exits
+        atexit.register(self._finalizer)
+        try:
+            self._proc.start()
+        except Exception as exc:
+            self._finalizer()
+            raise LogWriteError(f"{self.path}: the log writer process could not start: {exc}") from exc
+        child_conn.close()
+
+    @property
+    def pid(self) -> int | None:
+        """The writer process's id."""
+        return self._proc.pid
+
+    def child_alive(self) -> bool:
+        return bool(self._proc.is_alive())
+
+    # -- the measurements ----------------------------------------------------------------------------------
     def start(self, t_start: float) -> None:
-        """Start the writer thread; failure times are reported from ``t_start`` (``time.perf_counter``)."""
+        """Start the sender thread; failure times are reported from ``t_start`` (``time.perf_counter``)."""
         self._t_start = t_start
-        self._thread.start()
+        self._sender = threading.Thread(target=self._send_loop, name="pipeline-log", daemon=True)
+        self._sender.start()
 
     def record(self, m: Measurement) -> None:
-        """Queue ``m`` for the writer thread (see the module docstring for what waits and what is left out)."""
-        if self.log_error is not None:
-            self.log_rows_lost += 1
-            return
-        if m.sensor is Sensor.CAMERA:
-            with self._frames_lock:
-                if self._frames_pending >= LOG_FRAMES_PENDING_MAX and self.live:
-                    self.log_frames_dropped += 1
-                    return
-                self._frames_pending += 1
-        while True:
-            try:
-                self._q.put(m, timeout=0.1)
-                return
-            except queue.Full:
-                if self.log_error is not None or self._aborted():
-                    return
-
-    def stop(self) -> None:
-        """Write what was queued (everything the sources handed over before this) and end the thread."""
-        self._q.put(None)
-        if self._thread.is_alive():
-            self._thread.join()
-
-    def close(self, rates_hz: dict[str, float], recorded_s: float) -> None:
-        """Close the log: its ``meta.yaml`` gets the measured stream rates, the length and any failure."""
-        self.meta.rates_hz = rates_hz
-        self.meta.extra["recorded_s"] = recorded_s
-        if self.log_error is not None:
-            self.meta.extra["log_error"] = self.log_error
-        try:
-            self._writer.close()
-        except (OSError, LogFormatError) as exc:
-            self._failed(exc, "closing the log")
-
-    def _loop(self) -> None:
-        while True:
-            m = self._q.get()
-            if m is None:
+        """Hand ``m`` to the writer (see the module docstring for what waits and what is left out)."""
+        si = _SENSOR_INDEX[m.sensor]
+        with self._lock:
+            if self.log_error is not None or self._stopping:
+                self._lost_here += 1
                 return
             if m.sensor is Sensor.CAMERA:
-                with self._frames_lock:
-                    self._frames_pending -= 1
-            if self.log_error is not None:
-                self.log_rows_lost += 1
-                continue
-            try:
-                self._writer.write(m)
-                self.log_rows[m.sensor.value] = self.log_rows.get(m.sensor.value, 0) + 1
-            except (OSError, LogFormatError) as exc:
-                self.log_rows_lost += 1
-                self._failed(exc, f"{m.sensor.value} at t_ns={m.t_ns}")
-            except Exception as exc:  # noqa: BLE001 - a bad record must not stop the recording of the rest
-                self.log_rows_lost += 1
-                log.warning("log: %s at t_ns=%d not recorded: %s", m.sensor.value, m.t_ns, exc)
+                image = getattr(m.data, "image", None)
+                if isinstance(image, np.ndarray) and not image.dtype.hasobject:
+                    frame = self._reserve(np.ascontiguousarray(image))
+                    if frame is None:
+                        return  # left out (counted) or the run ended while waiting
+                    self._pending.append((si, int(m.t_ns), None, frame))
+                else:
+                    self._pending.append((si, int(m.t_ns), None, None))
+            else:
+                while len(self._pending) >= LOG_QUEUE_SIZE:
+                    if self.log_error is not None or self._aborted() or self._stopping:
+                        self._lost_here += 1
+                        return
+                    self._lock.wait(0.1)
+                self._pending.append((si, int(m.t_ns), tuple(m.data), None))
+            self._lock.notify_all()
 
-    def _failed(self, exc: BaseException, what: str) -> None:
+    def _reserve(self, image: np.ndarray) -> tuple[int, tuple[int, ...], str, int] | None:
+        """Copy ``image`` into the ring (lock held); None when a live run's ring is full (counted) or the run ends."""
+        n = int(image.nbytes)
+        if n > self.buffer_bytes:
+            return self._left_out(f"a {n / 1e6:.1f} MB frame is larger than the log's {self.buffer_bytes / 1e6:g} MB "
+                                  "frame buffer")
+        while True:
+            start = self._head
+            off = start % self.buffer_bytes
+            if off + n > self.buffer_bytes:  # no wrap inside a frame: it starts at the ring's beginning
+                start += self.buffer_bytes - off
+                off = 0
+            end = start + n
+            assert self._header is not None and self._ring is not None
+            if end - int(self._header[_H_CONSUMED]) <= self.buffer_bytes:
+                break
+            if self.live:
+                return self._left_out(f"the log's {self.buffer_bytes / 1e6:g} MB frame buffer is full (the disk "
+                                      "is slower than the video)")
+            if self.log_error is not None or self._aborted() or self._stopping:
+                self._lost_here += 1
+                return None
+            self._lock.wait(0.01)  # a recording waits for the writer
+        self._ring[off:off + n] = image.reshape(-1).view(np.uint8)
+        self._head = end
+        return off, tuple(image.shape), image.dtype.str, end
+
+    def _left_out(self, why: str) -> None:
+        if self.log_frames_dropped == 0:
+            log.warning("log: %s: frames are left out of the recording (counted in log_frames_dropped)", why)
+        self.log_frames_dropped += 1
+        return None
+
+    def _send_loop(self) -> None:
+        """Batches to the child; the child's replies; the child's death noticed."""
+        while True:
+            with self._lock:
+                while not self._pending and not self._stopping:
+                    self._lock.wait(0.05)
+                    if self._poll_replies():
+                        break
+                batch = [self._pending.popleft() for _ in range(min(BATCH_MAX, len(self._pending)))]
+                done = self._stopping and not self._pending
+                self._lock.notify_all()
+            if batch:
+                if self.log_error is not None:
+                    with self._lock:
+                        self._lost_here += len(batch)
+                else:
+                    try:
+                        self._conn.send(("batch", batch))
+                        self._sent += len(batch)
+                    except (OSError, ValueError):
+                        with self._lock:
+                            self._lost_here += len(batch)
+                            self._failed_child()
+            with self._lock:
+                self._poll_replies()
+            if done:
+                return
+
+    def _poll_replies(self) -> bool:
+        """Read the child's replies that are waiting (lock held); True if something changed."""
+        changed = False
+        try:
+            while self._conn.poll(0):
+                self._handle(self._conn.recv())
+                changed = True
+        except (EOFError, OSError, ValueError):
+            self._failed_child()
+            return True
+        if self.log_error is None and not self._proc.is_alive() and not self._closed:
+            self._failed_child()
+            changed = True
+        return changed
+
+    def _handle(self, reply: tuple[str, Any]) -> None:
+        kind, value = reply
+        if kind == "error":
+            self._failed(value)
+        elif kind == "warning":
+            log.warning("%s", value)
+        elif kind == "synced":
+            self._sync_seen = max(self._sync_seen, int(value))
+        elif kind == "closed":
+            self._close_reply = (True, value)
+        self._lock.notify_all()
+
+    def _death(self) -> str:
+        self._proc.join(0.5)
+        code = self._proc.exitcode
+        if code is None:
+            return f"the log writer process (pid {self._proc.pid}) stopped answering"
+        if code < 0:
+            try:
+                return f"the log writer process (pid {self._proc.pid}) was killed by {signal.Signals(-code).name}"
+            except ValueError:
+                return f"the log writer process (pid {self._proc.pid}) was killed by signal {-code}"
+        return f"the log writer process (pid {self._proc.pid}) exited with code {code}"
+
+    def _failed_child(self) -> None:
+        """The child is gone or cannot be reached (lock held): a log failure, its unconfirmed rows lost."""
+        if self.log_error is None:
+            self._failed(f"{self.path}: recording stopped: {self._death()}")
+        self._lock.notify_all()
+
+    def _failed(self, message: str) -> None:
         if self.log_error is not None:
             return
-        err = LogWriteError(f"{self.path}: recording stopped ({what}): {type(exc).__name__}: {exc}")
+        err = LogWriteError(message)
         self.log_error = str(err)
         self.log_error_at_s = time.perf_counter() - self._t_start
         log.error("%s; estimation continues", err)
         self._status(f"run: LOG WRITE FAILED - {err}; estimation continues")
 
+    # -- the end -------------------------------------------------------------------------------------------
+    def stop(self) -> None:
+        """Write what was handed over (everything the sources gave before this) and end the sender thread."""
+        with self._lock:
+            self._stopping = True
+            self._lock.notify_all()
+        if self._sender is not None and self._sender.is_alive():
+            self._sender.join()
+        elif self._sender is None:  # never started: send what is pending here
+            self._send_loop()
+        if self.log_error is not None:
+            return
+        try:
+            self._conn.send(("sync", self._sent))
+        except (OSError, ValueError):
+            with self._lock:
+                self._failed_child()
+            return
+        self._wait(lambda: self._sync_seen >= self._sent, "the log's last rows")
+
+    def _wait(self, done: Callable[[], bool], what: str) -> None:
+        """Read replies until ``done()``, the child's death, or PROGRESS_TIMEOUT_S without progress."""
+        progress, t_last = -1, time.monotonic()
+        while True:
+            with self._lock:
+                if done() or self.log_error is not None and what != "closing the log":
+                    return
+                if self._close_reply is not None:
+                    return
+            ready = multiprocessing.connection.wait([self._conn, self._proc.sentinel], 0.2)
+            with self._lock:
+                if self._conn in ready:
+                    try:
+                        self._handle(self._conn.recv())
+                    except (EOFError, OSError):
+                        self._failed_child()
+                        return
+                elif self._proc.sentinel in ready:
+                    self._failed_child()
+                    return
+                now_progress = int(self._header[_H_PROCESSED]) if self._header is not None else progress
+                if now_progress != progress:
+                    progress, t_last = now_progress, time.monotonic()
+                elif time.monotonic() - t_last > PROGRESS_TIMEOUT_S:
+                    self._failed(f"{self.path}: recording stopped ({what}): the log writer process (pid "
+                                 f"{self._proc.pid}) made no progress for {PROGRESS_TIMEOUT_S:g} s")
+                    return
+
+    def close(self, rates_hz: dict[str, float], recorded_s: float) -> None:
+        """Close the log: its ``meta.yaml`` gets the measured stream rates, the length and any failure; the writer
+        process is stopped and reaped (idempotent)."""
+        if self._closed:
+            return
+        self.meta.rates_hz = rates_hz
+        self.meta.extra["recorded_s"] = recorded_s
+        if self._proc.is_alive():
+            extra = {"recorded_s": recorded_s}
+            if self.log_error is not None:
+                extra["log_error"] = self.log_error
+            try:
+                self._conn.send(("close", {"rates_hz": dict(rates_hz), "extra": extra}))
+                self._wait(lambda: self._close_reply is not None, "closing the log")
+            except (OSError, ValueError):
+                with self._lock:
+                    self._failed_child()
+            if self._close_reply is not None and self._close_reply[1] is not None:
+                with self._lock:
+                    self._failed(self._close_reply[1])
+        with self._lock:
+            self._final_rows, self._final_lost = self.log_rows, self.log_rows_lost
+            self._closed = True
+            self._ring = self._header = None  # no view of the shared memory left: it can be freed
+        self._finalizer()
+        atexit.unregister(self._finalizer)
+
     # -- reporting ---------------------------------------------------------------------------------------
+    @property
+    def log_rows(self) -> dict[str, int]:
+        """Rows written, per stream (counted by the writer process)."""
+        header = self._header
+        if header is None:  # closed: the figures read at close
+            return dict(self._final_rows)
+        return {s.value: int(header[_H_ROWS + i]) for i, s in enumerate(_SENSORS) if header[_H_ROWS + i]}
+
+    @property
+    def log_rows_lost(self) -> int:
+        """Rows handed over and not written: after a failure, and those a dead writer never confirmed."""
+        header = self._header
+        if header is None:
+            return self._final_lost
+        lost = self._lost_here + int(header[_H_LOST])
+        if self.log_error is not None and not self._proc.is_alive():
+            lost += max(self._sent - int(header[_H_PROCESSED]), 0)
+        return lost
+
     def status_suffix(self) -> str:
         """The status line's part about the log (empty while all is well)."""
         if self.log_error is not None:
@@ -148,4 +509,4 @@ class Recorder:
                 "log_rows": dict(self.log_rows)}
 
 
-__all__ = ["LOG_FRAMES_PENDING_MAX", "LOG_QUEUE_SIZE", "Recorder"]
+__all__ = ["LOG_BUFFER_MB", "LOG_QUEUE_SIZE", "Recorder"]

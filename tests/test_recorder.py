@@ -1,0 +1,170 @@
+"""The recorder's writer process: every row handed over is in the log, a failure or a dead writer is reported,
+the process is gone after close, and a parent whose GIL is held (as gtsam holds it) still records every frame."""
+
+from __future__ import annotations
+
+import os
+import re
+import signal
+import threading
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from fgslam.io.logformat import LogMeta, LogReader
+from fgslam.online.recorder import Recorder
+from fgslam.types import CameraFrame, CameraIntrinsics, Imu, Measurement, Navdata, Sensor
+
+FRAME_SHAPE = (360, 640, 3)  # the AR.Drone's video
+CAMERA = CameraIntrinsics(width=640, height=360, fx=560.0, fy=560.0, cx=320.0, cy=180.0)
+
+
+def _gone(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return True
+    return False
+
+
+def _recorder(path: Path, live: bool = True, buffer_mb: float = 64.0, lines: list[str] | None = None) -> Recorder:
+    return Recorder(path, LogMeta(camera=CAMERA, streams=()), overwrite=False, live=live,
+                    status=(lines.append if lines is not None else lambda _line: None), aborted=lambda: False,
+                    buffer_mb=buffer_mb)
+
+
+def _frame(k: int) -> Measurement:
+    img = np.full(FRAME_SHAPE, k % 256, np.uint8)
+    img[k % 300, :, 0] = 255 - k % 256
+    return Measurement(1_000_000_000 + k * 33_333_333, Sensor.CAMERA, CameraFrame(img, "cam0"))
+
+
+def _nav(k: int) -> Measurement:
+    return Measurement(1_000_000_000 + k * 5_000_000, Sensor.NAVDATA, Navdata(0.1 * k, 0, 0, 0, 0, 0.01, 0.8))
+
+
+def _imu(k: int) -> Measurement:
+    return Measurement(1_000_000_000 + k * 5_000_000, Sensor.IMU, Imu(0, 0, 0.1, 0, 0, 9.81))
+
+
+def _hold_the_gil(stop: threading.Event) -> None:
+    """A regex that backtracks for a long time holds the GIL the whole while, as a gtsam update does."""
+    while not stop.is_set():
+        re.match(r"(a+)+b", "a" * 21)  # ~0.3 s
+
+
+def test_every_row_handed_over_is_in_the_log_and_the_writer_is_gone_after_close(tmp_path: Path) -> None:
+    rec = _recorder(tmp_path / "log")
+    pid = rec.pid
+    assert pid is not None and rec.child_alive()
+    rec.start(time.perf_counter())
+    stop = threading.Event()
+    hog = threading.Thread(target=_hold_the_gil, args=(stop,), daemon=True)
+    hog.start()
+    try:
+        for k in range(60):
+            rec.record(_frame(k))
+            for j in range(7):
+                rec.record(_nav(7 * k + j))
+                rec.record(_imu(7 * k + j))
+            if k % 10 == 9:
+                time.sleep(1 / 3)  # the driver hands over bursts: its thread waits for the GIL too
+    finally:
+        stop.set()
+        hog.join()
+    rec.stop()
+    rec.close({"navdata": 200.0}, 2.0)
+    m = rec.metrics()
+    assert m["log_ok"] and m["log_frames_dropped"] == 0 and m["log_rows_lost"] == 0
+    assert m["log_rows"] == {"cam0": 60, "navdata": 420, "imu0": 420}
+    reader = LogReader(tmp_path / "log")
+    assert {s.value: len(reader.times(s)) for s in reader.streams} == m["log_rows"]
+    assert reader.meta.rates_hz == {"navdata": 200.0} and reader.meta.extra["recorded_s"] == 2.0
+    img = next(x for x in reader.stream() if x.sensor is Sensor.CAMERA).data.image
+    assert np.array_equal(img, _frame(0).data.image)
+    assert _gone(pid)
+
+
+def test_a_recording_waits_for_room_and_a_live_run_drops_only_when_the_buffer_is_full(tmp_path: Path) -> None:
+    frame_mb = np.prod(FRAME_SHAPE) / 1e6
+    rec = _recorder(tmp_path / "rec", live=False, buffer_mb=2.5 * frame_mb)
+    rec.start(time.perf_counter())
+    for k in range(40):
+        rec.record(_frame(k))
+    rec.stop()
+    rec.close({}, 1.0)
+    assert rec.metrics()["log_rows"] == {"cam0": 40} and rec.log_frames_dropped == 0
+
+    live = _recorder(tmp_path / "live", live=True, buffer_mb=1.5 * frame_mb)
+    live.start(time.perf_counter())
+    for k in range(40):  # faster than the child writes PNGs
+        live.record(_frame(k))
+    live.stop()
+    live.close({}, 1.0)
+    m = live.metrics()
+    assert m["log_ok"] and m["log_frames_dropped"] > 0
+    assert m["log_rows"]["cam0"] + m["log_frames_dropped"] == 40
+
+
+def test_a_write_failure_stops_the_recording_and_is_reported(tmp_path: Path) -> None:
+    (tmp_path / "log").mkdir()
+    (tmp_path / "log" / "cam0").write_text("a file where the image folder goes")  # every image write fails
+    lines: list[str] = []
+    rec = Recorder(tmp_path / "log", LogMeta(camera=CAMERA, streams=()), overwrite=True, live=True, status=lines.append,
+                   aborted=lambda: False)
+    pid = rec.pid
+    assert pid is not None
+    rec.start(time.perf_counter())
+    for k in range(5):
+        rec.record(_nav(k))
+    rec.record(_frame(0))
+    deadline = time.monotonic() + 30
+    while rec.log_error is None and time.monotonic() < deadline:
+        time.sleep(0.02)
+    for k in range(5, 10):
+        rec.record(_nav(k))
+    rec.stop()
+    rec.close({}, 1.0)
+    m = rec.metrics()
+    assert m["log_ok"] is False and "recording stopped (cam0" in m["log_error"]
+    assert m["log_rows"] == {"navdata": 5} and m["log_rows_lost"] == 6
+    assert any("LOG WRITE FAILED" in line for line in lines)
+    assert (tmp_path / "log" / "meta.yaml").is_file()  # the log up to the failure stays readable
+    assert _gone(pid)
+
+
+def test_a_writer_that_dies_is_a_log_failure_not_a_hang(tmp_path: Path) -> None:
+    lines: list[str] = []
+    rec = _recorder(tmp_path / "log", lines=lines)
+    pid = rec.pid
+    assert pid is not None
+    rec.start(time.perf_counter())
+    for k in range(10):
+        rec.record(_nav(k))
+    time.sleep(1.5)  # started and written
+    os.kill(pid, signal.SIGKILL)
+    deadline = time.monotonic() + 10
+    while rec.log_error is None and time.monotonic() < deadline:
+        time.sleep(0.02)
+    assert rec.log_error is not None and "killed by SIGKILL" in rec.log_error
+    t0 = time.monotonic()
+    for k in range(10, 20):
+        rec.record(_nav(k))
+    rec.stop()
+    rec.close({}, 1.0)
+    assert time.monotonic() - t0 < 5.0
+    m = rec.metrics()
+    assert m["log_ok"] is False and m["log_rows_lost"] >= 10
+    assert any("LOG WRITE FAILED" in line for line in lines)
+    assert _gone(pid)
+
+
+def test_the_folder_is_checked_at_once(tmp_path: Path) -> None:
+    (tmp_path / "log").mkdir()
+    (tmp_path / "log" / "meta.yaml").write_text("x")
+    from fgslam.errors import LogFormatError
+
+    with pytest.raises(LogFormatError, match="already exists"):
+        _recorder(tmp_path / "log")
