@@ -113,12 +113,19 @@ def test_bad_magic_and_option_size(real_packet: bytes) -> None:
         decode_navdata(short, verify_checksum=False)
 
 
-def test_sequence_filter_drops_stale_and_duplicates() -> None:
-    f = SequenceFilter()
-    got = [s for s in (1, 2, 2, 5, 3, 6, 6, 7) if f.accept(s)]
-    assert got == [1, 2, 5, 6, 7] and f.dropped == 3
+def test_sequence_filter_drops_duplicates_and_stale_keeps_reordered() -> None:
+    f = SequenceFilter(window=64)
+    got, newest = [], []
+    for s in (1, 2, 2, 5, 3, 6, 6, 7, 3, 100, 36, 37):
+        if f.accept(s):
+            got.append(s)
+            newest.append(f.newest_accepted)
+    # 3 came after 5 (reordered): kept, not the newest; the second 2, 6 and 3 are duplicates; 36 is more than 64
+    # behind 100 (stale), 37 is not
+    assert got == [1, 2, 5, 3, 6, 7, 100, 37] and f.dropped == 4 and f.late == 2
+    assert newest == [True, True, True, False, True, True, True, False]
     f.reset()
-    assert f.accept(1)
+    assert f.accept(1) and f.newest_accepted
 
 
 def test_cli_inspect_navdata(real_packet: bytes, datasets_dir: Path, tmp_path: Path) -> None:

@@ -98,7 +98,8 @@ def test_run_through_a_faulty_fake_drone(tmp_path: Path) -> None:
     inj = summary["injected"]
     assert inj["lost"] > 0 and inj["reordered"] > 0 and summary["clock_jumps"] == 1
     st = metrics["driver_stats"]
-    assert st["navdata_dropped_sequence"] > 0  # reordered and duplicated datagrams, dropped by sequence number
+    # reordered and delayed datagrams are kept (at their drone time), duplicates dropped by sequence number
+    assert st["navdata_late"] > 0
     assert st["clock_jumps"] >= 1
     assert metrics["outputs"] > 200
     _check_log_equals_accepted(tmp_path / "run", metrics)

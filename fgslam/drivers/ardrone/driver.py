@@ -175,7 +175,8 @@ class _ClockMap:
                 self._above = 0
                 grown = cand
             self.offset_ns = min(grown, cand)
-        self.last_drone_ns = drone_ns
+        # a reordered (older) datagram does not move the drift allowance's reference back
+        self.last_drone_ns = drone_ns if self.last_drone_ns is None else max(self.last_drone_ns, drone_ns)
         return drone_ns + self.offset_ns
 
     def reset(self) -> None:
@@ -191,7 +192,11 @@ class DriverStats:
 
     navdata_datagrams: int = 0
     navdata_packets: int = 0
-    navdata_dropped_sequence: int = 0
+    navdata_dropped_sequence: int = 0  # duplicates and datagrams older than the sequence window
+    navdata_late: int = 0  # accepted behind a newer datagram (reordered or delayed by the link)
+    # measurements that came out of the merge buffer behind a newer one of their stream (later than reorder_s):
+    # left out, never re-stamped
+    late_dropped: int = 0
     navdata_errors: Counter[str] = field(default_factory=Counter)
     reconnects: int = 0
     at_commands: int = 0
@@ -356,6 +361,13 @@ class ArdroneDriver:
             horizon = self.host_ns() - delay_ns
             while heap and (stopped or heap[0][0] <= horizon):
                 m = heapq.heappop(heap)[2]
+                last = self._last_t.get(m.sensor)
+                if last is not None and m.t_ns <= last:
+                    if m.t_ns < last:
+                        self.stats.late_dropped += 1  # behind its stream by more than reorder_s: not re-stamped
+                        continue
+                    m = m._replace(t_ns=last + 1)  # the same stamp twice: made distinct
+                self._last_t[m.sensor] = m.t_ns
                 self.stats.accepted[m.sensor.value] += 1
                 yield m
             if stopped and self._queue.empty() and not self._frames:
@@ -494,10 +506,6 @@ class ArdroneDriver:
         return self._host_wall0 + time.monotonic_ns() - self._host_mono0
 
     def _emit(self, m: Measurement) -> None:
-        last = self._last_t.get(m.sensor)
-        if last is not None and m.t_ns <= last:
-            m = m._replace(t_ns=last + 1)
-        self._last_t[m.sensor] = m.t_ns
         if m.sensor is Sensor.CAMERA:
             with self._frames_lock:
                 if len(self._frames) >= self.config.frame_queue_size:
@@ -579,9 +587,16 @@ class ArdroneDriver:
                 self.stats.navdata_dropped_sequence += 1
                 continue
             self.stats.navdata_packets += 1
+            self._last_rx_mono = last_rx
+            newest = seq.newest_accepted
+            if not newest:
+                # reordered or delayed: its measurements go on (stamped by the drone clock, put in time order by
+                # stream()); the drone's state and the command confirmations come from the newest datagram only
+                self.stats.navdata_late += 1
+                self._late_navdata(pkt, host)
+                continue
             self.stats.last_drone_state = pkt.drone_state
             self.stats.last_sequence = pkt.sequence
-            self._last_rx_mono = last_rx
             demo = pkt.options.get("demo")
             with self._lock:
                 self._state_bits = pkt.drone_state
@@ -608,6 +623,16 @@ class ArdroneDriver:
             for m in packet_measurements(pkt, t_ns):
                 self._emit(m)
             self._first_navdata.set()
+
+    def _late_navdata(self, pkt: Any, host: int) -> None:
+        """The measurements of a datagram that came after a newer one, at its own drone time."""
+        time_opt = pkt.options.get("time")
+        t_ns = host
+        if time_opt is not None:
+            raw_ns = int(round(navdata_time_to_s(int(time_opt["time"])) * 1e9))
+            t_ns = self._clock.update(self._clock.unwrap(raw_ns), host)
+        for m in packet_measurements(pkt, t_ns):
+            self._emit(m)
 
     def _at_loop(self) -> None:
         sock = self._at_sock

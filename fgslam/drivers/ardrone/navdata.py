@@ -19,6 +19,8 @@ rest reads about +9.8 m/s^2 on z (the real packet: ``phys_accs[2] = -942.5 mg``,
 
 from __future__ import annotations
 
+import collections
+
 import math
 import struct
 from collections.abc import Iterable, Mapping
@@ -432,30 +434,49 @@ def flu_to_phys(imu: Imu) -> dict[str, Any]:
             "phys_gyros": [imu.wx_radps * k_gyro, -imu.wy_radps * k_gyro, -imu.wz_radps * k_gyro]}
 
 
-class SequenceFilter:
-    """Drops stale and duplicate datagrams: accepts a sequence number only if it is above the last accepted one.
+# sequence numbers behind the newest that are still accepted: 64 datagrams, 320 ms of the drone's 200 Hz navdata,
+# more than the driver's 150 ms merge buffer can still put in time order (an older one could not be placed)
+SEQUENCE_WINDOW = 64
 
-    The drone restarts its numbering at 1 when a client (re)connects; :meth:`reset` forgets the last number
+
+class SequenceFilter:
+    """Drops duplicate and stale datagrams by sequence number; a datagram that arrives after a newer one (reordered
+    or delayed by the link) is accepted when its number is new and within ``window`` of the newest
+    (:attr:`newest_accepted` then says False: it does not carry the drone's current state).
+
+    The drone restarts its numbering at 1 when a client (re)connects; :meth:`reset` forgets the numbers
     (the driver calls it on reconnect).
     """
 
-    def __init__(self) -> None:
-        self.last: int | None = None
-        self.dropped = 0
+    def __init__(self, window: int = SEQUENCE_WINDOW) -> None:
+        self.window = int(window)
+        self.last: int | None = None  # the newest accepted
+        self.dropped = 0  # duplicates and numbers older than the window
+        self.late = 0  # accepted behind the newest
+        self.newest_accepted = False
+        self._seen: collections.deque[int] = collections.deque(maxlen=max(self.window, 1))
 
     def accept(self, sequence: int) -> bool:
+        self.newest_accepted = False
         if self.last is not None and sequence <= self.last:
-            self.dropped += 1
-            return False
+            if sequence <= self.last - self.window or sequence in self._seen:
+                self.dropped += 1
+                return False
+            self.late += 1
+            self._seen.append(sequence)
+            return True
         self.last = sequence
+        self.newest_accepted = True
+        self._seen.append(sequence)
         return True
 
     def reset(self) -> None:
         self.last = None
+        self._seen.clear()
 
 
 __all__ = [
     "CONTROL_STATES", "NAVDATA_MAGIC", "OPTION_LAYOUTS", "OPTION_TAGS", "STATE_BITS", "NavdataPacket",
-    "OptionLayout", "SequenceFilter", "decode_navdata", "encode_navdata", "flu_to_demo", "flu_to_phys",
+    "OptionLayout", "SEQUENCE_WINDOW", "SequenceFilter", "decode_navdata", "encode_navdata", "flu_to_demo", "flu_to_phys",
     "navdata_checksum", "navdata_time_to_s", "packet_measurements", "packet_to_options", "s_to_navdata_time",
 ]

@@ -139,6 +139,8 @@ def _exp_so3(phi: np.ndarray) -> np.ndarray:
 
 
 ATTITUDE_SOURCES = ("autopilot", "imu")
+# arrival times kept per message type: a second of the fastest stream asked for (HIGHRES_IMU at 200 Hz) and more
+ARRIVALS_KEPT = 256
 # attitude samples made from the IMU at most this often (the autopilot's ATTITUDE rate)
 IMU_ATTITUDE_PERIOD_NS = 20_000_000
 
@@ -170,6 +172,9 @@ class MavlinkDecoder:
         self.imu_attitude = ImuAttitude()
         self._last_imu_attitude_ns: int | None = None
         self._recent: dict[tuple[int, int], deque[tuple[int, int]]] = {}
+        # arrival times (our clock) of the latest messages of each type from the autopilot: the driver checks the
+        # rates it asked for against them
+        self.arrivals: dict[str, deque[int]] = {}
         self.own = (own_system, own_component)
         self.clock_boot = clock_boot if clock_boot is not None else ClockMapper()
         self.clock_unix = clock_unix if clock_unix is not None else ClockMapper()
@@ -277,6 +282,10 @@ class MavlinkDecoder:
                 self.skipped["duplicate"] += 1
                 return []
             recent.append(key)
+        arrivals = self.arrivals.get(kind)
+        if arrivals is None:
+            arrivals = self.arrivals[kind] = deque(maxlen=ARRIVALS_KEPT)
+        arrivals.append(now_ns)
         handler = self._handlers.get(kind)
         if handler is None:
             return []

@@ -23,8 +23,19 @@ from fgslam.types import (
 )
 
 POSE_MESSAGES = ("odometry", "vision_position_estimate")
-# SET_MESSAGE_INTERVAL requests sent per message (at 5 % loss all are lost once in 3 million)
-INTERVAL_TRIES = 5
+# SET_MESSAGE_INTERVAL: re-sent for each stream not yet seen at its rate, first after 0.1 s (a request that got
+# through shows within a round trip and one period of an autopilot's 10 Hz default telemetry rate), the wait doubling
+# to 1 s (a slow serial link is not flooded), for at most INTERVAL_GIVE_UP_S
+INTERVAL_RETRY_FIRST_S = 0.1
+INTERVAL_RETRY_MAX_S = 1.0
+INTERVAL_GIVE_UP_S = 10.0
+# a stream turned off (rate 0) cannot be confirmed by its rate: asked this many rounds (5 % loss: all lost once in
+# 3 million)
+INTERVAL_OFF_ROUNDS = 5
+# a stream counts as at its rate when the last INTERVAL_CHECK_S held at least this share of the samples asked for
+# (5 % loss keeps 95 %; an autopilot's default rate is a fifth to a half of what fgslam asks)
+INTERVAL_CHECK_S = 0.5
+INTERVAL_RATE_SHARE = 0.75
 
 DEFAULT_RATES_HZ: Mapping[str, float] = MappingProxyType({
     "HIGHRES_IMU": 200.0,
@@ -73,7 +84,8 @@ class MavlinkDriver:
     to us), ``udpout:192.168.1.1:14550``, ``tcp:127.0.0.1:5760``, ``tcpin:...`` or a serial device
     (``/dev/ttyACM0`` with ``baud``). ``open()`` waits up to ``heartbeat_timeout_s`` for the autopilot's HEARTBEAT
     (sending ours at 1 Hz), then asks for ``rates_hz`` (message name → Hz) with MAV_CMD_SET_MESSAGE_INTERVAL,
-    sent 5 times, 1 s apart (one lost request must not leave a stream at its default rate). ``stream()`` yields
+    re-sent for each stream until it arrives at the rate asked (one lost request must not leave a stream at its
+    default rate; a COMMAND_ACK does not say which message it answers). ``stream()`` yields
     measurements in time order on our clock
     (``clock_ns``, default ``time.monotonic_ns``), held back ``reorder_window_s`` to sort them, and ends after
     ``duration_s`` or when nothing arrived for ``idle_timeout_s`` (:attr:`end_reason` says which), or on close.
@@ -134,8 +146,27 @@ class MavlinkDriver:
         self._buffer = _TimeOrderBuffer()
         self._next_heartbeat_ns = 0
         self._next_timesync_ns = 0
-        self._interval_tries = 0
+        self._interval_reset()
+        self.interval_requests_sent = 0
+        self.interval_unconfirmed: list[str] = []  # streams never seen at their rate (given up)
+
+    def _interval_reset(self) -> None:
+        self._interval_pending = {n: r for n, r in self.rates_hz.items() if r > 0}
+        self._interval_off = [n for n, r in self.rates_hz.items() if r <= 0]  # asked once per retry round
+        self._interval_first_ns: int | None = None
         self._next_interval_ns = 0
+        self._interval_wait_s = INTERVAL_RETRY_FIRST_S
+        self._interval_rounds = 0
+
+    def _interval_confirmed(self, name: str, rate_hz: float, now_ns: int) -> bool:
+        """Whether ``name`` arrived at ``rate_hz`` over the last INTERVAL_CHECK_S, all of it after the first request."""
+        first = self._interval_first_ns
+        if first is None or now_ns - first < INTERVAL_CHECK_S * 1e9:
+            return False
+        since = now_ns - int(INTERVAL_CHECK_S * 1e9)
+        arrivals = self.decoder.arrivals.get(name, ())
+        n = sum(1 for t in arrivals if t > since)
+        return n >= INTERVAL_RATE_SHARE * rate_hz * INTERVAL_CHECK_S
 
     # -- lifecycle
 
@@ -159,8 +190,7 @@ class MavlinkDriver:
                 raise MavlinkConnectionError(f"no autopilot heartbeat on {self.connection!r} within "
                                              f"{self.heartbeat_timeout_s:g} s")
             self._pump(0.05)
-        self._interval_tries = 0
-        self._next_interval_ns = 0
+        self._interval_reset()
         self._periodic(self.clock_ns())
 
     def close(self) -> None:
@@ -206,15 +236,31 @@ class MavlinkDriver:
             self.decoder.sent_timesync_ns.append(t)
             self._send("timesync_send", 0, t)
             self._next_timesync_ns = now_ns + self.timesync_period_ns
-        if now_ns >= self._next_interval_ns and self._interval_tries < INTERVAL_TRIES:
-            # one COMMAND_ACK cannot tell which message it answers, and on a lossy link one request can be lost
-            # while another's ack comes: every request is sent INTERVAL_TRIES times, 1 s apart (they are idempotent)
-            for name, rate in self.rates_hz.items():
+        if now_ns < self._next_interval_ns:
+            return
+        for name in [n for n, r in self._interval_pending.items() if self._interval_confirmed(n, r, now_ns)]:
+            del self._interval_pending[name]
+        if self._interval_first_ns is not None and now_ns - self._interval_first_ns > INTERVAL_GIVE_UP_S * 1e9:
+            if self._interval_pending:
+                self.interval_unconfirmed = sorted(self._interval_pending)
+            self._interval_pending.clear()
+            self._interval_off.clear()
+        if self._interval_pending or self._interval_off:
+            # SET_MESSAGE_INTERVAL is idempotent: re-sent until the stream is seen at its rate (a lost request or a
+            # lost ack must not leave a stream at the autopilot's default rate)
+            for name in [*self._interval_pending, *self._interval_off]:
+                rate = self.rates_hz[name]
                 interval_us = 1e6 / rate if rate > 0 else -1.0
                 self._send("command_long_send", peer[0], peer[1], mavlink2.MAV_CMD_SET_MESSAGE_INTERVAL, 0,
                            float(getattr(mavlink2, f"MAVLINK_MSG_ID_{name}")), float(interval_us), 0, 0, 0, 0, 0)
-            self._interval_tries += 1
-            self._next_interval_ns = now_ns + 1_000_000_000
+                self.interval_requests_sent += 1
+            if self._interval_first_ns is None:
+                self._interval_first_ns = now_ns
+            self._next_interval_ns = now_ns + int(self._interval_wait_s * 1e9)
+            self._interval_wait_s = min(2 * self._interval_wait_s, INTERVAL_RETRY_MAX_S)
+            self._interval_rounds += 1
+            if self._interval_rounds >= INTERVAL_OFF_ROUNDS:
+                self._interval_off.clear()
 
     def _pump(self, timeout_s: float) -> int:
         """Wait up to ``timeout_s`` for bytes, decode all that are waiting; returns the number of bytes."""
@@ -312,7 +358,9 @@ class MavlinkDriver:
     def stats(self) -> dict[str, Any]:
         """Decoder counts plus link figures."""
         s = self.decoder.stats()
-        s.update({"poses_sent": self.poses_sent, "late_reordered": self._buffer.late, "end_reason": self.end_reason,
+        s.update({"interval_requests_sent": self.interval_requests_sent,
+                  "interval_unconfirmed": list(self.interval_unconfirmed) + sorted(self._interval_pending),
+                  "poses_sent": self.poses_sent, "late_reordered": self._buffer.late, "end_reason": self.end_reason,
                   "accepted": dict(self.accepted), "reset_counter": self.reset_counter,
                   "clock_resets": self.decoder.clock_boot.resets + self.decoder.clock_unix.resets,
                   "peer": list(self.decoder.peer) if self.decoder.peer else None})
