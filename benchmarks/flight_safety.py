@@ -125,8 +125,12 @@ def _ardrone_run(work: Path, name: str, sim: Path, fault_args: list[str]) -> dic
             "output_rate_hz": metrics["output_rate_hz"], "log_rows": metrics["log_rows"],
             "driver_accepted": metrics["driver_accepted"], "log_frames_dropped": metrics["log_frames_dropped"],
             "log_rows_equal_accepted": metrics["log_rows"] == metrics["driver_accepted"],
+            "log_buffer_peak_mb": metrics.get("log_buffer_peak_mb"),
+            "log_writer_cpu_s": metrics.get("log_writer_cpu_s"),
             "navdata_packets": metrics["driver_stats"]["navdata_packets"],
             "dropped_sequence": metrics["driver_stats"]["navdata_dropped_sequence"],
+            "navdata_late": metrics["driver_stats"].get("navdata_late"),
+            "late_dropped": metrics["driver_stats"].get("late_dropped"),
             "clock_jumps_seen": metrics["driver_stats"]["clock_jumps"], "clock_match": match,
             "fake_last_line": json.loads(fout.strip().splitlines()[-1])}
 
@@ -183,19 +187,24 @@ def bench_mavlink(work: Path, variants: list[str], repeats: int) -> dict[str, An
     return out
 
 
-def bench_faults(work: Path) -> dict[str, Any]:
+def bench_faults(work: Path, drivers: tuple[str, ...] = ("ardrone", "mavlink")) -> dict[str, Any]:
     work.mkdir(parents=True, exist_ok=True)
     sim = work / "sim-translate-y-2m"
     if not (sim / "meta.yaml").is_file():
         _run_cli(["simulate", "--scenario", "translate-y-2m", "--out", str(sim)])
     out: dict[str, Any] = {}
-    out["ardrone_clean"] = _ardrone_run(work, "ardrone-clean", sim, [])
-    out["ardrone_faults"] = _ardrone_run(work, "ardrone-faults", sim, FAULT_ARGS)
-    out["mavlink_clean"] = _mavlink_run(work, "mavlink-clean", [])
-    out["mavlink_faults"] = _mavlink_run(work, "mavlink-faults", FAULT_ARGS)
-    a0, a1 = (out[k]["online_vs_truth"]["ate_rmse_m"] for k in ("ardrone_clean", "ardrone_faults"))
-    m0, m1 = (out[k]["odometry_error_rms_m"] for k in ("mavlink_clean", "mavlink_faults"))
-    out["ratio"] = {"ardrone_ate": a1 / a0, "mavlink_odometry_error": m1 / m0}
+    out["ratio"] = {}
+    if "ardrone" in drivers:
+        out["ardrone_clean"] = _ardrone_run(work, "ardrone-clean", sim, [])
+        out["ardrone_faults"] = _ardrone_run(work, "ardrone-faults", sim, FAULT_ARGS)
+        a0, a1 = (out[k]["online_vs_truth"]["ate_rmse_m"] for k in ("ardrone_clean", "ardrone_faults"))
+        out["ratio"]["ardrone_ate"] = a1 / a0
+    if "mavlink" in drivers:
+        out["mavlink_clean"] = _mavlink_run(work, "mavlink-clean", [])
+        out["mavlink_faults"] = _mavlink_run(work, "mavlink-faults", FAULT_ARGS)
+        m0, m1 = (out[k]["odometry_error_rms_m"] for k in ("mavlink_clean", "mavlink_faults"))
+        r0, r1 = (out[k]["reference_ate_rmse_m"] for k in ("mavlink_clean", "mavlink_faults"))
+        out["ratio"].update({"mavlink_odometry_error": m1 / m0, "mavlink_reference_ate": r1 / r0})
     return out
 
 
@@ -204,6 +213,7 @@ def main() -> None:
     ap.add_argument("mode", choices=["commands", "sigint", "faults", "mavlink"])
     ap.add_argument("--variants", nargs="+", default=["clean", "faults"], choices=sorted(FAULT_VARIANTS))
     ap.add_argument("--repeats", type=int, default=3)
+    ap.add_argument("--drivers", nargs="+", default=["ardrone", "mavlink"], choices=["ardrone", "mavlink"])
     ap.add_argument("--tries", type=int, default=50)
     ap.add_argument("--loss", type=float, default=0.3)
     ap.add_argument("--work", type=Path, default=Path("runs/safety"))
@@ -215,7 +225,7 @@ def main() -> None:
     elif a.mode == "mavlink":
         res = bench_mavlink(a.work, a.variants, a.repeats)
     else:
-        res = bench_faults(a.work)
+        res = bench_faults(a.work, tuple(a.drivers))
     print(json.dumps(res, indent=1, default=str))
 
 

@@ -168,3 +168,60 @@ def test_the_folder_is_checked_at_once(tmp_path: Path) -> None:
 
     with pytest.raises(LogFormatError, match="already exists"):
         _recorder(tmp_path / "log")
+
+
+def _children(pid: int) -> list[int]:
+    out = []
+    for stat in Path("/proc").glob("[0-9]*/stat"):
+        try:
+            fields = stat.read_text().rsplit(")", 1)[1].split()
+        except OSError:
+            continue
+        if int(fields[1]) == pid:
+            out.append(int(stat.parent.name))
+    return out
+
+
+@pytest.mark.skipif(not Path("/proc/self/stat").is_file(), reason="reads the process tree from /proc")
+@pytest.mark.parametrize("sig", [signal.SIGTERM, signal.SIGINT])
+def test_fgslam_run_ends_cleanly_on_a_signal_and_leaves_no_process(tmp_path: Path, sig: signal.Signals) -> None:
+    import json
+    import subprocess
+    import sys
+
+    from tests.ports import free_ardrone_ports
+
+    base, _, _ = free_ardrone_ports()
+    env = {**os.environ, "PYTHONPATH": str(Path(__file__).resolve().parents[1])}
+    fake = subprocess.Popen([sys.executable, "-m", "fgslam.cli", "fake-drone", "--scenario", "translate-y-2m",
+                             "--port-base", str(base), "--duration", "60"], stdout=subprocess.PIPE,
+                            stderr=subprocess.PIPE, env=env, text=True)
+    run = None
+    try:
+        assert fake.stderr is not None and "serving" in fake.stderr.readline()
+        run = subprocess.Popen([sys.executable, "-m", "fgslam.cli", "run", "--driver", "ardrone", "--host",
+                                "127.0.0.1", "--port-base", str(base), "--out", str(tmp_path / "run")],
+                               stdout=subprocess.PIPE, stderr=subprocess.PIPE, env=env, text=True)
+        deadline = time.monotonic() + 60
+        while not (tmp_path / "run" / "log" / "navdata.csv").is_file() and time.monotonic() < deadline:
+            time.sleep(0.1)
+        time.sleep(2.0)  # recording
+        children = _children(run.pid)
+        assert children  # the log writer (and the resource tracker)
+        run.send_signal(sig)
+        _, err = run.communicate(timeout=120)
+        assert run.returncode == 0, err[-2000:]
+    finally:
+        if run is not None and run.poll() is None:
+            run.kill()
+        fake.send_signal(signal.SIGTERM)
+        fake.communicate(timeout=30)
+    deadline = time.monotonic() + 10.0  # the resource tracker exits on its own once its pipe closes
+    while not all(_gone(p) for p in children) and time.monotonic() < deadline:
+        time.sleep(0.1)
+    assert all(_gone(p) for p in children), children
+    metrics = json.loads((tmp_path / "run" / "metrics.json").read_text())
+    assert metrics["end_reason"] == sig.name and metrics["log_ok"] and metrics["log_frames_dropped"] == 0
+    assert metrics["log_rows"] == metrics["driver_accepted"] and metrics["log_rows"]["cam0"] > 0
+    reader = LogReader(tmp_path / "run" / "log", load_images=False)
+    assert {s.value: len(reader.times(s)) for s in reader.streams} == metrics["driver_accepted"]

@@ -28,8 +28,9 @@ Faults (each reported in the status line and ``metrics.json``, none ends the run
   cleanly (log and map written);
 - the video stalls while navdata continues: poses keep coming at the navdata rate, the status line says
   ``VIDEO STALLED`` and ``metrics["video_stalls"]`` lists each stall with when tracking re-attached;
-- the log cannot be written (full disk, file-size limit): recording stops, a :class:`~fgslam.errors.LogWriteError`
-  is logged and shown, estimation continues, ``metrics["log_error"]`` says what and when.
+- the log cannot be written (full disk, file-size limit) or its writer process dies: recording stops, a
+  :class:`~fgslam.errors.LogWriteError` is logged and shown, estimation continues, ``metrics["log_error"]`` says
+  what and when.
 
 The sinks are closed last: after the RUN folder is written, a :class:`~fgslam.online.sinks.MapSink` (a ROS 2
 bag, ``fgslam run --rosbag2``) also gets the bundle-adjusted keyframe path and the map's landmark cloud.

@@ -33,7 +33,8 @@ from typing import Any
 
 import numpy as np
 
-from fgslam.errors import LogFormatError, LogWriteError
+from fgslam.errors import LogWriteError
+from fgslam.io.log_process import H_CONSUMED, H_LOST, H_PROCESSED, H_ROWS, HEADER_LEN, SENSORS, child_main
 from fgslam.types import Measurement, Sensor
 
 log = logging.getLogger(__name__)
@@ -45,117 +46,12 @@ LOG_QUEUE_SIZE = 100_000
 LOG_BUFFER_MB = 128.0
 # rows per message to the writer process (one pickle and one pipe write for many rows)
 BATCH_MAX = 512
-# bad records reported one by one at most (the rest only counted in log_rows_lost)
-WARNINGS_MAX = 20
 # how long stop()/close() wait for the writer process without it making progress before it is declared hung (s)
 PROGRESS_TIMEOUT_S = 30.0
 # how long the writer process has to exit when asked, then after SIGKILL (s)
 EXIT_TIMEOUT_S = 5.0
 
-_SENSORS = tuple(Sensor)
-_SENSOR_INDEX = {s: i for i, s in enumerate(_SENSORS)}
-# the shared counters (int64): bytes of the ring consumed, items processed, items lost, then rows per sensor
-_H_CONSUMED, _H_PROCESSED, _H_LOST, _H_ROWS = 0, 1, 2, 3
-_HEADER_LEN = _H_ROWS + len(_SENSORS)
-
-
-# -- the child ---------------------------------------------------------------------------------------------------
-def _child_main(conn: multiprocessing.connection.Connection, path: str, meta: Any, ring_name: str,
-                header_name: str) -> None:
-    """The writer process: items in order from the pipe to the LogWriter, until ``close`` or the pipe closes."""
-    signal.signal(signal.SIGINT, signal.SIG_IGN)
-    signal.signal(signal.SIGTERM, signal.SIG_IGN)
-    if hasattr(signal, "SIGXFSZ"):
-        signal.signal(signal.SIGXFSZ, signal.SIG_IGN)  # a file-size limit fails the write (EFBIG), not the process
-    import cv2
-
-    cv2.setNumThreads(1)
-    ring = shared_memory.SharedMemory(name=ring_name)
-    header_shm = shared_memory.SharedMemory(name=header_name)
-    header = np.ndarray((_HEADER_LEN,), np.int64, buffer=header_shm.buf)
-    try:
-        _child_serve(conn, Path(path), meta, ring, header)
-    finally:
-        del header
-        ring.close()
-        header_shm.close()
-
-
-def _child_serve(conn: multiprocessing.connection.Connection, path: Path, meta: Any,
-                 ring: shared_memory.SharedMemory, header: np.ndarray) -> None:
-    from fgslam.io.logformat import LogWriter
-    from fgslam.types import CameraFrame
-
-    failed = False
-    warnings = 0
-    writer: Any = LogWriter(path, meta, overwrite=True)  # the parent has checked and made the folder
-    ring_arr = np.ndarray((ring.size,), np.uint8, buffer=ring.buf)
-
-    def fail(exc: BaseException, what: str) -> None:
-        nonlocal failed
-        failed = True
-        conn.send(("error", f"{path}: recording stopped ({what}): {type(exc).__name__}: {exc}"))
-
-    try:
-        while True:
-            try:
-                op, payload = conn.recv()
-            except (EOFError, OSError):
-                op, payload = "close", None  # the parent is gone: close the log with what it has
-            if op == "batch":
-                for item in payload:
-                    si, t_ns, values, frame = item
-                    sensor = _SENSORS[si]
-                    try:
-                        if failed:
-                            header[_H_LOST] += 1
-                            continue
-                        if frame is not None:  # (offset, shape, dtype, end): the image in the ring
-                            off, shape, dtype, _ = frame
-                            n = int(np.prod(shape)) * np.dtype(dtype).itemsize
-                            image = ring_arr[off:off + n].view(np.dtype(dtype)).reshape(shape)
-                            m = Measurement(t_ns, sensor, CameraFrame(image, "cam0"))  # type: ignore[arg-type]
-                        elif sensor is Sensor.CAMERA:
-                            m = Measurement(t_ns, sensor, CameraFrame(None, "cam0"))  # type: ignore[arg-type]
-                        else:
-                            m = Measurement(t_ns, sensor, values)
-                        try:
-                            writer.write(m)
-                            header[_H_ROWS + si] += 1
-                        except (OSError, LogFormatError) as exc:
-                            header[_H_LOST] += 1
-                            fail(exc, f"{sensor.value} at t_ns={t_ns}")
-                        except Exception as exc:  # noqa: BLE001 - a bad record must not stop the recording of the rest
-                            header[_H_LOST] += 1
-                            warnings += 1
-                            if warnings <= WARNINGS_MAX:  # the replies must not fill the pipe
-                                conn.send(("warning", f"log: {sensor.value} at t_ns={t_ns} not recorded: {exc}"))
-                    finally:
-                        if frame is not None:
-                            header[_H_CONSUMED] = frame[3]  # the ring's bytes up to the end of this frame are free
-                        header[_H_PROCESSED] += 1
-            elif op == "sync":
-                conn.send(("synced", payload))
-            elif op == "close":
-                meta_update = payload
-                if meta_update is not None:
-                    writer.meta.rates_hz = meta_update["rates_hz"]
-                    writer.meta.extra.update(meta_update["extra"])
-                err: str | None = None
-                try:
-                    writer.close()
-                except (OSError, LogFormatError) as exc:
-                    err = f"{path}: recording stopped (closing the log): {type(exc).__name__}: {exc}"
-                try:
-                    conn.send(("closed", err))
-                except (OSError, ValueError):
-                    pass
-                return
-    except (EOFError, OSError, BrokenPipeError):
-        try:
-            writer.close()
-        except (OSError, LogFormatError):
-            pass
+_SENSOR_INDEX = {s: i for i, s in enumerate(SENSORS)}
 
 
 # -- the parent --------------------------------------------------------------------------------------------------
@@ -204,6 +100,8 @@ class Recorder:
         self._lock = threading.Condition()
         self._pending: collections.deque[tuple[int, int, Any, Any]] = collections.deque()
         self._head = 0  # ring bytes handed out (the child's consumed counter trails it)
+        self.buffer_peak_bytes = 0  # the most of the ring in use at once
+        self.writer_cpu_s: float | None = None  # the writer process's CPU time (from its close reply)
         self._sent = 0  # items sent to the child
         self._stopping = False
         self._closed = False
@@ -221,17 +119,17 @@ class Recorder:
         try:
             self._shm: list[shared_memory.SharedMemory] = [
                 shared_memory.SharedMemory(create=True, size=self.buffer_bytes),
-                shared_memory.SharedMemory(create=True, size=_HEADER_LEN * 8)]
+                shared_memory.SharedMemory(create=True, size=HEADER_LEN * 8)]
         except OSError as exc:
             raise LogWriteError(f"{self.path}: cannot allocate the log's {buffer_mb:g} MB frame buffer: {exc}") from exc
         self._ring: np.ndarray | None = np.ndarray((self.buffer_bytes,), np.uint8, buffer=self._shm[0].buf)
-        self._header: np.ndarray | None = np.ndarray((_HEADER_LEN,), np.int64, buffer=self._shm[1].buf)
+        self._header: np.ndarray | None = np.ndarray((HEADER_LEN,), np.int64, buffer=self._shm[1].buf)
         self._header[:] = 0
         self._final_rows: dict[str, int] = {}
         self._final_lost = 0
         ctx = multiprocessing.get_context("spawn")
         self._conn, child_conn = ctx.Pipe(duplex=True)
-        self._proc = ctx.Process(target=_child_main, name="fgslam-log-writer", daemon=True,
+        self._proc = ctx.Process(target=child_main, name="fgslam-log-writer", daemon=True,
                                  args=(child_conn, str(self.path), meta, self._shm[0].name, self._shm[1].name))
         self._finalizer = weakref.finalize(self, _stop_child, self._proc, self._conn, self._shm)
         # before multiprocessing's own exit handler (registered earlier, so run later), which would wait for a
@@ -288,8 +186,9 @@ class Recorder:
         """Copy ``image`` into the ring (lock held); None when a live run's ring is full (counted) or the run ends."""
         n = int(image.nbytes)
         if n > self.buffer_bytes:
-            return self._left_out(f"a {n / 1e6:.1f} MB frame is larger than the log's {self.buffer_bytes / 1e6:g} MB "
-                                  "frame buffer")
+            self._left_out(f"a {n / 1e6:.1f} MB frame is larger than the log's {self.buffer_bytes / 1e6:g} MB "
+                           "frame buffer")
+            return None
         while True:
             start = self._head
             off = start % self.buffer_bytes
@@ -298,24 +197,25 @@ class Recorder:
                 off = 0
             end = start + n
             assert self._header is not None and self._ring is not None
-            if end - int(self._header[_H_CONSUMED]) <= self.buffer_bytes:
+            if end - int(self._header[H_CONSUMED]) <= self.buffer_bytes:
                 break
             if self.live:
-                return self._left_out(f"the log's {self.buffer_bytes / 1e6:g} MB frame buffer is full (the disk "
-                                      "is slower than the video)")
+                self._left_out(f"the log's {self.buffer_bytes / 1e6:g} MB frame buffer is full (the disk is "
+                               "slower than the video)")
+                return None
             if self.log_error is not None or self._aborted() or self._stopping:
                 self._lost_here += 1
                 return None
             self._lock.wait(0.01)  # a recording waits for the writer
         self._ring[off:off + n] = image.reshape(-1).view(np.uint8)
         self._head = end
+        self.buffer_peak_bytes = max(self.buffer_peak_bytes, end - int(self._header[H_CONSUMED]))
         return off, tuple(image.shape), image.dtype.str, end
 
     def _left_out(self, why: str) -> None:
         if self.log_frames_dropped == 0:
             log.warning("log: %s: frames are left out of the recording (counted in log_frames_dropped)", why)
         self.log_frames_dropped += 1
-        return None
 
     def _send_loop(self) -> None:
         """Batches to the child; the child's replies; the child's death noticed."""
@@ -369,7 +269,8 @@ class Recorder:
         elif kind == "synced":
             self._sync_seen = max(self._sync_seen, int(value))
         elif kind == "closed":
-            self._close_reply = (True, value)
+            err, self.writer_cpu_s = value
+            self._close_reply = (True, err)
         self._lock.notify_all()
 
     def _death(self) -> str:
@@ -439,7 +340,7 @@ class Recorder:
                 elif self._proc.sentinel in ready:
                     self._failed_child()
                     return
-                now_progress = int(self._header[_H_PROCESSED]) if self._header is not None else progress
+                now_progress = int(self._header[H_PROCESSED]) if self._header is not None else progress
                 if now_progress != progress:
                     progress, t_last = now_progress, time.monotonic()
                 elif time.monotonic() - t_last > PROGRESS_TIMEOUT_S:
@@ -455,7 +356,7 @@ class Recorder:
         self.meta.rates_hz = rates_hz
         self.meta.extra["recorded_s"] = recorded_s
         if self._proc.is_alive():
-            extra = {"recorded_s": recorded_s}
+            extra: dict[str, Any] = {"recorded_s": recorded_s}
             if self.log_error is not None:
                 extra["log_error"] = self.log_error
             try:
@@ -481,7 +382,7 @@ class Recorder:
         header = self._header
         if header is None:  # closed: the figures read at close
             return dict(self._final_rows)
-        return {s.value: int(header[_H_ROWS + i]) for i, s in enumerate(_SENSORS) if header[_H_ROWS + i]}
+        return {s.value: int(header[H_ROWS + i]) for i, s in enumerate(SENSORS) if header[H_ROWS + i]}
 
     @property
     def log_rows_lost(self) -> int:
@@ -489,9 +390,9 @@ class Recorder:
         header = self._header
         if header is None:
             return self._final_lost
-        lost = self._lost_here + int(header[_H_LOST])
+        lost = self._lost_here + int(header[H_LOST])
         if self.log_error is not None and not self._proc.is_alive():
-            lost += max(self._sent - int(header[_H_PROCESSED]), 0)
+            lost += max(self._sent - int(header[H_PROCESSED]), 0)
         return lost
 
     def status_suffix(self) -> str:
@@ -506,7 +407,8 @@ class Recorder:
         """The log's figures for ``metrics.json``."""
         return {"log_ok": self.log_error is None, "log_error": self.log_error, "log_error_at_s": self.log_error_at_s,
                 "log_rows_lost": self.log_rows_lost, "log_frames_dropped": self.log_frames_dropped,
-                "log_rows": dict(self.log_rows)}
+                "log_rows": dict(self.log_rows), "log_buffer_peak_mb": self.buffer_peak_bytes / 1e6,
+                "log_buffer_mb": self.buffer_bytes / 1e6, "log_writer_cpu_s": self.writer_cpu_s}
 
 
 __all__ = ["LOG_BUFFER_MB", "LOG_QUEUE_SIZE", "Recorder"]

@@ -20,7 +20,6 @@ rest reads about +9.8 m/s^2 on z (the real packet: ``phys_accs[2] = -942.5 mg``,
 from __future__ import annotations
 
 import collections
-
 import math
 import struct
 from collections.abc import Iterable, Mapping
@@ -477,6 +476,7 @@ class SequenceFilter:
 
 __all__ = [
     "CONTROL_STATES", "NAVDATA_MAGIC", "OPTION_LAYOUTS", "OPTION_TAGS", "STATE_BITS", "NavdataPacket",
-    "OptionLayout", "SEQUENCE_WINDOW", "SequenceFilter", "decode_navdata", "encode_navdata", "flu_to_demo", "flu_to_phys",
+    "OptionLayout", "SEQUENCE_WINDOW", "SequenceFilter", "decode_navdata", "encode_navdata", "flu_to_demo",
+    "flu_to_phys",
     "navdata_checksum", "navdata_time_to_s", "packet_measurements", "packet_to_options", "s_to_navdata_time",
 ]

@@ -1,0 +1,134 @@
+"""The log writer process of :class:`fgslam.online.recorder.Recorder` (its child side; a light module: the spawned
+child imports only this and :mod:`fgslam.io.logformat`, not the estimator).
+
+The parent sends batches of ``(sensor index, t_ns, values, frame)`` items through a pipe; a frame's image is in
+the shared-memory ring at ``frame = (offset, shape, dtype, end)``. The child writes them in order with a
+:class:`~fgslam.io.logformat.LogWriter` and keeps its counts in a shared int64 header (:data:`H_CONSUMED`: the
+ring's bytes it is done with; items processed; items lost; rows written per sensor), so that the parent knows
+them even if the child dies.
+"""
+
+from __future__ import annotations
+
+import multiprocessing.connection
+import signal
+import time
+from multiprocessing import shared_memory
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from fgslam.errors import LogFormatError
+from fgslam.types import Measurement, Sensor
+
+# bad records reported one by one at most (the rest only counted in log_rows_lost): the replies must not fill the pipe
+WARNINGS_MAX = 20
+
+SENSORS = tuple(Sensor)
+# the shared counters (int64): bytes of the ring consumed, items processed, items lost, then rows per sensor
+H_CONSUMED, H_PROCESSED, H_LOST, H_ROWS = 0, 1, 2, 3
+HEADER_LEN = H_ROWS + len(SENSORS)
+
+
+# -- the child ---------------------------------------------------------------------------------------------------
+def child_main(conn: multiprocessing.connection.Connection, path: str, meta: Any, ring_name: str,
+               header_name: str) -> None:
+    """The writer process: items in order from the pipe to the LogWriter, until ``close`` or the pipe closes."""
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    signal.signal(signal.SIGTERM, signal.SIG_IGN)
+    if hasattr(signal, "SIGXFSZ"):
+        signal.signal(signal.SIGXFSZ, signal.SIG_IGN)  # a file-size limit fails the write (EFBIG), not the process
+    import cv2
+
+    cv2.setNumThreads(1)
+    ring = shared_memory.SharedMemory(name=ring_name)
+    header_shm = shared_memory.SharedMemory(name=header_name)
+    header = np.ndarray((HEADER_LEN,), np.int64, buffer=header_shm.buf)
+    try:
+        _child_serve(conn, Path(path), meta, ring, header)
+    finally:
+        del header
+        ring.close()
+        header_shm.close()
+
+
+def _child_serve(conn: multiprocessing.connection.Connection, path: Path, meta: Any,
+                 ring: shared_memory.SharedMemory, header: np.ndarray) -> None:
+    from fgslam.io.logformat import LogWriter
+    from fgslam.types import CameraFrame
+
+    failed = False
+    warnings = 0
+    writer: Any = LogWriter(path, meta, overwrite=True)  # the parent has checked and made the folder
+    ring_arr = np.ndarray((ring.size,), np.uint8, buffer=ring.buf)
+
+    def fail(exc: BaseException, what: str) -> None:
+        nonlocal failed
+        failed = True
+        conn.send(("error", f"{path}: recording stopped ({what}): {type(exc).__name__}: {exc}"))
+
+    try:
+        while True:
+            try:
+                op, payload = conn.recv()
+            except (EOFError, OSError):
+                op, payload = "close", None  # the parent is gone: close the log with what it has
+            if op == "batch":
+                for item in payload:
+                    si, t_ns, values, frame = item
+                    sensor = SENSORS[si]
+                    try:
+                        if failed:
+                            header[H_LOST] += 1
+                            continue
+                        if frame is not None:  # (offset, shape, dtype, end): the image in the ring
+                            off, shape, dtype, _ = frame
+                            n = int(np.prod(shape)) * np.dtype(dtype).itemsize
+                            image = ring_arr[off:off + n].view(np.dtype(dtype)).reshape(shape)
+                            m = Measurement(t_ns, sensor, CameraFrame(image, "cam0"))  # type: ignore[arg-type]
+                        elif sensor is Sensor.CAMERA:
+                            m = Measurement(t_ns, sensor, CameraFrame(None, "cam0"))  # type: ignore[arg-type]
+                        else:
+                            m = Measurement(t_ns, sensor, values)
+                        try:
+                            writer.write(m)
+                            header[H_ROWS + si] += 1
+                        except (OSError, LogFormatError) as exc:
+                            header[H_LOST] += 1
+                            fail(exc, f"{sensor.value} at t_ns={t_ns}")
+                        except Exception as exc:  # noqa: BLE001 - a bad record must not stop the recording of the rest
+                            header[H_LOST] += 1
+                            warnings += 1
+                            if warnings <= WARNINGS_MAX:  # the replies must not fill the pipe
+                                conn.send(("warning", f"log: {sensor.value} at t_ns={t_ns} not recorded: {exc}"))
+                    finally:
+                        if frame is not None:
+                            header[H_CONSUMED] = frame[3]  # the ring's bytes up to the end of this frame are free
+                        header[H_PROCESSED] += 1
+            elif op == "sync":
+                conn.send(("synced", payload))
+            elif op == "close":
+                meta_update = payload
+                if meta_update is not None:
+                    writer.meta.rates_hz = meta_update["rates_hz"]
+                    writer.meta.extra.update(meta_update["extra"])
+                err: str | None = None
+                try:
+                    writer.close()
+                except (OSError, LogFormatError) as exc:
+                    err = f"{path}: recording stopped (closing the log): {type(exc).__name__}: {exc}"
+                try:
+                    conn.send(("closed", (err, time.process_time())))
+                except (OSError, ValueError):
+                    pass
+                return
+    except (EOFError, OSError, BrokenPipeError):
+        try:
+            writer.close()
+        except (OSError, LogFormatError):
+            pass
+
+
+
+__all__ = ["HEADER_LEN", "H_CONSUMED", "H_LOST", "H_PROCESSED", "H_ROWS", "SENSORS", "WARNINGS_MAX", "child_main"]
