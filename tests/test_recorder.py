@@ -96,6 +96,11 @@ def test_a_recording_waits_for_room_and_a_live_run_drops_only_when_the_buffer_is
     rec.stop()
     rec.close({}, 1.0)
     assert rec.metrics()["log_rows"] == {"cam0": 40} and rec.log_frames_dropped == 0
+    # behind (the buffer more than half full), frames were stored without deflate: the same pixels
+    assert rec.metrics()["log_frames_uncompressed"] > 0
+    reader = LogReader(tmp_path / "rec")
+    frames = [x.data.image for x in reader.stream() if x.sensor is Sensor.CAMERA]
+    assert all(np.array_equal(img, _frame(k).data.image) for k, img in enumerate(frames))
 
     live = _recorder(tmp_path / "live", live=True, buffer_mb=1.5 * frame_mb)
     live.start(time.perf_counter())

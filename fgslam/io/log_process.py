@@ -26,9 +26,14 @@ from fgslam.types import Measurement, Sensor
 WARNINGS_MAX = 20
 
 SENSORS = tuple(Sensor)
-# the shared counters (int64): bytes of the ring consumed, items processed, items lost, then rows per sensor
-H_CONSUMED, H_PROCESSED, H_LOST, H_ROWS = 0, 1, 2, 3
+# the shared counters (int64): bytes of the ring consumed (child), handed out (parent), items processed, items lost,
+# frames stored without deflate, then rows per sensor
+H_CONSUMED, H_HEAD, H_PROCESSED, H_LOST, H_FAST, H_ROWS = 0, 1, 2, 3, 4, 5
 HEADER_LEN = H_ROWS + len(SENSORS)
+# above this share of the frame buffer in use, a frame is stored without deflate (PNG level 0: ~40 % less CPU than
+# level 1, measured 15 vs 24 ms for a 640x360 BGR frame, for 3x the bytes) so that a writer short of CPU catches up
+# before frames must be left out
+FAST_ABOVE = 0.5
 
 
 # -- the child ---------------------------------------------------------------------------------------------------
@@ -61,6 +66,7 @@ def _child_serve(conn: multiprocessing.connection.Connection, path: Path, meta: 
     failed = False
     warnings = 0
     writer: Any = LogWriter(path, meta, overwrite=True)  # the parent has checked and made the folder
+    png_compression = writer.png_compression
     ring_arr = np.ndarray((ring.size,), np.uint8, buffer=ring.buf)
 
     def fail(exc: BaseException, what: str) -> None:
@@ -87,6 +93,9 @@ def _child_serve(conn: multiprocessing.connection.Connection, path: Path, meta: 
                             n = int(np.prod(shape)) * np.dtype(dtype).itemsize
                             image = ring_arr[off:off + n].view(np.dtype(dtype)).reshape(shape)
                             m = Measurement(t_ns, sensor, CameraFrame(image, "cam0"))  # type: ignore[arg-type]
+                            fast = int(header[H_HEAD]) - int(header[H_CONSUMED]) > FAST_ABOVE * ring.size
+                            writer.png_compression = 0 if fast else png_compression
+                            header[H_FAST] += int(fast)
                         elif sensor is Sensor.CAMERA:
                             m = Measurement(t_ns, sensor, CameraFrame(None, "cam0"))  # type: ignore[arg-type]
                         else:
@@ -131,4 +140,5 @@ def _child_serve(conn: multiprocessing.connection.Connection, path: Path, meta: 
 
 
 
-__all__ = ["HEADER_LEN", "H_CONSUMED", "H_LOST", "H_PROCESSED", "H_ROWS", "SENSORS", "WARNINGS_MAX", "child_main"]
+__all__ = ["FAST_ABOVE", "HEADER_LEN", "H_CONSUMED", "H_FAST", "H_HEAD", "H_LOST", "H_PROCESSED", "H_ROWS", "SENSORS",
+           "WARNINGS_MAX", "child_main"]

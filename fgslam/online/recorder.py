@@ -34,7 +34,17 @@ from typing import Any
 import numpy as np
 
 from fgslam.errors import LogWriteError
-from fgslam.io.log_process import H_CONSUMED, H_LOST, H_PROCESSED, H_ROWS, HEADER_LEN, SENSORS, child_main
+from fgslam.io.log_process import (
+    H_CONSUMED,
+    H_FAST,
+    H_HEAD,
+    H_LOST,
+    H_PROCESSED,
+    H_ROWS,
+    HEADER_LEN,
+    SENSORS,
+    child_main,
+)
 from fgslam.types import Measurement, Sensor
 
 log = logging.getLogger(__name__)
@@ -127,6 +137,7 @@ class Recorder:
         self._header[:] = 0
         self._final_rows: dict[str, int] = {}
         self._final_lost = 0
+        self._final_fast = 0
         ctx = multiprocessing.get_context("spawn")
         self._conn, child_conn = ctx.Pipe(duplex=True)
         self._proc = ctx.Process(target=child_main, name="fgslam-log-writer", daemon=True,
@@ -209,6 +220,7 @@ class Recorder:
             self._lock.wait(0.01)  # a recording waits for the writer
         self._ring[off:off + n] = image.reshape(-1).view(np.uint8)
         self._head = end
+        self._header[H_HEAD] = end
         self.buffer_peak_bytes = max(self.buffer_peak_bytes, end - int(self._header[H_CONSUMED]))
         return off, tuple(image.shape), image.dtype.str, end
 
@@ -370,6 +382,7 @@ class Recorder:
                     self._failed(self._close_reply[1])
         with self._lock:
             self._final_rows, self._final_lost = self.log_rows, self.log_rows_lost
+            self._final_fast = int(self._header[H_FAST]) if self._header is not None else 0
             self._closed = True
             self._ring = self._header = None  # no view of the shared memory left: it can be freed
         self._finalizer()
@@ -395,6 +408,12 @@ class Recorder:
             lost += max(self._sent - int(header[H_PROCESSED]), 0)
         return lost
 
+    @property
+    def frames_uncompressed(self) -> int:
+        """Frames the writer stored without deflate because it was behind (PNG level 0)."""
+        header = self._header
+        return self._final_fast if header is None else int(header[H_FAST])
+
     def status_suffix(self) -> str:
         """The status line's part about the log (empty while all is well)."""
         if self.log_error is not None:
@@ -408,7 +427,8 @@ class Recorder:
         return {"log_ok": self.log_error is None, "log_error": self.log_error, "log_error_at_s": self.log_error_at_s,
                 "log_rows_lost": self.log_rows_lost, "log_frames_dropped": self.log_frames_dropped,
                 "log_rows": dict(self.log_rows), "log_buffer_peak_mb": self.buffer_peak_bytes / 1e6,
-                "log_buffer_mb": self.buffer_bytes / 1e6, "log_writer_cpu_s": self.writer_cpu_s}
+                "log_buffer_mb": self.buffer_bytes / 1e6, "log_writer_cpu_s": self.writer_cpu_s,
+                "log_frames_uncompressed": self.frames_uncompressed}
 
 
 __all__ = ["LOG_BUFFER_MB", "LOG_QUEUE_SIZE", "Recorder"]
