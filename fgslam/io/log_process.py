@@ -11,6 +11,7 @@ them even if the child dies.
 from __future__ import annotations
 
 import multiprocessing.connection
+import os
 import signal
 import time
 from multiprocessing import shared_memory
@@ -22,6 +23,9 @@ import numpy as np
 from fgslam.errors import LogFormatError
 from fgslam.types import Measurement, Sensor
 
+# the writer's scheduling priority below the run's: it is a background job with a buffer, the estimator is not (on a
+# busy machine the frames wait in the buffer, and are stored without deflate, instead of the estimator dropping them)
+WRITER_NICE = 10
 # bad records reported one by one at most (the rest only counted in log_rows_lost): the replies must not fill the pipe
 WARNINGS_MAX = 20
 
@@ -44,6 +48,11 @@ def child_main(conn: multiprocessing.connection.Connection, path: str, meta: Any
     signal.signal(signal.SIGTERM, signal.SIG_IGN)
     if hasattr(signal, "SIGXFSZ"):
         signal.signal(signal.SIGXFSZ, signal.SIG_IGN)  # a file-size limit fails the write (EFBIG), not the process
+    if WRITER_NICE and hasattr(os, "nice"):
+        try:
+            os.nice(WRITER_NICE)
+        except OSError:
+            pass
     import cv2
 
     cv2.setNumThreads(1)

@@ -4,7 +4,7 @@
   the step results to the pose sinks and the viewer; the status line; the metrics and the RUN folder at the end);
 - :mod:`~fgslam.online.queues`: the estimator's input queues (sensors never dropped, frames drop-oldest) and the
   latency histogram;
-- :mod:`~fgslam.online.recorder`: the ``RUN/log`` writer thread (a full disk stops the recording, not the run);
+- :mod:`~fgslam.online.recorder`: the ``RUN/log`` writer process (a full disk stops the recording, not the run);
 - :mod:`~fgslam.online.faults`: the fault watch (vehicle silent, video stalled);
 - :mod:`~fgslam.online.sinks`: the pose sinks (``write(pose)``, ``close()``; ``send_pose`` to the autopilot; a
   ROS 2 bag through :class:`QueuedSink`).
