@@ -230,3 +230,30 @@ def test_fgslam_run_ends_cleanly_on_a_signal_and_leaves_no_process(tmp_path: Pat
     assert metrics["log_rows"] == metrics["driver_accepted"] and metrics["log_rows"]["cam0"] > 0
     reader = LogReader(tmp_path / "run" / "log", load_images=False)
     assert {s.value: len(reader.times(s)) for s in reader.streams} == metrics["driver_accepted"]
+
+
+def test_a_run_that_did_not_start_leaves_an_empty_folder(tmp_path: Path) -> None:
+    rec = _recorder(tmp_path / "log")
+    pid = rec.pid
+    assert pid is not None
+    rec.discard()
+    assert _gone(pid) and not any((tmp_path / "log").iterdir())
+    _recorder(tmp_path / "log").discard()  # the same folder again, without overwrite
+
+
+def test_without_shared_memory_frames_go_through_the_pipe(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    """A file-size limit below the buffer (shared memory is a file): the frames travel in the pipe, all recorded."""
+    import fgslam.online.recorder as recorder_module
+
+    monkeypatch.setattr(recorder_module.resource, "getrlimit", lambda _which: (10_000, -1))
+    rec = _recorder(tmp_path / "log", live=False, buffer_mb=3.0)
+    assert rec._ring is None
+    rec.start(time.perf_counter())
+    for k in range(12):
+        rec.record(_frame(k))
+        rec.record(_nav(k))
+    rec.stop()
+    rec.close({}, 1.0)
+    assert rec.metrics()["log_rows"] == {"cam0": 12, "navdata": 12} and rec.log_frames_dropped == 0
+    frames = [x.data.image for x in LogReader(tmp_path / "log").stream() if x.sensor is Sensor.CAMERA]
+    assert all(np.array_equal(img, _frame(k).data.image) for k, img in enumerate(frames))

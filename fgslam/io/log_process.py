@@ -2,7 +2,8 @@
 child imports only this and :mod:`fgslam.io.logformat`, not the estimator).
 
 The parent sends batches of ``(sensor index, t_ns, values, frame)`` items through a pipe; a frame's image is in
-the shared-memory ring at ``frame = (offset, shape, dtype, end)``. The child writes them in order with a
+the shared-memory ring at ``frame = (offset, shape, dtype, end, None)`` (or, when no ring could be made, in the item:
+``(0, shape, dtype, end, image)``; ``end`` counts the bytes either way). The child writes them in order with a
 :class:`~fgslam.io.logformat.LogWriter` and keeps its counts in a shared int64 header (:data:`H_CONSUMED`: the
 ring's bytes it is done with; items processed; items lost; rows written per sensor), so that the parent knows
 them even if the child dies.
@@ -41,8 +42,8 @@ FAST_ABOVE = 0.5
 
 
 # -- the child ---------------------------------------------------------------------------------------------------
-def child_main(conn: multiprocessing.connection.Connection, path: str, meta: Any, ring_name: str,
-               header_name: str) -> None:
+def child_main(conn: multiprocessing.connection.Connection, path: str, meta: Any, ring_name: str | None,
+               header_name: str, ring_bytes: int) -> None:
     """The writer process: items in order from the pipe to the LogWriter, until ``close`` or the pipe closes."""
     signal.signal(signal.SIGINT, signal.SIG_IGN)
     signal.signal(signal.SIGTERM, signal.SIG_IGN)
@@ -56,19 +57,20 @@ def child_main(conn: multiprocessing.connection.Connection, path: str, meta: Any
     import cv2
 
     cv2.setNumThreads(1)
-    ring = shared_memory.SharedMemory(name=ring_name)
+    ring = shared_memory.SharedMemory(name=ring_name) if ring_name is not None else None
     header_shm = shared_memory.SharedMemory(name=header_name)
     header = np.ndarray((HEADER_LEN,), np.int64, buffer=header_shm.buf)
     try:
-        _child_serve(conn, Path(path), meta, ring, header)
+        _child_serve(conn, Path(path), meta, ring, header, ring_bytes)
     finally:
         del header
-        ring.close()
+        if ring is not None:
+            ring.close()
         header_shm.close()
 
 
 def _child_serve(conn: multiprocessing.connection.Connection, path: Path, meta: Any,
-                 ring: shared_memory.SharedMemory, header: np.ndarray) -> None:
+                 ring: shared_memory.SharedMemory | None, header: np.ndarray, ring_bytes: int) -> None:
     from fgslam.io.logformat import LogWriter
     from fgslam.types import CameraFrame
 
@@ -76,7 +78,7 @@ def _child_serve(conn: multiprocessing.connection.Connection, path: Path, meta: 
     warnings = 0
     writer: Any = LogWriter(path, meta, overwrite=True)  # the parent has checked and made the folder
     png_compression = writer.png_compression
-    ring_arr = np.ndarray((ring.size,), np.uint8, buffer=ring.buf)
+    ring_arr = np.ndarray((ring.size,), np.uint8, buffer=ring.buf) if ring is not None else None
 
     def fail(exc: BaseException, what: str) -> None:
         nonlocal failed
@@ -97,12 +99,14 @@ def _child_serve(conn: multiprocessing.connection.Connection, path: Path, meta: 
                         if failed:
                             header[H_LOST] += 1
                             continue
-                        if frame is not None:  # (offset, shape, dtype, end): the image in the ring
-                            off, shape, dtype, _ = frame
-                            n = int(np.prod(shape)) * np.dtype(dtype).itemsize
-                            image = ring_arr[off:off + n].view(np.dtype(dtype)).reshape(shape)
+                        if frame is not None:  # (offset, shape, dtype, end, image): the image in the ring, or here
+                            off, shape, dtype, _, image = frame
+                            if image is None:
+                                assert ring_arr is not None
+                                n = int(np.prod(shape)) * np.dtype(dtype).itemsize
+                                image = ring_arr[off:off + n].view(np.dtype(dtype)).reshape(shape)
                             m = Measurement(t_ns, sensor, CameraFrame(image, "cam0"))  # type: ignore[arg-type]
-                            fast = int(header[H_HEAD]) - int(header[H_CONSUMED]) > FAST_ABOVE * ring.size
+                            fast = int(header[H_HEAD]) - int(header[H_CONSUMED]) > FAST_ABOVE * ring_bytes
                             writer.png_compression = 0 if fast else png_compression
                             header[H_FAST] += int(fast)
                         elif sensor is Sensor.CAMERA:
@@ -124,6 +128,8 @@ def _child_serve(conn: multiprocessing.connection.Connection, path: Path, meta: 
                         if frame is not None:
                             header[H_CONSUMED] = frame[3]  # the ring's bytes up to the end of this frame are free
                         header[H_PROCESSED] += 1
+            elif op == "discard":  # the run did not start: nothing written, no meta.yaml
+                return
             elif op == "sync":
                 conn.send(("synced", payload))
             elif op == "close":

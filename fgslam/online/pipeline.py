@@ -223,12 +223,17 @@ class Pipeline:
         self.recorder = recorder = Recorder(self.run_folder.log_dir, meta, self.overwrite,
                                             live=not hasattr(self.driver, "meta"), status=self.status,
                                             aborted=lambda: bool(self._errors))
-        self.driver.open()
+        try:
+            self.driver.open()
+        except BaseException:
+            recorder.discard()
+            raise
         if self.camera_source is not None:
             try:
                 self.camera_source.open()
             except BaseException:
                 self.driver.close()
+                recorder.discard()
                 raise
         t_start = self.faults.t_start = time.perf_counter()
         cpu_start = CpuSnapshot.now()
@@ -273,9 +278,11 @@ class Pipeline:
             driver_thread.join()
             if cam_thread is not None:
                 cam_thread.join()
-            recorder.stop()  # after everything the driver (and camera) handed over
             est_thread.join()
             self.faults.watch(time.perf_counter(), self.outputs, final=True)
+            if not failed:  # the run's last record ends here; the log's writer may still be catching up
+                self._close_minute(t_start, last=True)
+            recorder.stop()  # after everything the driver (and camera) handed over: waits for the writer
             recorder.close(self._rates(), time.perf_counter() - t_start)
             if failed:  # no end of the run to hand over: the sinks close now
                 self._close_sinks()
@@ -283,7 +290,6 @@ class Pipeline:
                     self.estimator.close()
             self.viewer.close()
         wall_s = time.perf_counter() - t_start
-        self._close_minute(t_start, last=True)
         self._cpu_run = CpuSnapshot.now().since(cpu_start)
         try:
             metrics = self._finish(wall_s, self._stop_reason or "stream ended")

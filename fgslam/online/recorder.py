@@ -33,6 +33,11 @@ from typing import Any
 
 import numpy as np
 
+try:
+    import resource
+except ImportError:  # not POSIX
+    resource = None  # type: ignore[assignment]
+
 from fgslam.errors import LogWriteError
 from fgslam.io.log_process import (
     H_CONSUMED,
@@ -127,13 +132,24 @@ class Recorder:
         except OSError as exc:
             raise LogWriteError(f"{self.path}: cannot start the log: {exc}") from exc
         try:
-            self._shm: list[shared_memory.SharedMemory] = [
-                shared_memory.SharedMemory(create=True, size=self.buffer_bytes),
-                shared_memory.SharedMemory(create=True, size=HEADER_LEN * 8)]
+            self._shm: list[shared_memory.SharedMemory] = [shared_memory.SharedMemory(create=True, size=HEADER_LEN * 8)]
         except OSError as exc:
-            raise LogWriteError(f"{self.path}: cannot allocate the log's {buffer_mb:g} MB frame buffer: {exc}") from exc
-        self._ring: np.ndarray | None = np.ndarray((self.buffer_bytes,), np.uint8, buffer=self._shm[0].buf)
-        self._header: np.ndarray | None = np.ndarray((HEADER_LEN,), np.int64, buffer=self._shm[1].buf)
+            raise LogWriteError(f"{self.path}: cannot allocate the log writer's counters: {exc}") from exc
+        self._ring: np.ndarray | None = None
+        ring_name: str | None = None
+        fsize = resource.getrlimit(resource.RLIMIT_FSIZE)[0] if resource is not None else -1
+        if 0 <= fsize < self.buffer_bytes:  # shared memory is a file: the frames go through the pipe instead
+            log.warning("log: a file-size limit (%d bytes) below the %g MB frame buffer: frames go to the writer "
+                        "through its pipe", fsize, buffer_mb)
+        else:
+            try:
+                ring = shared_memory.SharedMemory(create=True, size=self.buffer_bytes)
+                self._shm.append(ring)
+                self._ring, ring_name = np.ndarray((self.buffer_bytes,), np.uint8, buffer=ring.buf), ring.name
+            except OSError as exc:
+                log.warning("log: no %g MB of shared memory (%s): frames go to the writer through its pipe",
+                            buffer_mb, exc)
+        self._header: np.ndarray | None = np.ndarray((HEADER_LEN,), np.int64, buffer=self._shm[0].buf)
         self._header[:] = 0
         self._final_rows: dict[str, int] = {}
         self._final_lost = 0
@@ -141,7 +157,8 @@ class Recorder:
         ctx = multiprocessing.get_context("spawn")
         self._conn, child_conn = ctx.Pipe(duplex=True)
         self._proc = ctx.Process(target=child_main, name="fgslam-log-writer", daemon=True,
-                                 args=(child_conn, str(self.path), meta, self._shm[0].name, self._shm[1].name))
+                                 args=(child_conn, str(self.path), meta, ring_name, self._shm[0].name,
+                                       self.buffer_bytes))
         self._finalizer = weakref.finalize(self, _stop_child, self._proc, self._conn, self._shm)
         # before multiprocessing's own exit handler (registered earlier, so run later), which would wait for a
         # child that ignores SIGTERM: the pipe closes, the child closes the log and exits
@@ -193,9 +210,10 @@ class Recorder:
                 self._pending.append((si, int(m.t_ns), tuple(m.data), None))
             self._lock.notify_all()
 
-    def _reserve(self, image: np.ndarray) -> tuple[int, tuple[int, ...], str, int] | None:
+    def _reserve(self, image: np.ndarray) -> tuple[int, tuple[int, ...], str, int, np.ndarray | None] | None:
         """Copy ``image`` into the ring (lock held); None when a live run's ring is full (counted) or the run ends."""
         n = int(image.nbytes)
+        shape, dtype = tuple(image.shape), image.dtype.str
         if n > self.buffer_bytes:
             self._left_out(f"a {n / 1e6:.1f} MB frame is larger than the log's {self.buffer_bytes / 1e6:g} MB "
                            "frame buffer")
@@ -207,22 +225,26 @@ class Recorder:
                 start += self.buffer_bytes - off
                 off = 0
             end = start + n
-            assert self._header is not None and self._ring is not None
+            assert self._header is not None
             if end - int(self._header[H_CONSUMED]) <= self.buffer_bytes:
                 break
             if self.live:
-                self._left_out(f"the log's {self.buffer_bytes / 1e6:g} MB frame buffer is full (the disk is "
-                               "slower than the video)")
+                self._left_out(f"the log's {self.buffer_bytes / 1e6:g} MB frame buffer is full (the writer is "
+                               "behind the video)")
                 return None
             if self.log_error is not None or self._aborted() or self._stopping:
                 self._lost_here += 1
                 return None
             self._lock.wait(0.01)  # a recording waits for the writer
-        self._ring[off:off + n] = image.reshape(-1).view(np.uint8)
+        carried: np.ndarray | None = None
+        if self._ring is not None:
+            self._ring[off:off + n] = image.reshape(-1).view(np.uint8)
+        else:
+            carried = image.copy()  # through the pipe: the caller may reuse its buffer before the sender pickles it
         self._head = end
         self._header[H_HEAD] = end
         self.buffer_peak_bytes = max(self.buffer_peak_bytes, end - int(self._header[H_CONSUMED]))
-        return off, tuple(image.shape), image.dtype.str, end
+        return off, shape, dtype, end, carried
 
     def _left_out(self, why: str) -> None:
         if self.log_frames_dropped == 0:
@@ -385,6 +407,21 @@ class Recorder:
             self._final_fast = int(self._header[H_FAST]) if self._header is not None else 0
             self._closed = True
             self._ring = self._header = None  # no view of the shared memory left: it can be freed
+        self._finalizer()
+        atexit.unregister(self._finalizer)
+
+    def discard(self) -> None:
+        """End the writer process without closing the log (a run that did not start: no meta.yaml is written)."""
+        if self._closed:
+            return
+        try:
+            self._conn.send(("discard", None))
+        except (OSError, ValueError):
+            pass
+        with self._lock:
+            self._final_rows, self._final_lost = self.log_rows, self.log_rows_lost
+            self._closed = True
+            self._ring = self._header = None
         self._finalizer()
         atexit.unregister(self._finalizer)
 
