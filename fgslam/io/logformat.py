@@ -37,7 +37,6 @@ import yaml
 
 from fgslam.drivers.base import FileReplay
 from fgslam.errors import LogFormatError, TrajectoryError
-from fgslam.io.tum import read_trajectory
 from fgslam.types import (
     Attitude,
     CameraFrame,
@@ -436,6 +435,8 @@ class LogReader(FileReplay):
     def reference(self) -> Trajectory | None:
         """The recording's own estimate kept beside the log (``reference.tum``: an on-board driver's odometry, an
         autopilot's estimate), or ``None``."""
+        from fgslam.io.tum import read_trajectory  # here: the log writer process does not need scipy
+
         path = self.path / REFERENCE_FILE
         if not path.is_file():
             return None
@@ -599,6 +600,8 @@ class LogReader(FileReplay):
 def read_trajectory_or_log(path: str | Path, fmt: str | None = None, *, strict: bool = True,
                            problems: list[TrajectoryError] | None = None) -> Trajectory:
     """A trajectory file (:func:`fgslam.io.tum.read_trajectory`) or, for a log folder, the log's ground truth."""
+    from fgslam.io.tum import read_trajectory
+
     p = Path(path)
     if not p.is_dir():
         return read_trajectory(p, fmt, strict=strict, problems=problems)
