@@ -47,8 +47,9 @@ class FrontendConfig:
     # keyframe when the median feature displacement since the last one exceeds this: fewer cost accuracy
     kf_parallax_px: float = 40.0
     # the parallax rule measures feature motion with the camera's rotation since the keyframe taken out (the
-    # translation baseline that triangulation needs; rotation-compensated parallax as in VINS-Mono)
-    kf_parallax_derotate: bool = True
+    # translation baseline that triangulation needs; rotation-compensated parallax as in VINS-Mono): off, the
+    # sparser keyframes expose a landmark-initialisation failure on the TU Delft flight (decision log)
+    kf_parallax_derotate: bool = False
     # a keyframe at least this often: bounds how long the fused output runs on navdata alone
     kf_max_interval_s: float = 0.5
     # the ratio and parallax rules wait this long after a keyframe (initial value)
