@@ -13,9 +13,9 @@ from fgslam.backend.estimator import run_estimator
 from fgslam.backend.isam2 import Isam2Fusion
 from fgslam.backend.smoother.recovery import culprit_landmark as _culprit_landmark
 from fgslam.errors import FgslamError
-from fgslam.frontend.config import FrontendConfig
 from fgslam.eval.metrics import trajectory_metrics
 from fgslam.factors.keys import X
+from fgslam.frontend.config import FrontendConfig
 from fgslam.io.logformat import LogReader
 from fgslam.types import Measurement, Navdata, Sensor, SonarAltitude
 from tests.synthetic import outputs_after_alignment
