@@ -24,6 +24,7 @@ from fgslam.frontend.process import FrontendProcess, _pack_error, _unpack_error
 from fgslam.frontend.track_log import iter_log_frames, make_predictor
 from fgslam.io.logformat import LogReader
 from fgslam.types import Measurement
+from tests.procs import gone as _gone
 
 
 def _same(a: Any, b: Any) -> bool:
@@ -41,15 +42,6 @@ def _result_dict(fr: Any) -> dict[str, Any]:
     d = dataclasses.asdict(fr)
     d.pop("ms")
     return d
-
-
-def _gone(pid: int) -> bool:
-    """No such process (exited and reaped: not even a zombie)."""
-    try:
-        os.kill(pid, 0)
-    except ProcessLookupError:
-        return True
-    return False
 
 
 @pytest.fixture(scope="module")

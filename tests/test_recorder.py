@@ -16,17 +16,10 @@ import pytest
 from fgslam.io.logformat import LogMeta, LogReader
 from fgslam.online.recorder import Recorder
 from fgslam.types import CameraFrame, CameraIntrinsics, Imu, Measurement, Navdata, Sensor
+from tests.procs import gone as _gone
 
 FRAME_SHAPE = (360, 640, 3)  # the AR.Drone's video
 CAMERA = CameraIntrinsics(width=640, height=360, fx=560.0, fy=560.0, cx=320.0, cy=180.0)
-
-
-def _gone(pid: int) -> bool:
-    try:
-        os.kill(pid, 0)
-    except ProcessLookupError:
-        return True
-    return False
 
 
 def _recorder(path: Path, live: bool = True, buffer_mb: float = 64.0, lines: list[str] | None = None) -> Recorder:
