@@ -98,10 +98,15 @@ def test_every_command_has_a_description_an_example_and_no_bool_labels():
     assert {"simulate", "replay", "compare", "run", "record", "export", "config check", "inspect pave"} <= set(names)
 
 
-def test_help_lists_choices_panels_and_completion():
+def test_help_lists_choices_panels_and_completion(monkeypatch):
+    import shellingham
+
     r = runner.invoke(app, ["--help"])
     assert "--install-completion" in r.output and "--show-completion" in r.output
-    r = runner.invoke(app, ["--show-completion", "bash"])
+    # --show-completion detects the shell from the process tree (shellingham): a detached run (no controlling
+    # terminal, e.g. nohup or setsid) has none to detect, so the test names it
+    monkeypatch.setattr(shellingham, "detect_shell", lambda *a, **k: ("bash", "/bin/bash"))
+    r = runner.invoke(app, ["--show-completion"])
     assert r.exit_code == 0 and "_FGSLAM_COMPLETE" in r.output
     wide = {"COLUMNS": "200"}
     for args, shown in ((["replay"], ("isam2-smart", "fixed-lag", "tud")), (["compare"], ("isam2-imu", "rosbag")),
