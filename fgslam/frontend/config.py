@@ -103,7 +103,7 @@ class FrontendConfig:
     # track in a child process, ahead of the smoother (its map that many frames stale): uses a second core
     process: bool = False
     # frames the child may track before the smoother fuses the first of them (process: true): more absorb the
-    # smoother's keyframe updates (initial value)
+    # smoother's keyframe updates, but each frame then tracks in a staler map (tuning set: 4 loses 20-55 %)
     process_frames_ahead: int = 1
 
     def __post_init__(self) -> None:
