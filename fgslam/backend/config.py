@@ -109,6 +109,13 @@ class Isam2Config:
     floor_gate_m: float = 0.05
     # ray angle an off-floor landmark needs before it enters the graph (deg): its depth comes from parallax alone
     min_triangulation_deg: float = 3.0
+    # a floor-looking landmark whose views span this (deg) is triangulated to check it is on the floor (0 = off):
+    # the ground need not be the plane floor_z_m (ramps, steps); at 1 m, 5 deg resolves height to about 2 cm
+    floor_check_deg: float = 5.0
+    # floor checks the ground's trust is judged on (initial value)
+    floor_check_window: int = 30
+    # more misses than this among them distrust the floor: only landmarks that parallax confirms get its prior
+    floor_distrust_fraction: float = 0.3
     # a keyframe within this of the last state is that state: less than one 5 ms navdata period
     same_state_tolerance_s: float = 0.003
     # a keyframe stamped up to this far after the newest navdata sample waits for it (live, frames can come first)

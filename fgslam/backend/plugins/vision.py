@@ -55,6 +55,13 @@ class ExplicitLandmarks:
             if j in v.in_graph:
                 add(v.projection(X(st.index), L(j), uv), (st.index,), (j,))
                 v.n_obs[j] = v.n_obs.get(j, 0) + 1
+                first = v.floor_unchecked.get(j)
+                if first is not None and not v.core.estimate.exists(X(first[0])):
+                    del v.floor_unchecked[j]  # its first view left the fixed-lag window
+                elif first is not None and v.floor_check.recheck(
+                        [v.pose_of(first[0], values) @ v.T_body_cam, v.pose_of(st.index, values) @ v.T_body_cam],
+                        np.array([first[1], uv]), first[2]):
+                    del v.floor_unchecked[j]
                 continue
             obs = v.pending.setdefault(j, [])
             obs.append((st.index, uv))
@@ -64,6 +71,16 @@ class ExplicitLandmarks:
             if p is None:
                 continue
             on_floor = cfg.landmark_floor_sigma_m > 0 and abs(p[2] - cfg.floor_z_m) <= cfg.floor_gate_m
+            checked = None
+            if on_floor and cfg.floor_check_deg > 0:
+                # the floor prior only where the views' own parallax agrees that the point is on the floor
+                checked = v.floor_check.check([v.pose_of(i, values) @ v.T_body_cam for i, _ in obs],
+                                              np.array([u for _, u in obs]), p)
+                if checked is not None:
+                    on_floor, p = checked
+                else:
+                    # a floor prior taken on trust: checked when a later view gives the parallax
+                    v.floor_unchecked[j] = (obs[0][0], obs[0][1], p)
             if not on_floor:
                 # off the floor, depth comes from parallax alone: wait until the rays spread enough
                 T_a = v.pose_of(obs[0][0], values) @ v.T_body_cam
@@ -109,7 +126,8 @@ class Vision(PluginBase):
                    "same_state_tolerance_s", "keyframe_wait_s", "max_landmark_reproj_px", "frame_state_interval_s",
                    "frame_state_min_observations", "frame_state_max_observations", "track_frames",
                    "track_max_observations", "track_max_correction_m", "track_min_landmark_observations",
-                   "bootstrap_state_interval_s", "sync_frontend_map", "use_vision", "min_vision_height_m")
+                   "bootstrap_state_interval_s", "sync_frontend_map", "use_vision", "min_vision_height_m",
+                   "floor_check_deg", "floor_check_window", "floor_distrust_fraction")
 
     def __init__(self, K_px: np.ndarray | None, T_body_cam: np.ndarray | None, strategy: Any = None) -> None:
         self.T_body_cam = np.eye(4) if T_body_cam is None else np.asarray(T_body_cam, dtype=float)
@@ -134,6 +152,8 @@ class Vision(PluginBase):
         # keyframes stamped after the newest navdata sample (a live camera clock ahead of the navdata link)
         # wait here until navdata covers their capture time, so their state's odometry is integrated, not held
         self.waiting: deque[Any] = deque()
+        self.floor_check = FloorCheck(cfg, None if self.K is None else self.K.K())
+        self.floor_unchecked: dict[int, tuple[int, np.ndarray, np.ndarray]] = {}  # floor landmarks: first view, p
         self.strategy.bind(self)
 
     @property
@@ -344,6 +364,7 @@ class Vision(PluginBase):
         for j in dropped:
             if est.exists(L(j)):
                 self.frozen[j] = est.atPoint3(L(j))
+            self.floor_unchecked.pop(j, None)
         self.in_graph.difference_update(dropped)
 
     def drop_views_before(self, first: int) -> None:
@@ -448,7 +469,96 @@ class Vision(PluginBase):
 
     def stats(self) -> dict[str, Any]:
         return {"frames": self.frames, "landmarks": len(self.in_graph), "frames_tracked": self.frames_tracked,
-                **self.strategy.stats()}
+                **self.floor_check.stats(), **self.strategy.stats()}
+
+
+class FloorCheck:
+    """Whether the floor prior may be trusted: the ground need not be the plane ``z = floor_z_m``.
+
+    A landmark that looks like a floor point (its floor-plane position reprojects in its views) is checked when its
+    views span ``floor_check_deg``: triangulated from them alone, is it within ``max(3 sigma, floor_gate_m)`` of the
+    floor? If not it is no floor point (it enters as a triangulated landmark). Over the last ``floor_check_window``
+    checks, more than ``floor_distrust_fraction`` misses mean the ground is not that plane here (a ramp, steps,
+    uneven ground): until the fraction falls below half of that, a landmark gets the floor prior only when its own
+    parallax confirms it, and one without parallax waits for it as an off-floor landmark does.
+    """
+
+    MIN_CHECKS = 10  # checks before the ground can be distrusted
+
+    def __init__(self, config: Any, K: np.ndarray | None) -> None:
+        self.config = config
+        self.K = K
+        self.recent: deque[bool] = deque(maxlen=max(int(config.floor_check_window), 1))
+        self.trusted = True
+        self.checks = self.misses = self.distrusts = 0
+
+    def check(self, T_cams: list[np.ndarray], uv: np.ndarray, p: np.ndarray) -> tuple[bool, np.ndarray] | None:
+        """``(on_floor, position)`` for a landmark that looks like a floor point at ``p``, or None when its views
+        lack the parallax to tell and the floor is trusted (it stays a floor point)."""
+        cfg = self.config
+        angle = max(ray_angle_deg(T_cams[0], T, p) for T in T_cams[1:]) if len(T_cams) > 1 else 0.0
+        if angle < cfg.floor_check_deg or self.K is None:
+            return None if self.trusted else (False, p)
+        tri = triangulate_views(self.K, T_cams, uv)
+        if tri is None:
+            return None if self.trusted else (False, p)
+        miss = self._miss(tri, T_cams[0], angle)
+        self._record(miss)
+        return (False, tri) if miss else (True, p)
+
+    def recheck(self, T_cams: list[np.ndarray], uv: np.ndarray, p: np.ndarray) -> bool:
+        """A floor landmark taken on trust, seen again: True once its views span ``floor_check_deg`` and the
+        check is recorded (its prior stays, robust; the verdict counts towards the ground's trust)."""
+        if self.K is None or ray_angle_deg(T_cams[0], T_cams[-1], p) < self.config.floor_check_deg:
+            return False
+        tri = triangulate_views(self.K, T_cams, uv)
+        if tri is not None:
+            self._record(self._miss(tri, T_cams[0], ray_angle_deg(T_cams[0], T_cams[-1], tri)))
+        return True
+
+    def _miss(self, tri: np.ndarray, T_cam0: np.ndarray, angle_deg: float) -> bool:
+        cfg = self.config
+        depth = float(np.linalg.norm(tri - T_cam0[:3, 3]))
+        # depth noise of two views angle apart at pixel_sigma_px (sqrt 2: both rays are noisy)
+        sigma = math.sqrt(2.0) * depth * cfg.pixel_sigma_px / float(self.K[0, 0]) / math.sin(
+            math.radians(max(angle_deg, 1e-3)))
+        return abs(float(tri[2]) - cfg.floor_z_m) > max(3.0 * sigma, cfg.floor_gate_m)
+
+    def _record(self, miss: bool) -> None:
+        cfg = self.config
+        self.checks += 1
+        self.misses += int(miss)
+        self.recent.append(miss)
+        if len(self.recent) >= min(self.MIN_CHECKS, self.recent.maxlen or 1):
+            frac = sum(self.recent) / len(self.recent)
+            if self.trusted and frac > cfg.floor_distrust_fraction:
+                self.trusted = False
+                self.distrusts += 1
+                log.warning("the ground is not the floor plane here (%d of the last %d floor points are off it): "
+                            "floor prior only where parallax confirms it", sum(self.recent), len(self.recent))
+            elif not self.trusted and frac < 0.5 * cfg.floor_distrust_fraction:
+                self.trusted = True
+
+    def stats(self) -> dict[str, Any]:
+        return {"floor_checks": self.checks, "floor_check_misses": self.misses, "floor_distrusted": self.distrusts,
+                "floor_trusted_at_end": self.trusted}
+
+
+def triangulate_views(K: np.ndarray, T_world_cams: list[np.ndarray], uv: np.ndarray) -> np.ndarray | None:
+    """Linear (DLT) triangulation of one point from N views (undistorted pixels); None if degenerate or behind."""
+    rows = []
+    for T, (u, v_) in zip(T_world_cams, np.asarray(uv, dtype=float).reshape(-1, 2), strict=True):
+        P = K @ inv_T(T)[:3]
+        rows += [u * P[2] - P[0], v_ * P[2] - P[1]]
+    _, _, Vt = np.linalg.svd(np.asarray(rows))
+    X4 = Vt[-1]
+    if abs(X4[3]) < 1e-12:
+        return None
+    p = X4[:3] / X4[3]
+    for T in T_world_cams:
+        if (inv_T(T)[:3, :3] @ p + inv_T(T)[:3, 3])[2] <= 0.05:
+            return None
+    return p
 
 
 def reprojection_px(K: np.ndarray, T_world_cam: np.ndarray, p_world_m: np.ndarray, uv: np.ndarray) -> float:

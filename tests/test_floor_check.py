@@ -1,0 +1,78 @@
+"""The floor check: the floor prior only where the ground is the floor plane (issue 21: the prior must not lie)."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from fgslam.backend.config import Isam2Config
+from fgslam.backend.plugins.vision import FloorCheck, triangulate_views
+
+K = np.array([[529.1, 0.0, 320.0], [0.0, 529.1, 180.0], [0.0, 0.0, 1.0]])
+R_DOWN = np.diag([1.0, -1.0, -1.0])  # camera z along world -z: looking down
+
+
+def cam(x_m: float, z_m: float = 1.0) -> np.ndarray:
+    T = np.eye(4)
+    T[:3, :3] = R_DOWN
+    T[:3, 3] = (x_m, 0.0, z_m)
+    return T
+
+
+def views(p: np.ndarray, xs: tuple[float, ...]) -> tuple[list[np.ndarray], np.ndarray]:
+    Ts = [cam(x) for x in xs]
+    uv = []
+    for T in Ts:
+        pc = np.linalg.inv(T)[:3, :3] @ p + np.linalg.inv(T)[:3, 3]
+        q = K @ pc
+        uv.append(q[:2] / q[2])
+    return Ts, np.array(uv)
+
+
+def floor_guess(T: np.ndarray, uv: np.ndarray) -> np.ndarray:
+    """Where the first view's ray meets z = 0 (what the vision plugin's floor initialisation gives)."""
+    ray = T[:3, :3] @ np.linalg.solve(K, np.array([uv[0], uv[1], 1.0]))
+    return T[:3, 3] + (-T[2, 3] / ray[2]) * ray
+
+
+def test_triangulation_of_n_views_is_exact():
+    p = np.array([0.3, -0.2, 0.15])
+    Ts, uv = views(p, (0.0, 0.1, 0.25))
+    np.testing.assert_allclose(triangulate_views(K, Ts, uv), p, atol=1e-9)
+
+
+def test_a_point_on_a_ramp_is_no_floor_point_and_many_distrust_the_floor():
+    chk = FloorCheck(Isam2Config(), K)
+    for i in range(12):
+        p = np.array([0.1 + 0.01 * i, 0.05, 0.15])  # 15 cm up a ramp
+        Ts, uv = views(p, (0.0, 0.2))
+        on_floor, pos = chk.check(Ts, uv, floor_guess(Ts[0], uv[0]))
+        assert not on_floor
+        np.testing.assert_allclose(pos, p, atol=1e-6)  # enters where its views put it
+    assert not chk.trusted and chk.stats()["floor_distrusted"] == 1
+    # distrusted: a floor-looking point without parallax gets no floor prior (it waits for parallax)
+    Ts, uv = views(np.array([0.1, 0.0, 0.0]), (0.0, 0.01))
+    assert chk.check(Ts, uv, floor_guess(Ts[0], uv[0]))[0] is False
+
+
+def test_floor_points_keep_the_prior_and_the_trust():
+    chk = FloorCheck(Isam2Config(), K)
+    for i in range(30):
+        p = np.array([-0.2 + 0.02 * i, 0.1, 0.0])
+        Ts, uv = views(p, (0.0, 0.2))
+        assert chk.check(Ts, uv, p)[0] is True
+    assert chk.trusted
+    # no parallax yet: nothing to tell, the floor is trusted
+    Ts, uv = views(np.array([0.1, 0.0, 0.0]), (0.0, 0.01))
+    assert chk.check(Ts, uv, np.array([0.1, 0.0, 0.0])) is None
+
+
+def test_the_trust_comes_back_on_flat_ground():
+    chk = FloorCheck(Isam2Config(), K)
+    for i in range(12):
+        Ts, uv = views(np.array([0.01 * i, 0.0, 0.15]), (0.0, 0.2))
+        chk.check(Ts, uv, floor_guess(Ts[0], uv[0]))
+    assert not chk.trusted
+    for i in range(30):
+        Ts, uv = views(np.array([0.01 * i, 0.0, 0.0]), (0.0, 0.2))
+        chk.check(Ts, uv, np.array([0.01 * i, 0.0, 0.0]))
+    assert chk.trusted
