@@ -125,3 +125,7 @@ class DatasetError(FgslamError):
 
 class SuiteError(ConfigError):
     """A ``fgslam bench`` suite file is invalid; the message names the file and the bad key."""
+
+
+class SplitError(SuiteError):
+    """Tuning and evaluation mixed: a tuning run asked for an evaluation set, or the two sets share a flight."""

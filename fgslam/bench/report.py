@@ -87,6 +87,38 @@ def interval(values: list[float]) -> dict[str, float | int | None]:
     return {"n": len(v), "mean": float(v.mean()), "median": float(np.median(v)), "lo": lo, "hi": hi}
 
 
+def cluster_interval(groups: list[list[float]], resamples: int = BOOTSTRAP_RESAMPLES, seed: int = BOOTSTRAP_SEED,
+                     level: float = 0.95) -> dict[str, float | int | None]:
+    """The mean of every value of ``groups`` (one list per flight, one value per sim seed) and a two-stage
+    percentile bootstrap interval of it: each resample draws the flights with replacement, then within each drawn
+    flight its values with replacement, and takes the mean of all drawn values. The flight is the unit that is
+    resampled first because a flight's seeds are not independent of each other (the same path, the same hard
+    parts). A fixed ``seed``: the same numbers give the same interval. Non-finite values are left out."""
+    import numpy as np
+
+    clean = [[float(x) for x in g if x is not None and math.isfinite(x)] for g in groups]
+    clean = [g for g in clean if g]
+    n = sum(len(g) for g in clean)
+    if n == 0:
+        return {"n_flights": 0, "n": 0, "mean": None, "median": None, "lo": None, "hi": None}
+    flat = np.concatenate([np.asarray(g) for g in clean])
+    lens = np.array([len(g) for g in clean])
+    m = np.full((len(clean), int(lens.max())), np.nan)
+    for i, g in enumerate(clean):
+        m[i, :len(g)] = g
+    rng = np.random.default_rng(seed)
+    fi = rng.integers(0, len(clean), size=(resamples, len(clean)))  # the flights of each resample
+    k = lens[fi]  # (B, F): how many values each drawn flight has
+    si = np.floor(rng.random((resamples, len(clean), m.shape[1])) * k[..., None]).astype(int)
+    valid = np.arange(m.shape[1])[None, None, :] < k[..., None]
+    vals = m[fi[..., None], si]
+    means = np.where(valid, vals, 0.0).sum(axis=(1, 2)) / valid.sum(axis=(1, 2))
+    alpha = 100.0 * (1.0 - level) / 2.0
+    lo, hi = (float(q) for q in np.percentile(means, [alpha, 100.0 - alpha]))
+    return {"n_flights": len(clean), "n": n, "mean": float(flat.mean()), "median": float(np.median(flat)),
+            "lo": lo, "hi": hi}
+
+
 def ratios(rows: list[dict[str, Any]], metric: str, baseline: str) -> list[dict[str, Any]]:
     """Per cell of a method other than ``baseline``: metric(cell) / metric(the baseline's cell on the same log,
     seed and overrides), with the cell's group and method; pairs without both values are left out."""
@@ -256,5 +288,5 @@ def table_differences(a: list[dict[str, Any]], b: list[dict[str, Any]], tol: flo
     return diffs
 
 
-__all__ = ["KEY_COLUMNS", "RUN_COLUMNS", "interval", "metric_table", "ratios", "summary_markdown", "table_differences",
-           "to_table", "write_plots", "write_report", "write_tables"]
+__all__ = ["KEY_COLUMNS", "RUN_COLUMNS", "cluster_interval", "interval", "metric_table", "ratios", "summary_markdown",
+           "table_differences", "to_table", "write_plots", "write_report", "write_tables"]

@@ -74,6 +74,8 @@ def _cell_row(suite: Suite, cell: Cell) -> dict[str, Any]:
     row: dict[str, Any] = {"cell_id": cell.id, "suite": suite.name, "log": cell.log.label, "log_kind": cell.log.kind,
                            "seed": cell.log.seed, "method": cell.method, "overrides": cell.overrides_label,
                            "group": cell.group}
+    if suite.set_name:  # a set of a sets file: which one (docs/bench.md, "Tuning and evaluation sets")
+        row.update({"set": suite.set_name, "role": suite.role})
     for k, v in cell.overrides:
         row[f"cfg.{k}"] = v
     return row
@@ -242,7 +244,8 @@ def run_suite(suite: Suite, out: str | Path, engine: str = "local", workers: int
             eng.close()
         run = BenchRun(out, [rows[i] for i in ids if i in rows], engine_name, slots, len(rows) - reused, reused,
                        time.perf_counter() - t_start, jobs_log)
-        meta = {**run.summary(), "suite": suite.name, "suite_file": suite.source, "host": socket.gethostname(),
+        meta = {**run.summary(), "suite": suite.name, "suite_file": suite.source, "set": suite.set_name or None,
+                "role": suite.role or None, "host": socket.gethostname(),
                 "fgslam_version": __version__, "complete": len(rows) == len(cells), "jobs": jobs_log}
         _write_atomic(out / "bench.json", json.dumps(meta, indent=1, default=str) + "\n")
         if report and rows:
