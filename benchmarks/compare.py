@@ -10,13 +10,27 @@ per method, the table's figures, plus ``replace`` at the thesis's 2.3 Hz visual 
 the same visual poses) and the ratios the compare issue asks for
 (``ate_rmse_m(isam2) / ate_rmse_m(replace)``, ``/ ekf``, ``max_jump_m(isam2) / max_jump_m(replace)``).
 
-``--tune-ekf`` instead runs the grid of EKF noise settings on ``square-loop-4m`` that chose the EKF defaults.
+``--tune-ekf`` instead runs the grid of EKF noise settings on ``square-loop-4m`` that chose the EKF defaults (or,
+with ``--suite FILE --set tuning``, on every log of that set, ranked by the mean of the suite's metric).
+
+**Tuning apart from scoring** (docs/bench.md, "Tuning and evaluation sets"): ``--suite
+benchmarks/suites/compare.yaml --set evaluation`` runs that set of the sets file (generated flights 101-105 x sim
+seeds 0, 1, 2; the tuning set is flights 1-5 and the named scenarios x sim seeds 7, 8) through ``fgslam bench``
+and reports, per ratio of :data:`SET_RATIOS` whose methods the set has (``isam2 / replace``, ``isam2 / ekf``,
+``isam2 / replace-fe``, ``isam2 / ekf-fe``), of ``ate_rmse_posyaw_m`` first (then ``ate_rmse_m``): the mean over
+the set's flights x seeds, a 95 % interval (a two-stage percentile bootstrap, flights then seeds within them,
+2000 resamples, fixed seed: ``fgslam.bench.report.cluster_interval``) and a row per flight; prints JSON (with the
+suite file, set and role it came from), writes ``OUT/compare.json`` and ``OUT/summary.md``. A tuning run
+(``--tune-ekf``) refuses an evaluation set with a one-line ``SplitError``; without ``--suite`` it checks its
+scenario and seed against the evaluation sets of :data:`SPLIT_FILE`.
 
 ``first_tilt_floor`` per log is what the first pose's tilt alone costs the anchored ATE (see
 :func:`first_tilt_floor`); ``--seeds 0 1 2`` runs several seeds and summarises each ratio over them.
 
     python benchmarks/compare.py --out results/compare [--seed 0 | --seeds 0 1 2] [--logs translate-y-2m own-40s]
         [--engine local|ray] [--workers N] [--resume]
+    python benchmarks/compare.py --suite benchmarks/suites/compare.yaml --set evaluation --out results/eval
+    python benchmarks/compare.py --suite benchmarks/suites/compare.yaml --set tuning --tune-ekf --out results/tune
 """
 
 from __future__ import annotations
@@ -42,6 +56,13 @@ FIGURES = ("ate_rmse_m", "ate_rmse_posyaw_m", "ate_rmse_se3_m", "final_position_
 GOALS = {"ate_isam2_over_replace": 0.2, "ate_isam2_over_ekf": 0.5}
 # the AHRS samples after the first output's time that give the first pose's tilt (the back-end's alignment)
 FIRST_TILT_WINDOW_S = 0.1
+# the sets file of the comparison: its tuning set is what settings are chosen on, its evaluation sets are scored
+SPLIT_FILE = Path(__file__).resolve().parent / "suites" / "compare.yaml"
+# the ratios a set's report gives, (numerator, denominator) methods; one whose methods the set lacks is skipped
+SET_RATIOS: tuple[tuple[str, str], ...] = (("isam2", "replace"), ("isam2", "ekf"), ("isam2", "replace-fe"),
+                                           ("isam2", "ekf-fe"))
+# the metrics of a set's ratios, the lead first: ATE anchored on the first position and yaw
+SET_METRICS: tuple[str, ...] = ("ate_rmse_posyaw_m", "ate_rmse_m")
 # (t_s, x_m, y_m, z_m, yaw_deg) waypoints of our own flight, joined by minimum-jerk segments
 OWN_WAYPOINTS = (
     (0.0, 0.0, 0.0, 0.8, 0.0), (3.0, 0.0, 0.0, 0.8, 0.0), (9.0, 2.0, 0.0, 1.2, 0.0), (12.0, 2.0, 0.0, 1.2, 90.0),
@@ -264,28 +285,188 @@ def summarise(runs: list[dict[str, Any]]) -> dict[str, Any]:
     return summary
 
 
-def tune_ekf(out: Path, seed: int) -> dict[str, Any]:
-    """The grid of EKF noise settings on ``square-loop-4m`` (ATE RMSE anchored, best first)."""
+EKF_GRID: dict[str, tuple[float, ...]] = {
+    "velocity_noise_mps": (0.02, 0.05, 0.1), "visual_sigma_xy_m": (0.01, 0.02, 0.05),
+    "velocity_bias_rw_mps_per_sqrt_s": (0.001, 0.003, 0.01), "yaw_rate_noise_radps": (0.002, 0.01)}
+
+
+def tuning_suite(suite_file: Path | None, set_name: str | None, seed: int) -> Any:
+    """The suite a tuning run may use: the set ``set_name`` of ``suite_file`` (refused with a SplitError when it is
+    an evaluation set), or, without a file, ``square-loop-4m`` with ``seed`` checked against the evaluation sets of
+    :data:`SPLIT_FILE` (a SplitError if they hold that scenario with that seed)."""
+    from fgslam.bench.suite import load_suite, parse_suite
+    from fgslam.errors import SuiteError
+
+    if suite_file is not None:
+        suite = load_suite(suite_file, set_name)
+        suite.require_tuning_allowed()
+        return suite
+    if set_name is not None:
+        raise SuiteError("--set needs --suite (the sets file)")
+    return parse_suite({"name": "tune-ekf", "scenarios": ["square-loop-4m"], "seeds": [seed], "methods": ["ekf"],
+                        "role": "tuning", "split": str(SPLIT_FILE)}, "benchmarks/compare.py --tune-ekf")
+
+
+def _suite_log(spec: Any, out: Path) -> Path:
+    """A suite's log: a recorded folder as it is, a simulated one in the bench cache (``out/bench/logs/<key>``)."""
+    from fgslam.bench.work import simulate_log as simulate_into
+
+    if not spec.simulated:
+        return Path(spec.path)
+    dest = out / "bench" / "logs" / spec.cache_key()
+    simulate_into({"dest": str(dest), "log": {"kind": spec.kind, "label": spec.label, "path": spec.path,
+                                              "seed": spec.seed, "sim": spec.sim}})
+    return dest
+
+
+def tune_ekf(out: Path, seed: int, suite: Any = None) -> dict[str, Any]:
+    """The grid of EKF noise settings (:data:`EKF_GRID`) on every log of ``suite`` (a tuning suite, see
+    :func:`tuning_suite`; default ``square-loop-4m`` with ``seed``): per setting the mean ATE over the logs
+    (anchored, and on the first position and yaw), best first by the suite's metric when it has several logs, by
+    ``ate_rmse_m`` on one."""
     from fgslam.backend.ekf import run_ekf
     from fgslam.config import Config
     from fgslam.eval.metrics import trajectory_metrics
     from fgslam.frontend.vo2016 import visual_poses
     from fgslam.io.logformat import LogReader
 
-    reader = LogReader(simulate_log("square-loop-4m", out, seed))
-    gt = reader.ground_truth()
+    suite = suite if suite is not None else tuning_suite(None, None, seed)
+    suite.require_tuning_allowed()
     base = Config()
-    poses = visual_poses(reader, base.vo)
-    rows = []
-    for vn, vis, brw, yawn in itertools.product((0.02, 0.05, 0.1), (0.01, 0.02, 0.05), (0.001, 0.003, 0.01),
-                                                (0.002, 0.01)):
-        ekf = dataclasses.replace(base.ekf, velocity_noise_mps=vn, visual_sigma_xy_m=vis,
-                                  velocity_bias_rw_mps_per_sqrt_s=brw, yaw_rate_noise_radps=yawn)
-        m = trajectory_metrics(run_ekf(reader, dataclasses.replace(base, ekf=ekf), poses).trajectory, gt)  # type: ignore[arg-type]
-        rows.append({"velocity_noise_mps": vn, "visual_sigma_xy_m": vis, "velocity_bias_rw_mps_per_sqrt_s": brw,
-                     "yaw_rate_noise_radps": yawn, "ate_rmse_m": m["ate_rmse_m"], "max_jump_m": m["max_jump_m"]})
-    rows.sort(key=lambda r: r["ate_rmse_m"])
-    return {"log": "square-loop-4m", "seed": seed, "grid": rows}
+    keys = list(EKF_GRID)
+    sums: dict[tuple[float, ...], dict[str, list[float]]] = {}
+    for spec in suite.logs:
+        reader = LogReader(_suite_log(spec, out))
+        gt = reader.ground_truth()
+        poses = visual_poses(reader, base.vo)
+        for combo in itertools.product(*EKF_GRID.values()):
+            ekf = dataclasses.replace(base.ekf, **dict(zip(keys, combo, strict=True)))
+            m = trajectory_metrics(run_ekf(reader, dataclasses.replace(base, ekf=ekf), poses).trajectory, gt)  # type: ignore[arg-type]
+            acc = sums.setdefault(combo, {"ate_rmse_m": [], "ate_rmse_posyaw_m": [], "max_jump_m": []})
+            for k in acc:
+                acc[k].append(float(m[k]))
+    rows = [{**dict(zip(keys, combo, strict=True)), **{k: float(np.mean(v)) for k, v in acc.items()}}
+            for combo, acc in sums.items()]
+    rank = "ate_rmse_m" if len(suite.logs) == 1 else suite.metric
+    rows.sort(key=lambda r: r.get(rank, r["ate_rmse_m"]))
+    head: dict[str, Any] = ({"log": suite.logs[0].label, "seed": suite.logs[0].seed} if len(suite.logs) == 1 else
+                            {"logs": [f"{lg.label}@{lg.seed}" for lg in suite.logs]})
+    return {**head, "suite_file": suite.source, "set": suite.set_name or None, "role": suite.role or None,
+            "ranked_by": rank, "grid": rows}
+
+
+def set_ratios(rows: list[dict[str, Any]], metric: str, num: str, den: str) -> dict[str, list[tuple[int, float]]]:
+    """Per flight (log label): ``(seed, metric(num) / metric(den))`` of every seed where both cells succeeded."""
+    vals: dict[tuple[str, Any], dict[str, float]] = {}
+    for r in rows:
+        if not r.get("error") and isinstance(r.get(metric), int | float) and not isinstance(r.get(metric), bool):
+            vals.setdefault((r["log"], r["seed"]), {})[r["method"]] = float(r[metric])
+    out: dict[str, list[tuple[int, float]]] = {}
+    for (log, seed), v in vals.items():
+        if num in v and den in v and v[den] > 0 and math.isfinite(v[num]):
+            out.setdefault(log, []).append((seed, v[num] / v[den]))
+    return out
+
+
+def evaluate_rows(rows: list[dict[str, Any]], methods: list[str]) -> dict[str, Any]:
+    """The report of a set's cells: per metric of :data:`SET_METRICS` and ratio of :data:`SET_RATIOS` whose two
+    methods are in ``methods``, the mean over flights x seeds, its 95 % interval (``cluster_interval``) and per
+    flight the value of each seed and their mean; per method, the metric's mean and interval."""
+    from fgslam.bench.report import cluster_interval
+
+    result: dict[str, Any] = {"interval": "95 %, two-stage percentile bootstrap (flights, then seeds within a flight)"
+                                          ", 2000 resamples, rng seed 0", "ratios": {}, "methods": {}}
+    present = [(a, b) for a, b in SET_RATIOS if a in methods and b in methods]
+    result["skipped_ratios"] = [f"{a}/{b}" for a, b in SET_RATIOS if (a, b) not in present]
+    for metric in SET_METRICS:
+        per_metric: dict[str, Any] = {}
+        for a, b in present:
+            by_flight = set_ratios(rows, metric, a, b)
+            stats = cluster_interval([[v for _s, v in pairs] for pairs in by_flight.values()])
+            goal = GOALS.get(f"ate_{a}_over_{b}")
+            per_metric[f"{a}/{b}"] = {
+                **stats, **({"goal": goal} if goal is not None else {}),
+                "per_flight": {f: {"mean": float(np.mean([v for _s, v in pairs])),
+                                   "per_seed": {str(s): v for s, v in sorted(pairs)}}
+                               for f, pairs in by_flight.items()}}
+        result["ratios"][metric] = per_metric
+        for m in methods:
+            groups: dict[str, list[float]] = {}
+            for r in rows:
+                if r["method"] == m and not r.get("error") and isinstance(r.get(metric), int | float):
+                    groups.setdefault(r["log"], []).append(float(r[metric]))
+            result["methods"].setdefault(m, {})[metric] = cluster_interval(list(groups.values()))
+    result["failed_cells"] = [{"cell_id": r["cell_id"], "error": r["error"]} for r in rows if r.get("error")]
+    return result
+
+
+def _f(x: Any) -> str:
+    return "-" if x is None else f"{x:.3f}"
+
+
+def set_summary_markdown(report: dict[str, Any]) -> str:
+    """The text of ``OUT/summary.md`` of a set's report (:func:`run_set`)."""
+    src = report["source"]
+    lines = [f"# compare: {src['suite']} / {src['set']} ({src['role']})", "",
+             f"Suite file `{src['suite_file']}`, set `{src['set']}`: {src['flights']} flights x sim seeds "
+             f"{src['seeds']}, methods {', '.join(src['methods'])}; {src['cells']} cells, "
+             f"{len(report['failed_cells'])} failed. Interval: {report['interval']}.", ""]
+    if report["skipped_ratios"]:
+        lines += [f"Ratios skipped (a method not in the set): {', '.join(report['skipped_ratios'])}.", ""]
+    for metric, per in report["ratios"].items():
+        if not per:
+            continue
+        lines += [f"## `{metric}` ratios", "", "| ratio | flights | cells | mean | 95 % interval | goal |",
+                  "|---|---|---|---|---|---|"]
+        for name, st in per.items():
+            lines.append(f"| {name} | {st['n_flights']} | {st['n']} | {_f(st['mean'])} | {_f(st['lo'])} .. "
+                         f"{_f(st['hi'])} | {st.get('goal', '-')} |")
+        flights = list(dict.fromkeys(f for st in per.values() for f in st["per_flight"]))
+        if flights:
+            lines += ["", "| flight | " + " | ".join(per) + " |", "|---|" + "---|" * len(per)]
+            for f in flights:
+                cells = []
+                for st in per.values():
+                    pf = st["per_flight"].get(f)
+                    cells.append("-" if pf is None else f"{_f(pf['mean'])} ("
+                                 + ", ".join(_f(v) for v in pf["per_seed"].values()) + ")")
+                lines.append(f"| {f} | " + " | ".join(cells) + " |")
+        lines.append("")
+    lines += ["## Per method", "", "| method | " + " | ".join(f"`{m}` mean (95 %)" for m in SET_METRICS) + " |",
+              "|---|" + "---|" * len(SET_METRICS)]
+    for m, per in report["methods"].items():
+        lines.append(f"| {m} | " + " | ".join(f"{_f(per[k]['mean'])} ({_f(per[k]['lo'])} .. {_f(per[k]['hi'])})"
+                                              for k in SET_METRICS) + " |")
+    if report["failed_cells"]:
+        lines += ["", "## Failed cells", ""] + [f"- {c['cell_id']}: {c['error']}" for c in report["failed_cells"]]
+    return "\n".join(lines) + "\n"
+
+
+def run_set(out: Path, suite_file: Path, set_name: str | None, engine: str = "local", workers: int | None = None,
+            address: str | None = None, resume: bool = False) -> dict[str, Any]:
+    """Run a set of a sets file (or a plain suite) as ``fgslam bench`` cells in ``out/bench`` and report its ratios
+    (:func:`evaluate_rows`), with where it came from; writes ``out/summary.md``."""
+    from fgslam.bench.runner import run_suite
+    from fgslam.bench.suite import load_suite
+    from fgslam.progress import progress_bar
+
+    suite = load_suite(suite_file, set_name)
+    total = len(suite.cells())
+    with progress_bar("compare", suite.set_name or suite.name, False, unit="cells") as bar:
+        def show(done: int, failed: int, remaining: int) -> None:
+            if bar is not None:
+                bar(done + failed, total, description=f"{done} done, {failed} failed, {remaining} remaining")
+
+        res = run_suite(suite, out / "bench", engine, workers, address, resume, cache_dir=out / "bench" / "logs",
+                        progress=show)
+    report = evaluate_rows(res.rows, list(suite.methods))
+    report["source"] = {"suite": suite.name, "suite_file": suite.source, "set": suite.set_name or None,
+                        "role": suite.role or None, "flights": len({lg.label for lg in suite.logs}),
+                        "seeds": list(suite.seeds), "methods": list(suite.methods), "cells": len(res.rows),
+                        "bench": str(out / "bench")}
+    report = {"source": report.pop("source"), **report}
+    (out / "summary.md").write_text(set_summary_markdown(report))
+    return report
 
 
 def main() -> None:
@@ -295,14 +476,31 @@ def main() -> None:
     ap.add_argument("--seeds", type=int, nargs="+", help="several seeds (each in OUT/seed<N>), with a summary")
     ap.add_argument("--logs", nargs="*", default=[*SCENARIOS, OWN], help=f"scenario names and/or {OWN}")
     ap.add_argument("--tune-ekf", action="store_true", help="run the EKF noise grid instead")
+    ap.add_argument("--suite", type=Path, help="a suite or sets file (benchmarks/suites/compare.yaml): run it "
+                                              "instead of --logs x --seeds")
+    ap.add_argument("--set", dest="set_name", help="the set of a sets file (tuning, evaluation, stress)")
     ap.add_argument("--engine", choices=("local", "ray"), default="local", help="fgslam bench's engine")
     ap.add_argument("--workers", type=int, help="cells at once (default: the CPUs)")
     ap.add_argument("--address", help="a Ray cluster to join (--engine ray)")
     ap.add_argument("--resume", action="store_true", help="keep the cells already in OUT/bench")
     args = ap.parse_args()
+    from fgslam.errors import FgslamError
+
+    try:
+        if args.tune_ekf:  # checked before anything runs: a tuning run refuses an evaluation set
+            tuning = tuning_suite(args.suite, args.set_name, args.seed)
+        elif args.suite is not None:
+            from fgslam.bench.suite import load_suite
+
+            load_suite(args.suite, args.set_name)
+    except FgslamError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        raise SystemExit(1) from None
     args.out.mkdir(parents=True, exist_ok=True)
     if args.tune_ekf:
-        result = tune_ekf(args.out, args.seed)
+        result = tune_ekf(args.out, args.seed, tuning)
+    elif args.suite is not None:
+        result = run_set(args.out, args.suite, args.set_name, args.engine, args.workers, args.address, args.resume)
     else:
         seeds = args.seeds or [args.seed]
         cells = run_bench(args.out, args.logs, seeds, args.engine, args.workers, args.address, args.resume)
