@@ -156,6 +156,17 @@ class CameraChoice(StrEnum):
     front = "front"
 
 
+class WorldChoice(StrEnum):
+    """fgslam.sim.world.FLOOR_KINDS (tests/test_sim_worlds.py checks that they agree)."""
+
+    __what__ = "world"
+    flat = "flat"
+    ramp = "ramp"
+    steps = "steps"
+    uneven = "uneven"
+    checkerboard = "checkerboard"
+
+
 @app.command()
 @known_errors
 def simulate(
@@ -173,6 +184,12 @@ def simulate(
         bool, typer.Option("--distortion", help="Render with the real AR.Drone lens distortion.")
     ] = False,
     imu: Annotated[bool, typer.Option("--imu", help="Also simulate a raw IMU (imu0/).")] = False,
+    world: Annotated[WorldChoice | None, typer.Option(
+        "--world", help="Floor of the world (config sim.world.floor; default: the scenario's own, flat for most): "
+                        "flat (the plane z = 0), ramp (+0.15 m over y 0.4..1.9 m, then a plateau), steps (0.10 m "
+                        "risers at y = 0.6 and 1.4 m), uneven (smooth +-0.10 m bumps from the seed), checkerboard "
+                        "(flat, repeating 1 m mats of 8 cm squares). The take-off area (0.4 m around the origin) "
+                        "stays at z = 0.")] = None,
     config: Annotated[
         Path | None, typer.Option("--config", "-c", help="YAML config (see 'fgslam config dump').")
     ] = None,
@@ -190,6 +207,10 @@ def simulate(
     It flies a scenario (--scenario, see --list) or any TUM trajectory (--trajectory) over the simulated floor;
     --augment renders a camera along a real log's ground truth instead, keeping its real sensors.
 
+    --world replaces the floor (flat, ramp, steps, uneven, checkerboard) of any scenario or trajectory: the non-flat
+    ones break the estimator's floor-at-z-0 model (the simulated sonar sees the true floor height), checkerboard
+    its descriptor matching. The ramp-, steps-, uneven- and checkerboard- scenarios come with theirs.
+
     Examples:
 
       fgslam simulate --list
@@ -201,6 +222,8 @@ def simulate(
       fgslam simulate --trajectory my_flight.tum --out runs/mine
 
       fgslam simulate --scenario back-and-forth-y-2m --repeat 40 --out runs/bf-10min
+
+      fgslam simulate --scenario square-loop-4m --world uneven --out runs/sq-uneven
 
       fgslam simulate --augment runs/tud --out runs/tud-cam
     """
@@ -223,7 +246,8 @@ def simulate(
         from fgslam.sim.augment import augment_command
 
         augment_command(augment, out, seed=seed, config_path=config, camera=camera.value if camera else None,
-                        distortion=distortion, overwrite=overwrite, quiet=quiet)
+                        distortion=distortion, overwrite=overwrite, quiet=quiet,
+                        floor=world.value if world else None)
         return
     if (scenario is None) == (trajectory is None):
         raise FgslamError("give exactly one of --scenario NAME or --trajectory FILE")
@@ -241,6 +265,8 @@ def simulate(
         cfg = merge(cfg, {"camera": {"distortion": True}}, "sim")
     if imu:
         cfg = merge(cfg, {"sensors": {"imu_enabled": True}}, "sim")
+    if world is not None:
+        cfg = merge(cfg, {"world": {"floor": world.value}}, "sim")
 
     with progress_bar("simulate", sc.name, quiet) as progress:
         res = run_simulation(sc, out, seed=seed, config=cfg, progress=progress, overwrite=overwrite)

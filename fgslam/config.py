@@ -29,6 +29,7 @@ from fgslam.frontend.config import FrontendConfig
 from fgslam.frontend.vo2016 import Vo2016Config
 from fgslam.sim.render import RenderConfig
 from fgslam.sim.sensors import SensorModelConfig
+from fgslam.sim.world import check_floor_kind
 
 T = TypeVar("T")
 
@@ -53,10 +54,28 @@ class SimCameraConfig:
 
 
 @dataclass(frozen=True)
+class SimWorldConfig:
+    """The simulated world, over the scenario's own :class:`~fgslam.sim.world.WorldSpec`.
+
+    ``floor``: ``flat`` (the plane z = 0), ``ramp`` (0.15 m over 1.5 m of +y), ``steps`` (two 0.10 m risers
+    along +y), ``uneven`` (smooth +-0.10 m bumps) or ``checkerboard`` (flat, repeating 1 m checkerboard mats);
+    see :mod:`fgslam.sim.world`. ``null``: the scenario's own floor (flat but for the ``ramp-``, ``steps-``,
+    ``uneven-`` and ``checkerboard-`` scenarios). ``fgslam simulate --world`` sets it.
+    """
+
+    floor: str | None = None
+
+    def __post_init__(self) -> None:
+        if self.floor is not None:
+            check_floor_kind(self.floor, "sim.world.floor")
+
+
+@dataclass(frozen=True)
 class SimConfig:
-    """Settings of ``fgslam simulate``: camera, renderer, sensor models and how the log is written."""
+    """Settings of ``fgslam simulate``: camera, world floor, renderer, sensor models and how the log is written."""
 
     camera: SimCameraConfig = field(default_factory=SimCameraConfig)
+    world: SimWorldConfig = field(default_factory=SimWorldConfig)
     render: RenderConfig = field(default_factory=RenderConfig)
     sensors: SensorModelConfig = field(default_factory=SensorModelConfig)
     png_compression: int = 1

@@ -95,7 +95,8 @@ def augment(source: str | Path, out: str | Path, *, seed: int = 0, config: SimCo
     else:
         reach = 1.3 * 0.5 * float(np.hypot(camera.width / camera.fx, camera.height / camera.fy))
     world_seed = int(np.random.SeedSequence(seed).generate_state(1)[0])
-    w_obj = World(world or WorldSpec(), seed=world_seed, extent_m=floor_extent(gt, reach))
+    spec = world or WorldSpec(floor=cfg.world.floor or "flat")
+    w_obj = World(spec, seed=world_seed, extent_m=floor_extent(gt, reach))
     renderer = Renderer(w_obj, camera, T_body_cam, cfg.render, seed=world_seed)
 
     # frame times over the span that has both ground truth and real sensor data
@@ -139,7 +140,7 @@ def augment(source: str | Path, out: str | Path, *, seed: int = 0, config: SimCo
 
 
 def augment_command(source: Path, out: Path, *, seed: int, config_path: Path | None, camera: str | None,
-                    distortion: bool, overwrite: bool, quiet: bool) -> AugmentResult:
+                    distortion: bool, overwrite: bool, quiet: bool, floor: str | None = None) -> AugmentResult:
     """What ``fgslam simulate --augment`` runs: the user's ``sim`` config and flags, a progress bar, a summary."""
     import typer
 
@@ -151,6 +152,8 @@ def augment_command(source: Path, out: Path, *, seed: int, config_path: Path | N
         cfg = merge(cfg, {"camera": {"model": camera}}, "sim")
     if distortion:
         cfg = merge(cfg, {"camera": {"distortion": True}}, "sim")
+    if floor is not None:
+        cfg = merge(cfg, {"world": {"floor": floor}}, "sim")
     with progress_bar("augment", Path(source).name, quiet) as progress:
         res = augment(source, out, seed=seed, config=cfg, overwrite=overwrite, progress=progress)
     dump_config(Config(sim=cfg), Path(out) / "config.yaml")

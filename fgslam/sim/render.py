@@ -9,6 +9,18 @@ split into tiles when the needed pyramid level varies across the image), target,
 each face back-face culled, clipped to the near plane (Sutherland-Hodgman), warped only inside its bounding
 ROI and composited through its polygon mask.
 
+A floor that is not the plane z = 0 (``WorldSpec.floor`` ``ramp``, ``steps`` or ``uneven``: a height field
+``h(x, y)`` with the texture projected vertically onto it) is drawn per pixel instead: the ray of each canvas
+pixel is written ``p(z) = c + (z - c_z) g`` (``g`` = ray direction / its z component) and its hit height found
+by the fixed-point iteration ``z <- h(p_xy(z))`` (at most ``HEIGHT_FIELD_FP_ITERS`` steps; it contracts by
+``|grad h| |g_xy|``, < 0.3 for the bottom camera over these floors); pixels still off by more than
+``HEIGHT_FIELD_TOL_M`` (rays that hit a step's riser, where no terrace height is a fixed point, or grazing
+rays) are bisected on ``[min h, max h]`` (``HEIGHT_FIELD_BISECT_ITERS`` halvings, ~0.01 mm). The texture is
+then read at the hit ``(x, y)`` with ``cv2.remap`` from the pyramid level chosen per tile as on a flat floor
+(the homography Jacobian of the plane at the tile centre's hit height). Risers show the texture of their top
+edge stretched down them; rays that point up, or a camera below the floor, see ``background_dn``. Flat floors
+(``flat``, ``checkerboard``) keep the homography path.
+
 With lens distortion the ideal pinhole image is rendered on a canvas large enough to cover the distorted
 field of view and then remapped (maps precomputed once with ``cv2.undistortPoints``, iterated to
 convergence). Photometry follows: vignetting, rolling-shutter flicker bands, exposure gain, Gaussian
@@ -32,6 +44,9 @@ NEAR_PLANE_M = 0.01
 FLOOR_TILES = (4, 4)
 MAX_CANVAS_SCALE = 2.0
 NOISE_BANK_FRAMES = 3
+HEIGHT_FIELD_FP_ITERS = 8
+HEIGHT_FIELD_TOL_M = 1e-5
+HEIGHT_FIELD_BISECT_ITERS = 14
 
 
 @dataclass(frozen=True)
@@ -118,6 +133,7 @@ class Renderer:
         self.seed = int(seed)
         W, H = camera.width, camera.height
         self._maps: tuple[np.ndarray, np.ndarray] | None = None
+        self._rays_cam: np.ndarray | None = None  # canvas rays of a non-flat floor (_floor_rays)
         canvas_K = camera.K
         canvas_size = (W, H)
         if camera.has_distortion:
@@ -201,6 +217,9 @@ class Renderer:
     # ------------------------------------------------------------------ drawing
     def _draw_floor(self, canvas: np.ndarray, P: np.ndarray, T_world_cam: np.ndarray) -> None:
         """Warp the floor texture; mask out rays that do not reach the floor (horizon)."""
+        if not self.world.floor_is_flat:
+            self._draw_height_field(canvas, P, T_world_cam)
+            return
         floor = self.world.floor
         cz = float(T_world_cam[2, 3])
         if cz <= 0.0:
@@ -241,6 +260,106 @@ class Renderer:
         if max(corners_dz) >= 0.0:
             sky = (a * self._canvas_u + (b * self._canvas_v + c)) >= 0.0
             canvas[sky] = self.config.background_dn
+
+    def _floor_rays(self) -> np.ndarray:
+        """(3, H, W) float32 camera-frame rays ``K'^-1 (u, v, 1)`` of the canvas pixels (computed once)."""
+        rays = self._rays_cam
+        if rays is None:
+            cw, ch = self.canvas_size
+            uu, vv = np.meshgrid(np.arange(cw, dtype=np.float64), np.arange(ch, dtype=np.float64))
+            pix = np.stack([uu, vv, np.ones_like(uu)]).reshape(3, -1)
+            rays = (np.linalg.inv(self.canvas_K) @ pix).reshape(3, ch, cw).astype(np.float32)
+            self._rays_cam = rays
+        return rays
+
+    def floor_hits(self, T_world_cam: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """Where each canvas pixel's ray meets the floor height field: ``(x, y, z, hit)`` (H, W) float32 arrays and
+        the bool mask of pixels whose ray reaches the floor (elsewhere x, y, z are meaningless)."""
+        world = self.world
+        T = np.asarray(T_world_cam, dtype=float)
+        cx, cy, cz = (float(v) for v in T[:3, 3])
+        hmin, hmax = world.floor_height_range_m
+        rays = self._floor_rays()
+        ch, cw = rays.shape[1:]
+        d = (T[:3, :3].astype(np.float32) @ rays.reshape(3, -1)).reshape(3, ch, cw)
+        h_below = float(world.floor_height(np.array([cx]), np.array([cy]))[0])
+        hit = d[2] < np.float32(-1e-6)
+        if cz <= h_below:
+            hit[:] = False
+        safe_dz = np.where(hit, d[2], np.float32(-1.0))
+        gx, gy = d[0] / safe_dz, d[1] / safe_dz
+        x0, y0 = np.float32(cx), np.float32(cy)
+        zc = np.float32(cz)
+        z_hi = min(hmax, cz)
+
+        def height(z: np.ndarray | np.float32, sel: tuple[np.ndarray, np.ndarray] | None = None) -> np.ndarray:
+            ax, ay = (gx, gy) if sel is None else (gx[sel], gy[sel])
+            return world.floor_height_f32(x0 + (z - zc) * ax, y0 + (z - zc) * ay)
+
+        z = np.full((ch, cw), np.float32(np.clip(h_below, hmin, z_hi)), dtype=np.float32)
+        tol = np.float32(HEIGHT_FIELD_TOL_M)
+        for _ in range(HEIGHT_FIELD_FP_ITERS):
+            zn = np.clip(height(z), np.float32(hmin), np.float32(z_hi))
+            step = np.abs(zn - z)
+            z = zn
+            if not bool((step[hit] > tol).any()):
+                break
+        else:
+            bad = np.nonzero(hit & (np.abs(height(z) - z) > tol))
+            if len(bad[0]):
+                lo = np.full(len(bad[0]), np.float32(hmin))
+                hi = np.full(len(bad[0]), np.float32(z_hi))
+                for _ in range(HEIGHT_FIELD_BISECT_ITERS):
+                    mid = np.float32(0.5) * (lo + hi)
+                    below = height(mid, bad) > mid  # the ray at mid is under the floor: the hit is higher
+                    lo = np.where(below, mid, lo)
+                    hi = np.where(below, hi, mid)
+                z[bad] = np.float32(0.5) * (lo + hi)
+        x = x0 + (z - zc) * gx
+        y = y0 + (z - zc) * gy
+        return x, y, z, hit
+
+    def _draw_height_field(self, canvas: np.ndarray, P: np.ndarray, T_world_cam: np.ndarray) -> None:
+        """Draw a non-planar floor: per-pixel ray / height-field hits, then ``cv2.remap`` of the texture."""
+        floor = self.world.floor
+        ch, cw = canvas.shape
+        x, y, z, hit = self.floor_hits(T_world_cam)
+        if not hit.any():
+            return
+        A = floor.tex_to_world
+        M_inv = np.linalg.inv(A[:2, :2])
+        ox, oy = A[0, 2], A[1, 2]
+        dx, dy = x - np.float32(ox), y - np.float32(oy)
+        mx = np.float32(M_inv[0, 0]) * dx + np.float32(M_inv[0, 1]) * dy
+        my = np.float32(M_inv[1, 0]) * dx + np.float32(M_inv[1, 1]) * dy
+        n_levels = len(floor.levels)
+        ty, tx = FLOOR_TILES
+        xs = np.linspace(0, cw, tx + 1).round().astype(int)
+        ys = np.linspace(0, ch, ty + 1).round().astype(int)
+        levels = np.full(ty * tx, n_levels - 1)
+        for k in range(ty * tx):
+            i, j = divmod(k, tx)
+            u, v = (xs[j] + xs[j + 1]) // 2, (ys[i] + ys[i + 1]) // 2
+            if hit[v, u]:
+                Az = A.copy()
+                Az[2, 2] += float(z[v, u])
+                sv = _homography_jacobian_max_sv(np.linalg.inv(P @ Az), np.array([float(u)]), np.array([float(v)]))
+                levels[k] = int(np.clip(np.round(np.log2(max(float(sv[0]), 1e-12))), 0, n_levels - 1))
+
+        def remap(lvl: int, sl: tuple[slice, slice]) -> np.ndarray:
+            s = np.float32(1.0 / 2**lvl)
+            return cv2.remap(floor.levels[lvl], mx[sl] * s, my[sl] * s, cv2.INTER_LINEAR,
+                             borderMode=cv2.BORDER_CONSTANT, borderValue=FLOOR_BORDER_DN)
+
+        if levels.min() == levels.max():
+            canvas[:] = remap(int(levels[0]), (slice(None), slice(None)))
+        else:
+            for k, lvl in enumerate(levels):
+                i, j = divmod(k, tx)
+                sl = (slice(ys[i], ys[i + 1]), slice(xs[j], xs[j + 1]))
+                canvas[sl] = remap(int(lvl), sl)
+        if not hit.all():
+            canvas[~hit] = self.config.background_dn
 
     def _draw_planar(
         self, canvas: np.ndarray, P: np.ndarray, T_cam_world: np.ndarray, centre: np.ndarray, tex: PlanarTexture

@@ -4,6 +4,10 @@ Every scenario starts at the world origin heading +x, hovers 1 s, moves, and hov
 end (the hover and still scenarios hold for their whole duration). The world comes from the
 :class:`~fgslam.sim.world.WorldSpec` of the scenario; ``sensor_overrides`` are
 :class:`~fgslam.sim.sensors.SensorModelConfig` fields and ``render_overrides`` renderer options.
+
+The ``ramp-``, ``steps-``, ``uneven-`` and ``checkerboard-`` scenarios fly the same paths as their base scenario
+over a floor that is not the estimator's plane z = 0 or whose texture repeats (``WorldSpec.floor``, see
+:mod:`fgslam.sim.world`); ``fgslam simulate --world`` (config ``sim.world.floor``) puts any scenario over any floor.
 """
 
 from __future__ import annotations
@@ -161,6 +165,19 @@ SCENARIOS: dict[str, Scenario] = {
         Scenario("neon-flicker", "5.4: 10 s near-still hover at 1.0 m above posters under 100 Hz neon flicker",
                  10.0, _hover(10.0, DEFAULT_HEIGHT_M, _STILL_OSC, "neon-flicker"), WorldSpec(posters_per_m2=2.0),
                  render_overrides={"flicker": True}),
+        # worlds that break the model (fgslam.sim.world FLOOR_KINDS): the same flights over other floors
+        Scenario("ramp-back-and-forth-y-2m",
+                 "back-and-forth-y-2m over a ramp: +0.15 m over y 0.4..1.9 m, then a plateau (the floor is not z = 0)",
+                 3 * HOLD_S + 12.0, _back_and_forth, WorldSpec(posters_per_m2=1.0, floor="ramp")),
+        Scenario("steps-back-and-forth-y-2m",
+                 "back-and-forth-y-2m over two 0.10 m steps (vertical risers at y = 0.6 m and 1.4 m)",
+                 3 * HOLD_S + 12.0, _back_and_forth, WorldSpec(posters_per_m2=1.0, floor="steps")),
+        Scenario("uneven-square-loop-4m",
+                 "square-loop-4m over an uneven floor: smooth +-0.10 m bumps at ~1 m scale (flat at take-off)",
+                 2 * HOLD_S + 4 * 3.0 + 3 * 0.5, _square, WorldSpec(posters_per_m2=1.0, floor="uneven")),
+        Scenario("checkerboard-square-loop-4m",
+                 "square-loop-4m over a flat floor of repeating 1 m checkerboard mats (8 cm squares, no posters)",
+                 2 * HOLD_S + 4 * 3.0 + 3 * 0.5, _square, WorldSpec(floor="checkerboard")),
     )
 }
 

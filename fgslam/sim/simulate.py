@@ -8,6 +8,7 @@ bit for bit.
 
 from __future__ import annotations
 
+import dataclasses
 import time
 from collections.abc import Callable
 from concurrent.futures import ThreadPoolExecutor
@@ -128,14 +129,16 @@ def simulate(scenario: Scenario, out: str | Path, seed: int = 0, config: SimConf
 
     traj = scenario.trajectory(rng_traj)
     camera, T_body_cam = camera_for(cfg.camera.model, cfg.camera.distortion, cfg.camera.rate_hz)
-    world = World(scenario.world, seed=world_seed, extent_m=world_extent(traj, camera, cfg.camera.model))
+    spec = scenario.world if cfg.world.floor is None else dataclasses.replace(scenario.world, floor=cfg.world.floor)
+    world = World(spec, seed=world_seed, extent_m=world_extent(traj, camera, cfg.camera.model))
     renderer = Renderer(world, camera, T_body_cam, cfg.render, seed=world_seed)
     streams = simulate_sensors(traj, world.height_at, cfg.sensors, rng_sensors)
 
     meta = LogMeta(camera=camera, T_body_cam=T_body_cam, rates_hz=_rates(cfg),
                    source=f"fgslam simulate {__version__} (seed {seed})", scenario=scenario.name,
                    extra={"seed": seed, "duration_s": float(traj.duration_s),
-                          "camera_model": cfg.camera.model, "description": scenario.description})
+                          "camera_model": cfg.camera.model, "description": scenario.description,
+                          "world_floor": spec.floor})
     n_frames = int(np.floor(traj.duration_s * cfg.camera.rate_hz + 1e-9)) + 1
     frame_t_ns = np.round(np.arange(n_frames) * (1e9 / cfg.camera.rate_hz)).astype(np.int64)
 

@@ -18,6 +18,29 @@ Floor (the plane z = 0)
     i.e. extents beyond 16 m x 16 m get a coarser floor). A cv2 image pyramid (``cv2.pyrDown``) holds
     the mip levels. Outside the extent the floor is plain mid-gray (``FLOOR_BORDER_DN``).
 
+Floor shape and pattern (``WorldSpec.floor``, one of ``FLOOR_KINDS``)
+    ``flat`` (default): the plane z = 0 with the random texture above, i.e. exactly the estimator's floor prior.
+    The other kinds break that model; the take-off area (within ``TAKEOFF_FLAT_RADIUS_M`` = 0.4 m of the
+    origin) stays at z = 0 in every one, and their height changes lie along +y where the scenarios fly
+    (back-and-forth-y-2m, translate-y-2m: x = 0, y 0..2 m; square-loop-4m: x, y in 0..1 m):
+
+    ``ramp``: h = 0 for y <= 0.4 m, rising linearly by 0.15 m over 1.5 m of y (a 10 % slope, 5.7 deg) to a
+    plateau at 0.15 m for y >= 1.9 m; constant along x. ``steps``: terraces along y with vertical risers of
+    0.10 m at y = 0.6 m and y = 1.4 m (heights 0, 0.10, 0.20 m); the risers, seen from above, show the texture
+    of their top edge stretched down them. ``uneven``: smooth bumps within +-0.10 m, a pure function of the
+    world seed: two octaves of bicubic value noise (lattice cells 1.0 m and 0.5 m, weights 1 and 0.3) through
+    ``0.10 tanh(0.6 n)`` (typically |h| ~ 4 cm, 9-10 cm at the peaks, slopes up to ~0.4), faded in by a
+    smoothstep between 0.42 m and 0.85 m from the origin (exactly 0 within 0.4 m); it is tabulated on a 1 cm
+    grid at global multiples of 1 cm (extent-independent) and read back bilinearly with cv2.remap (~0.1 mm of
+    error). ``checkerboard``: flat (z = 0) but instead of the random texture a lab floor of identical 1 m mats
+    aligned on the metre grid, each a 12 x 12 checkerboard of 8 cm black/white squares (DN 30 / 220) inside
+    a faint 2 cm mid-gray border (DN 128); no posters: the pattern repeats every 16 cm inside a mat and every
+    1 m across mats, which is what breaks descriptor matching. The non-flat kinds keep the random texture,
+    projected vertically (the texture at world (x, y) lies at (x, y, h(x, y))). :meth:`World.floor_height`
+    gives the floor alone, :meth:`World.height_at` the floor plus boxes (what the sonar sees). A box stands
+    on the lowest floor point under its footprint (its top is that height plus its own height); the moving
+    target assumes a flat floor (it lies at ``TARGET_Z_M``).
+
 Texture <-> world mapping (all planar textures, floor, box faces and target, use the same convention)
     Texture pixel ``(c, r)`` of pyramid level ``l`` (integer = pixel centre, as in OpenCV) is the world point
     ``A @ diag(2**l, 2**l, 1) @ (c, r, 1)`` where ``A`` (4x3, homogeneous world) is the level-0 mapping;
@@ -42,6 +65,8 @@ from dataclasses import dataclass, field
 import cv2
 import numpy as np
 
+from fgslam.errors import ConfigError
+
 FLOOR_RESOLUTION_M = 0.002
 MAX_FLOOR_TEXTURE_PX = 64_000_000
 FLOOR_MEAN_DN = 128
@@ -56,6 +81,26 @@ NOISE_OCTAVE_CELLS_M = (0.006, 0.012, 0.024, 0.048, 0.096, 0.2, 0.4, 0.8)
 NOISE_AMPLITUDE_DN = 70.0
 NOISE_SHARPNESS = 1.3
 MIN_PYRAMID_SIDE_PX = 16
+
+FLOOR_KINDS = ("flat", "ramp", "steps", "uneven", "checkerboard")
+TAKEOFF_FLAT_RADIUS_M = 0.4
+RAMP_START_Y_M = 0.4
+RAMP_LENGTH_M = 1.5
+RAMP_RISE_M = 0.15
+STEP_EDGES_Y_M = (0.6, 1.4)
+STEP_RISE_M = 0.10
+UNEVEN_AMPLITUDE_M = 0.10
+UNEVEN_CELLS_M = (1.0, 0.5)
+UNEVEN_OCTAVE_WEIGHTS = (1.0, 0.3)
+UNEVEN_GAIN = 0.6
+UNEVEN_FADE_M = (0.42, 0.85)  # from just beyond the take-off area (and one grid cell)
+UNEVEN_GRID_M = 0.01
+CHECKER_MAT_M = 1.0
+CHECKER_BORDER_M = 0.02
+CHECKER_SQUARE_M = 0.08
+CHECKER_DARK_DN = 30
+CHECKER_LIGHT_DN = 220
+CHECKER_BORDER_DN = 128
 
 _MASK64 = (1 << 64) - 1
 _SPACE_INVADER = (
@@ -113,6 +158,17 @@ class WorldSpec:
     untextured_patches: tuple[tuple[float, float, float, float], ...] = ()
     target: TargetSpec | None = None
     extra: dict[str, float] = field(default_factory=dict)
+    # the floor's shape / pattern, one of FLOOR_KINDS (see the module docstring); "flat" is the plane z = 0
+    floor: str = "flat"
+
+    def __post_init__(self) -> None:
+        check_floor_kind(self.floor, "world.floor")
+
+
+def check_floor_kind(kind: object, key: str) -> None:
+    """:class:`~fgslam.errors.ConfigError` (one line naming ``key``) unless ``kind`` is one of ``FLOOR_KINDS``."""
+    if kind not in FLOOR_KINDS:
+        raise ConfigError(f"{key}: must be one of {', '.join(FLOOR_KINDS)}, got {kind!r}")
 
 
 @dataclass(frozen=True)
@@ -137,11 +193,13 @@ class Box:
 
     spec: BoxSpec
     faces: tuple[PlanarTexture, ...]
+    # height of the box's bottom: 0 on a flat floor, else the lowest floor point under it
+    base_z_m: float = 0.0
 
     @property
     def centre_world(self) -> np.ndarray:
         """Centre of the box volume (m)."""
-        return np.array([self.spec.x_m, self.spec.y_m, 0.5 * self.spec.height_m])
+        return np.array([self.spec.x_m, self.spec.y_m, self.base_z_m + 0.5 * self.spec.height_m])
 
 
 def _splitmix64(x: np.ndarray) -> np.ndarray:
@@ -318,6 +376,10 @@ class World:
         self._floor_origin_m = ((c0 + 0.5) * res, (r0 + 0.5) * res)
         shape = (r1 - r0, c1 - c0)
         self.posters_m: list[tuple[float, float, float, float]] = []
+        self._uneven: np.ndarray | None = None
+        self._uneven_origin_m = (0.0, 0.0)
+        if spec.floor == "uneven":
+            self._make_uneven()
         floor_img = self._make_floor(shape, (c0, r0))
         corner = np.array([c0 * res, r0 * res, 0.0])
         self.floor = PlanarTexture(
@@ -342,6 +404,13 @@ class World:
         spec, res = self.spec, self.floor_resolution_m
         if not spec.texture:
             return np.full(shape, FLOOR_MEAN_DN, dtype=np.uint8)
+        if spec.floor == "checkerboard":
+            img = self._checkerboard(shape)
+            for pxmin, pxmax, pymin, pymax in spec.untextured_patches:
+                a0, a1 = self._px_range(pxmin, pxmax, first_px[0], shape[1])
+                b0, b1 = self._px_range(pymin, pymax, first_px[1], shape[0])
+                img[b0:b1, a0:a1] = UNTEXTURED_DN
+            return img
         noise = _value_noise(self.seed, shape, self._floor_origin_m, res, NOISE_OCTAVE_CELLS_M)
         contrast = np.float32(spec.texture_contrast)
         # tanh shaping turns the smooth value noise into sharper-edged blobs (corners for feature detectors).
@@ -355,6 +424,109 @@ class World:
             b0, b1 = self._px_range(pymin, pymax, first_px[1], shape[0])
             img[b0:b1, a0:a1] = UNTEXTURED_DN
         return img
+
+    def _checkerboard(self, shape: tuple[int, int]) -> np.ndarray:
+        """The ``checkerboard`` floor texture: identical 1 m mats on the metre grid (see the module docstring)."""
+        res = self.floor_resolution_m
+
+        def classes(origin_m: float, n: int) -> tuple[np.ndarray, np.ndarray]:
+            u = np.mod(origin_m + res * np.arange(n), CHECKER_MAT_M)
+            border = (u < CHECKER_BORDER_M) | (u >= CHECKER_MAT_M - CHECKER_BORDER_M)
+            parity = np.floor((u - CHECKER_BORDER_M) / CHECKER_SQUARE_M).astype(np.int64) % 2
+            return border, parity
+
+        bx, px = classes(self._floor_origin_m[0], shape[1])
+        by, py = classes(self._floor_origin_m[1], shape[0])
+        squares = np.where((px[None, :] ^ py[:, None]) == 1, CHECKER_LIGHT_DN, CHECKER_DARK_DN).astype(np.uint8)
+        return np.where(bx[None, :] | by[:, None], np.uint8(CHECKER_BORDER_DN), squares)
+
+    def _make_uneven(self) -> None:
+        """Tabulate the ``uneven`` floor height on a grid at global multiples of ``UNEVEN_GRID_M``."""
+        g = UNEVEN_GRID_M
+        xmin, xmax, ymin, ymax = self.extent_m
+        margin = 1.0
+        i0, i1 = math.floor((xmin - margin) / g), math.ceil((xmax + margin) / g)
+        j0, j1 = math.floor((ymin - margin) / g), math.ceil((ymax + margin) / g)
+        origin = (i0 * g, j0 * g)
+        shape = (j1 - j0 + 1, i1 - i0 + 1)
+        noise = np.zeros(shape, dtype=np.float64)
+        for k, (cell, weight) in enumerate(zip(UNEVEN_CELLS_M, UNEVEN_OCTAVE_WEIGHTS, strict=True)):
+            noise += weight * _value_noise(self.seed ^ (0x48E1 + k), shape, origin, g, (cell,))
+        xs = origin[0] + g * np.arange(i1 - i0 + 1)
+        ys = origin[1] + g * np.arange(j1 - j0 + 1)
+        r = np.hypot(xs[None, :], ys[:, None])
+        t = np.clip((r - UNEVEN_FADE_M[0]) / (UNEVEN_FADE_M[1] - UNEVEN_FADE_M[0]), 0.0, 1.0)
+        fade = t * t * (3.0 - 2.0 * t)
+        self._uneven = (UNEVEN_AMPLITUDE_M * np.tanh(UNEVEN_GAIN * noise) * fade).astype(np.float32)
+        self._uneven_origin_m = origin
+
+    @property
+    def floor_is_flat(self) -> bool:
+        """True when the floor is the plane z = 0 (``flat`` and ``checkerboard``)."""
+        return self.spec.floor in ("flat", "checkerboard")
+
+    @property
+    def floor_height_range_m(self) -> tuple[float, float]:
+        """Lower and upper bounds of :meth:`floor_height` anywhere."""
+        kind = self.spec.floor
+        if kind == "ramp":
+            return 0.0, RAMP_RISE_M
+        if kind == "steps":
+            return 0.0, STEP_RISE_M * len(STEP_EDGES_Y_M)
+        if kind == "uneven" and self._uneven is not None:
+            return float(self._uneven.min()), float(self._uneven.max())
+        return 0.0, 0.0
+
+    def floor_height(self, x_m: np.ndarray, y_m: np.ndarray) -> np.ndarray:
+        """Height (m) of the floor alone (no boxes) at world points; 0 everywhere on a flat floor."""
+        x = np.asarray(x_m, dtype=float)
+        y = np.asarray(y_m, dtype=float)
+        shape = np.broadcast(x, y).shape
+        kind = self.spec.floor
+        if kind == "ramp":
+            return np.broadcast_to(RAMP_RISE_M * np.clip((y - RAMP_START_Y_M) / RAMP_LENGTH_M, 0.0, 1.0), shape).copy()
+        if kind == "steps":
+            h = np.zeros(shape)
+            for edge in STEP_EDGES_Y_M:
+                h = h + np.where(y >= edge, STEP_RISE_M, 0.0)
+            return h
+        if kind == "uneven":
+            xb, yb = np.broadcast_arrays(x, y)
+            return self._sample_uneven(xb.astype(np.float32), yb.astype(np.float32)).astype(float)
+        return np.zeros(shape)
+
+    def floor_height_f32(self, x: np.ndarray, y: np.ndarray) -> np.ndarray:
+        """:meth:`floor_height` for float32 arrays of one shape, in float32 (the renderer's per-pixel rays)."""
+        kind = self.spec.floor
+        if kind == "ramp":
+            t = (y - np.float32(RAMP_START_Y_M)) * np.float32(1.0 / RAMP_LENGTH_M)
+            return np.float32(RAMP_RISE_M) * np.clip(t, np.float32(0.0), np.float32(1.0))
+        if kind == "steps":
+            h = np.zeros(y.shape, dtype=np.float32)
+            for edge in STEP_EDGES_Y_M:
+                h += np.where(y >= np.float32(edge), np.float32(STEP_RISE_M), np.float32(0.0))
+            return h
+        if kind == "uneven":
+            return self._sample_uneven(x, y)
+        return np.zeros(y.shape, dtype=np.float32)
+
+    def _sample_uneven(self, x: np.ndarray, y: np.ndarray) -> np.ndarray:
+        """Bilinear read of the uneven height grid (float32, any shape; replicated beyond the grid)."""
+        assert self._uneven is not None
+        g = np.float32(UNEVEN_GRID_M)
+        mx = (x - np.float32(self._uneven_origin_m[0])) / g
+        my = (y - np.float32(self._uneven_origin_m[1])) / g
+        if mx.ndim == 2 and 0 < mx.shape[1] < 32000 and mx.shape[0] < 32000:
+            return cv2.remap(self._uneven, mx, my, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
+        n = mx.size
+        cols = 1024
+        rows = max(1, -(-n // cols))
+        fx = np.zeros(rows * cols, dtype=np.float32)
+        fy = np.zeros(rows * cols, dtype=np.float32)
+        fx[:n], fy[:n] = mx.ravel(), my.ravel()
+        out = cv2.remap(self._uneven, fx.reshape(rows, cols), fy.reshape(rows, cols), cv2.INTER_LINEAR,
+                        borderMode=cv2.BORDER_REPLICATE)
+        return out.ravel()[:n].reshape(mx.shape)
 
     def _px_range(self, lo_m: float, hi_m: float, first: int, n: int) -> tuple[int, int]:
         """Texture column/row index range whose pixel centres lie in [lo_m, hi_m]."""
@@ -447,8 +619,13 @@ class World:
     def _make_box(self, index: int, b: BoxSpec) -> Box:
         c, s = math.cos(b.yaw_rad), math.sin(b.yaw_rad)
         ex, ey, ez = np.array([c, s, 0.0]), np.array([-s, c, 0.0]), np.array([0.0, 0.0, 1.0])
-        base = np.array([b.x_m, b.y_m, 0.0])
         hl, hw, h = 0.5 * b.length_m, 0.5 * b.width_m, b.height_m
+        base_z = 0.0
+        if not self.floor_is_flat:
+            px = b.x_m + np.array([0.0, 1, 1, -1, -1]) * hl * c - np.array([0.0, 1, -1, 1, -1]) * hw * s
+            py = b.y_m + np.array([0.0, 1, 1, -1, -1]) * hl * s + np.array([0.0, 1, -1, 1, -1]) * hw * c
+            base_z = float(self.floor_height(px, py).min())
+        base = np.array([b.x_m, b.y_m, base_z])
         # (outer corner, column direction, row direction, column length, row length, outward normal)
         geoms = [(base - hl * ex + hw * ey + h * ez, ex, -ey, b.length_m, b.width_m, ez)]
         for n, half_n, half_r in ((ex, hl, hw), (ey, hw, hl), (-ex, hl, hw), (-ey, hw, hl)):
@@ -473,7 +650,7 @@ class World:
                     normal=normal.astype(float),
                 )
             )
-        return Box(spec=b, faces=tuple(faces))
+        return Box(spec=b, faces=tuple(faces), base_z_m=base_z)
 
     def _face_texture(self, rng: np.random.Generator, h_px: int, w_px: int) -> np.ndarray:
         """A box face: a tinted base with value noise and a few printed shapes (deterministic per face)."""
@@ -492,16 +669,17 @@ class World:
         return img
 
     def height_at(self, x_m: np.ndarray, y_m: np.ndarray) -> np.ndarray:
-        """Height (m) of the top surface below each world point: 0 on the floor, the box height on a box."""
+        """Height (m) of the top surface below each world point: the floor (:meth:`floor_height`, 0 on a flat
+        floor), or the top of a box (its base plus its height) on a box."""
         x = np.asarray(x_m, dtype=float)
         y = np.asarray(y_m, dtype=float)
-        height = np.zeros(np.broadcast(x, y).shape)
+        height = np.zeros(np.broadcast(x, y).shape) if self.floor_is_flat else self.floor_height(x, y)
         for box in self.boxes:
             b = box.spec
             c, s = math.cos(b.yaw_rad), math.sin(b.yaw_rad)
             dx, dy = x - b.x_m, y - b.y_m
             inside = (np.abs(c * dx + s * dy) <= 0.5 * b.length_m) & (np.abs(-s * dx + c * dy) <= 0.5 * b.width_m)
-            height = np.where(inside, np.maximum(height, b.height_m), height)
+            height = np.where(inside, np.maximum(height, box.base_z_m + b.height_m), height)
         return height
 
     # ------------------------------------------------------------------ target
