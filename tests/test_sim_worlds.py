@@ -292,3 +292,27 @@ def test_cli_world_option_and_its_bad_value(tmp_path: Path):
     log = LogReader(out)
     assert log.meta.extra["world_floor"] == "steps"
     assert len(log.times(Sensor.CAMERA)) == 4
+
+
+def test_front_camera_over_steps_sees_the_horizon_and_the_risers():
+    from fgslam.geometry import T_BODY_CAM_FRONT
+
+    w = World(WorldSpec(floor="steps"), seed=1, extent_m=(-2.0, 2.0, -2.0, 8.0))
+    r = Renderer(w, SMALL_CAM, T_BODY_CAM_FRONT, CLEAN)
+    body = pose(0.0, -1.5, 0.8, yaw=np.pi / 2)  # looking along +y, at the steps 2-3 m ahead
+    x, y, z, hit = r.floor_hits(r.camera_pose(body))
+    assert 0.2 < hit.mean() < 0.8  # the upper half of the image is above the horizon
+    riser = hit & (np.min(np.abs(y[..., None] - np.array(STEP_EDGES_Y_M)), axis=-1) < 1e-3)
+    assert riser.sum() > SMALL_CAM.width  # at least a row of pixels on each riser
+    np.testing.assert_allclose(w.floor_height(x[hit & ~riser], y[hit & ~riser]), z[hit & ~riser], atol=1e-4)
+    img = r.render(body, 0.0)
+    assert np.all(img[~hit] == CLEAN.background_dn)
+
+
+def test_a_bench_suite_selects_the_world():
+    from fgslam.bench.suite import LogSpec
+
+    plain = LogSpec("scenario", "translate-y-2m", seed=0)
+    ramp = LogSpec("scenario", "translate-y-2m", seed=0, sim={"world": {"floor": "ramp"}})
+    assert ramp.sim_inputs()["sim"]["world"]["floor"] == "ramp"
+    assert ramp.cache_key() != plain.cache_key()

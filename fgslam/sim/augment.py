@@ -2,7 +2,8 @@
 
 The real streams (navdata, IMU, sonar, attitude, ground truth) are copied unchanged; camera frames are rendered
 at the camera rate over the simulated floor (:class:`~fgslam.sim.world.World` of a default
-:class:`~fgslam.sim.world.WorldSpec`, its extent the ground-truth path plus the camera footprint) from the
+:class:`~fgslam.sim.world.WorldSpec` with the floor ``sim.world.floor`` or ``--world``, flat by default: the real
+sonar does not see a non-flat one; its extent the ground-truth path plus the camera footprint) from the
 ground-truth pose interpolated at each frame time (linear position, slerp orientation). On the TU Delft flight
 this gives real AR.Drone sensor errors with a camera that sees what the drone would have seen. Frames are made
 only while the camera is at least ``min_camera_height_m`` above the floor (a drone on the ground sees nothing).

@@ -12,10 +12,12 @@ ROI and composited through its polygon mask.
 A floor that is not the plane z = 0 (``WorldSpec.floor`` ``ramp``, ``steps`` or ``uneven``: a height field
 ``h(x, y)`` with the texture projected vertically onto it) is drawn per pixel instead: the ray of each canvas
 pixel is written ``p(z) = c + (z - c_z) g`` (``g`` = ray direction / its z component) and its hit height found
-by the fixed-point iteration ``z <- h(p_xy(z))`` (at most ``HEIGHT_FIELD_FP_ITERS`` steps; it contracts by
-``|grad h| |g_xy|``, < 0.3 for the bottom camera over these floors); pixels still off by more than
-``HEIGHT_FIELD_TOL_M`` (rays that hit a step's riser, where no terrace height is a fixed point, or grazing
-rays) are bisected on ``[min h, max h]`` (``HEIGHT_FIELD_BISECT_ITERS`` halvings, ~0.01 mm). The texture is
+by the fixed-point iteration ``z <- h(p_xy(z))`` (it contracts by ``|grad h| |g_xy|``, < 0.3 for the bottom
+camera over these floors), first on every ``HEIGHT_FIELD_COARSE``-th pixel, whose result, resized, starts the
+full-resolution iteration (at most ``HEIGHT_FIELD_FP_ITERS`` steps, until no pixel moves more than
+``HEIGHT_FIELD_TOL_M`` = 0.1 mm, or at most 5 % do); the pixels still moving (rays that hit a step's riser,
+where no terrace height is a fixed point, or grazing rays) are bisected on ``[min h, max h]``
+(``HEIGHT_FIELD_BISECT_ITERS`` halvings, ~0.01 mm). The texture is
 then read at the hit ``(x, y)`` with ``cv2.remap`` from the pyramid level chosen per tile as on a flat floor
 (the homography Jacobian of the plane at the tile centre's hit height). Risers show the texture of their top
 edge stretched down them; rays that point up, or a camera below the floor, see ``background_dn``. Flat floors
@@ -45,8 +47,9 @@ FLOOR_TILES = (4, 4)
 MAX_CANVAS_SCALE = 2.0
 NOISE_BANK_FRAMES = 3
 HEIGHT_FIELD_FP_ITERS = 8
-HEIGHT_FIELD_TOL_M = 1e-5
+HEIGHT_FIELD_TOL_M = 1e-4
 HEIGHT_FIELD_BISECT_ITERS = 14
+HEIGHT_FIELD_COARSE = 4
 
 
 @dataclass(frozen=True)
@@ -133,7 +136,7 @@ class Renderer:
         self.seed = int(seed)
         W, H = camera.width, camera.height
         self._maps: tuple[np.ndarray, np.ndarray] | None = None
-        self._rays_cam: np.ndarray | None = None  # canvas rays of a non-flat floor (_floor_rays)
+        self._rays_cam: tuple[np.ndarray, np.ndarray] | None = None  # canvas rays of a non-flat floor
         canvas_K = camera.K
         canvas_size = (W, H)
         if camera.has_distortion:
@@ -261,14 +264,17 @@ class Renderer:
             sky = (a * self._canvas_u + (b * self._canvas_v + c)) >= 0.0
             canvas[sky] = self.config.background_dn
 
-    def _floor_rays(self) -> np.ndarray:
-        """(3, H, W) float32 camera-frame rays ``K'^-1 (u, v, 1)`` of the canvas pixels (computed once)."""
+    def _floor_rays(self) -> tuple[np.ndarray, np.ndarray]:
+        """Camera-frame rays ``K'^-1 (u, v, 1) = (ru[u], rv[v], 1)`` of the canvas: ``ru`` (1, W), ``rv`` (H, 1)."""
         rays = self._rays_cam
         if rays is None:
             cw, ch = self.canvas_size
-            uu, vv = np.meshgrid(np.arange(cw, dtype=np.float64), np.arange(ch, dtype=np.float64))
-            pix = np.stack([uu, vv, np.ones_like(uu)]).reshape(3, -1)
-            rays = (np.linalg.inv(self.canvas_K) @ pix).reshape(3, ch, cw).astype(np.float32)
+            K = self.canvas_K
+            rv = (np.arange(ch, dtype=np.float64) - K[1, 2]) / K[1, 1]
+            ru = (np.arange(cw, dtype=np.float64) - K[0, 2] - K[0, 1] * rv[:, None]) / K[0, 0]
+            if not np.allclose(ru, ru[:1]):
+                raise ValueError("the height-field renderer needs a canvas without skew")
+            rays = (ru[:1].astype(np.float32), rv[:, None].astype(np.float32))
             self._rays_cam = rays
         return rays
 
@@ -279,42 +285,64 @@ class Renderer:
         T = np.asarray(T_world_cam, dtype=float)
         cx, cy, cz = (float(v) for v in T[:3, 3])
         hmin, hmax = world.floor_height_range_m
-        rays = self._floor_rays()
-        ch, cw = rays.shape[1:]
-        d = (T[:3, :3].astype(np.float32) @ rays.reshape(3, -1)).reshape(3, ch, cw)
+        ru, rv = self._floor_rays()
+        ch, cw = rv.shape[0], ru.shape[1]
+        R = T[:3, :3].astype(np.float32)
+        d = [R[i, 0] * ru + (R[i, 1] * rv + R[i, 2]) for i in range(3)]  # world ray directions, (H, W) each
         h_below = float(world.floor_height(np.array([cx]), np.array([cy]))[0])
         hit = d[2] < np.float32(-1e-6)
         if cz <= h_below:
             hit[:] = False
-        safe_dz = np.where(hit, d[2], np.float32(-1.0))
-        gx, gy = d[0] / safe_dz, d[1] / safe_dz
+        # metres of x / y per metre of z along each ray (0 where the ray misses: such pixels converge at once)
+        if hit.all():
+            inv_dz = np.float32(1.0) / d[2]
+            gx, gy = d[0] * inv_dz, d[1] * inv_dz
+        else:
+            inv_dz = np.float32(1.0) / np.where(hit, d[2], np.float32(-1.0))
+            gx, gy = d[0] * inv_dz, d[1] * inv_dz
+            gx[~hit] = 0.0
+            gy[~hit] = 0.0
         x0, y0 = np.float32(cx), np.float32(cy)
         zc = np.float32(cz)
-        z_hi = min(hmax, cz)
-
-        def height(z: np.ndarray | np.float32, sel: tuple[np.ndarray, np.ndarray] | None = None) -> np.ndarray:
-            ax, ay = (gx, gy) if sel is None else (gx[sel], gy[sel])
-            return world.floor_height_f32(x0 + (z - zc) * ax, y0 + (z - zc) * ay)
-
-        z = np.full((ch, cw), np.float32(np.clip(h_below, hmin, z_hi)), dtype=np.float32)
+        lo_z, hi_z = np.float32(hmin), np.float32(min(hmax, cz))
         tol = np.float32(HEIGHT_FIELD_TOL_M)
-        for _ in range(HEIGHT_FIELD_FP_ITERS):
-            zn = np.clip(height(z), np.float32(hmin), np.float32(z_hi))
-            step = np.abs(zn - z)
-            z = zn
-            if not bool((step[hit] > tol).any()):
-                break
-        else:
-            bad = np.nonzero(hit & (np.abs(height(z) - z) > tol))
-            if len(bad[0]):
-                lo = np.full(len(bad[0]), np.float32(hmin))
-                hi = np.full(len(bad[0]), np.float32(z_hi))
-                for _ in range(HEIGHT_FIELD_BISECT_ITERS):
-                    mid = np.float32(0.5) * (lo + hi)
-                    below = height(mid, bad) > mid  # the ray at mid is under the floor: the hit is higher
-                    lo = np.where(below, mid, lo)
-                    hi = np.where(below, hi, mid)
-                z[bad] = np.float32(0.5) * (lo + hi)
+
+        def height(z: np.ndarray, ax: np.ndarray, ay: np.ndarray) -> np.ndarray:
+            s = z - zc
+            return np.clip(world.floor_height_f32(x0 + s * ax, y0 + s * ay), lo_z, hi_z)
+
+        def fixed_point(z: np.ndarray, ax: np.ndarray, ay: np.ndarray, give_up: float) -> tuple[np.ndarray, np.ndarray]:
+            """Iterate z <- h(p_xy(z)); stop when all moved less than tol or at most ``give_up`` of them still move."""
+            step = np.zeros_like(z)
+            for k in range(HEIGHT_FIELD_FP_ITERS):
+                zn = height(z, ax, ay)
+                step = np.abs(zn - z)
+                z = zn
+                n_moving = int(np.count_nonzero(step > tol))
+                if n_moving == 0 or (k >= 1 and n_moving <= give_up * z.size):
+                    break
+            return z, step > tol
+
+        # a solve on every HEIGHT_FIELD_COARSE-th pixel gives each pixel a start within ~1 mm of its hit
+        z_start = np.full((ch, cw), np.float32(np.clip(h_below, hmin, min(hmax, cz))), dtype=np.float32)
+        k = HEIGHT_FIELD_COARSE
+        if min(ch, cw) >= 8 * k:
+            gxc, gyc = np.ascontiguousarray(gx[::k, ::k]), np.ascontiguousarray(gy[::k, ::k])
+            zc_coarse, _ = fixed_point(z_start[::k, ::k].copy(), gxc, gyc, 0.0)
+            z_start = cv2.resize(zc_coarse, (cw, ch), interpolation=cv2.INTER_LINEAR)
+        z, moving = fixed_point(z_start, gx, gy, 0.05)
+        if moving.any():
+            bad = np.nonzero(moving)
+            # rays with no fixed point (a riser) or a slow one: bisection of h(p_xy(z)) - z on [min h, max h]
+            bx, by = gx[bad], gy[bad]
+            lo = np.full(len(bad[0]), lo_z)
+            hi = np.full(len(bad[0]), hi_z)
+            for _ in range(HEIGHT_FIELD_BISECT_ITERS):
+                mid = np.float32(0.5) * (lo + hi)
+                below = height(mid, bx, by) > mid  # the ray at mid is under the floor: the hit is higher
+                lo = np.where(below, mid, lo)
+                hi = np.where(below, hi, mid)
+            z[bad] = np.float32(0.5) * (lo + hi)
         x = x0 + (z - zc) * gx
         y = y0 + (z - zc) * gy
         return x, y, z, hit
