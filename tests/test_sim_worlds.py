@@ -316,3 +316,4 @@ def test_a_bench_suite_selects_the_world():
     ramp = LogSpec("scenario", "translate-y-2m", seed=0, sim={"world": {"floor": "ramp"}})
     assert ramp.sim_inputs()["sim"]["world"]["floor"] == "ramp"
     assert ramp.cache_key() != plain.cache_key()
+    assert "world" not in plain.sim_inputs()["sim"]  # the cache keys of the logs made before floors had kinds

@@ -74,6 +74,8 @@ class LogSpec:
         cfg = resolve_sim_config(self.scenario(), SimConfig(), self.sim, None)
         sim = to_dict(cfg)
         sim.pop("workers", None)  # how many render threads: not in the log's content
+        if sim.get("world") == {"floor": None}:
+            sim.pop("world")  # the scenario's own floor: the keys of the logs cached before floors had kinds
         what: dict[str, Any] = {"scenario": self.label} if self.kind == "scenario" else {
             "trajectory_sha256": hashlib.sha256(Path(self.path).read_bytes()).hexdigest()}
         return {**what, "seed": self.seed, "sim": sim, "fgslam": __version__}

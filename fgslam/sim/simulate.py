@@ -134,11 +134,12 @@ def simulate(scenario: Scenario, out: str | Path, seed: int = 0, config: SimConf
     renderer = Renderer(world, camera, T_body_cam, cfg.render, seed=world_seed)
     streams = simulate_sensors(traj, world.height_at, cfg.sensors, rng_sensors)
 
+    extra: dict[str, Any] = {"seed": seed, "duration_s": float(traj.duration_s),
+                             "camera_model": cfg.camera.model, "description": scenario.description}
+    if spec.floor != "flat":  # a flat world's log stays byte for byte what it was before floors had kinds
+        extra["world_floor"] = spec.floor
     meta = LogMeta(camera=camera, T_body_cam=T_body_cam, rates_hz=_rates(cfg),
-                   source=f"fgslam simulate {__version__} (seed {seed})", scenario=scenario.name,
-                   extra={"seed": seed, "duration_s": float(traj.duration_s),
-                          "camera_model": cfg.camera.model, "description": scenario.description,
-                          "world_floor": spec.floor})
+                   source=f"fgslam simulate {__version__} (seed {seed})", scenario=scenario.name, extra=extra)
     n_frames = int(np.floor(traj.duration_s * cfg.camera.rate_hz + 1e-9)) + 1
     frame_t_ns = np.round(np.arange(n_frames) * (1e9 / cfg.camera.rate_hz)).astype(np.int64)
 
