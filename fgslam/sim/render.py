@@ -9,6 +9,20 @@ split into tiles when the needed pyramid level varies across the image), target,
 each face back-face culled, clipped to the near plane (Sutherland-Hodgman), warped only inside its bounding
 ROI and composited through its polygon mask.
 
+A floor that is not the plane z = 0 (``WorldSpec.floor`` ``ramp``, ``steps`` or ``uneven``: a height field
+``h(x, y)`` with the texture projected vertically onto it) is drawn per pixel instead: the ray of each canvas
+pixel is written ``p(z) = c + (z - c_z) g`` (``g`` = ray direction / its z component) and its hit height found
+by the fixed-point iteration ``z <- h(p_xy(z))`` (it contracts by ``|grad h| |g_xy|``, < 0.3 for the bottom
+camera over these floors), first on every ``HEIGHT_FIELD_COARSE``-th pixel, whose result, resized, starts the
+full-resolution iteration (at most ``HEIGHT_FIELD_FP_ITERS`` steps, until no pixel moves more than
+``HEIGHT_FIELD_TOL_M`` = 0.1 mm, or at most 5 % do); the pixels still moving (rays that hit a step's riser,
+where no terrace height is a fixed point, or grazing rays) are bisected on ``[min h, max h]``
+(``HEIGHT_FIELD_BISECT_ITERS`` halvings, ~0.01 mm). The texture is
+then read at the hit ``(x, y)`` with ``cv2.remap`` from the pyramid level chosen per tile as on a flat floor
+(the homography Jacobian of the plane at the tile centre's hit height). Risers show the texture of their top
+edge stretched down them; rays that point up, or a camera below the floor, see ``background_dn``. Flat floors
+(``flat``, ``checkerboard``) keep the homography path.
+
 With lens distortion the ideal pinhole image is rendered on a canvas large enough to cover the distorted
 field of view and then remapped (maps precomputed once with ``cv2.undistortPoints``, iterated to
 convergence). Photometry follows: vignetting, rolling-shutter flicker bands, exposure gain, Gaussian
@@ -32,6 +46,10 @@ NEAR_PLANE_M = 0.01
 FLOOR_TILES = (4, 4)
 MAX_CANVAS_SCALE = 2.0
 NOISE_BANK_FRAMES = 3
+HEIGHT_FIELD_FP_ITERS = 8
+HEIGHT_FIELD_TOL_M = 1e-4
+HEIGHT_FIELD_BISECT_ITERS = 14
+HEIGHT_FIELD_COARSE = 4
 
 
 @dataclass(frozen=True)
@@ -118,6 +136,7 @@ class Renderer:
         self.seed = int(seed)
         W, H = camera.width, camera.height
         self._maps: tuple[np.ndarray, np.ndarray] | None = None
+        self._rays_cam: tuple[np.ndarray, np.ndarray] | None = None  # canvas rays of a non-flat floor
         canvas_K = camera.K
         canvas_size = (W, H)
         if camera.has_distortion:
@@ -201,6 +220,9 @@ class Renderer:
     # ------------------------------------------------------------------ drawing
     def _draw_floor(self, canvas: np.ndarray, P: np.ndarray, T_world_cam: np.ndarray) -> None:
         """Warp the floor texture; mask out rays that do not reach the floor (horizon)."""
+        if not self.world.floor_is_flat:
+            self._draw_height_field(canvas, P, T_world_cam)
+            return
         floor = self.world.floor
         cz = float(T_world_cam[2, 3])
         if cz <= 0.0:
@@ -241,6 +263,131 @@ class Renderer:
         if max(corners_dz) >= 0.0:
             sky = (a * self._canvas_u + (b * self._canvas_v + c)) >= 0.0
             canvas[sky] = self.config.background_dn
+
+    def _floor_rays(self) -> tuple[np.ndarray, np.ndarray]:
+        """Camera-frame rays ``K'^-1 (u, v, 1) = (ru[u], rv[v], 1)`` of the canvas: ``ru`` (1, W), ``rv`` (H, 1)."""
+        rays = self._rays_cam
+        if rays is None:
+            cw, ch = self.canvas_size
+            K = self.canvas_K
+            rv = (np.arange(ch, dtype=np.float64) - K[1, 2]) / K[1, 1]
+            ru = (np.arange(cw, dtype=np.float64) - K[0, 2] - K[0, 1] * rv[:, None]) / K[0, 0]
+            if not np.allclose(ru, ru[:1]):
+                raise ValueError("the height-field renderer needs a canvas without skew")
+            rays = (ru[:1].astype(np.float32), rv[:, None].astype(np.float32))
+            self._rays_cam = rays
+        return rays
+
+    def floor_hits(self, T_world_cam: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """Where each canvas pixel's ray meets the floor height field: ``(x, y, z, hit)`` (H, W) float32 arrays and
+        the bool mask of pixels whose ray reaches the floor (elsewhere x, y, z are meaningless)."""
+        world = self.world
+        T = np.asarray(T_world_cam, dtype=float)
+        cx, cy, cz = (float(v) for v in T[:3, 3])
+        hmin, hmax = world.floor_height_range_m
+        ru, rv = self._floor_rays()
+        ch, cw = rv.shape[0], ru.shape[1]
+        R = T[:3, :3].astype(np.float32)
+        d = [R[i, 0] * ru + (R[i, 1] * rv + R[i, 2]) for i in range(3)]  # world ray directions, (H, W) each
+        h_below = float(world.floor_height(np.array([cx]), np.array([cy]))[0])
+        hit = d[2] < np.float32(-1e-6)
+        if cz <= h_below:
+            hit[:] = False
+        # metres of x / y per metre of z along each ray (0 where the ray misses: such pixels converge at once)
+        if hit.all():
+            inv_dz = np.float32(1.0) / d[2]
+            gx, gy = d[0] * inv_dz, d[1] * inv_dz
+        else:
+            inv_dz = np.float32(1.0) / np.where(hit, d[2], np.float32(-1.0))
+            gx, gy = d[0] * inv_dz, d[1] * inv_dz
+            gx[~hit] = 0.0
+            gy[~hit] = 0.0
+        x0, y0 = np.float32(cx), np.float32(cy)
+        zc = np.float32(cz)
+        lo_z, hi_z = np.float32(hmin), np.float32(min(hmax, cz))
+        tol = np.float32(HEIGHT_FIELD_TOL_M)
+
+        def height(z: np.ndarray, ax: np.ndarray, ay: np.ndarray) -> np.ndarray:
+            s = z - zc
+            return np.clip(world.floor_height_f32(x0 + s * ax, y0 + s * ay), lo_z, hi_z)
+
+        def fixed_point(z: np.ndarray, ax: np.ndarray, ay: np.ndarray, give_up: float) -> tuple[np.ndarray, np.ndarray]:
+            """Iterate z <- h(p_xy(z)); stop when all moved less than tol or at most ``give_up`` of them still move."""
+            step = np.zeros_like(z)
+            for k in range(HEIGHT_FIELD_FP_ITERS):
+                zn = height(z, ax, ay)
+                step = np.abs(zn - z)
+                z = zn
+                n_moving = int(np.count_nonzero(step > tol))
+                if n_moving == 0 or (k >= 1 and n_moving <= give_up * z.size):
+                    break
+            return z, step > tol
+
+        # a solve on every HEIGHT_FIELD_COARSE-th pixel gives each pixel a start within ~1 mm of its hit
+        z_start = np.full((ch, cw), np.float32(np.clip(h_below, hmin, min(hmax, cz))), dtype=np.float32)
+        k = HEIGHT_FIELD_COARSE
+        if min(ch, cw) >= 8 * k:
+            gxc, gyc = np.ascontiguousarray(gx[::k, ::k]), np.ascontiguousarray(gy[::k, ::k])
+            zc_coarse, _ = fixed_point(z_start[::k, ::k].copy(), gxc, gyc, 0.0)
+            z_start = cv2.resize(zc_coarse, (cw, ch), interpolation=cv2.INTER_LINEAR)
+        z, moving = fixed_point(z_start, gx, gy, 0.05)
+        if moving.any():
+            bad = np.nonzero(moving)
+            # rays with no fixed point (a riser) or a slow one: bisection of h(p_xy(z)) - z on [min h, max h]
+            bx, by = gx[bad], gy[bad]
+            lo = np.full(len(bad[0]), lo_z)
+            hi = np.full(len(bad[0]), hi_z)
+            for _ in range(HEIGHT_FIELD_BISECT_ITERS):
+                mid = np.float32(0.5) * (lo + hi)
+                below = height(mid, bx, by) > mid  # the ray at mid is under the floor: the hit is higher
+                lo = np.where(below, mid, lo)
+                hi = np.where(below, hi, mid)
+            z[bad] = np.float32(0.5) * (lo + hi)
+        x = x0 + (z - zc) * gx
+        y = y0 + (z - zc) * gy
+        return x, y, z, hit
+
+    def _draw_height_field(self, canvas: np.ndarray, P: np.ndarray, T_world_cam: np.ndarray) -> None:
+        """Draw a non-planar floor: per-pixel ray / height-field hits, then ``cv2.remap`` of the texture."""
+        floor = self.world.floor
+        ch, cw = canvas.shape
+        x, y, z, hit = self.floor_hits(T_world_cam)
+        if not hit.any():
+            return
+        A = floor.tex_to_world
+        M_inv = np.linalg.inv(A[:2, :2])
+        ox, oy = A[0, 2], A[1, 2]
+        dx, dy = x - np.float32(ox), y - np.float32(oy)
+        mx = np.float32(M_inv[0, 0]) * dx + np.float32(M_inv[0, 1]) * dy
+        my = np.float32(M_inv[1, 0]) * dx + np.float32(M_inv[1, 1]) * dy
+        n_levels = len(floor.levels)
+        ty, tx = FLOOR_TILES
+        xs = np.linspace(0, cw, tx + 1).round().astype(int)
+        ys = np.linspace(0, ch, ty + 1).round().astype(int)
+        levels = np.full(ty * tx, n_levels - 1)
+        for k in range(ty * tx):
+            i, j = divmod(k, tx)
+            u, v = (xs[j] + xs[j + 1]) // 2, (ys[i] + ys[i + 1]) // 2
+            if hit[v, u]:
+                Az = A.copy()
+                Az[2, 2] += float(z[v, u])
+                sv = _homography_jacobian_max_sv(np.linalg.inv(P @ Az), np.array([float(u)]), np.array([float(v)]))
+                levels[k] = int(np.clip(np.round(np.log2(max(float(sv[0]), 1e-12))), 0, n_levels - 1))
+
+        def remap(lvl: int, sl: tuple[slice, slice]) -> np.ndarray:
+            s = np.float32(1.0 / 2**lvl)
+            return cv2.remap(floor.levels[lvl], mx[sl] * s, my[sl] * s, cv2.INTER_LINEAR,
+                             borderMode=cv2.BORDER_CONSTANT, borderValue=FLOOR_BORDER_DN)
+
+        if levels.min() == levels.max():
+            canvas[:] = remap(int(levels[0]), (slice(None), slice(None)))
+        else:
+            for k, lvl in enumerate(levels):
+                i, j = divmod(k, tx)
+                sl = (slice(ys[i], ys[i + 1]), slice(xs[j], xs[j + 1]))
+                canvas[sl] = remap(int(lvl), sl)
+        if not hit.all():
+            canvas[~hit] = self.config.background_dn
 
     def _draw_planar(
         self, canvas: np.ndarray, P: np.ndarray, T_cam_world: np.ndarray, centre: np.ndarray, tex: PlanarTexture
