@@ -28,7 +28,7 @@ from fgslam.errors import ConfigError
 from fgslam.frontend.config import FrontendConfig
 from fgslam.frontend.vo2016 import Vo2016Config
 from fgslam.sim.render import RenderConfig
-from fgslam.sim.sensors import SensorModelConfig
+from fgslam.sim.sensors import NOISE_PROFILES, SensorModelConfig
 
 T = TypeVar("T")
 
@@ -54,19 +54,41 @@ class SimCameraConfig:
 
 @dataclass(frozen=True)
 class SimConfig:
-    """Settings of ``fgslam simulate``: camera, renderer, sensor models and how the log is written."""
+    """Settings of ``fgslam simulate``: camera, renderer, sensor models and how the log is written.
+
+    ``noise_profile`` names the sensor model that ``sensors`` starts from (``default``, ``tud``, ``harsh``: see
+    :func:`~fgslam.sim.sensors.noise_profile`); :func:`~fgslam.sim.simulate.resolve_sim_config` applies it, under
+    the ``sensors`` keys a scenario, config file or flag sets (a plain :func:`merge` only records the name).
+    ``time_jitter_ms``: std of the Gaussian jitter on the navdata and camera stamps written to the log (the data is
+    sampled at the true times; stamps stay strictly increasing per stream); 0 = exact stamps.
+    """
 
     camera: SimCameraConfig = field(default_factory=SimCameraConfig)
     render: RenderConfig = field(default_factory=RenderConfig)
     sensors: SensorModelConfig = field(default_factory=SensorModelConfig)
     png_compression: int = 1
     workers: int = 2
+    # sensor model the sensors section starts from: default (the estimator's own model), tud or harsh
+    noise_profile: str = "default"
+    # std of the jitter on the navdata and camera stamps (ms): 0, exact stamps
+    time_jitter_ms: float = 0.0
 
     def __post_init__(self) -> None:
         if not 0 <= self.png_compression <= 9:
             raise ConfigError(f"sim.png_compression: must be 0..9, got {self.png_compression}")
         if self.workers < 1:
             raise ConfigError(f"sim.workers: must be >= 1, got {self.workers}")
+        if self.noise_profile not in NOISE_PROFILES:
+            raise ConfigError(f"sim.noise_profile: must be one of {', '.join(NOISE_PROFILES)}, "
+                              f"got {self.noise_profile!r}")
+        if not (math.isfinite(self.time_jitter_ms) and self.time_jitter_ms >= 0.0):
+            raise ConfigError(f"sim.time_jitter_ms: must be a non-negative number, got {self.time_jitter_ms}")
+        period_ms = 1e3 / self.camera.rate_hz
+        for name in ("exposure_ms", "rolling_shutter_ms"):
+            value = getattr(self.render, name)
+            if value > period_ms:
+                raise ConfigError(f"sim.render.{name}: must be at most the frame period ({period_ms:.1f} ms at "
+                                  f"{self.camera.rate_hz:g} Hz), got {value:g}")
 
 
 @dataclass(frozen=True)

@@ -11,14 +11,31 @@ ROI and composited through its polygon mask.
 
 With lens distortion the ideal pinhole image is rendered on a canvas large enough to cover the distorted
 field of view and then remapped (maps precomputed once with ``cv2.undistortPoints``, iterated to
-convergence). Photometry follows: vignetting, rolling-shutter flicker bands, exposure gain, Gaussian
-noise, clipping to uint8.
+convergence). Photometry follows: vignetting, rolling-shutter flicker bands, exposure gain, auto-exposure
+steps, Gaussian noise, clipping to uint8.
+
+Effects that break the estimator's sharp, global-shutter, constant-exposure camera model (all off by default;
+with them off :meth:`Renderer.render_frame` is exactly :meth:`Renderer.render` at the stamp):
+
+* **motion blur** (``exposure_ms``): the frame integrates the scene over ``[t - exposure/2, t + exposure/2]``
+  around its stamp ``t`` (the stamp is mid-exposure): the mean of sub-frames rendered at the true poses of
+  equally spaced times in that interval, one sub-frame per pixel of image motion over the exposure (estimated
+  from a 3 x 3 grid of floor points), at most :data:`MAX_BLUR_SUBFRAMES`; noise and photometry are applied once.
+* **rolling shutter** (``rolling_shutter_ms``): row ``r`` of ``H`` is read at ``t + r * rolling_shutter / H``
+  (the stamp is the first row's, as for the flicker bands, which then use this row time instead of
+  ``row_readout_s``); rows are rendered in bands, each at the pose of its middle row's time, one band per pixel
+  of image motion over the readout, at most :data:`MAX_SHUTTER_BANDS`. With blur too, each sub-frame is a rolling
+  shutter image, and the sub-frames are cut so that bands x sub-frames <= :data:`MAX_RENDERS_PER_FRAME`.
+* **auto-exposure** (``auto_exposure``): a gain that steps by +-``auto_exposure_step``/2 to +-``auto_exposure_step``
+  at seeded random times (one per ``auto_exposure_interval_s`` slot, uniform in it) and decays back exponentially
+  in 0.5-1.5 x ``auto_exposure_settle_s`` (to 5 %), like a camera's auto-exposure converging after a scene change.
+  It is a function of ``(seed, t)`` only, so frames can be rendered in any order.
 """
 
 from __future__ import annotations
 
 import math
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 
 import cv2
@@ -32,6 +49,17 @@ NEAR_PLANE_M = 0.01
 FLOOR_TILES = (4, 4)
 MAX_CANVAS_SCALE = 2.0
 NOISE_BANK_FRAMES = 3
+# motion blur: at most this many sub-frames per frame (one per pixel of motion below it)
+MAX_BLUR_SUBFRAMES = 16
+# rolling shutter: at most this many row bands per frame (one per pixel of motion below it)
+MAX_SHUTTER_BANDS = 16
+# blur with rolling shutter: at most this many renders per frame (fewer sub-frames)
+MAX_RENDERS_PER_FRAME = 64
+# depth of the motion-estimate points whose rays miss the floor (m)
+MOTION_FAR_DEPTH_M = 5.0
+
+PoseFn = Callable[[float], np.ndarray]
+"""``pose_at(t_s) -> T_world_body`` (4 x 4): the true body pose at any time of the frame's exposure."""
 
 
 @dataclass(frozen=True)
@@ -41,7 +69,9 @@ class RenderConfig:
     ``noise_sigma_dn``: Gaussian sensor noise (8-bit levels); ``flicker``: 100 Hz neon flicker seen through a
     rolling shutter (per-row gain ``1 - depth (1 + cos(2 pi f (t + row * row_readout_s))) / 2``);
     ``exposure_gain``: global gain; ``vignetting``: relative darkening at the image corners (quadratic in
-    radius); ``background_dn``: what rays that miss the floor see (walls, sky).
+    radius); ``background_dn``: what rays that miss the floor see (walls, sky). With ``rolling_shutter_ms`` set,
+    the flicker's row time is ``rolling_shutter_ms / H`` instead of ``row_readout_s`` (one readout for both).
+    ``exposure_ms``, ``rolling_shutter_ms`` and ``auto_exposure*``: the effects of the module docstring.
     """
 
     # Gaussian sensor noise std (8-bit grey levels; initial value)
@@ -60,6 +90,31 @@ class RenderConfig:
     vignetting: float = 0.15
     # grey level of rays that miss the floor (walls, sky; initial value)
     background_dn: int = 90
+    # motion blur: exposure time (ms), centred on the frame stamp; 0 = a sharp instantaneous frame
+    exposure_ms: float = 0.0
+    # rolling shutter: readout time of all rows (ms), the stamp being the first row's; 0 = global shutter
+    rolling_shutter_ms: float = 0.0
+    # auto-exposure steps in the image gain: off by default, the estimator assumes constant exposure
+    auto_exposure: bool = False
+    # mean time between auto-exposure steps (one per slot of this length, at a random time in it; initial value)
+    auto_exposure_interval_s: float = 3.0
+    # largest auto-exposure gain step (fraction); each is +- uniform in [step / 2, step] (initial value)
+    auto_exposure_step: float = 0.4
+    # typical time for a step to settle back to 5 %: each step's is 0.5-1.5 x this (initial value)
+    auto_exposure_settle_s: float = 0.6
+
+    def __post_init__(self) -> None:
+        for name in ("exposure_ms", "rolling_shutter_ms", "auto_exposure_step"):
+            value = getattr(self, name)
+            if not (isinstance(value, (int, float)) and math.isfinite(value) and value >= 0.0):
+                raise ValueError(f"{name} must be a non-negative number, got {value!r}")
+        for name in ("auto_exposure_interval_s", "auto_exposure_settle_s"):
+            value = getattr(self, name)
+            if not (isinstance(value, (int, float)) and math.isfinite(value) and value > 0.0):
+                raise ValueError(f"{name} must be positive, got {value!r}")
+        if self.auto_exposure_step >= 1.0:
+            raise ValueError(f"auto_exposure_step must be below 1 (a fraction of the gain), got "
+                             f"{self.auto_exposure_step!r}")
 
 
 def clip_polygon(poly: np.ndarray, normal: np.ndarray, offset: float) -> np.ndarray:
@@ -132,6 +187,9 @@ class Renderer:
         r2_corner = max((x - camera.cx) ** 2 + (y - camera.cy) ** 2 for x in (0, W - 1) for y in (0, H - 1))
         self._gain = (config.exposure_gain * (1.0 - config.vignetting * r2 / r2_corner)).astype(np.float32)
         self._rows = np.arange(H, dtype=np.float64)
+        # time between the readout of two rows: the rolling shutter's when it is on, else the flicker's own
+        self.row_time_s = config.rolling_shutter_ms * 1e-3 / H if config.rolling_shutter_ms > 0 else \
+            config.row_readout_s
         self._noise_bank = np.empty(0, dtype=np.float32)
         if config.noise_sigma_dn > 0:
             bank_rng = np.random.default_rng([self.seed & 0xFFFFFFFF, 0x4015E])
@@ -171,15 +229,83 @@ class Renderer:
         return np.asarray(T_world_body, dtype=float) @ self.T_body_cam
 
     def render(self, T_world_body: np.ndarray, t_s: float) -> np.ndarray:
-        """The camera image (uint8, H x W gray) at body pose ``T_world_body`` and time ``t_s``."""
+        """The camera image (uint8, H x W gray) at body pose ``T_world_body`` and time ``t_s`` (instantaneous,
+        global shutter: ``exposure_ms`` and ``rolling_shutter_ms`` need the motion, see :meth:`render_frame`)."""
+        return self._photometry(self._render_geometry(T_world_body, t_s), t_s)
+
+    @property
+    def has_motion_effects(self) -> bool:
+        """Whether frames need the motion around their stamp (motion blur or rolling shutter)."""
+        return self.config.exposure_ms > 0.0 or self.config.rolling_shutter_ms > 0.0
+
+    def render_frame(self, pose_at: PoseFn, t_s: float) -> np.ndarray:
+        """The frame stamped ``t_s`` of a camera on a body moving as ``pose_at``, with motion blur and rolling
+        shutter (see the module docstring); without them exactly ``render(pose_at(t_s), t_s)``."""
+        if not self.has_motion_effects:
+            return self.render(pose_at(t_s), t_s)
+        n_sub, n_bands = self.frame_renders(pose_at, t_s)
+        exposure_s = self.config.exposure_ms * 1e-3
+        offsets = exposure_s * ((np.arange(n_sub) + 0.5) / n_sub - 0.5)
+        H = self.camera.height
+        edges = np.linspace(0, H, n_bands + 1).round().astype(int)
+        acc: np.ndarray | None = None
+        img: np.ndarray | None = None
+        for off in offsets.tolist():
+            if self.config.rolling_shutter_ms > 0.0:
+                img = np.empty((H, self.camera.width), dtype=np.uint8)
+                for r0, r1 in zip(edges[:-1].tolist(), edges[1:].tolist(), strict=True):
+                    tb = t_s + 0.5 * (r0 + r1 - 1) * self.row_time_s + off
+                    img[r0:r1] = self._render_geometry(pose_at(tb), tb)[r0:r1]
+            else:
+                img = self._render_geometry(pose_at(t_s + off), t_s + off)
+            if n_sub > 1:
+                acc = img.astype(np.float32) if acc is None else acc + img
+        assert img is not None
+        return self._photometry(img if acc is None else acc / np.float32(n_sub), t_s)
+
+    def frame_renders(self, pose_at: PoseFn, t_s: float) -> tuple[int, int]:
+        """``(sub-frames, row bands)`` that :meth:`render_frame` uses for the frame stamped ``t_s``."""
+        cfg = self.config
+        n_sub = n_bands = 1
+        if cfg.exposure_ms > 0.0:
+            half = 0.5e-3 * cfg.exposure_ms
+            px = self.motion_px(pose_at(t_s - half), pose_at(t_s + half))
+            n_sub = int(np.clip(math.ceil(px), 1, MAX_BLUR_SUBFRAMES))
+        if cfg.rolling_shutter_ms > 0.0:
+            px = self.motion_px(pose_at(t_s), pose_at(t_s + (self.camera.height - 1) * self.row_time_s))
+            n_bands = int(np.clip(math.ceil(px), 1, MAX_SHUTTER_BANDS))
+            n_sub = max(1, min(n_sub, MAX_RENDERS_PER_FRAME // n_bands))
+        return n_sub, n_bands
+
+    def motion_px(self, T_world_body_a: np.ndarray, T_world_body_b: np.ndarray) -> float:
+        """Largest image motion (pinhole pixels) of a 3 x 3 grid of scene points seen from body pose a to b.
+
+        The points are where the grid pixels' rays from a meet the floor plane z = 0 (at
+        :data:`MOTION_FAR_DEPTH_M` when they miss it); a point behind camera b counts as infinite motion.
+        """
+        cam = self.camera
+        Ta, Tb = self.camera_pose(T_world_body_a), self.camera_pose(T_world_body_b)
+        u, v = np.meshgrid(np.linspace(0.0, cam.width - 1.0, 3), np.linspace(0.0, cam.height - 1.0, 3))
+        uv1 = np.stack([u.ravel(), v.ravel(), np.ones(9)])
+        d = Ta[:3, :3] @ (np.linalg.inv(cam.K) @ uv1)
+        with np.errstate(divide="ignore", invalid="ignore"):
+            depth = np.where(d[2] < -1e-9, -Ta[2, 3] / d[2], MOTION_FAR_DEPTH_M)
+        depth = np.clip(np.nan_to_num(depth, nan=MOTION_FAR_DEPTH_M), 0.05, 50.0 * MOTION_FAR_DEPTH_M)
+        X = Ta[:3, 3:4] + depth * d
+        Xb = Tb[:3, :3].T @ (X - Tb[:3, 3:4])
+        if float(Xb[2].min()) <= 1e-3:
+            return math.inf
+        uvb = (cam.K @ Xb)[:2] / Xb[2]
+        return float(np.max(np.hypot(*(uvb - uv1[:2]))))
+
+    def _render_geometry(self, T_world_body: np.ndarray, t_s: float) -> np.ndarray:
+        """The noise-free image (uint8, H x W) before photometry: the ideal canvas, remapped when distorted."""
         T_world_cam = self.camera_pose(T_world_body)
         canvas = self.render_ideal(T_world_cam, t_s)
         if self._maps is not None:
-            img = cv2.remap(canvas, self._maps[0], self._maps[1], cv2.INTER_LINEAR,
-                            borderMode=cv2.BORDER_CONSTANT, borderValue=self.config.background_dn)
-        else:
-            img = canvas
-        return self._photometry(img, t_s)
+            return cv2.remap(canvas, self._maps[0], self._maps[1], cv2.INTER_LINEAR,
+                             borderMode=cv2.BORDER_CONSTANT, borderValue=self.config.background_dn)
+        return canvas
 
     def render_ideal(self, T_world_cam: np.ndarray, t_s: float) -> np.ndarray:
         """Noise-free pinhole image on the ideal canvas (``canvas_K``, ``canvas_size``) without photometry."""
@@ -285,19 +411,39 @@ class Renderer:
         cfg = self.config
         if not cfg.flicker:
             return np.ones(self.camera.height)
-        phase = 2.0 * math.pi * cfg.flicker_hz * (t_s + self._rows * cfg.row_readout_s)
+        phase = 2.0 * math.pi * cfg.flicker_hz * (t_s + self._rows * self.row_time_s)
         return 1.0 - cfg.flicker_depth * 0.5 * (1.0 + np.cos(phase))
+
+    def auto_exposure_gain(self, t_s: float) -> float:
+        """The auto-exposure gain factor at ``t_s`` (1 when auto-exposure is off; see the module docstring)."""
+        cfg = self.config
+        if not cfg.auto_exposure:
+            return 1.0
+        period = cfg.auto_exposure_interval_s
+        k_last = math.floor(t_s / period)
+        k_first = math.floor((t_s - 5.0 * cfg.auto_exposure_settle_s) / period)  # 10 time constants back at most
+        gain = 1.0
+        for k in range(k_first, k_last + 1):
+            rng = np.random.default_rng([self.seed & 0xFFFFFFFF, 0xAE, k % (1 << 63)])
+            t_k = (k + rng.random()) * period
+            size = cfg.auto_exposure_step * (0.5 + 0.5 * rng.random()) * (1.0 if rng.random() < 0.5 else -1.0)
+            tau = cfg.auto_exposure_settle_s * (0.5 + rng.random()) / 3.0  # settles to 5 % in 3 tau
+            if t_s >= t_k:
+                gain += size * math.exp(-(t_s - t_k) / tau)
+        return max(gain, 0.05)
 
     def _photometry(self, img: np.ndarray, t_s: float) -> np.ndarray:
         cfg = self.config
-        plain = cfg.vignetting == 0.0 and cfg.exposure_gain == 1.0 and not cfg.flicker
-        if plain and cfg.noise_sigma_dn <= 0:
+        plain = cfg.vignetting == 0.0 and cfg.exposure_gain == 1.0 and not cfg.flicker and not cfg.auto_exposure
+        if plain and cfg.noise_sigma_dn <= 0 and img.dtype == np.uint8:
             return np.ascontiguousarray(img)
         out = img.astype(np.float32)
         if not plain:
             gain = self._gain
             if cfg.flicker:
                 gain = gain * self.flicker_gain(t_s).astype(np.float32)[:, None]
+            if cfg.auto_exposure:
+                gain = gain * np.float32(self.auto_exposure_gain(t_s))
             out *= gain
         if cfg.noise_sigma_dn > 0:
             n = out.size

@@ -3,7 +3,11 @@
 Every scenario starts at the world origin heading +x, hovers 1 s, moves, and hovers 1 s at the
 end (the hover and still scenarios hold for their whole duration). The world comes from the
 :class:`~fgslam.sim.world.WorldSpec` of the scenario; ``sensor_overrides`` are
-:class:`~fgslam.sim.sensors.SensorModelConfig` fields and ``render_overrides`` renderer options.
+:class:`~fgslam.sim.sensors.SensorModelConfig` fields, ``render_overrides`` renderer options
+(:class:`~fgslam.sim.render.RenderConfig`: ``exposure_ms``, ``rolling_shutter_ms``, ``auto_exposure``, ...) and
+``sim_overrides`` top-level ``sim`` keys (``noise_profile``, ``time_jitter_ms``). The ``blur-``,
+``rolling-shutter-``, ``auto-exposure-`` and ``harsh-`` scenarios are flights of the others with effects that
+the estimator's models do not have (issue 21).
 """
 
 from __future__ import annotations
@@ -38,6 +42,7 @@ class Scenario:
     sensor_overrides: dict[str, Any] = field(default_factory=dict)
     render_overrides: dict[str, Any] = field(default_factory=dict)
     camera: str = "bottom"
+    sim_overrides: dict[str, Any] = field(default_factory=dict)
 
     def trajectory(self, seed: int | np.random.Generator = 0) -> SimTrajectory:
         """The scenario's trajectory for an int seed or a Generator (only hover oscillations use it)."""
@@ -161,6 +166,22 @@ SCENARIOS: dict[str, Scenario] = {
         Scenario("neon-flicker", "5.4: 10 s near-still hover at 1.0 m above posters under 100 Hz neon flicker",
                  10.0, _hover(10.0, DEFAULT_HEIGHT_M, _STILL_OSC, "neon-flicker"), WorldSpec(posters_per_m2=2.0),
                  render_overrides={"flicker": True}),
+        Scenario("blur-square-loop-4m", "square-loop-4m with 8 ms motion blur (exposure centred on the stamp)",
+                 2 * HOLD_S + 4 * 3.0 + 3 * 0.5, _square, WorldSpec(posters_per_m2=1.0),
+                 render_overrides={"exposure_ms": 8.0}),
+        Scenario("rolling-shutter-square-loop-4m",
+                 "square-loop-4m through a rolling shutter reading its rows out in 10.8 ms (stamp: first row)",
+                 2 * HOLD_S + 4 * 3.0 + 3 * 0.5, _square, WorldSpec(posters_per_m2=1.0),
+                 render_overrides={"rolling_shutter_ms": 10.8}),
+        Scenario("auto-exposure-translate-y-2m",
+                 "translate-y-2m with auto-exposure steps (gain jumps 20-40 % about every 3 s, settles in ~0.6 s)",
+                 _line_duration(6.0), _line((0.0, 2.0, DEFAULT_HEIGHT_M), move_s=6.0,
+                                            name="auto-exposure-translate-y-2m"),
+                 WorldSpec(posters_per_m2=1.0), render_overrides={"auto_exposure": True}),
+        Scenario("harsh-back-and-forth-y-2m",
+                 "back-and-forth-y-2m with the harsh noise profile: doubled noise and drift, bias jumps",
+                 3 * HOLD_S + 12.0, _back_and_forth, WorldSpec(posters_per_m2=1.0),
+                 sim_overrides={"noise_profile": "harsh"}),
     )
 }
 

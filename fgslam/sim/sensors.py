@@ -13,13 +13,22 @@ m/s on x / y including slow error, about 0.01 m/s of it fast; altd-minus-mocap z
 std 1.1 cm, about 3 mm fast; roll/pitch fast noise 0.07-0.09 deg, pitch offset 0.8 deg; yaw drift
 -0.57 deg/s on average with jumps; static gyro noise 6.7e-4 rad/s at 200 Hz; static accel noise
 0.03 m/s^2 on x).
+
+Noise profiles (:func:`noise_profile`, ``sim.noise_profile``) make the simulated sensors differ from the
+estimator's model: ``default`` (the fields' defaults), ``tud`` (:meth:`SensorModelConfig.tud_flight_2020`) and
+``harsh`` (:meth:`SensorModelConfig.harsh`: every noise std, bias std and drift rate of :data:`HARSH_DOUBLED`
+doubled, plus bias jumps). Bias jumps (``bias_jump_rate_hz`` > 0) step the navdata velocity bias, the AHRS
+roll/pitch bias and yaw, and the sonar offset (the sonar range and the onboard altitude alike) by
+``N(0, *_jump_std^2)`` at Poisson times, each term at its own; they come from a child generator of their own, so
+a config without jumps draws exactly what it drew before. :func:`jitter_stamps` perturbs stamps
+(``sim.time_jitter_ms``).
 """
 
 from __future__ import annotations
 
 import math
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
@@ -139,6 +148,16 @@ class SensorModelConfig:
     imu_accel_bias_random_walk_mps3_per_sqrt_hz: float = 3.0e-3
     # ground-truth rate: OptiTrack's 120 Hz on the TU Delft flight
     groundtruth_rate_hz: float = 120.0
+    # mean rate of bias jumps (1/s, Poisson, each error term at its own times): 0, the biases never jump
+    bias_jump_rate_hz: float = 0.0
+    # std of a jump of the navdata velocity bias (each of x, y): 0, as the jumps are off (harsh: 0.05)
+    navdata_vel_bias_jump_std_mps: float = 0.0
+    # std of a jump of the AHRS roll/pitch bias: 0 (harsh: 0.5 deg)
+    ahrs_roll_pitch_bias_jump_std_rad: float = 0.0
+    # std of a jump of the AHRS yaw (the TU Delft yaw drifts "with jumps"): 0 (harsh: 2 deg)
+    ahrs_yaw_jump_std_rad: float = 0.0
+    # std of a jump of the sonar offset (sonar range and onboard altitude): 0 (harsh: 5 cm)
+    sonar_bias_jump_std_m: float = 0.0
 
     @classmethod
     def tud_flight_2020(cls, **overrides: Any) -> SensorModelConfig:
@@ -157,6 +176,19 @@ class SensorModelConfig:
         measured.update(overrides)
         return cls(**measured)
 
+    @classmethod
+    def harsh(cls, **overrides: Any) -> SensorModelConfig:
+        """Twice as bad as the defaults: every field of :data:`HARSH_DOUBLED` (noise stds, bias stds, drift rates,
+        outlier share) doubled, and bias jumps about every 5 s per error term (navdata velocity 5 cm/s, AHRS
+        roll/pitch 0.5 deg and yaw 2 deg, sonar 5 cm std). ``overrides`` replace any field."""
+        default = cls()
+        values: dict[str, Any] = {name: 2.0 * getattr(default, name) for name in HARSH_DOUBLED}
+        values.update(bias_jump_rate_hz=0.2, navdata_vel_bias_jump_std_mps=0.05,
+                      ahrs_roll_pitch_bias_jump_std_rad=math.radians(0.5), ahrs_yaw_jump_std_rad=math.radians(2.0),
+                      sonar_bias_jump_std_m=0.05)
+        values.update(overrides)
+        return cls(**values)
+
     def __post_init__(self) -> None:
         for name in ("navdata_rate_hz", "attitude_rate_hz", "altitude_rate_hz", "imu_rate_hz", "groundtruth_rate_hz"):
             value = getattr(self, name)
@@ -170,6 +202,32 @@ class SensorModelConfig:
             raise ValueError(f"sonar_outlier_probability must be in [0, 1], got {self.sonar_outlier_probability}")
         if not 0.0 <= self.sonar_min_range_m < self.sonar_max_range_m:
             raise ValueError("need 0 <= sonar_min_range_m < sonar_max_range_m")
+
+
+HARSH_DOUBLED = (
+    "navdata_vx_bias_std_mps", "navdata_vy_bias_std_mps", "navdata_vel_noise_std_mps", "navdata_vz_noise_std_mps",
+    "navdata_altitude_noise_std_m", "ahrs_roll_pitch_noise_std_rad", "ahrs_roll_pitch_bias_std_rad",
+    "ahrs_yaw_noise_std_rad", "ahrs_yaw_drift_rate_std_radps", "ahrs_yaw_drift_rate_random_walk_radps_per_sqrt_s",
+    "sonar_noise_std_m", "sonar_outlier_probability", "imu_gyro_noise_density_radps_per_sqrt_hz",
+    "imu_gyro_bias_std_radps", "imu_gyro_bias_random_walk_radps2_per_sqrt_hz",
+    "imu_accel_noise_density_mps2_per_sqrt_hz", "imu_accel_bias_std_mps2",
+    "imu_accel_bias_random_walk_mps3_per_sqrt_hz",
+)
+"""The :class:`SensorModelConfig` fields that the ``harsh`` profile doubles."""
+
+NOISE_PROFILES = ("default", "tud", "harsh")
+"""The names of ``sim.noise_profile`` / ``fgslam simulate --noise-profile``."""
+
+
+def noise_profile(name: str, **overrides: Any) -> SensorModelConfig:
+    """The sensor model of a noise profile (:data:`NOISE_PROFILES`); ValueError naming the known ones if unknown."""
+    if name == "default":
+        return SensorModelConfig(**overrides)
+    if name == "tud":
+        return SensorModelConfig.tud_flight_2020(**overrides)
+    if name == "harsh":
+        return SensorModelConfig.harsh(**overrides)
+    raise ValueError(f"unknown noise profile {name!r} (known: {', '.join(NOISE_PROFILES)})")
 
 
 @dataclass
@@ -198,6 +256,10 @@ class SensorStreams:
     altitude_is_outlier: np.ndarray
     imu_gyro_bias_radps: np.ndarray | None = None
     imu_accel_bias_mps2: np.ndarray | None = None
+    # times (s) of the bias jumps by error term ("navdata_vel", "ahrs_roll_pitch", "ahrs_yaw", "sonar"); none: {}
+    bias_jump_times_s: dict[str, np.ndarray] = field(default_factory=dict)
+    # the true navdata sample times when its stamps are jittered (jitter_stamps), else None
+    navdata_true_t_ns: np.ndarray | None = None
 
     def measurements(self) -> list[Measurement]:
         """All samples as :class:`~fgslam.types.Measurement` records, merged in time order.
@@ -246,6 +308,33 @@ def gauss_markov(rng: np.random.Generator, n: int, dt_s: float, std: np.ndarray 
     return out * std_arr
 
 
+def jitter_stamps(t_ns: np.ndarray, std_ns: float, rng: np.random.Generator) -> np.ndarray:
+    """Stamps ``t_ns`` (strictly increasing) plus Gaussian jitter of std ``std_ns``, kept non-negative and strictly
+    increasing: the jittered stamps are sorted (a driver stamps samples in arrival order) and ties moved 1 ns
+    apart. The jitter's std is ``std_ns`` when it is small against the sample period; sorting lowers it a little
+    when it is not."""
+    t = np.asarray(t_ns, dtype=np.int64)
+    if std_ns <= 0.0 or len(t) == 0:
+        return t.copy()
+    out = np.sort(np.maximum(t + np.rint(rng.standard_normal(len(t)) * std_ns).astype(np.int64), 0))
+    k = np.arange(len(out), dtype=np.int64)
+    return np.maximum.accumulate(out - k) + k
+
+
+def _jumps(rng: np.random.Generator, t0_s: float, t1_s: float, rate_hz: float, std: float,
+           dims: int) -> tuple[np.ndarray, np.ndarray]:
+    """Poisson jump times in ``(t0, t1]`` (sorted) and their ``N(0, std^2)`` sizes ``(n, dims)``."""
+    n = int(rng.poisson(rate_hz * max(t1_s - t0_s, 0.0)))
+    times = np.sort(t0_s + (t1_s - t0_s) * (1.0 - rng.random(n)))
+    return times, rng.standard_normal((n, dims)) * std
+
+
+def _steps_at(times: np.ndarray, sizes: np.ndarray, t_s: np.ndarray) -> np.ndarray:
+    """The sum of the jumps at or before each of ``t_s``, ``(len(t_s), dims)``."""
+    cum = np.vstack([np.zeros((1, sizes.shape[1])), np.cumsum(sizes, axis=0)])
+    return cum[np.searchsorted(times, t_s, side="right")]
+
+
 def _first_order_lowpass(x: np.ndarray, dt_s: float, tau_s: float) -> np.ndarray:
     """Discrete first-order low-pass, initialised at ``x[0]`` (no start-up transient)."""
     if tau_s <= 0.0 or len(x) == 0:
@@ -283,9 +372,17 @@ class _AhrsErrors:
     t_s: np.ndarray
     yaw_drift_rad: np.ndarray
     roll_pitch_bias_rad: np.ndarray
+    # roll/pitch bias jumps: (times, sizes (n, 2)); yaw jumps are in yaw_drift_rad
+    roll_pitch_jumps: tuple[np.ndarray, np.ndarray] | None = None
 
     def yaw_drift_at(self, t_s: np.ndarray) -> np.ndarray:
         return np.interp(t_s, self.t_s, self.yaw_drift_rad)
+
+    def roll_pitch_bias_at(self, t_s: np.ndarray) -> np.ndarray:
+        """Roll/pitch bias, (2,) without jumps, else (len(t_s), 2)."""
+        if self.roll_pitch_jumps is None:
+            return self.roll_pitch_bias_rad
+        return self.roll_pitch_bias_rad + _steps_at(*self.roll_pitch_jumps, t_s)
 
 
 def _ahrs_errors(config: SensorModelConfig, t_s: np.ndarray, rng: np.random.Generator) -> _AhrsErrors:
@@ -307,7 +404,7 @@ def _ahrs_angles(traj: SimTrajectory, t_s: np.ndarray, errors: _AhrsErrors, conf
     euler = traj.euler(t_s)
     n = len(t_s)
     out = np.empty((n, 3))
-    out[:, :2] = (euler[:, :2] + errors.roll_pitch_bias_rad
+    out[:, :2] = (euler[:, :2] + errors.roll_pitch_bias_at(t_s)
                   + rng.standard_normal((n, 2)) * config.ahrs_roll_pitch_noise_std_rad)
     out[:, 2] = wrap_angle(euler[:, 2] + errors.yaw_drift_at(t_s)
                            + rng.standard_normal(n) * config.ahrs_yaw_noise_std_rad)
@@ -327,6 +424,10 @@ def simulate_sensors(traj: SimTrajectory, surface_height: SurfaceHeightFn, confi
     """Simulate every stream of ``config`` along ``traj`` over the surface ``surface_height``."""
     nav_rng, ahrs_rng, sonar_rng, att_rng, imu_rng = rng.spawn(5)
     g = config.gravity_mps2
+    jump_times: dict[str, np.ndarray] = {}
+    jumping = config.bias_jump_rate_hz > 0.0
+    # a child of its own, spawned only with jumps: without them every other draw is what it was
+    jump_rngs = rng.spawn(1)[0].spawn(4) if jumping else []
 
     # --- navdata
     nav_t, nav_t_ns = sample_times(traj.duration_s, config.navdata_rate_hz)
@@ -341,12 +442,26 @@ def simulate_sensors(traj: SimTrajectory, surface_height: SurfaceHeightFn, confi
     vz_noise = nav_rng.standard_normal(n) * config.navdata_vz_noise_std_mps
     vel_scale = 1.0 + nav_rng.standard_normal(2) * config.navdata_vel_scale_error_std
     ahrs = _ahrs_errors(config, nav_t, ahrs_rng)
+    sonar_jumps: tuple[np.ndarray, np.ndarray] | None = None
+    if jumping:
+        t_end = float(nav_t[-1])
+        rate = config.bias_jump_rate_hz
+        vt, vs = _jumps(jump_rngs[0], 0.0, t_end, rate, config.navdata_vel_bias_jump_std_mps, 2)
+        vel_bias = vel_bias + _steps_at(vt, vs, nav_t)
+        rp = _jumps(jump_rngs[1], 0.0, t_end, rate, config.ahrs_roll_pitch_bias_jump_std_rad, 2)
+        yt, ys = _jumps(jump_rngs[2], 0.0, t_end, rate, config.ahrs_yaw_jump_std_rad, 1)
+        ahrs = _AhrsErrors(ahrs.t_s, ahrs.yaw_drift_rad + _steps_at(yt, ys, nav_t)[:, 0], ahrs.roll_pitch_bias_rad,
+                           roll_pitch_jumps=rp)
+        sonar_jumps = _jumps(jump_rngs[3], 0.0, t_end, rate, config.sonar_bias_jump_std_m, 1)
+        jump_times = {"navdata_vel": vt, "ahrs_roll_pitch": rp[0], "ahrs_yaw": yt, "sonar": sonar_jumps[0]}
     nav_angles = _ahrs_angles(traj, nav_t, ahrs, config, nav_rng)
     p_nav = traj.position(nav_t)
     height = p_nav[:, 2] - np.asarray(surface_height(p_nav[:, 0], p_nav[:, 1]), dtype=float)
     altitude_est = (_first_order_lowpass(height, nav_dt, config.navdata_altitude_lowpass_tau_s)
                     + config.navdata_altitude_offset_m
                     + nav_rng.standard_normal(n) * config.navdata_altitude_noise_std_m)
+    if sonar_jumps is not None:
+        altitude_est = altitude_est + _steps_at(*sonar_jumps, nav_t)[:, 0]
     battery = np.maximum(np.floor(config.navdata_battery_start_pct - config.navdata_battery_drain_pct_per_s * nav_t),
                          0.0)
     navdata = np.empty((n, 9))
@@ -362,6 +477,8 @@ def simulate_sensors(traj: SimTrajectory, surface_height: SurfaceHeightFn, confi
     m = len(alt_t)
     true_range = sonar_range(traj, surface_height, alt_t)
     meas = true_range + config.sonar_bias_m + sonar_rng.standard_normal(m) * config.sonar_noise_std_m
+    if sonar_jumps is not None:
+        meas = meas + _steps_at(*sonar_jumps, alt_t)[:, 0]
     outlier = sonar_rng.random(m) < config.sonar_outlier_probability
     short = sonar_rng.random(m) < 0.5
     u = sonar_rng.random(m)
@@ -410,5 +527,5 @@ def simulate_sensors(traj: SimTrajectory, surface_height: SurfaceHeightFn, confi
         navdata_vel_bias_mps=vel_bias, navdata_yaw_drift_rad=ahrs.yaw_drift_rad,
         ahrs_roll_pitch_bias_rad=ahrs.roll_pitch_bias_rad,
         altitude_true_m=true_range, altitude_is_outlier=outlier,
-        imu_gyro_bias_radps=gyro_bias, imu_accel_bias_mps2=accel_bias,
+        imu_gyro_bias_radps=gyro_bias, imu_accel_bias_mps2=accel_bias, bias_jump_times_s=jump_times,
     )

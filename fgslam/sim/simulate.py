@@ -4,10 +4,18 @@ The pipeline: scenario → trajectory (seeded) → world around the trajectory �
 attitude, optional IMU, ground truth) → camera frames rendered at the camera rate → :class:`LogWriter`.
 Every random draw comes from one ``--seed`` through independent child streams, so a seed reproduces a log
 bit for bit.
+
+Frames are rendered with :meth:`~fgslam.sim.render.Renderer.render_frame` along the true trajectory (motion
+blur centred on the stamp, rolling shutter stamped at the first row, auto-exposure: ``sim.render``); the sensor
+model starts from ``sim.noise_profile``; with ``sim.time_jitter_ms`` the navdata and camera stamps written are
+jittered (:func:`~fgslam.sim.sensors.jitter_stamps`, from a child stream of their own) while the data stays
+sampled at the true times (ground truth, sonar and attitude keep exact stamps; a target row takes its frame's
+written stamp).
 """
 
 from __future__ import annotations
 
+import dataclasses
 import time
 from collections.abc import Callable
 from concurrent.futures import ThreadPoolExecutor
@@ -19,11 +27,12 @@ import numpy as np
 
 from fgslam import __version__
 from fgslam.config import SimConfig, merge
+from fgslam.errors import ConfigError
 from fgslam.geometry import T_BODY_CAM_BOTTOM, T_BODY_CAM_FRONT
 from fgslam.io.logformat import LogMeta, LogWriter
 from fgslam.sim.render import Renderer
 from fgslam.sim.scenarios import Scenario
-from fgslam.sim.sensors import SensorStreams, simulate_sensors
+from fgslam.sim.sensors import SensorStreams, jitter_stamps, noise_profile, simulate_sensors
 from fgslam.sim.trajectory import SimTrajectory
 from fgslam.sim.world import World
 from fgslam.types import (
@@ -65,22 +74,34 @@ def camera_for(model: str, distortion: bool, rate_hz: float) -> tuple[CameraIntr
 
 
 def resolve_sim_config(scenario: Scenario, config: SimConfig, user_overrides: dict[str, Any] | None,
-                       camera: str | None) -> SimConfig:
-    """Defaults < the scenario's own settings < the user's config file < command-line flags."""
-    cfg = config
-    scen: dict[str, Any] = {}
+                       camera: str | None, flags: dict[str, Any] | None = None) -> SimConfig:
+    """Defaults < the scenario's own settings < the user's config file < command-line flags (``flags``: a ``sim``
+    mapping, e.g. ``{"render": {"exposure_ms": 8.0}}``).
+
+    The last ``noise_profile`` of those layers picks the sensor model that replaces ``config.sensors`` before the
+    layers' ``sensors`` keys apply over it.
+    """
+    scen: dict[str, Any] = dict(scenario.sim_overrides)
     if scenario.sensor_overrides:
         scen["sensors"] = dict(scenario.sensor_overrides)
     if scenario.render_overrides:
         scen["render"] = dict(scenario.render_overrides)
-    if scenario.camera and scenario.camera != cfg.camera.model:
+    if scenario.camera and scenario.camera != config.camera.model:
         scen["camera"] = {"model": scenario.camera}
-    if scen:
-        cfg = merge(cfg, scen, "sim")
-    if user_overrides:
-        cfg = merge(cfg, user_overrides, "sim")
+    layers = [layer for layer in (scen, user_overrides or {}, flags or {}) if layer]
     if camera is not None:
-        cfg = merge(cfg, {"camera": {"model": camera}}, "sim")
+        layers.append({"camera": {"model": camera}})
+    cfg = config
+    profile = next((layer["noise_profile"] for layer in reversed(layers) if "noise_profile" in layer),
+                   config.noise_profile)
+    if profile != config.noise_profile:
+        cfg = merge(cfg, {"noise_profile": profile}, "sim")  # validates the name
+        try:
+            cfg = dataclasses.replace(cfg, sensors=noise_profile(profile))
+        except ValueError as exc:
+            raise ConfigError(f"sim.sensors: {exc}") from None
+    for layer in layers:
+        cfg = merge(cfg, layer, "sim")
     return cfg
 
 
@@ -138,21 +159,29 @@ def simulate(scenario: Scenario, out: str | Path, seed: int = 0, config: SimConf
                           "camera_model": cfg.camera.model, "description": scenario.description})
     n_frames = int(np.floor(traj.duration_s * cfg.camera.rate_hz + 1e-9)) + 1
     frame_t_ns = np.round(np.arange(n_frames) * (1e9 / cfg.camera.rate_hz)).astype(np.int64)
+    stamp_t_ns = frame_t_ns  # what the log says: the true times unless jittered
+    if cfg.time_jitter_ms > 0.0:
+        rng_jitter = np.random.default_rng(seq.spawn(1)[0])  # a third child: the first two draw as before
+        std_ns = cfg.time_jitter_ms * 1e6
+        streams.navdata_true_t_ns = streams.navdata_t_ns
+        streams.navdata_t_ns = jitter_stamps(streams.navdata_t_ns, std_ns, rng_jitter)
+        stamp_t_ns = jitter_stamps(frame_t_ns, std_ns, rng_jitter)
 
     render_s: list[float] = []
     with LogWriter(out, meta, png_compression=cfg.png_compression, overwrite=overwrite) as w:
         _write_sensor_streams(w, streams)
 
-        def render_one(t_ns: int) -> int:
+        def render_one(k: int) -> int:
             r0 = time.perf_counter()
-            t_s = t_ns / 1e9
-            img = renderer.render(traj.pose(t_s), t_s)
+            t_s = int(frame_t_ns[k]) / 1e9
+            img = renderer.render_frame(traj.pose, t_s)
             render_s.append(time.perf_counter() - r0)
+            t_ns = int(stamp_t_ns[k])
             w.write_image_file(t_ns, img)
             return t_ns
 
         with ThreadPoolExecutor(max_workers=cfg.workers) as pool:
-            for i, t_ns in enumerate(pool.map(render_one, frame_t_ns.tolist())):
+            for i, t_ns in enumerate(pool.map(render_one, range(n_frames))):
                 w.write_camera_row(t_ns)
                 if progress is not None:
                     progress(i + 1, n_frames)
@@ -160,9 +189,9 @@ def simulate(scenario: Scenario, out: str | Path, seed: int = 0, config: SimConf
             # the template picture too, so that the front-end finds the target without the simulator
             if world.target_image is not None:
                 w.write_target_image(world.target_image)
-            for t_ns in frame_t_ns.tolist():
+            for t_ns, stamp_ns in zip(frame_t_ns.tolist(), stamp_t_ns.tolist(), strict=True):
                 x, y, yaw = world.target_pose_at(t_ns / 1e9)
-                w.write_target(t_ns, x, y, yaw)
+                w.write_target(stamp_ns, x, y, yaw)
         counts = {s.value: n for s, n in w.counts.items()}
     return SimResult(path=Path(out), scenario=scenario.name, seed=seed, duration_s=float(traj.duration_s),
                      frames=n_frames, counts=counts, wall_s=time.perf_counter() - t0,
