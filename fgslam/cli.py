@@ -184,11 +184,32 @@ def simulate(
         Path | None, typer.Option("--augment", help="Render a camera along this real log's ground truth instead, "
                                                     "keeping its real navdata, IMU, sonar and attitude.")
     ] = None,
+    exposure_ms: Annotated[float | None, typer.Option(
+        "--exposure-ms", metavar="MS", help="Motion blur: integrate each frame over an exposure of MS around its "
+                                            "stamp along the true motion (sim.render.exposure_ms; 0: sharp).")] = None,
+    rolling_shutter_ms: Annotated[float | None, typer.Option(
+        "--rolling-shutter-ms", metavar="MS", help="Rolling shutter: read the rows out top to bottom over MS, the "
+                                                   "stamp being the first row's (sim.render.rolling_shutter_ms; "
+                                                   "0: global shutter).")] = None,
+    auto_exposure: Annotated[bool, typer.Option(
+        "--auto-exposure", help="Auto-exposure steps: the gain jumps 20-40 % at seeded random times and settles back "
+                                "in ~0.3-1 s (sim.render.auto_exposure).")] = False,
+    noise_profile: Annotated[str | None, typer.Option(
+        "--noise-profile", metavar="NAME", help="Sensor noise: default (the estimator's model), tud (the TU Delft "
+                                                "flight's measured errors) or harsh (twice default, with bias jumps; "
+                                                "sim.noise_profile).")] = None,
+    time_jitter_ms: Annotated[float | None, typer.Option(
+        "--time-jitter-ms", metavar="MS", help="Gaussian jitter of std MS on the navdata and camera stamps "
+                                               "written (sim.time_jitter_ms; 0: exact).")] = None,
 ) -> None:
     """Fly a simulated drone over a textured world and write a log with ground truth.
 
     It flies a scenario (--scenario, see --list) or any TUM trajectory (--trajectory) over the simulated floor;
     --augment renders a camera along a real log's ground truth instead, keeping its real sensors.
+
+    Effects the estimator does not model (each a sim config key, off by default): --exposure-ms (motion blur,
+    exposure centred on the stamp), --rolling-shutter-ms (stamp = first row), --auto-exposure, --noise-profile and
+    --time-jitter-ms; with --augment only the camera effects apply (its sensors are real).
 
     Examples:
 
@@ -203,6 +224,10 @@ def simulate(
       fgslam simulate --scenario back-and-forth-y-2m --repeat 40 --out runs/bf-10min
 
       fgslam simulate --augment runs/tud --out runs/tud-cam
+
+      fgslam simulate --scenario square-loop-4m --exposure-ms 8 --rolling-shutter-ms 10.8 --out runs/sq-blur-rs
+
+      fgslam simulate --scenario back-and-forth-y-2m --noise-profile harsh --time-jitter-ms 2 --out runs/bf-harsh
     """
     from fgslam.sim.scenarios import SCENARIOS, get_scenario, scenario_from_trajectory_file
 
@@ -217,13 +242,28 @@ def simulate(
         return
     if out is None:
         raise FgslamError("--out is required (the folder to write the log to)")
+    render_flags: dict[str, Any] = {}
+    if exposure_ms is not None:
+        render_flags["exposure_ms"] = exposure_ms
+    if rolling_shutter_ms is not None:
+        render_flags["rolling_shutter_ms"] = rolling_shutter_ms
+    if auto_exposure:
+        render_flags["auto_exposure"] = True
+    flags: dict[str, Any] = {"render": render_flags} if render_flags else {}
+    if noise_profile is not None:
+        flags["noise_profile"] = noise_profile
+    if time_jitter_ms is not None:
+        flags["time_jitter_ms"] = time_jitter_ms
     if augment is not None:
         if repeat != 1:
             raise FgslamError("--repeat flies a --scenario or --trajectory again, not an --augment log")
+        for opt, value in (("--noise-profile", noise_profile), ("--time-jitter-ms", time_jitter_ms)):
+            if value is not None:
+                raise FgslamError(f"{opt} changes simulated sensors; --augment keeps the recording's real ones")
         from fgslam.sim.augment import augment_command
 
         augment_command(augment, out, seed=seed, config_path=config, camera=camera.value if camera else None,
-                        distortion=distortion, overwrite=overwrite, quiet=quiet)
+                        distortion=distortion, overwrite=overwrite, quiet=quiet, flags=flags)
         return
     if (scenario is None) == (trajectory is None):
         raise FgslamError("give exactly one of --scenario NAME or --trajectory FILE")
@@ -236,7 +276,7 @@ def simulate(
     from fgslam.sim.simulate import simulate as run_simulation
 
     user = user_section(config, "sim")
-    cfg = resolve_sim_config(sc, SimConfig(), user, camera.value if camera else None)
+    cfg = resolve_sim_config(sc, SimConfig(), user, camera.value if camera else None, flags)
     if distortion:
         cfg = merge(cfg, {"camera": {"distortion": True}}, "sim")
     if imu:

@@ -3,7 +3,8 @@
 The real streams (navdata, IMU, sonar, attitude, ground truth) are copied unchanged; camera frames are rendered
 at the camera rate over the simulated floor (:class:`~fgslam.sim.world.World` of a default
 :class:`~fgslam.sim.world.WorldSpec`, its extent the ground-truth path plus the camera footprint) from the
-ground-truth pose interpolated at each frame time (linear position, slerp orientation). On the TU Delft flight
+ground-truth pose interpolated at each frame time (linear position, slerp orientation; motion blur and rolling
+shutter, ``sim.render``, render along that interpolation, clamped to its span). On the TU Delft flight
 this gives real AR.Drone sensor errors with a camera that sees what the drone would have seen. Frames are made
 only while the camera is at least ``min_camera_height_m`` above the floor (a drone on the ground sees nothing).
 """
@@ -15,12 +16,13 @@ from collections.abc import Callable
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
 from fgslam import __version__
 from fgslam.config import SimConfig
-from fgslam.errors import FgslamError
+from fgslam.errors import ConfigError, FgslamError
 from fgslam.geometry import make_T
 from fgslam.io.logformat import LogMeta, LogWriter
 from fgslam.sim.render import Renderer
@@ -55,6 +57,23 @@ def poses_at(gt: Trajectory, t_ns: np.ndarray) -> np.ndarray:
     return np.stack([make_T(Ri, pi) for Ri, pi in zip(R, p, strict=True)]) if len(t) else np.zeros((0, 4, 4))
 
 
+def pose_interpolator(gt: Trajectory) -> Callable[[float], np.ndarray]:
+    """``pose_at(t_s) -> T_world_body`` of the ground truth at one time (s, as ``t_ns / 1e9``), clamped to its span
+    (the slerp is built once: the sub-frames of motion blur and rolling shutter query it many times a frame)."""
+    from scipy.spatial.transform import Rotation, Slerp
+
+    tg = gt.t_ns
+    xg = (tg - tg[0]).astype(float)
+    slerp = Slerp(xg, Rotation.from_quat(gt.quats_wxyz, scalar_first=True))
+
+    def pose_at(t_s: float) -> np.ndarray:
+        x = float(np.clip(t_s * 1e9 - float(tg[0]), xg[0], xg[-1]))
+        p = [float(np.interp(x, xg, gt.positions_m[:, i])) for i in range(3)]
+        return make_T(slerp(x).as_matrix(), p)
+
+    return pose_at
+
+
 def floor_extent(gt: Trajectory, reach_per_m_height: float, margin_m: float = 1.0) -> tuple[float, float, float,
                                                                                             float]:
     """Floor region seen along the ground truth: its xy bounding box plus the footprint at the top height."""
@@ -75,6 +94,9 @@ def augment(source: str | Path, out: str | Path, *, seed: int = 0, config: SimCo
 
     t0 = time.perf_counter()
     cfg = config or SimConfig()
+    if cfg.noise_profile != "default" or cfg.time_jitter_ms > 0.0:
+        raise ConfigError("sim.noise_profile / sim.time_jitter_ms: change simulated sensors; --augment keeps the "
+                          "recording's real ones (leave them at default / 0)")
     name, reader = open_recording(source, fmt)
     with reader:
         gt = reader.ground_truth()
@@ -120,9 +142,15 @@ def augment(source: str | Path, out: str | Path, *, seed: int = 0, config: SimCo
         for m in real:
             w.write(m)
 
+        pose_at = pose_interpolator(gt) if renderer.has_motion_effects else None
+
         def render_one(i: int) -> int:
             t_ns = int(frame_t[i])
-            w.write_image_file(t_ns, renderer.render(T_wb[i], t_ns / 1e9))
+            if pose_at is not None:
+                img = renderer.render_frame(pose_at, t_ns / 1e9)
+            else:
+                img = renderer.render(T_wb[i], t_ns / 1e9)
+            w.write_image_file(t_ns, img)
             return t_ns
 
         with ThreadPoolExecutor(max_workers=cfg.workers) as pool:
@@ -139,8 +167,10 @@ def augment(source: str | Path, out: str | Path, *, seed: int = 0, config: SimCo
 
 
 def augment_command(source: Path, out: Path, *, seed: int, config_path: Path | None, camera: str | None,
-                    distortion: bool, overwrite: bool, quiet: bool) -> AugmentResult:
-    """What ``fgslam simulate --augment`` runs: the user's ``sim`` config and flags, a progress bar, a summary."""
+                    distortion: bool, overwrite: bool, quiet: bool,
+                    flags: dict[str, Any] | None = None) -> AugmentResult:
+    """What ``fgslam simulate --augment`` runs: the user's ``sim`` config and flags (``flags``: ``sim`` keys such as
+    ``{"render": {"exposure_ms": 8.0}}``), a progress bar, a summary."""
     import typer
 
     from fgslam.config import Config, dump_config, merge, user_section
@@ -151,6 +181,8 @@ def augment_command(source: Path, out: Path, *, seed: int, config_path: Path | N
         cfg = merge(cfg, {"camera": {"model": camera}}, "sim")
     if distortion:
         cfg = merge(cfg, {"camera": {"distortion": True}}, "sim")
+    if flags:
+        cfg = merge(cfg, flags, "sim")
     with progress_bar("augment", Path(source).name, quiet) as progress:
         res = augment(source, out, seed=seed, config=cfg, overwrite=overwrite, progress=progress)
     dump_config(Config(sim=cfg), Path(out) / "config.yaml")
@@ -159,4 +191,4 @@ def augment_command(source: Path, out: Path, *, seed: int, config_path: Path | N
         typer.echo(f"wrote {res.path} (augmented {res.source}, seed {seed}, {res.duration_s:.1f} s): {counts}; "
                    f"{res.wall_s:.1f} s wall")
     return res
-__all__ = ["AugmentResult", "augment", "augment_command", "floor_extent", "poses_at"]
+__all__ = ["AugmentResult", "augment", "augment_command", "floor_extent", "pose_interpolator", "poses_at"]
