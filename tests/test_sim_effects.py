@@ -239,6 +239,7 @@ def test_noise_profile_layers_under_sensor_keys() -> None:
     sc = get_scenario("harsh-back-and-forth-y-2m")
     cfg = resolve_sim_config(sc, SimConfig(), None, None)
     assert cfg.noise_profile == "harsh" and cfg.sensors == SensorModelConfig.harsh()
+    assert sc.sensor_config() == SensorModelConfig.harsh()  # what the fake drivers fly
     cfg = resolve_sim_config(sc, SimConfig(), {"sensors": {"sonar_noise_std_m": 0.5}}, None)
     assert cfg.sensors == SensorModelConfig.harsh(sonar_noise_std_m=0.5)
     cfg = resolve_sim_config(sc, SimConfig(), {"noise_profile": "default"}, None, {"noise_profile": "tud"})

@@ -22,7 +22,7 @@ from typing import Any
 import numpy as np
 
 from fgslam.errors import ScenarioError
-from fgslam.sim.sensors import SensorModelConfig
+from fgslam.sim.sensors import SensorModelConfig, noise_profile
 from fgslam.sim.trajectory import HoverOscillation, SimTrajectory, Waypoint, min_jerk_trajectory, static_trajectory
 from fgslam.sim.world import TargetSpec, WorldSpec
 
@@ -69,8 +69,9 @@ class Scenario:
                                    description=f"{self.description} (flown {n} times)", build_trajectory=build)
 
     def sensor_config(self, base: SensorModelConfig | None = None) -> SensorModelConfig:
-        """``base`` (default config when None) with this scenario's ``sensor_overrides`` applied."""
-        base = base if base is not None else SensorModelConfig()
+        """``base`` (when None: the config of the scenario's ``noise_profile``, default if it sets none) with this
+        scenario's ``sensor_overrides`` applied."""
+        base = base if base is not None else noise_profile(self.sim_overrides.get("noise_profile", "default"))
         known = {f.name for f in dataclasses.fields(SensorModelConfig)}
         unknown = sorted(set(self.sensor_overrides) - known)
         if unknown:
