@@ -25,6 +25,7 @@ import yaml
 from fgslam.backend.baseline_config import EkfConfig, ReplaceConfig
 from fgslam.backend.config import Isam2Config
 from fgslam.errors import ConfigError
+from fgslam.eval.compare_config import CompareConfig
 from fgslam.frontend.config import FrontendConfig
 from fgslam.frontend.vo2016 import Vo2016Config
 from fgslam.sim.render import RenderConfig
@@ -79,6 +80,7 @@ class Config:
     backend: Isam2Config = field(default_factory=Isam2Config)
     replace: ReplaceConfig = field(default_factory=ReplaceConfig)
     ekf: EkfConfig = field(default_factory=EkfConfig)
+    compare: CompareConfig = field(default_factory=CompareConfig)
 
 
 def _type_name(tp: Any) -> str:

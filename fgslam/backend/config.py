@@ -165,6 +165,12 @@ class Isam2Config:
     min_vision_height_m: float = 0.25
     # fixed-lag window (0 = full smoother): 0, the full smoother; --method fixed-lag sets 10 s
     window_s: float = 0.0
+    # replay only (fgslam replay / compare; fgslam run is live): when the new front-end's output is usable,
+    # none | measured | <seconds> after each image's capture (fgslam/backend/latency.py): an image reaches the
+    # smoother then (its factors stay at the capture time), and so do replace-fe's / ekf-fe's PnP poses. none
+    # keeps the replay results from before the latency model; compare's like-for-like rows use
+    # compare.like_for_like_latency instead
+    replay_latency: str | float = "none"
     # fixed-lag: states between rebases onto a new iSAM2; tuning set: benchmarks/backend_scaling.py, 2000 keyframes
     window_rebase_every: int = 40
     # keyframes over which a new window's iSAM2 is filled (0 = one batch): the lowest p99 that leaves p50 alone
@@ -205,6 +211,9 @@ class Isam2Config:
         if not (math.isfinite(self.update_iteration_step) and self.update_iteration_step >= 0):
             raise ConfigError("backend.update_iteration_step: must be >= 0 (0 = relinearize_threshold), "
                               f"got {self.update_iteration_step!r}")
+        from fgslam.backend.latency import parse_latency
+
+        parse_latency(self.replay_latency, "backend.replay_latency")
         if self.window_boundary not in ("priors", "marginal"):
             raise ConfigError(f"backend.window_boundary: must be priors or marginal, got {self.window_boundary!r}")
         if not self.static_alignment_s >= 0:

@@ -311,10 +311,12 @@ class LaggedEkf:
         return self.ekf.x.copy(), self.ekf.P.copy()
 
 
-def log_events(reader: LogReader, visual: Sequence[VisualPose], config: EkfConfig) -> list[tuple[int, Event]]:
+def log_events(reader: LogReader, visual: Sequence[VisualPose], config: EkfConfig,
+               arrival_ns: Sequence[int] | None = None) -> list[tuple[int, Event]]:
     """Every event of a log with its *arrival* time, in arrival order.
 
-    Navdata, attitude and sonar arrive when captured; a visual pose ``visual_delay_s`` after its image.
+    Navdata, attitude and sonar arrive when captured; a visual pose ``visual_delay_s`` after its image, or at
+    ``arrival_ns[k]`` when given (one per pose of ``visual``, the latency model of :mod:`fgslam.backend.latency`).
     """
     from fgslam.backend.replace import RateLimiter, yaw_of
 
@@ -330,11 +332,15 @@ def log_events(reader: LogReader, visual: Sequence[VisualPose], config: EkfConfi
             out.append((t, 2, Event(t, SonarMeasurement(float(row[0])))))
     limiter = RateLimiter(config.visual_rate_hz)
     delay_ns = int(round(config.visual_delay_s * 1e9))
-    for v in sorted(visual, key=lambda v: v.t_ns):
+    arrive = list(arrival_ns) if arrival_ns is not None else [int(v.t_ns) + delay_ns for v in visual]
+    if len(arrive) != len(visual):
+        raise FgslamError(f"ekf: {len(arrive)} arrival times for {len(visual)} visual poses")
+    for k in sorted(range(len(visual)), key=lambda k: int(visual[k].t_ns)):
+        v = visual[k]
         if not limiter.keep(int(v.t_ns)):
             continue
         T = v.T_world_body
-        out.append((int(v.t_ns) + delay_ns, 3, Event(int(v.t_ns), VisualMeasurement(
+        out.append((int(arrive[k]), 3, Event(int(v.t_ns), VisualMeasurement(
             float(T[0, 3]), float(T[1, 3]), float(T[2, 3]), yaw_of(T)))))
     out.sort(key=lambda a: (a[0], a[1]))
     return [(a, e) for a, _, e in out]
@@ -354,8 +360,10 @@ def fuse_ekf(events: Sequence[tuple[int, Event]], config: EkfConfig | None = Non
     return out, stats
 
 
-def run_ekf(reader: LogReader, config: Config, visual: Sequence[VisualPose] | None = None) -> MethodOutput:
-    """The ``ekf`` method on a log: its visual poses (computed with ``config.vo`` unless given), navdata, sonar."""
+def run_ekf(reader: LogReader, config: Config, visual: Sequence[VisualPose] | None = None,
+            arrival_ns: Sequence[int] | None = None, name: str = "ekf") -> MethodOutput:
+    """The ``ekf`` method on a log: its visual poses (computed with ``config.vo`` unless given), navdata, sonar;
+    ``arrival_ns``: when each visual pose arrives (default: ``ekf.visual_delay_s`` after its image)."""
     from fgslam.backend.method import MethodOutput
     from fgslam.frontend.vo2016 import visual_poses
     from fgslam.io.tum import trajectory_from_poses
@@ -366,10 +374,10 @@ def run_ekf(reader: LogReader, config: Config, visual: Sequence[VisualPose] | No
     if visual is None:
         visual = visual_poses(reader, config.vo)
     t1 = time.perf_counter()
-    poses, stats = fuse_ekf(log_events(reader, visual, config.ekf), config.ekf)
+    poses, stats = fuse_ekf(log_events(reader, visual, config.ekf, arrival_ns), config.ekf)
     stats["fusion_wall_s"] = time.perf_counter() - t1
     stats["frontend_wall_s"] = t1 - t0
-    traj = trajectory_from_poses([p.t_ns for p in poses], [p.T_world_body for p in poses], name="ekf")
+    traj = trajectory_from_poses([p.t_ns for p in poses], [p.T_world_body for p in poses], name=name)
     return MethodOutput(traj, stats)
 
 

@@ -127,6 +127,9 @@ class Estimator:
         self.frontend_ms: list[float] = []
         self.frames_rejected = 0
         self.frames_before_navdata = 0
+        # the latency model a replay delivered the images with (run_estimator), and its delays
+        self.replay_latency: Any = None
+        self.replay_latency_stats: dict[str, Any] = {}
         # relocalisation in a prior map
         self.prior_map = prior_map
         self.relocalise_min_inliers = int(relocalise_min_inliers)
@@ -500,6 +503,9 @@ class Estimator:
 
     def stats(self) -> dict[str, Any]:
         s = self.fusion.stats()
+        if self.replay_latency is not None:  # set by run_estimator (replay)
+            s["visual_latency"] = self.replay_latency.describe()
+            s.update(self.replay_latency_stats)
         if self.frontend_ms:
             s["frontend_ms_p50"] = float(np.percentile(self.frontend_ms, 50))
             s["frontend_ms_p95"] = float(np.percentile(self.frontend_ms, 95))
@@ -547,11 +553,20 @@ class Estimator:
 
 def run_estimator(reader: Any, backend: Isam2Config | None = None, frontend: FrontendConfig | None = None,
                   use_camera: bool = True, prior_map: Any = None,
-                  viewer: Viewer = NULL_VIEWER, fusion_factory: Any = Isam2Fusion) -> tuple[Estimator, float]:
+                  viewer: Viewer = NULL_VIEWER, fusion_factory: Any = Isam2Fusion,
+                  latency: Any = None) -> tuple[Estimator, float]:
     """Replay a log (any Driver with ``meta``) through an :class:`Estimator`; returns it and the wall time (s).
     ``prior_map`` (MapData): relocalise in that map first (see the module docstring). ``viewer.step(m, step,
     estimator)`` is called after every measurement (:class:`~fgslam.viz.viewer.Viewer`; the caller closes it).
-    ``fusion_factory``: the smoother configuration (e.g. ``SmartIsam2Fusion``), see :class:`Estimator`."""
+    ``fusion_factory``: the smoother configuration (e.g. ``SmartIsam2Fusion``), see :class:`Estimator`.
+
+    ``latency`` (a :class:`~fgslam.backend.latency.Latency` or its setting; default ``backend.replay_latency``):
+    each image is delivered to the estimator at its capture time plus that latency, after the navdata, sonar and
+    attitude measured meanwhile (:class:`~fgslam.backend.latency.LatentStream`); its factors still land on its
+    capture time. The output, one pose per navdata sample published as that sample is processed, is then what
+    the smoother could have published online. ``stats()`` gains ``visual_latency`` (the model) and the delays."""
+    from fgslam.backend.latency import LatentStream, parse_latency
+
     meta = getattr(reader, "meta", None)
     camera = CameraModel.from_intrinsics(meta.camera) if use_camera and meta is not None and meta.camera else None
     if prior_map is not None and camera is None:
@@ -567,10 +582,23 @@ def run_estimator(reader: Any, backend: Isam2Config | None = None, frontend: Fro
     sensors = None if camera is not None else tuple(s for s in reader.streams
                                                     if s not in (Sensor.CAMERA, Sensor.GROUND_TRUTH))
     stream = reader.stream() if sensors is None else reader.stream(sensors=sensors)
+    lat = parse_latency(latency if latency is not None else est.backend_config.replay_latency,
+                        "backend.replay_latency")
+    late = LatentStream(lat) if lat.active and camera is not None else None
+    if late is not None:
+        stream = late.stream(stream, lambda m: m.sensor is Sensor.CAMERA)
     try:
         for m in stream:
-            viewer.step(m, est.step(m), est)
+            if late is not None and m.sensor is Sensor.CAMERA:
+                t_step = time.perf_counter()
+                step = est.step(m)
+                late.record_camera_step(time.perf_counter() - t_step)
+            else:
+                step = est.step(m)
+            viewer.step(m, step, est)
         est.finish()
     finally:
         est.close()  # the front-end's child, if any; its final map stays readable
+    est.replay_latency = lat
+    est.replay_latency_stats = late.stats() if late is not None else {}
     return est, time.perf_counter() - t0

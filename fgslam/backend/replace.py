@@ -140,18 +140,25 @@ class ReplaceOnArrival:
 
 
 def fuse_replace(nav_t_ns: np.ndarray, navdata: np.ndarray, visual: Sequence[VisualPose],
-                 config: ReplaceConfig | None = None) -> tuple[list[PoseEstimate], dict[str, Any]]:
+                 config: ReplaceConfig | None = None, arrival_ns: Sequence[int] | None = None
+                 ) -> tuple[list[PoseEstimate], dict[str, Any]]:
     """Run :class:`ReplaceOnArrival` on navdata rows (vx, vy, vz, roll, pitch, yaw, altitude) and visual poses.
 
-    Each visual pose arrives ``visual_delay_s`` after its image; events at the same time are handled navdata
-    first. Returns the published poses (one per navdata sample) and counters.
+    Each visual pose arrives ``visual_delay_s`` after its image, or at ``arrival_ns[k]`` when given (one per
+    pose of ``visual``: the latency model of :mod:`fgslam.backend.latency`); events at the same time are handled
+    navdata first. Returns the published poses (one per navdata sample) and counters.
     """
     cfg = config or ReplaceConfig()
     fusion = ReplaceOnArrival(cfg)
     limiter = RateLimiter(cfg.visual_rate_hz)
-    kept = [v for v in sorted(visual, key=lambda v: v.t_ns) if limiter.keep(int(v.t_ns))]
     delay_ns = int(round(cfg.visual_delay_s * 1e9))
-    arrivals = sorted(((int(v.t_ns) + delay_ns, k) for k, v in enumerate(kept)))
+    arrive = list(arrival_ns) if arrival_ns is not None else [int(v.t_ns) + delay_ns for v in visual]
+    if len(arrive) != len(visual):
+        raise FgslamError(f"replace: {len(arrive)} arrival times for {len(visual)} visual poses")
+    order = sorted(range(len(visual)), key=lambda k: int(visual[k].t_ns))
+    kept_k = [k for k in order if limiter.keep(int(visual[k].t_ns))]
+    kept = [visual[k] for k in kept_k]
+    arrivals = sorted(((int(arrive[k]), i) for i, k in enumerate(kept_k)))
     out: list[PoseEstimate] = []
     j = 0
     for t_ns, row in zip(np.asarray(nav_t_ns, dtype=np.int64).tolist(), np.asarray(navdata, dtype=float),
@@ -170,8 +177,10 @@ def fuse_replace(nav_t_ns: np.ndarray, navdata: np.ndarray, visual: Sequence[Vis
     return out, stats
 
 
-def run_replace(reader: LogReader, config: Config, visual: Sequence[VisualPose] | None = None) -> MethodOutput:
-    """The ``replace`` method on a log: its visual poses (computed with ``config.vo`` unless given) and navdata."""
+def run_replace(reader: LogReader, config: Config, visual: Sequence[VisualPose] | None = None,
+                arrival_ns: Sequence[int] | None = None, name: str = "replace") -> MethodOutput:
+    """The ``replace`` method on a log: its visual poses (computed with ``config.vo`` unless given) and navdata;
+    ``arrival_ns``: when each visual pose arrives (default: ``replace.visual_delay_s`` after its image)."""
     from fgslam.backend.method import MethodOutput
     from fgslam.frontend.vo2016 import visual_poses
     from fgslam.io.tum import trajectory_from_poses
@@ -183,10 +192,10 @@ def run_replace(reader: LogReader, config: Config, visual: Sequence[VisualPose] 
     if visual is None:
         visual = visual_poses(reader, config.vo)
     t1 = time.perf_counter()
-    poses, stats = fuse_replace(t_nav, reader.values(Sensor.NAVDATA), visual, config.replace)
+    poses, stats = fuse_replace(t_nav, reader.values(Sensor.NAVDATA), visual, config.replace, arrival_ns)
     stats["fusion_wall_s"] = time.perf_counter() - t1
     stats["frontend_wall_s"] = t1 - t0
-    traj = trajectory_from_poses([p.t_ns for p in poses], [p.T_world_body for p in poses], name="replace")
+    traj = trajectory_from_poses([p.t_ns for p in poses], [p.T_world_body for p in poses], name=name)
     return MethodOutput(traj, stats)
 
 

@@ -6,6 +6,11 @@
 
 Methods are plain functions ``(reader, config) -> MethodOutput`` in :data:`METHODS`; a part adds its own
 method by adding an entry.
+
+``replace-fe`` and ``ekf-fe`` are ``replace`` and ``ekf`` fed the new front-end's per-frame PnP poses instead of the
+2016 odometry's (the front-end run alone over the log: :mod:`fgslam.frontend.standalone`), so that against
+``isam2`` only the fusion differs. Their poses, and ``isam2``'s / ``fixed-lag``'s images, are usable from capture
+time plus ``backend.replay_latency`` (:mod:`fgslam.backend.latency`; default ``none``).
 """
 
 from __future__ import annotations
@@ -139,6 +144,52 @@ def _run_ekf(reader: LogReader, config: Config) -> MethodOutput:
     return run_ekf(reader, config)
 
 
+def frontend_arrivals(fe_run: Any, latency: Any) -> list[int]:
+    """When each of the standalone front-end's poses is usable (:func:`fgslam.backend.latency.arrival_times`: the
+    measured model queues every frame the front-end tracked, with or without a pose)."""
+    from fgslam.backend.latency import arrival_times
+
+    arrive = dict(zip(fe_run.frame_t_ns, arrival_times(fe_run.frame_t_ns, latency, fe_run.frame_s), strict=True))
+    return [arrive[int(p.t_ns)] for p in fe_run.poses]
+
+
+def run_fusion_fe(reader: LogReader, config: Config, fusion: str, fe_run: Any = None) -> MethodOutput:
+    """``replace-fe`` / ``ekf-fe`` (``fusion`` = ``replace`` / ``ekf``): that fusion fed the new front-end's PnP poses
+    (:func:`fgslam.frontend.standalone.run_frontend_poses`, run here unless ``fe_run`` is given), each usable from
+    its capture time plus ``backend.replay_latency``. Without a camera: the fusion on its other sensors alone."""
+    from fgslam.backend.latency import parse_latency
+    from fgslam.types import Sensor
+
+    latency = parse_latency(config.backend.replay_latency, "backend.replay_latency")
+    t0 = time.perf_counter()
+    if fe_run is None and reader.meta.camera is not None and Sensor.CAMERA in reader.streams:
+        from fgslam.frontend.standalone import run_frontend_poses
+
+        fe_run = run_frontend_poses(reader, config.frontend)
+    fe_s = time.perf_counter() - t0
+    poses = fe_run.poses if fe_run is not None else []
+    arrivals = frontend_arrivals(fe_run, latency) if fe_run is not None else []
+    if fusion == "replace":
+        from fgslam.backend.replace import run_replace
+
+        out = run_replace(reader, config, poses, arrivals, name="replace-fe")
+    elif fusion == "ekf":
+        from fgslam.backend.ekf import run_ekf
+
+        out = run_ekf(reader, config, poses, arrivals, name="ekf-fe")
+    else:
+        raise FgslamError(f"unknown fusion {fusion!r} (replace or ekf)")
+    out.stats["frontend_wall_s"] = fe_s
+    out.stats["visual_latency"] = latency.describe()
+    if fe_run is not None:
+        out.stats["frontend"] = dict(fe_run.stats)
+        delays = sorted((a - int(p.t_ns)) / 1e9 for a, p in zip(arrivals, poses, strict=True))
+        if delays:
+            out.stats["visual_latency_s_p50"] = delays[len(delays) // 2]
+            out.stats["visual_latency_s_max"] = delays[-1]
+    return out
+
+
 def _run_variant(reader: LogReader, config: Config, kind: str) -> MethodOutput:
     """``isam2-imu`` (fgslam/backend/imu_fusion.py) and ``isam2-smart`` (fgslam/backend/smart.py)."""
     import dataclasses
@@ -173,6 +224,8 @@ METHODS: dict[str, Callable[[LogReader, Config], MethodOutput]] = {
     "navdata": _run_navdata,
     "replace": _run_replace,
     "ekf": _run_ekf,
+    "replace-fe": lambda reader, config: run_fusion_fe(reader, config, "replace"),
+    "ekf-fe": lambda reader, config: run_fusion_fe(reader, config, "ekf"),
     "isam2-imu": lambda reader, config: _run_variant(reader, config, "imu"),
     "isam2-smart": lambda reader, config: _run_variant(reader, config, "smart"),
 }
@@ -225,5 +278,5 @@ def replay(log: str | Path, method: str, out: str | Path, config: Config | None 
     return RunResult(run.path, result.trajectory, metrics)
 
 
-__all__ = ["FIXED_LAG_DEFAULT_WINDOW_S", "METHODS", "ONLINE_METHODS", "MethodOutput", "RunResult", "method_backend",
-           "online_config", "replay"]
+__all__ = ["FIXED_LAG_DEFAULT_WINDOW_S", "METHODS", "ONLINE_METHODS", "MethodOutput", "RunResult", "frontend_arrivals",
+           "method_backend", "online_config", "replay", "run_fusion_fe"]

@@ -26,6 +26,8 @@ class Method(StrEnum):
     navdata = "navdata"
     replace_ = "replace"  # not "replace": str.replace
     ekf = "ekf"
+    replace_fe = "replace-fe"
+    ekf_fe = "ekf-fe"
     isam2_imu = "isam2-imu"
     isam2_smart = "isam2-smart"
 
