@@ -26,8 +26,8 @@ def register(app: typer.Typer) -> None:
         method: Annotated[
             list[Method] | None,
             typer.Option("--method", "-m", metavar="METHOD", help=f"A method to run (repeat the option): "
-                                                                  f"{listed(Method)}. Default: isam2, replace, ekf, "
-                                                                  "vo, navdata."),
+                                                                  f"{listed(Method)}. Default: isam2, replace-fe, "
+                                                                  "ekf-fe, replace, ekf, vo, navdata."),
         ] = None,
         config: Annotated[
             Path | None, typer.Option("--config", "-c", help="YAML config (see 'fgslam config dump').")
@@ -46,7 +46,15 @@ def register(app: typer.Typer) -> None:
         """Run several fusion methods on the same log and print a table of their errors.
 
         Writes OUT/<method>/trajectory.tum + metrics.json, OUT/compare.json and PNG plots. The 2016 visual poses
-        are computed once and shared by vo, replace and ekf.
+        are computed once and shared by vo, replace and ekf; the new front-end's poses (run alone, navdata
+        prediction, its own map) once and shared by replace-fe and ekf-fe.
+
+        The "rows" column tells the two kinds apart: "2016" rows are the thesis's system (the 2016 odometry,
+        its poses 0.3 s late: replace.visual_delay_s, ekf.visual_delay_s); "like-for-like" rows (isam2,
+        fixed-lag, replace-fe, ekf-fe, ...) all use the new front-end, each visual input usable only from its
+        capture time plus compare.like_for_like_latency (default 0.3 s; none, measured or seconds), so
+        replace-fe / ekf-fe against isam2 differ in the fusion only. compare.json records each method's
+        visual_latency.
 
         Examples:
 
@@ -65,7 +73,15 @@ def register(app: typer.Typer) -> None:
         from rich.table import Table
 
         from fgslam.config import load_config
-        from fgslam.eval.compare import DEFAULT_METHODS, TABLE_COLUMNS, TABLE_HEADERS, VISUAL_METHODS, table_rows
+        from fgslam.eval.compare import (
+            DEFAULT_METHODS,
+            FE_METHODS,
+            TABLE_COLUMNS,
+            TABLE_HEADERS,
+            VISUAL_METHODS,
+            row_kind,
+            table_rows,
+        )
         from fgslam.eval.compare import compare as run_compare
         from fgslam.progress import progress_bar
 
@@ -76,7 +92,8 @@ def register(app: typer.Typer) -> None:
             log_dir = enter_log(stack, log, fmt, lenient, quiet, console.print)
             # compare announces each stage as it starts (the shared 2016 visual poses, each method, the plots),
             # nothing finer: the bar counts stages, named as they start
-            total = len(names) + int(plots) + int(any(n in VISUAL_METHODS for n in names))
+            total = (len(names) + int(plots) + int(any(n in VISUAL_METHODS for n in names))
+                     + int(any(n in FE_METHODS for n in names)))
             started = [0]
             with progress_bar("compare", "", quiet, unit="stages") as bar:
                 def stage(msg: str) -> None:
@@ -100,16 +117,19 @@ def register(app: typer.Typer) -> None:
             return
         if quiet:
             return
-        table = Table(title=f"fusion methods on {log}", caption=", ".join(
-            f"{TABLE_HEADERS[c]} = {c}" for c in TABLE_COLUMNS))
+        table = Table(title=f"fusion methods on {log}", caption=(
+            "rows: 2016 = the thesis's 2016 odometry and its delay; like-for-like = the new front-end, every "
+            "visual input usable from capture + that latency. " + ", ".join(
+                f"{TABLE_HEADERS[c]} = {c}" for c in TABLE_COLUMNS)))
         table.add_column("method", no_wrap=True)
+        table.add_column("rows", no_wrap=True)
         for c in TABLE_COLUMNS:
             table.add_column(TABLE_HEADERS[c], justify="right", no_wrap=True)
-        for row in table_rows(res.metrics):
-            table.add_row(*row)
+        for row, m in zip(table_rows(res.metrics), res.metrics.values(), strict=True):
+            table.add_row(row[0], row_kind(m), *row[1:])
         out_console = Console()
-        if out_console.width < 110:  # the table needs about 110 columns: let it overflow rather than truncate
-            out_console = Console(width=120)
+        if out_console.width < 140:  # the table needs about 140 columns: let it overflow rather than truncate
+            out_console = Console(width=150)
         out_console.print(table)
         typer.echo(f"wrote {res.path}/compare.json, <method>/trajectory.tum + metrics.json"
                    + (f", {len(res.plots)} plots (*.png)" if res.plots else ""))

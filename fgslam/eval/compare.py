@@ -10,9 +10,24 @@
 * the PNG plots of :mod:`fgslam.eval.plots` (top view, x/y/z/yaw over time per method, error over time, ATE bars).
 
 The 2016 visual poses (the ``vo`` method) are computed once and shared by ``vo``, ``replace`` and ``ekf``, so
-that those differ only in their fusion; other methods (``isam2``, ``navdata``, ...) run through
-:data:`fgslam.backend.run.METHODS`. ``wall_s`` of a method that uses the shared visual poses includes the time
-they took (what the method would cost alone); ``fusion_wall_s`` is its own part.
+that those differ only in their fusion; the new front-end's PnP poses (run alone over the log,
+:mod:`fgslam.frontend.standalone`) are computed once and shared by ``replace-fe`` and ``ekf-fe``; other methods
+(``isam2``, ``navdata``, ...) run through :data:`fgslam.backend.run.METHODS`. ``wall_s`` of a method that uses
+shared visual poses includes the time they took (what the method would cost alone); ``fusion_wall_s`` is its
+own part.
+
+**Two kinds of rows** (issue 21, "like for like"; ``rows`` in each method's metrics, a column of the table):
+
+* ``2016``: ``vo``, ``replace``, ``ekf`` as the thesis ran them: the 2016 odometry's poses, reaching the fusions
+  ``replace.visual_delay_s`` / ``ekf.visual_delay_s`` (0.3 s, the thesis's measurement) after their image;
+* ``like-for-like``: :data:`LIKE_FOR_LIKE_METHODS` (``isam2``, ``fixed-lag``, ``isam2-imu``, ``isam2-smart``,
+  ``replace-fe``, ``ekf-fe``): the new front-end, every visual input usable only from its image's capture time plus
+  one latency model, ``compare.like_for_like_latency`` (default 0.3 s, :mod:`fgslam.backend.latency`), which
+  replaces ``backend.replay_latency`` for these rows. ``replace-fe`` / ``ekf-fe`` against ``isam2`` is then the
+  fusion alone; ``replace`` against ``replace-fe`` the front-end alone.
+
+Each method's metrics record its ``visual_latency`` (``{"mode": none|fixed|measured, "seconds": ...}``; None for a
+method without visual input).
 """
 
 from __future__ import annotations
@@ -28,11 +43,18 @@ from fgslam.config import Config, dump_config
 from fgslam.errors import FgslamError
 from fgslam.types import Sensor, Trajectory
 
-DEFAULT_METHODS: tuple[str, ...] = ("isam2", "replace", "ekf", "vo", "navdata")
+DEFAULT_METHODS: tuple[str, ...] = ("isam2", "replace-fe", "ekf-fe", "replace", "ekf", "vo", "navdata")
 # the row of a log's reference.tum (the recording's own estimate, e.g. the AR.Drone driver's /ardrone/odometry)
 REFERENCE_METHOD = "reference"
-# methods that consume the shared 2016 visual poses
+# methods that consume the shared 2016 visual poses (the faithful 2016 rows)
 VISUAL_METHODS: tuple[str, ...] = ("vo", "replace", "ekf")
+# methods that consume the shared poses of the new front-end run alone
+FE_METHODS: tuple[str, ...] = ("replace-fe", "ekf-fe")
+# the rows whose visual input is the new front-end under compare.like_for_like_latency
+LIKE_FOR_LIKE_METHODS: tuple[str, ...] = ("isam2", "fixed-lag", "isam2-imu", "isam2-smart", *FE_METHODS)
+# the "rows" value of each kind (metrics.json, the table's "rows" column)
+ROWS_2016 = "2016"
+ROWS_LIKE_FOR_LIKE = "like-for-like"
 # the columns of the comparison table, in order
 # ate_rmse_posyaw_m beside ate_rmse_m: a smoother that estimates the AHRS bias makes its later poses level while
 # its first pose keeps the AHRS's tilt, which the first-pose anchoring turns the whole flight by
@@ -78,9 +100,12 @@ def compare(log: str | Path, methods: Sequence[str] = DEFAULT_METHODS, out: str 
             progress: Callable[[str], None] | None = None, source: str | Path | None = None) -> CompareResult:
     """Run ``methods`` on the log at ``log``, write ``out`` (see the module doc) and return the result.
     ``source``: the recording the log was converted from, named as the log in the metrics."""
+    import dataclasses
+
     from fgslam.backend.ekf import run_ekf
+    from fgslam.backend.latency import Latency, parse_latency
     from fgslam.backend.replace import run_replace
-    from fgslam.backend.run import METHODS, MethodOutput
+    from fgslam.backend.run import METHODS, MethodOutput, run_fusion_fe
     from fgslam.eval.metrics import trajectory_metrics
     from fgslam.frontend.vo2016 import run_vo2016
     from fgslam.io.logformat import LogReader
@@ -110,6 +135,29 @@ def compare(log: str | Path, methods: Sequence[str] = DEFAULT_METHODS, out: str 
         t0 = time.perf_counter()
         vo_run = run_vo2016(reader, config.vo)
         vo_wall_s = time.perf_counter() - t0
+    # the like-for-like rows: the new front-end's output under one latency model
+    lfl_latency = parse_latency(config.compare.like_for_like_latency, "compare.like_for_like_latency")
+    lfl_config = dataclasses.replace(config, backend=dataclasses.replace(
+        config.backend, replay_latency=config.compare.like_for_like_latency))
+    fe_run = None
+    fe_wall_s = 0.0
+    if has_camera and any(n in FE_METHODS for n in names):
+        from fgslam.frontend.standalone import run_frontend_poses
+
+        say("fe: the new front-end's poses, run alone (shared by replace-fe, ekf-fe)")
+        t0 = time.perf_counter()
+        fe_run = run_frontend_poses(reader, config.frontend)
+        fe_wall_s = time.perf_counter() - t0
+
+    def visual_latency(name: str) -> dict[str, Any] | None:
+        if name in LIKE_FOR_LIKE_METHODS:
+            return lfl_latency.describe() if has_camera else None
+        if name in ("replace", "ekf"):
+            delay = config.replace.visual_delay_s if name == "replace" else config.ekf.visual_delay_s
+            return Latency("fixed", delay).describe() if has_camera else None
+        if name == "vo":
+            return Latency("none").describe()  # the poses themselves, stamped at their images' capture
+        return None
 
     # 2. each method
     metrics: dict[str, dict[str, Any]] = {}
@@ -126,14 +174,19 @@ def compare(log: str | Path, methods: Sequence[str] = DEFAULT_METHODS, out: str 
             res = run_replace(reader, config, vo_run.poses if vo_run is not None else [])
         elif name == "ekf" and (vo_run is not None or not has_camera):
             res = run_ekf(reader, config, vo_run.poses if vo_run is not None else [])
+        elif name in FE_METHODS:
+            res = run_fusion_fe(reader, lfl_config, name.removesuffix("-fe"), fe_run)
         else:
-            res = METHODS[name](reader, config)
+            res = METHODS[name](reader, lfl_config if name in LIKE_FOR_LIKE_METHODS else config)
         own_s = time.perf_counter() - t0
-        shared_s = vo_wall_s if name in VISUAL_METHODS else 0.0
+        shared_s = vo_wall_s if name in VISUAL_METHODS else fe_wall_s if name in FE_METHODS else 0.0
         m: dict[str, Any] = {"log": log_name, "method": name, "wall_s": own_s + shared_s, **res.stats}
-        if name in VISUAL_METHODS:
+        if name in VISUAL_METHODS or name in FE_METHODS:
             m["fusion_wall_s"] = own_s if name != "vo" else 0.0
             m["frontend_wall_s"] = shared_s
+        m["rows"] = (ROWS_2016 if name in VISUAL_METHODS else ROWS_LIKE_FOR_LIKE if name in LIKE_FOR_LIKE_METHODS
+                     else None)
+        m["visual_latency"] = visual_latency(name)
         if gt is not None and len(res.trajectory) > 0:
             m.update(trajectory_metrics(res.trajectory, gt))
             for extra, traj in res.extra.items():
@@ -181,6 +234,19 @@ def compare(log: str | Path, methods: Sequence[str] = DEFAULT_METHODS, out: str 
     return result
 
 
+def row_kind(m: dict[str, Any]) -> str:
+    """The table's ``rows`` cell of one method's metrics: ``2016`` or ``like-for-like`` and its visual latency
+    (``2016, 0.3 s``), ``-`` for a method without visual input (``navdata``, ``reference``)."""
+    kind = m.get("rows")
+    lat = m.get("visual_latency")
+    if kind is None:
+        return "-"
+    if not lat:
+        return str(kind)
+    when = f"{lat['seconds']:g} s" if lat.get("mode") == "fixed" else str(lat.get("mode"))
+    return f"{kind}, {when}" if m.get("method") != "vo" else f"{kind}, poses"
+
+
 def table_rows(metrics: dict[str, dict[str, Any]], columns: Sequence[str] = TABLE_COLUMNS) -> list[list[str]]:
     """The comparison table as text cells: one row per method, ``columns`` formatted (``-`` when missing)."""
     rows = []
@@ -193,5 +259,6 @@ def table_rows(metrics: dict[str, dict[str, Any]], columns: Sequence[str] = TABL
     return rows
 
 
-__all__ = ["DEFAULT_METHODS", "REFERENCE_METHOD", "TABLE_COLUMNS", "TABLE_HEADERS", "VISUAL_METHODS", "CompareResult",
-           "compare", "table_rows"]
+__all__ = ["DEFAULT_METHODS", "FE_METHODS", "LIKE_FOR_LIKE_METHODS", "REFERENCE_METHOD", "ROWS_2016",
+           "ROWS_LIKE_FOR_LIKE", "TABLE_COLUMNS", "TABLE_HEADERS", "VISUAL_METHODS", "CompareResult", "compare",
+           "row_kind", "table_rows"]
