@@ -14,7 +14,9 @@ are taken as they are, as every AR.Drone user does.
   rewinds the filter to the last state before it, is inserted, and the later events are re-applied.
   Processing a log with delays therefore gives the same final state as processing it in time order.
 
-One pose is published per navdata sample, as the filter held it then. :class:`Ekf` is the filter,
+``ekf-fe`` is the same filter fed the new front-end's PnP poses, arriving by the latency model of
+:mod:`fgslam.backend.latency` (``arrival_ns``). One pose is published per navdata sample, as the filter held it
+then. :class:`Ekf` is the filter,
 :class:`LaggedEkf` the history/replay around it, :func:`run_ekf` the method on a log.
 """
 

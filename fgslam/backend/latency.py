@@ -24,7 +24,6 @@ No image is fused before ``t_c`` either way. This module imports no numpy or gts
 from __future__ import annotations
 
 import math
-import time
 from collections.abc import Callable, Iterable, Iterator, Sequence
 from dataclasses import dataclass
 from typing import Any
@@ -144,11 +143,4 @@ class LatentStream:
         return {"visual_latency_s_p50": d[len(d) // 2], "visual_latency_s_max": d[-1]}
 
 
-def timed(fn: Callable[[], Any]) -> tuple[Any, float]:
-    """``fn()`` and its wall time (s)."""
-    t0 = time.perf_counter()
-    out = fn()
-    return out, time.perf_counter() - t0
-
-
-__all__ = ["LATENCY_MODES", "Latency", "LatentStream", "arrival_times", "parse_latency", "timed"]
+__all__ = ["LATENCY_MODES", "Latency", "LatentStream", "arrival_times", "parse_latency"]

@@ -14,7 +14,9 @@
 
 ``visual_rate_hz`` limits the visual poses used to that rate (0: every pose the front-end gives; the 2016
 mapping node managed about 2.3 Hz). :class:`ReplaceOnArrival` is the algorithm (no I/O);
-:func:`run_replace` runs it on a log and its visual poses.
+:func:`run_replace` runs it on a log and its visual poses. ``replace-fe`` (:func:`fgslam.backend.run.run_fusion_fe`)
+is the same fusion fed the new front-end's PnP poses, arriving by the latency model of
+:mod:`fgslam.backend.latency` (``arrival_ns``) instead of ``visual_delay_s``.
 """
 
 from __future__ import annotations
