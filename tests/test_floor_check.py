@@ -45,13 +45,13 @@ def test_a_point_on_a_ramp_is_no_floor_point_and_many_distrust_the_floor():
     for i in range(12):
         p = np.array([0.1 + 0.01 * i, 0.05, 0.15])  # 15 cm up a ramp
         Ts, uv = views(p, (0.0, 0.2))
-        on_floor, pos = chk.check(Ts, uv, floor_guess(Ts[0], uv[0]))
+        on_floor, pos = chk.check(Ts, uv, floor_guess(Ts[0], uv[0]), 0.0)
         assert not on_floor
         np.testing.assert_allclose(pos, p, atol=1e-6)  # enters where its views put it
     assert not chk.trusted and chk.stats()["floor_distrusted"] == 1
     # distrusted: a floor-looking point without parallax gets no floor prior (it waits for parallax)
     Ts, uv = views(np.array([0.1, 0.0, 0.0]), (0.0, 0.01))
-    assert chk.check(Ts, uv, floor_guess(Ts[0], uv[0]))[0] is False
+    assert chk.check(Ts, uv, floor_guess(Ts[0], uv[0]), 0.0)[0] is False
 
 
 def test_floor_points_keep_the_prior_and_the_trust():
@@ -59,20 +59,20 @@ def test_floor_points_keep_the_prior_and_the_trust():
     for i in range(30):
         p = np.array([-0.2 + 0.02 * i, 0.1, 0.0])
         Ts, uv = views(p, (0.0, 0.2))
-        assert chk.check(Ts, uv, p)[0] is True
+        assert chk.check(Ts, uv, p, 0.0)[0] is True
     assert chk.trusted
     # no parallax yet: nothing to tell, the floor is trusted
     Ts, uv = views(np.array([0.1, 0.0, 0.0]), (0.0, 0.01))
-    assert chk.check(Ts, uv, np.array([0.1, 0.0, 0.0])) is None
+    assert chk.check(Ts, uv, np.array([0.1, 0.0, 0.0]), 0.0) is None
 
 
 def test_the_trust_comes_back_on_flat_ground():
     chk = FloorCheck(Isam2Config(), K)
     for i in range(12):
         Ts, uv = views(np.array([0.01 * i, 0.0, 0.15]), (0.0, 0.2))
-        chk.check(Ts, uv, floor_guess(Ts[0], uv[0]))
+        chk.check(Ts, uv, floor_guess(Ts[0], uv[0]), 0.0)
     assert not chk.trusted
     for i in range(30):
         Ts, uv = views(np.array([0.01 * i, 0.0, 0.0]), (0.0, 0.2))
-        chk.check(Ts, uv, np.array([0.01 * i, 0.0, 0.0]))
+        chk.check(Ts, uv, np.array([0.01 * i, 0.0, 0.0]), 0.0)
     assert chk.trusted

@@ -71,6 +71,18 @@ class Isam2Config:
     sonar_bias_prior_sigma_m: float = 0.0
     # random walk of the sonar bias between states (speed of sound: 0.18 %/K; a few K over a flight at 1 m)
     sonar_bias_walk_m_per_sqrt_s: float = 5e-4
+    # the ground need not be flat: its height under the drone (minus the sonar bias O(i)) walks this much per
+    # sqrt(m) flown where navdata measures vz (the climb is then known without the sonar), and floor landmarks lie on
+    # the ground under the state that first saw them; 0 = the floor is the plane floor_z_m
+    terrain_walk_m_per_sqrt_m: float = 0.0
+    # robust kernel width of the ground's walk in sigmas: a step (a riser, a box edge) is an outlier of a walk
+    terrain_walk_k: float = 1.5
+    # the ground changes where the sonar's height change and the navdata climb differ by terrain_detect_m summed
+    # over terrain_window_s (3 sigma of two sonar readings of 1 cm noise, over a second of flight)
+    terrain_window_s: float = 1.0
+    terrain_detect_m: float = 0.04
+    # ... and stays estimated this long after the last such difference (initial value)
+    terrain_hold_s: float = 2.0
     # until tracking has landmarks, a vz of exactly 0 is the sonar heights' slope over this (0 = keep): take-off
     sonar_vz_window_s: float = 0.2
     # IMU take-off climb starts when vertical specific force tops its rest median by this (0 = off): 13x its noise

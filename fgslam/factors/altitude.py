@@ -55,3 +55,25 @@ def biased_altitude_factor(key: int, bias_key: int, z_m: float, sigma_m: float, 
         raise ValueError(f"altitude factor needs finite z and positive sigma, got z={z_m}, sigma={sigma_m}")
     model = robust(gtsam.noiseModel.Isotropic.Sigma(1, sigma_m), kernel, k)
     return gtsam.BarometricFactor(key, bias_key, pressure_of_height_kpa(z_m), model)
+
+
+def ground_floor_factor(landmark_key: int, bias_key: int, floor_z_m: float, sigma_m: float,
+                        kernel: str | None = "huber", k: float | None = 1.345) -> gtsam.NonlinearFactor:
+    """A landmark on the ground under a state: ``z(landmark) = floor_z_m - bias(bias_key)``, the state's sonar bias
+    being minus the ground's height there (range = z - ground). A ``gtsam.CustomFactor`` (no native Point3 +
+    double factor); error in m."""
+    if not (math.isfinite(floor_z_m) and math.isfinite(sigma_m)) or sigma_m <= 0:
+        raise ValueError(f"ground floor factor needs finite z and positive sigma, got {floor_z_m}, {sigma_m}")
+    z0 = float(floor_z_m)
+
+    def error(this: gtsam.CustomFactor, values: gtsam.Values, H: list[np.ndarray] | None) -> np.ndarray:
+        keys = this.keys()
+        pz = float(values.atPoint3(keys[0])[2])
+        b = float(values.atDouble(keys[1]))
+        if H is not None:
+            H[0] = np.array([[0.0, 0.0, 1.0]])
+            H[1] = np.array([[1.0]])
+        return np.array([pz + b - z0])
+
+    model = robust(gtsam.noiseModel.Isotropic.Sigma(1, sigma_m), kernel, k)
+    return gtsam.CustomFactor(model, [landmark_key, bias_key], error)

@@ -24,8 +24,8 @@ import numpy as np
 from fgslam.backend.climb import TakeOffClimb
 from fgslam.backend.plugins.base import PluginBase
 from fgslam.backend.smoother.state import State
-from fgslam.factors.altitude import altitude_factor, biased_altitude_factor, sonar_height_m
-from fgslam.factors.keys import O, X
+from fgslam.factors.altitude import altitude_factor, biased_altitude_factor, ground_floor_factor, sonar_height_m
+from fgslam.factors.keys import L, O, X
 from fgslam.types import Measurement, Sensor
 
 log = logging.getLogger(__name__)
@@ -43,18 +43,104 @@ def nearest(buf: deque, t_ns: int, max_dt_s: float) -> Any | None:
     return best
 
 
+class Ground:
+    """The ground under the drone need not be the floor plane (``terrain_walk_m_per_sqrt_m`` > 0).
+
+    Where navdata measures vz, each state's ground height (minus its sonar bias ``O(i)``) may walk from the previous
+    state's by ``terrain_walk_m_per_sqrt_m`` per sqrt(m) flown (robust: a step is an outlier of a walk), and a floor
+    landmark lies on the ground under the state that first saw it, within the same walk over the distance between
+    them (PX4's terrain estimator, with the navdata climb instead of a barometer as the independent height). That
+    would give up what a flat floor tells, so each such loose factor is confirmed later, once
+    ``terrain_window_s`` of flight after it shows no change of ground: the sonar's height change between states
+    against the navdata climb, summed over the window, within ``terrain_detect_m``. A confirmation adds the factor
+    that makes the pair as tight as on the plane (the bias walk; the floor prior's sigma) — on a flat floor the
+    smoother then holds what it always held, ``terrain_window_s`` (floor landmarks ``terrain_hold_s``) later.
+    """
+
+    def __init__(self, sonar: Sonar) -> None:
+        self.sonar = sonar
+        self.config = sonar.config
+        self.steps: deque[tuple[int, float]] = deque()  # (t_ns, navdata climb - sonar height change) per state
+        self.changes: deque[int] = deque()  # state times where the summed difference exceeded terrain_detect_m
+        self.walks: deque[tuple[int, int, int, float, float]] = deque()  # (t_ns, a, b, tight, loose) to confirm
+        self.floors: deque[tuple[int, int, int, float, float]] = deque()  # (t_ns of i0, landmark, i0, tight, loose)
+        self.loose_states: set[int] = set()  # states whose ground walked loosely from the previous one's
+        self.changed_states: set[int] = set()  # ... and it was not confirmed flat
+        self.confirmed_walks = self.confirmed_floors = 0
+
+    def walk(self, st: State, prev: State, tight: float, loose: float) -> None:
+        self.loose_states.add(st.index)
+        self.walks.append((st.t_ns, prev.index, st.index, tight, loose))
+
+    def floor(self, t_ns: int, landmark: int, i0: int, tight: float, loose: float) -> None:
+        """A floor landmark tied loosely to the ground under state ``i0`` (made at ``t_ns``): to be confirmed."""
+        self.floors.append((t_ns, landmark, i0, tight, loose))
+
+    def observe(self, t_ns: int, difference_m: float) -> None:
+        cfg = self.config
+        self.steps.append((t_ns, difference_m))
+        while self.steps and t_ns - self.steps[0][0] > cfg.terrain_window_s * 1e9:
+            self.steps.popleft()
+        if abs(sum(d for _, d in self.steps)) > cfg.terrain_detect_m:
+            if not self.changes or t_ns - self.changes[-1] > cfg.terrain_hold_s * 1e9:
+                log.info("the ground under the drone changes at t=%.2f s (sonar against the navdata climb): its "
+                         "height is estimated there", t_ns / 1e9)
+            self.changes.append(t_ns)
+
+    def changed_between(self, t0_ns: int, t1_ns: int) -> bool:
+        return any(t0_ns <= t <= t1_ns for t in self.changes)
+
+    def confirm(self, now_ns: int) -> None:
+        """Confirm (tighten) the loose factors whose time plus the window has passed without a change of ground."""
+        cfg, core = self.config, self.sonar.core
+        est = core.estimate
+        window = int(cfg.terrain_window_s * 1e9)
+        hold = int(cfg.terrain_hold_s * 1e9)
+        while self.walks and self.walks[0][0] + window <= now_ns:
+            t, a, b, tight, loose = self.walks.popleft()
+            if self.changed_between(t, t + window):
+                self.changed_states.add(b)
+            elif est.exists(O(a)) and est.exists(O(b)):
+                core.add(gtsam.BetweenFactorDouble(O(a), O(b), 0.0, gtsam.noiseModel.Isotropic.Sigma(
+                    1, complement_sigma(tight, loose))), (a, b))
+                self.confirmed_walks += 1
+        vision = core.vision
+        while self.floors and self.floors[0][0] + window + hold <= now_ns:
+            t, j, i0, tight, loose = self.floors.popleft()
+            if self.changed_between(t - hold, t + window + hold) or j not in vision.in_graph:
+                continue
+            if est.exists(O(i0)) and est.exists(L(j)):
+                core.add(ground_floor_factor(L(j), O(i0), cfg.floor_z_m, complement_sigma(tight, loose),
+                                             cfg.landmark_floor_kernel, cfg.landmark_floor_k), (i0,), (j,))
+                self.confirmed_floors += 1
+        while self.changes and self.changes[0] < now_ns - 2 * (window + hold):
+            self.changes.popleft()
+
+    def stats(self) -> dict[str, Any]:
+        return {"ground_loose_states": len(self.loose_states), "ground_changed_states": len(self.changed_states),
+                "ground_confirmed_walks": self.confirmed_walks, "ground_confirmed_floors": self.confirmed_floors}
+
+
+def complement_sigma(tight: float, loose: float) -> float:
+    """Sigma of the factor that, beside one of ``loose``, gives the information of one of ``tight``."""
+    info = 1.0 / tight**2 - 1.0 / loose**2
+    return 1.0 / math.sqrt(info) if info > 1e-12 else 1e6 * loose
+
+
 class Sonar(PluginBase):
     name = "sonar"
     sensors = frozenset({Sensor.ALTITUDE})
     config_keys = ("sonar_sigma_m", "sonar_kernel", "sonar_k", "sonar_max_dt_s", "sonar_gate_m", "sonar_reaccept_s",
                    "sonar_max_climb_mps", "sonar_min_range_m", "sonar_offset_m", "sonar_vz_window_s",
                    "takeoff_imu_threshold_mps2", "takeoff_imu_max_s", "sonar_bias_prior_sigma_m",
-                   "sonar_bias_walk_m_per_sqrt_s")
+                   "sonar_bias_walk_m_per_sqrt_s", "terrain_walk_m_per_sqrt_m", "terrain_walk_k", "terrain_window_s",
+                   "terrain_detect_m", "terrain_hold_s")
 
     def bind(self, core: Any) -> None:
         super().bind(core)
         cfg = self.config
         self.heights: deque[tuple[int, float]] = deque(maxlen=400)
+        self.ground = Ground(self) if cfg.terrain_walk_m_per_sqrt_m > 0 else None
         self._ref: tuple[int, float] | None = None
         self._rejected_since: int | None = None
         # the take-off's climb from the IMU while navdata reports no vz and the sonar reads nothing yet
@@ -89,23 +175,53 @@ class Sonar(PluginBase):
             if not st.has_altitude and abs(m.t_ns - st.t_ns) <= self.config.sonar_max_dt_s * 1e9:
                 self.attach(st)
 
+    @property
+    def has_bias(self) -> bool:
+        """States carry a sonar bias variable ``O(i)`` (estimated bias, or the ground's height under the drone)."""
+        return self.config.sonar_bias_prior_sigma_m > 0 or self.config.terrain_walk_m_per_sqrt_m > 0
+
     def on_state(self, st: State, prev: State | None, values: gtsam.Values, frame: Any | None) -> None:
-        if self.config.sonar_bias_prior_sigma_m > 0:
+        if self.has_bias:
             self._bias_variable(st, prev, values)
         self.attach(st)
 
     def _bias_variable(self, st: State, prev: State | None, values: gtsam.Values) -> None:
-        """The state's sonar bias ``O(i)``: a random walk from the previous state's, else a prior at 0."""
+        """The state's sonar bias ``O(i)``: a random walk from the previous state's, else a prior at 0. With the
+        terrain walk, where navdata measures vz, the ground's height under the drone may walk too (see
+        :class:`Ground`)."""
         cfg, core = self.config, self.core
         if prev is not None and core.estimate.exists(O(prev.index)):
             values.insert(O(st.index), core.estimate.atDouble(O(prev.index)))
-            sigma = cfg.sonar_bias_walk_m_per_sqrt_s * math.sqrt(max((st.t_ns - prev.t_ns) / 1e9, 1e-3))
-            core.add(gtsam.BetweenFactorDouble(O(prev.index), O(st.index), 0.0,
-                                               gtsam.noiseModel.Isotropic.Sigma(1, sigma)), (prev.index, st.index))
+            tight = cfg.sonar_bias_walk_m_per_sqrt_s * math.sqrt(max((st.t_ns - prev.t_ns) / 1e9, 1e-3))
+            if self.ground is not None and core.nav.integrate(prev.t_ns, st.t_ns)._vz_unknown_s == 0.0:
+                p0 = core.estimate.atPose3(X(prev.index)).translation()
+                p1 = values.atPose3(X(st.index)).translation() if values.exists(X(st.index)) else p0
+                loose = math.hypot(tight, cfg.terrain_walk_m_per_sqrt_m * math.sqrt(
+                    float(np.hypot(p1[0] - p0[0], p1[1] - p0[1]))))
+                core.add(gtsam.BetweenFactorDouble(O(prev.index), O(st.index), 0.0, gtsam.noiseModel.Robust.Create(
+                    gtsam.noiseModel.mEstimator.Huber.Create(cfg.terrain_walk_k),
+                    gtsam.noiseModel.Isotropic.Sigma(1, loose))), (prev.index, st.index))
+                self.ground.walk(st, prev, tight, loose)
+                h0, h1 = self._median_height(prev.t_ns), self._median_height(st.t_ns)
+                if h0 is not None and h1 is not None:
+                    self.ground.observe(st.t_ns, core.nav.climb_m(prev.t_ns, st.t_ns) - (h1 - h0))
+            else:
+                core.add(gtsam.BetweenFactorDouble(O(prev.index), O(st.index), 0.0,
+                                                   gtsam.noiseModel.Isotropic.Sigma(1, tight)), (prev.index, st.index))
+            if self.ground is not None:
+                self.ground.confirm(st.t_ns)
         else:
             values.insert(O(st.index), 0.0)
+            # the take-off point is on the floor: the ground there is floor_z_m (1 mm without an estimated bias)
             core.add(gtsam.PriorFactorDouble(O(st.index), 0.0, gtsam.noiseModel.Isotropic.Sigma(
-                1, cfg.sonar_bias_prior_sigma_m)), (st.index,))
+                1, cfg.sonar_bias_prior_sigma_m if cfg.sonar_bias_prior_sigma_m > 0 else 1e-3)), (st.index,))
+
+    def _median_height(self, t_ns: int) -> float | None:
+        """Median of the plausible sonar heights within ``sonar_max_dt_s`` of ``t_ns`` (None without any): an echo
+        inside the gate moves a mean of three by centimetres, not their median."""
+        w = self.config.sonar_max_dt_s * 1e9
+        hs = [h for t, h in self.heights if abs(t - t_ns) <= w]
+        return float(np.median(hs)) if hs else None
 
     def bias_m(self) -> float | None:
         """The newest state's sonar bias estimate (None without ``sonar_bias_prior_sigma_m``)."""
@@ -121,7 +237,7 @@ class Sonar(PluginBase):
             return
         cfg = self.config
         st.has_altitude = True
-        if cfg.sonar_bias_prior_sigma_m > 0:
+        if self.has_bias:
             self.core.add(biased_altitude_factor(X(st.index), O(st.index), h, cfg.sonar_sigma_m, cfg.sonar_kernel,
                                                  cfg.sonar_k), (st.index,))
         else:
@@ -130,7 +246,10 @@ class Sonar(PluginBase):
 
     def stats(self) -> dict[str, Any]:
         b = self.bias_m()
-        return {} if b is None else {"sonar_bias_m": round(b, 5)}
+        out = {} if b is None else {"sonar_bias_m": round(b, 5)}
+        if self.ground is not None:
+            out.update(self.ground.stats())
+        return out
 
     def _plausible(self, t_ns: int, h_m: float) -> bool:
         """Is this sonar height the floor's? (see the module docstring)"""

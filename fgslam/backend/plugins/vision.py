@@ -23,7 +23,8 @@ import numpy as np
 
 from fgslam.backend.plugins.base import PluginBase
 from fgslam.backend.smoother.state import State
-from fgslam.factors.keys import L, X
+from fgslam.factors.altitude import ground_floor_factor
+from fgslam.factors.keys import L, O, X
 from fgslam.factors.noise import robust
 from fgslam.factors.projection import ProjectionFactors, calibration, refine_pose_on_points
 from fgslam.geometry import inv_T
@@ -60,7 +61,7 @@ class ExplicitLandmarks:
                     del v.floor_unchecked[j]  # its first view left the fixed-lag window
                 elif first is not None and v.floor_check.recheck(
                         [v.pose_of(first[0], values) @ v.T_body_cam, v.pose_of(st.index, values) @ v.T_body_cam],
-                        np.array([first[1], uv]), first[2]):
+                        np.array([first[1], uv]), first[2], first[3]):
                     del v.floor_unchecked[j]
                 continue
             obs = v.pending.setdefault(j, [])
@@ -70,17 +71,18 @@ class ExplicitLandmarks:
             p = v.initial_landmark(j, obs, values)
             if p is None:
                 continue
-            on_floor = cfg.landmark_floor_sigma_m > 0 and abs(p[2] - cfg.floor_z_m) <= cfg.floor_gate_m
+            ground_z = v.ground_z(obs[0][0], values)
+            on_floor = cfg.landmark_floor_sigma_m > 0 and abs(p[2] - ground_z) <= cfg.floor_gate_m
             checked = None
             if on_floor and cfg.floor_check_deg > 0:
                 # the floor prior only where the views' own parallax agrees that the point is on the floor
                 checked = v.floor_check.check([v.pose_of(i, values) @ v.T_body_cam for i, _ in obs],
-                                              np.array([u for _, u in obs]), p)
+                                              np.array([u for _, u in obs]), p, ground_z)
                 if checked is not None:
                     on_floor, p = checked
                 else:
                     # a floor prior taken on trust: checked when a later view gives the parallax
-                    v.floor_unchecked[j] = (obs[0][0], obs[0][1], p)
+                    v.floor_unchecked[j] = (obs[0][0], obs[0][1], p, ground_z)
             if not on_floor:
                 # off the floor, depth comes from parallax alone: wait until the rays spread enough
                 T_a = v.pose_of(obs[0][0], values) @ v.T_body_cam
@@ -93,7 +95,21 @@ class ExplicitLandmarks:
                 add(gtsam.PriorFactorPoint3(L(j), gtsam.Point3(p), gtsam.noiseModel.Isotropic.Sigma(
                     3, cfg.landmark_prior_sigma_m)), (), (j,))
             if on_floor:
-                add(v.floor_prior(j), (), (j,))
+                i0 = obs[0][0]
+                ground = v.core.sonar.ground
+                if ground is not None and i0 in ground.loose_states and (values.exists(O(i0)) or
+                                                                         v.core.estimate.exists(O(i0))):
+                    # on the ground under the state that first saw it, not on the plane floor_z_m; the ground
+                    # between them walks as it does along the flight (sigma grows with the square root of the
+                    # distance), until the flight confirms it flat there (sonar.Ground)
+                    c = v.pose_of(i0, values)[:3, 3]
+                    loose = math.sqrt(cfg.landmark_floor_sigma_m ** 2 + cfg.terrain_walk_m_per_sqrt_m ** 2
+                                      * float(np.hypot(p[0] - c[0], p[1] - c[1])))
+                    add(ground_floor_factor(L(j), O(i0), cfg.floor_z_m, loose, cfg.landmark_floor_kernel,
+                                            cfg.landmark_floor_k), (i0,), (j,))
+                    ground.floor(v.core.states[-1].t_ns, j, i0, cfg.landmark_floor_sigma_m, loose)
+                else:
+                    add(v.floor_prior(j), (), (j,))
             for idx, uv_k in obs:
                 add(v.projection(X(idx), L(j), uv_k), (idx,), (j,))
             v.in_graph.add(j)
@@ -153,7 +169,7 @@ class Vision(PluginBase):
         # wait here until navdata covers their capture time, so their state's odometry is integrated, not held
         self.waiting: deque[Any] = deque()
         self.floor_check = FloorCheck(cfg, None if self.K is None else self.K.K())
-        self.floor_unchecked: dict[int, tuple[int, np.ndarray, np.ndarray]] = {}  # floor landmarks: first view, p
+        self.floor_unchecked: dict[int, tuple[int, np.ndarray, np.ndarray, float]] = {}  # first view, p, ground
         self.strategy.bind(self)
 
     @property
@@ -412,6 +428,23 @@ class Vision(PluginBase):
         return gtsam.PriorFactorPoint3(L(j), gtsam.Point3(0.0, 0.0, cfg.floor_z_m),
                                        robust(model, cfg.landmark_floor_kernel, cfg.landmark_floor_k))
 
+    @property
+    def terrain(self) -> bool:
+        """The ground's height is estimated (``terrain_walk_m_per_sqrt_m``): floor landmarks lie on it."""
+        return self.config.terrain_walk_m_per_sqrt_m > 0
+
+    def ground_z(self, index: int, values: gtsam.Values) -> float:
+        """Height of the ground under state ``index``: ``floor_z_m``, less its sonar bias when the ground is
+        estimated."""
+        z0 = self.config.floor_z_m
+        if not self.terrain:
+            return z0
+        key = O(index)
+        if values.exists(key):
+            return z0 - float(values.atDouble(key))
+        est = self.core.estimate
+        return z0 - float(est.atDouble(key)) if est.exists(key) else z0
+
     def pose_of(self, index: int, values: gtsam.Values) -> np.ndarray:
         key = X(index)
         return (values.atPose3(key) if values.exists(key) else self.core.estimate.atPose3(key)).matrix()
@@ -424,7 +457,7 @@ class Vision(PluginBase):
         T_cams = [self.pose_of(i, values) @ self.T_body_cam for i, _ in obs]
         uv = np.array([u for _, u in obs])
         Kmat = self.K.K()
-        floor = self.floor_point(T_cams[0], uv[0])
+        floor = self.floor_point(T_cams[0], uv[0], self.ground_z(obs[0][0], values))
         if floor is not None and max(reprojection_px(Kmat, T, floor, u) for T, u in zip(T_cams, uv, strict=True)) \
                 <= cfg.max_landmark_reproj_px:
             return floor
@@ -448,13 +481,14 @@ class Vision(PluginBase):
                 return np.asarray(p, dtype=float)
         return None
 
-    def floor_point(self, T_world_cam: np.ndarray, uv: np.ndarray) -> np.ndarray | None:
+    def floor_point(self, T_world_cam: np.ndarray, uv: np.ndarray, plane_z_m: float | None = None
+                    ) -> np.ndarray | None:
         """Where the ray of pixel ``uv`` (undistorted) from the camera at ``T_world_cam`` meets the floor plane
-        (None if it does not, or meets it behind the camera or within 5 cm of it)."""
-        p = self.floor_points(T_world_cam[None], np.asarray(uv, dtype=float).reshape(1, 2))[0]
+        (``plane_z_m``, default ``floor_z_m``; None if it does not, or meets it behind the camera or within 5 cm)."""
+        p = self.floor_points(T_world_cam[None], np.asarray(uv, dtype=float).reshape(1, 2), plane_z_m)[0]
         return None if np.isnan(p[0]) else p
 
-    def floor_points(self, T_world_cam: np.ndarray, uv: np.ndarray) -> np.ndarray:
+    def floor_points(self, T_world_cam: np.ndarray, uv: np.ndarray, plane_z_m: float | None = None) -> np.ndarray:
         """:meth:`floor_point` of N pixels from N cameras ((N, 4, 4), (N, 2)) as (N, 3); NaN rows where none."""
         out = np.full((len(uv), 3), np.nan)
         if self.config.landmark_floor_sigma_m <= 0 or self._K_inv is None or not len(uv):
@@ -462,7 +496,8 @@ class Vision(PluginBase):
         rays_cam = np.column_stack([uv, np.ones(len(uv))]) @ self._K_inv.T
         rays = np.einsum("nij,nj->ni", T_world_cam[:, :3, :3], rays_cam)
         ok = np.abs(rays[:, 2]) >= 1e-9
-        s = np.where(ok, (self.config.floor_z_m - T_world_cam[:, 2, 3]) / np.where(ok, rays[:, 2], 1.0), 0.0)
+        z = self.config.floor_z_m if plane_z_m is None else plane_z_m
+        s = np.where(ok, (z - T_world_cam[:, 2, 3]) / np.where(ok, rays[:, 2], 1.0), 0.0)
         ok &= s * np.linalg.norm(rays, axis=1) > 0.05
         out[ok] = T_world_cam[ok, :3, 3] + s[ok, None] * rays[ok]
         return out
@@ -492,7 +527,8 @@ class FloorCheck:
         self.trusted = True
         self.checks = self.misses = self.distrusts = 0
 
-    def check(self, T_cams: list[np.ndarray], uv: np.ndarray, p: np.ndarray) -> tuple[bool, np.ndarray] | None:
+    def check(self, T_cams: list[np.ndarray], uv: np.ndarray, p: np.ndarray,
+              ground_z_m: float) -> tuple[bool, np.ndarray] | None:
         """``(on_floor, position)`` for a landmark that looks like a floor point at ``p``, or None when its views
         lack the parallax to tell and the floor is trusted (it stays a floor point)."""
         cfg = self.config
@@ -502,27 +538,27 @@ class FloorCheck:
         tri = triangulate_views(self.K, T_cams, uv)
         if tri is None:
             return None if self.trusted else (False, p)
-        miss = self._miss(tri, T_cams[0], angle)
+        miss = self._miss(tri, T_cams[0], angle, ground_z_m)
         self._record(miss)
         return (False, tri) if miss else (True, p)
 
-    def recheck(self, T_cams: list[np.ndarray], uv: np.ndarray, p: np.ndarray) -> bool:
+    def recheck(self, T_cams: list[np.ndarray], uv: np.ndarray, p: np.ndarray, ground_z_m: float) -> bool:
         """A floor landmark taken on trust, seen again: True once its views span ``floor_check_deg`` and the
         check is recorded (its prior stays, robust; the verdict counts towards the ground's trust)."""
         if self.K is None or ray_angle_deg(T_cams[0], T_cams[-1], p) < self.config.floor_check_deg:
             return False
         tri = triangulate_views(self.K, T_cams, uv)
         if tri is not None:
-            self._record(self._miss(tri, T_cams[0], ray_angle_deg(T_cams[0], T_cams[-1], tri)))
+            self._record(self._miss(tri, T_cams[0], ray_angle_deg(T_cams[0], T_cams[-1], tri), ground_z_m))
         return True
 
-    def _miss(self, tri: np.ndarray, T_cam0: np.ndarray, angle_deg: float) -> bool:
+    def _miss(self, tri: np.ndarray, T_cam0: np.ndarray, angle_deg: float, ground_z_m: float) -> bool:
         cfg = self.config
         depth = float(np.linalg.norm(tri - T_cam0[:3, 3]))
         # depth noise of two views angle apart at pixel_sigma_px (sqrt 2: both rays are noisy)
         sigma = math.sqrt(2.0) * depth * cfg.pixel_sigma_px / float(self.K[0, 0]) / math.sin(
             math.radians(max(angle_deg, 1e-3)))
-        return abs(float(tri[2]) - cfg.floor_z_m) > max(3.0 * sigma, cfg.floor_gate_m)
+        return abs(float(tri[2]) - ground_z_m) > max(3.0 * sigma, cfg.floor_gate_m)
 
     def _record(self, miss: bool) -> None:
         cfg = self.config
