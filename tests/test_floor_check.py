@@ -76,3 +76,42 @@ def test_the_trust_comes_back_on_flat_ground():
         Ts, uv = views(np.array([0.01 * i, 0.0, 0.0]), (0.0, 0.2))
         chk.check(Ts, uv, np.array([0.01 * i, 0.0, 0.0]), 0.0)
     assert chk.trusted
+
+
+def test_complement_sigma_makes_the_pair_as_tight_as_the_plane():
+    from fgslam.backend.plugins.sonar import complement_sigma
+
+    s = complement_sigma(0.01, 0.05)
+    assert abs(1 / 0.01**2 - (1 / 0.05**2 + 1 / s**2)) < 1e-6
+    assert complement_sigma(0.01, 0.01) > 1e3  # nothing to add
+
+
+def test_the_ground_model_follows_a_ramp_the_plane_cannot(simulated_log):
+    """Over a 15 cm ramp the plane floor makes the sonar's height above the ramp the drone's height; the ground
+    model (opt-in) keeps the keyframes' height within centimetres; on the flat take-off area both agree."""
+    import dataclasses
+
+    from fgslam.backend.estimator import run_estimator
+    from fgslam.backend.run import method_backend
+    from fgslam.config import Config
+    from fgslam.factors.keys import X
+    from fgslam.io.logformat import LogReader
+    from fgslam.types import Sensor
+
+    reader = LogReader(simulated_log("ramp-back-and-forth-y-2m", seed=3))
+    gt = reader.ground_truth()
+    cfg = Config()
+    errors = {}
+    for walk in (0.0, 0.1):
+        backend = dataclasses.replace(method_backend(cfg.backend, "isam2"), terrain_walk_m_per_sqrt_m=walk)
+        est, _ = run_estimator(reader, backend, cfg.frontend)
+        core = est.fusion
+        dz = [core.estimate.atPose3(X(st.index)).translation()[2]
+              - np.interp(st.t_ns, gt.t_ns, gt.positions_m[:, 2])
+              for st in core.states if core.estimate.exists(X(st.index))]
+        errors[walk] = max(abs(d) for d in dz)
+        if walk > 0:
+            assert core.sonar.ground is not None and core.sonar.ground.loose_states
+    assert Sensor.ALTITUDE in reader.streams
+    assert errors[0.0] > 0.08  # the plane: the sonar's 15 cm less over the plateau
+    assert errors[0.1] < 0.6 * errors[0.0]

@@ -79,10 +79,12 @@ class Isam2Config:
     terrain_walk_k: float = 1.5
     # the ground changes where the sonar's height change and the navdata climb differ by terrain_detect_m summed
     # over terrain_window_s (3 sigma of two sonar readings of 1 cm noise, over a second of flight)
-    terrain_window_s: float = 1.0
-    terrain_detect_m: float = 0.04
-    # ... and stays estimated this long after the last such difference (initial value)
-    terrain_hold_s: float = 2.0
+    terrain_window_s: float = 2.0
+    terrain_detect_m: float = 0.07
+    # floor landmarks are confirmed within this long of such a difference only where a state flies over them
+    terrain_hold_s: float = 0.5
+    # ... within this (horizontally): about the sonar's footprint at 1 m (the AR.Drone sonar's cone is ~25 deg wide)
+    terrain_confirm_radius_m: float = 0.2
     # until tracking has landmarks, a vz of exactly 0 is the sonar heights' slope over this (0 = keep): take-off
     sonar_vz_window_s: float = 0.2
     # IMU take-off climb starts when vertical specific force tops its rest median by this (0 = off): 13x its noise

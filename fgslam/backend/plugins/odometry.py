@@ -64,6 +64,7 @@ class NavdataOdometry(PluginBase):
         super().bind(core)
         self.samples: deque[NavSample] = deque()
         self.last_t_ns: int | None = None
+        self.raw_vz_t_ns = -1  # the newest sample whose navdata vz was reported (not exactly 0)
         self.yaw_filter = YawStepFilter(self.config.navdata)
         self.vel_bias_mps = np.zeros(3)
         self.vel_scale = np.ones(2)
@@ -88,6 +89,8 @@ class NavdataOdometry(PluginBase):
             log.warning("navdata yaw re-referenced at t_ns=%d (a step no rotation explains): yaw offset now %.1f deg",
                         m.t_ns, math.degrees(self.yaw_filter.offset_rad))
         v = np.array(vals[:3])
+        if v[2] != 0.0:
+            self.raw_vz_t_ns = int(m.t_ns)  # navdata's own vz (not a substitute from the sonar or the IMU)
         if v[2] == 0.0:
             vz_world = self.core.sonar.vz_substitute_mps(int(m.t_ns))
             if vz_world is not None:

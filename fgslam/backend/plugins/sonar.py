@@ -61,12 +61,16 @@ class Ground:
         self.sonar = sonar
         self.config = sonar.config
         self.steps: deque[tuple[int, float]] = deque()  # (t_ns, navdata climb - sonar height change) per state
+        self.beyond = 0  # states in a row with the summed difference beyond terrain_detect_m
         self.changes: deque[int] = deque()  # state times where the summed difference exceeded terrain_detect_m
         self.walks: deque[tuple[int, int, int, float, float]] = deque()  # (t_ns, a, b, tight, loose) to confirm
         self.floors: deque[tuple[int, int, int, float, float]] = deque()  # (t_ns of i0, landmark, i0, tight, loose)
         self.loose_states: set[int] = set()  # states whose ground walked loosely from the previous one's
         self.changed_states: set[int] = set()  # ... and it was not confirmed flat
         self.confirmed_walks = self.confirmed_floors = 0
+        # floor landmarks left loose once the ground changed, until a state flies over them: (tight, loose)
+        self.unconfirmed: dict[int, tuple[float, float]] = {}
+        self.passes: deque[tuple[int, int, int, float, float]] = deque()  # (t_ns, landmark, state, tight, loose)
 
     def walk(self, st: State, prev: State, tight: float, loose: float) -> None:
         self.loose_states.add(st.index)
@@ -81,7 +85,9 @@ class Ground:
         self.steps.append((t_ns, difference_m))
         while self.steps and t_ns - self.steps[0][0] > cfg.terrain_window_s * 1e9:
             self.steps.popleft()
-        if abs(sum(d for _, d in self.steps)) > cfg.terrain_detect_m:
+        self.beyond = self.beyond + 1 if abs(sum(d for _, d in self.steps)) > cfg.terrain_detect_m else 0
+        # a lasting difference (three states running): a box top under the drone passes in a fraction of a second
+        if self.beyond >= 3:
             if not self.changes or t_ns - self.changes[-1] > cfg.terrain_hold_s * 1e9:
                 log.info("the ground under the drone changes at t=%.2f s (sonar against the navdata climb): its "
                          "height is estimated there", t_ns / 1e9)
@@ -107,14 +113,51 @@ class Ground:
         vision = core.vision
         while self.floors and self.floors[0][0] + window + hold <= now_ns:
             t, j, i0, tight, loose = self.floors.popleft()
-            if self.changed_between(t - hold, t + window + hold) or j not in vision.in_graph:
+            if j not in vision.in_graph:
+                continue
+            if self.changes or self.changed_between(t - hold, t + window + hold):
+                # the ground is not flat everywhere: a landmark is confirmed where the drone flies over it
+                self.unconfirmed[j] = (tight, loose)
                 continue
             if est.exists(O(i0)) and est.exists(L(j)):
                 core.add(ground_floor_factor(L(j), O(i0), cfg.floor_z_m, complement_sigma(tight, loose),
                                              cfg.landmark_floor_kernel, cfg.landmark_floor_k), (i0,), (j,))
                 self.confirmed_floors += 1
+        self._flown_over(now_ns)
+        while self.passes and self.passes[0][0] + window <= now_ns:
+            t, j, k, tight, loose = self.passes.popleft()
+            if j not in vision.in_graph:
+                continue
+            if self.changed_between(t - window, t + window):
+                self.unconfirmed.setdefault(j, (tight, loose))  # the ground changes there: a later pass may tell
+                continue
+            if est.exists(O(k)) and est.exists(L(j)):
+                # on the ground the sonar measured under state k, which flew over it
+                core.add(ground_floor_factor(L(j), O(k), cfg.floor_z_m, tight, cfg.landmark_floor_kernel,
+                                             cfg.landmark_floor_k), (k,), (j,))
+                self.confirmed_floors += 1
         while self.changes and self.changes[0] < now_ns - 2 * (window + hold):
             self.changes.popleft()
+
+    def _flown_over(self, now_ns: int) -> None:
+        """The unconfirmed floor landmarks within ``terrain_confirm_radius_m`` of the newest state (horizontally)
+        wait ``terrain_window_s`` for a confirmation against that state's ground."""
+        if not self.unconfirmed:
+            return
+        core = self.sonar.core
+        st = core.states[-1]
+        est = core.estimate
+        if not est.exists(X(st.index)):
+            return
+        c = est.atPose3(X(st.index)).translation()
+        ids = [j for j in self.unconfirmed if est.exists(L(j))]
+        if not ids:
+            return
+        pts = np.array([est.atPoint3(L(j)) for j in ids])
+        near = np.hypot(pts[:, 0] - c[0], pts[:, 1] - c[1]) <= self.config.terrain_confirm_radius_m
+        for j in np.asarray(ids)[near].tolist():
+            tight, loose = self.unconfirmed.pop(j)
+            self.passes.append((now_ns, j, st.index, tight, loose))
 
     def stats(self) -> dict[str, Any]:
         return {"ground_loose_states": len(self.loose_states), "ground_changed_states": len(self.changed_states),
@@ -134,13 +177,14 @@ class Sonar(PluginBase):
                    "sonar_max_climb_mps", "sonar_min_range_m", "sonar_offset_m", "sonar_vz_window_s",
                    "takeoff_imu_threshold_mps2", "takeoff_imu_max_s", "sonar_bias_prior_sigma_m",
                    "sonar_bias_walk_m_per_sqrt_s", "terrain_walk_m_per_sqrt_m", "terrain_walk_k", "terrain_window_s",
-                   "terrain_detect_m", "terrain_hold_s")
+                   "terrain_detect_m", "terrain_hold_s", "terrain_confirm_radius_m")
 
     def bind(self, core: Any) -> None:
         super().bind(core)
         cfg = self.config
         self.heights: deque[tuple[int, float]] = deque(maxlen=400)
         self.ground = Ground(self) if cfg.terrain_walk_m_per_sqrt_m > 0 else None
+        self._new_bias = -1  # the state whose O(i) is being added (not in the estimate yet)
         self._ref: tuple[int, float] | None = None
         self._rejected_since: int | None = None
         # the take-off's climb from the IMU while navdata reports no vz and the sonar reads nothing yet
@@ -181,8 +225,11 @@ class Sonar(PluginBase):
         return self.config.sonar_bias_prior_sigma_m > 0 or self.config.terrain_walk_m_per_sqrt_m > 0
 
     def on_state(self, st: State, prev: State | None, values: gtsam.Values, frame: Any | None) -> None:
+        self._new_bias = -1
         if self.has_bias:
             self._bias_variable(st, prev, values)
+            if values.exists(O(st.index)):
+                self._new_bias = st.index  # its sonar factor, attached now, is biased
         self.attach(st)
 
     def _bias_variable(self, st: State, prev: State | None, values: gtsam.Values) -> None:
@@ -190,10 +237,14 @@ class Sonar(PluginBase):
         terrain walk, where navdata measures vz, the ground's height under the drone may walk too (see
         :class:`Ground`)."""
         cfg, core = self.config, self.core
+        if cfg.sonar_bias_prior_sigma_m <= 0 and core.nav.raw_vz_t_ns < 0:
+            return  # terrain only: no ground variable before navdata has measured a climb (the floor is the plane)
         if prev is not None and core.estimate.exists(O(prev.index)):
             values.insert(O(st.index), core.estimate.atDouble(O(prev.index)))
             tight = cfg.sonar_bias_walk_m_per_sqrt_s * math.sqrt(max((st.t_ns - prev.t_ns) / 1e9, 1e-3))
-            if self.ground is not None and core.nav.integrate(prev.t_ns, st.t_ns)._vz_unknown_s == 0.0:
+            # the ground may walk only where navdata measured the climb itself (not the sonar's or IMU's stand-in)
+            if self.ground is not None and core.nav.raw_vz_t_ns >= prev.t_ns and \
+                    core.nav.integrate(prev.t_ns, st.t_ns)._vz_unknown_s == 0.0:
                 p0 = core.estimate.atPose3(X(prev.index)).translation()
                 p1 = values.atPose3(X(st.index)).translation() if values.exists(X(st.index)) else p0
                 loose = math.hypot(tight, cfg.terrain_walk_m_per_sqrt_m * math.sqrt(
@@ -237,7 +288,7 @@ class Sonar(PluginBase):
             return
         cfg = self.config
         st.has_altitude = True
-        if self.has_bias:
+        if self.has_bias and (self.core.estimate.exists(O(st.index)) or self._new_bias == st.index):
             self.core.add(biased_altitude_factor(X(st.index), O(st.index), h, cfg.sonar_sigma_m, cfg.sonar_kernel,
                                                  cfg.sonar_k), (st.index,))
         else:

@@ -105,9 +105,14 @@ class ExplicitLandmarks:
                     c = v.pose_of(i0, values)[:3, 3]
                     loose = math.sqrt(cfg.landmark_floor_sigma_m ** 2 + cfg.terrain_walk_m_per_sqrt_m ** 2
                                       * float(np.hypot(p[0] - c[0], p[1] - c[1])))
-                    add(ground_floor_factor(L(j), O(i0), cfg.floor_z_m, loose, cfg.landmark_floor_kernel,
-                                            cfg.landmark_floor_k), (i0,), (j,))
-                    ground.floor(v.core.states[-1].t_ns, j, i0, cfg.landmark_floor_sigma_m, loose)
+                    if ground.changes:
+                        # the ground changed somewhere: many weak ties to a ground that is not theirs would add up,
+                        # so none until a state flies over it and its sonar tells the ground there
+                        ground.unconfirmed[j] = (cfg.landmark_floor_sigma_m, loose)
+                    else:
+                        add(ground_floor_factor(L(j), O(i0), cfg.floor_z_m, loose, cfg.landmark_floor_kernel,
+                                                cfg.landmark_floor_k), (i0,), (j,))
+                        ground.floor(v.core.states[-1].t_ns, j, i0, cfg.landmark_floor_sigma_m, loose)
                 else:
                     add(v.floor_prior(j), (), (j,))
             for idx, uv_k in obs:
