@@ -152,14 +152,15 @@ def test_compare_tune_ekf_refuses_the_evaluation_set_in_one_line():
 
 def test_the_compare_sets_file_parses_and_is_split():
     sets = load_sets(SETS_FILE)
+    stress = [f"stress-{k}" for k in ("ramp", "uneven", "checkerboard", "harsh", "blur")]
     assert {k: s.role for k, s in sets.items()} == {"tuning": "tuning", "evaluation": "evaluation",
-                                                    "stress": "evaluation"}
+                                                    **{k: "evaluation" for k in stress}}
     ev, tu = sets["evaluation"], sets["tuning"]
     assert ev.flights == tuple(("smooth", s) for s in range(101, 106)) and ev.seeds == (0, 1, 2)
     assert tu.flights == tuple(("smooth", s) for s in range(1, 6)) and tu.seeds == (7, 8)
     assert {"square-loop-4m", "own-40s"} <= {lg.label for lg in tu.logs}
     assert ev.metric == "ate_rmse_posyaw_m" and not ev.grid and ev.baseline == "replace"
-    assert all(lg.sim == {} for lg in ev.logs) and all(lg.sim for lg in sets["stress"].logs)
+    assert all(lg.sim == {} for lg in ev.logs) and all(lg.sim for k in stress for lg in sets[k].logs)
     # the tuning set's own-40s is compare.py's own flight, byte for byte (one cached simulation for both)
     from benchmarks.compare import own_trajectory_tum
 

@@ -8,8 +8,8 @@
 # generated-flight seed, and no evaluation set has a grid. Tuning entry points refuse an evaluation set.
 # The shared keys below apply to every set; a set's own keys override them (mappings merged key by key).
 name: compare
-# TODO(merge, issue 21): add replace-fe and ekf-fe here once those methods exist (the ratios pick them up)
-methods: [isam2, replace, ekf, vo, navdata]
+# the like-for-like rows (isam2, replace-fe, ekf-fe: the new front-end's poses, all 0.3 s late) and the 2016 rows
+methods: [isam2, replace-fe, ekf-fe, replace, ekf, vo, navdata]
 baseline: replace
 metric: ate_rmse_posyaw_m
 timeout_s: 3600
@@ -27,15 +27,40 @@ sets:
     role: evaluation
     flights: {generator: smooth, seeds: [101, 102, 103, 104, 105], duration_s: 40}
     seeds: [0, 1, 2]
-  # the evaluation flights and seeds under harder conditions (still evaluation: nothing is tuned on it)
-  stress:
+  # the evaluation flights under conditions the estimator does not model (issue 21): each against its flat-world
+  # row of the evaluation set (same flight, same sim seed); nothing is tuned on them
+  stress-ramp:
     role: evaluation
     flights: {generator: smooth, seeds: [101, 102, 103, 104, 105], duration_s: 40}
-    seeds: [0, 1, 2]
-    # TODO(merge, issue 21): the stress settings are being added to the sim section now (fgslam simulate
-    #   --world ramp|uneven|checkerboard, --noise-profile harsh, --exposure-ms 8). Replace the stand-in below by
-    #   their config keys, e.g. (names to be checked against fgslam/config.py SimConfig at merge):
-    #     sim: {world: ramp, noise_profile: harsh, camera: {exposure_ms: 8}}
-    #   and add stress-uneven / stress-checkerboard sets the same way if wanted.
-    # stand-in until then, today's keys: more image noise, neon flicker, noisier navdata velocity
-    sim: {render: {noise_sigma_dn: 6.0, flicker: true}, sensors: {navdata_vel_noise_std_mps: 0.05}}
+    seeds: [0]
+    methods: [isam2, ekf-fe]
+    baseline: ekf-fe
+    sim: {world: {floor: ramp}}
+  stress-uneven:
+    role: evaluation
+    flights: {generator: smooth, seeds: [101, 102, 103, 104, 105], duration_s: 40}
+    seeds: [0]
+    methods: [isam2, ekf-fe]
+    baseline: ekf-fe
+    sim: {world: {floor: uneven}}
+  stress-checkerboard:
+    role: evaluation
+    flights: {generator: smooth, seeds: [101, 102, 103, 104, 105], duration_s: 40}
+    seeds: [0]
+    methods: [isam2, ekf-fe]
+    baseline: ekf-fe
+    sim: {world: {floor: checkerboard}}
+  stress-harsh:
+    role: evaluation
+    flights: {generator: smooth, seeds: [101, 102, 103, 104, 105], duration_s: 40}
+    seeds: [0]
+    methods: [isam2, ekf-fe]
+    baseline: ekf-fe
+    sim: {noise_profile: harsh}
+  stress-blur:
+    role: evaluation
+    flights: {generator: smooth, seeds: [101, 102, 103, 104, 105], duration_s: 40}
+    seeds: [0]
+    methods: [isam2, ekf-fe]
+    baseline: ekf-fe
+    sim: {render: {exposure_ms: 8.0}}
