@@ -54,6 +54,9 @@ FIGURES = ("ate_rmse_m", "ate_rmse_posyaw_m", "ate_rmse_se3_m", "final_position_
            "max_jump_m", "rpe_trans_rmse_m", "wall_s")
 # the compare issue's goals: ate_rmse_m(isam2) <= 0.2 x replace's and <= 0.5 x ekf's
 GOALS = {"ate_isam2_over_replace": 0.2, "ate_isam2_over_ekf": 0.5}
+# issue 21's goals on the evaluation set (like for like; ATE on first position + yaw): isam2 <= 0.3 x replace's
+# (the 2016 fusion as it was) and <= 0.5 x ekf-fe's (the same front-end's poses, as late, through an EKF)
+SET_GOALS = {"isam2/replace": 0.3, "isam2/ekf-fe": 0.5}
 # the AHRS samples after the first output's time that give the first pose's tilt (the back-end's alignment)
 FIRST_TILT_WINDOW_S = 0.1
 # the sets file of the comparison: its tuning set is what settings are chosen on, its evaluation sets are scored
@@ -383,7 +386,7 @@ def evaluate_rows(rows: list[dict[str, Any]], methods: list[str]) -> dict[str, A
         for a, b in present:
             by_flight = set_ratios(rows, metric, a, b)
             stats = cluster_interval([[v for _s, v in pairs] for pairs in by_flight.values()])
-            goal = GOALS.get(f"ate_{a}_over_{b}")
+            goal = SET_GOALS.get(f"{a}/{b}") if metric == "ate_rmse_posyaw_m" else None
             per_metric[f"{a}/{b}"] = {
                 **stats, **({"goal": goal} if goal is not None else {}),
                 "per_flight": {f: {"mean": float(np.mean([v for _s, v in pairs])),
