@@ -6,6 +6,7 @@ from __future__ import annotations
 import hashlib
 from pathlib import Path
 
+import cv2
 import numpy as np
 import pytest
 import yaml
@@ -152,6 +153,10 @@ def test_bad_floor_is_a_config_error():
 # -------------------------------------------------------------------------------------------- rendering
 
 
+DIGEST_OPENCV = "5.1.0"  # the OpenCV of constraints.txt that rendered the digest (its interpolation decides bits)
+
+
+@pytest.mark.skipif(cv2.__version__ != DIGEST_OPENCV, reason=f"the digest was rendered with OpenCV {DIGEST_OPENCV}")
 def test_flat_world_renders_the_same_images_as_before():
     """The digest of two frames rendered by the code before issue 21 (flat floor, a box, noise on)."""
     w = World(WorldSpec(posters_per_m2=1.0, boxes=(BoxSpec(0.3, 0.2, 0.3, 0.2, 0.2, 0.4),)), seed=5,
