@@ -21,8 +21,9 @@ class NavdataNoiseConfig:
     vel_bias_y_mps: float = 0.06
     # the same, body z: the simulated navdata vz noise (sim.sensors.navdata_vz_noise_std_mps)
     vel_bias_z_mps: float = 0.02
-    # yaw sigma per second of interval: the TU Delft flight's mean AHRS yaw drift, 0.57 deg/s (0.010 rad/s)
-    yaw_rate_sigma_radps: float = 0.01
+    # yaw sigma per second of interval: 4x the TU Delft flight's mean AHRS yaw drift (0.57 deg/s): the drift is a
+    # rate held over the flight, not noise drawn anew per interval; 0.04 won on the tuning set (decision log)
+    yaw_rate_sigma_radps: float = 0.04
     # roll/pitch sigma of the relative rotation: loose, the attitude factors hold the tilt absolutely
     tilt_sigma_rad: float = 0.01
     # floor of the translation sigmas: an interval of a few ms must not become a near-rigid constraint
