@@ -150,6 +150,9 @@ class Ground:
         if not est.exists(X(st.index)):
             return
         c = est.atPose3(X(st.index)).translation()
+        in_graph = core.vision.in_graph
+        for j in [j for j in self.unconfirmed if j not in in_graph]:
+            del self.unconfirmed[j]  # left the graph (frozen or marginalized): nothing to confirm
         ids = [j for j in self.unconfirmed if est.exists(L(j))]
         if not ids:
             return

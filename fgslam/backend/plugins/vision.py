@@ -52,6 +52,13 @@ class ExplicitLandmarks:
         cap = cfg.max_observations_per_keyframe if fr.is_keyframe else cfg.frame_state_max_observations
         keep = v.select_observations(ids_all, uv_all, cap) if len(ids_all) else np.zeros(0, int)
         add = v.core.add
+        cams: dict[int, np.ndarray] = {}  # camera poses of the states this keyframe's floor rechecks look at
+
+        def cam(index: int) -> np.ndarray:
+            if index not in cams:
+                cams[index] = v.pose_of(index, values) @ v.T_body_cam
+            return cams[index]
+
         for j, uv in zip(ids_all[keep].tolist(), uv_all[keep], strict=True):
             if j in v.in_graph:
                 add(v.projection(X(st.index), L(j), uv), (st.index,), (j,))
@@ -59,9 +66,8 @@ class ExplicitLandmarks:
                 first = v.floor_unchecked.get(j)
                 if first is not None and not v.core.estimate.exists(X(first[0])):
                     del v.floor_unchecked[j]  # its first view left the fixed-lag window
-                elif first is not None and v.floor_check.recheck(
-                        [v.pose_of(first[0], values) @ v.T_body_cam, v.pose_of(st.index, values) @ v.T_body_cam],
-                        np.array([first[1], uv]), first[2], first[3]):
+                elif first is not None and v.floor_check.recheck([cam(first[0]), cam(st.index)],
+                                                                 np.array([first[1], uv]), first[2], first[3]):
                     del v.floor_unchecked[j]
                 continue
             obs = v.pending.setdefault(j, [])
