@@ -84,7 +84,8 @@ def online_summary(metrics: dict[str, Any]) -> dict[str, Any]:
     if metrics.get("frames_dropped_in_driver") is not None:  # a live driver's own drops (AR.Drone video)
         out["frames_dropped_in_driver"] = metrics["frames_dropped_in_driver"]
     out.update({k: metrics.get(k) for k in (
-        "latency_ms_p50", "latency_ms_p95", "latency_ms_max", "output_rate_hz", "cpu_process_s", "cpu_utilisation",
+        "latency_ms_p50", "latency_ms_p95", "latency_ms_max", "fused_latency_ms_p50", "fused_latency_ms_p95",
+        "fused_latency_ms_max", "smoother_process", "output_rate_hz", "cpu_process_s", "cpu_utilisation",
         "cpu_per_core_utilisation", "cpu_estimator_thread_s", "rss_mb_peak")})
     return out
 

@@ -48,6 +48,10 @@ class FrontendError(FgslamError):
     """Bad input to the visual front-end: an image of the wrong size or type, a bad calibration file."""
 
 
+class SmootherProcessError(FgslamError):
+    """The smoother's child process (``backend.process``) could not be started, died, or stopped answering."""
+
+
 class FrontendProcessError(FgslamError):
     """The front-end's child process (``frontend.process``) could not be started, died, or stopped answering.
 

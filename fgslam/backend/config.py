@@ -187,6 +187,9 @@ class Isam2Config:
     min_vision_height_m: float = 0.25
     # fixed-lag window (0 = full smoother): 0, the full smoother; --method fixed-lag sets 10 s
     window_s: float = 0.0
+    # the smoother in a child process (fgslam/backend/smoother/process.py: tracking and publishing never wait for
+    # an update): "online" (fgslam run only), true (replay too; not deterministic), false
+    process: bool | str = "online"
     # replay only (fgslam replay / compare; fgslam run is live): when the new front-end's output is usable,
     # none | measured | <seconds> after each image's capture (fgslam/backend/latency.py): an image reaches the
     # smoother then (its factors stay at the capture time), and so do replace-fe's / ekf-fe's PnP poses. none
@@ -236,6 +239,8 @@ class Isam2Config:
         from fgslam.backend.latency import parse_latency
 
         parse_latency(self.replay_latency, "backend.replay_latency")
+        if self.process not in (True, False, "online"):
+            raise ConfigError(f"backend.process: must be true, false or online, got {self.process!r}")
         if self.window_boundary not in ("priors", "marginal"):
             raise ConfigError(f"backend.window_boundary: must be priors or marginal, got {self.window_boundary!r}")
         if not self.static_alignment_s >= 0:

@@ -71,6 +71,7 @@ from typing import Any
 import numpy as np
 
 from fgslam.backend.estimator import Estimator
+from fgslam.backend.isam2 import Isam2Fusion
 from fgslam.backend.step import EstimatorStatus, StepResult
 from fgslam.config import Config
 from fgslam.errors import FgslamError
@@ -155,6 +156,12 @@ class Pipeline:
         self.outputs = 0
         self.frames_processed = 0
         self.latency_ms = LatencyHistogram()  # frame arrival -> the first pose output after it was processed
+        # frame arrival -> the first pose output whose anchor had fused it (the smoother in its own process fuses
+        # a frame after the front-end has tracked it; in one process the same as latency_ms)
+        self.fused_latency_ms = LatencyHistogram()
+        self._minute_fused_latency_ms = LatencyHistogram()
+        self._frame_arrival: collections.deque[tuple[int, float]] = collections.deque(maxlen=4096)
+        self._fused_waiting: list[float] = []
         self.nav_latency_ms = LatencyHistogram()  # navdata arrival -> its pose output
         # the current minute's frame latencies (swapped by the main thread: a sample added during the swap may be
         # counted in either minute)
@@ -211,8 +218,20 @@ class Pipeline:
 
         model = CameraModel.from_intrinsics(self.camera) if self.camera is not None else None
         # no frame results kept: each step carries its own (a flight's worth would grow without bound)
+        # backend.process "online" (the default) or true: the smoother in its own process, so that tracking and for a graph update (fgslam/backend/smoother/process.py)
+        # publishing never wait for a graph update (fgslam/backend/smoother/process.py); an unpaced recording has
+        # no real time to keep up with: "online" fuses it here, true in lock-step (the same result either way)
+        factory: Any = Isam2Fusion
+        unpaced = hasattr(self.driver, "meta") and self.replay_speed is None
+        process = self.config.backend.process
+        if model is not None and (process is True or (process == "online" and not unpaced)):
+            import functools
+
+            from fgslam.backend.smoother.process import SmootherProcess
+
+            factory = functools.partial(SmootherProcess, lockstep=unpaced)
         self.estimator = Estimator(model, self.T_body_cam, self.config.backend, self.config.frontend,
-                                   prior_map=self.prior_map, keep_frame_results=False)
+                                   prior_map=self.prior_map, keep_frame_results=False, fusion_factory=factory)
         name = getattr(self.driver, "name", type(self.driver).__name__)
         meta = LogMeta(camera=self.camera, source=f"fgslam run {__version__} --driver {name}", streams=(),
                        extra={"driver": name})
@@ -288,6 +307,9 @@ class Pipeline:
                 self._close_sinks()
                 if self.estimator is not None:
                     self.estimator.close()
+                    close_fusion = getattr(self.estimator.fusion, "close", None)
+                    if close_fusion is not None:
+                        close_fusion()
             self.viewer.close()
         wall_s = time.perf_counter() - t_start
         self._cpu_run = CpuSnapshot.now().since(cpu_start)
@@ -495,6 +517,7 @@ class Pipeline:
                 if frame is not None:
                     m, arrival = self._frame_q.pop()
                     frame_arrivals.append((int(m.t_ns), arrival))
+                    self._frame_arrival.append((int(m.t_ns), arrival))
                     step = self._step(m)
                     if step is not None:
                         self._frame_stepped(step, frame_arrivals, waiting_latency, m, arrival)
@@ -558,11 +581,21 @@ class Pipeline:
 
     def _output(self, pose: PoseEstimate, waiting_latency: list[float]) -> None:
         now = time.perf_counter()
+        in_process = not hasattr(self.estimator.fusion, "fused_frames") if self.estimator is not None else True
         for arrival in waiting_latency:
             ms = 1e3 * (now - arrival)
             self.latency_ms.add(ms)
             self._minute_latency_ms.add(ms)
+            if in_process:
+                self.fused_latency_ms.add(ms)
+                self._minute_fused_latency_ms.add(ms)
         waiting_latency.clear()
+        self._collect_fused()
+        for arrival in self._fused_waiting:
+            ms = 1e3 * (now - arrival)
+            self.fused_latency_ms.add(ms)
+            self._minute_fused_latency_ms.add(ms)
+        self._fused_waiting.clear()
         self.outputs += 1
         if self._first_output_wall is None:
             self._first_output_wall = now
@@ -572,6 +605,16 @@ class Pipeline:
         pose = pose._replace(discontinuities=self._discontinuities)
         for sink in self.sinks:
             sink.write(pose)
+
+    def _collect_fused(self) -> None:
+        """The frames the smoother's process has fused since the last output (their arrivals wait for it)."""
+        fused = getattr(self.estimator.fusion, "fused_frames", None) if self.estimator is not None else None
+        if not fused:
+            return
+        while fused:
+            t_fused, _ = fused.popleft()
+            while self._frame_arrival and self._frame_arrival[0][0] <= t_fused:
+                self._fused_waiting.append(self._frame_arrival.popleft()[1])
 
     def _close_sinks(self) -> BaseException | None:
         """Close every sink, even when one fails; the first failure (logged) is returned."""
@@ -624,6 +667,7 @@ class Pipeline:
         cpu0, counts0 = self._minute_start
         cpu1, counts1 = CpuSnapshot.now(), self._minute_counts()
         hist, self._minute_latency_ms = self._minute_latency_ms, LatencyHistogram()
+        fused, self._minute_fused_latency_ms = self._minute_fused_latency_ms, LatencyHistogram()
         self._minute_start = (cpu1, counts1)
         span_s = cpu1.wall_s - cpu0.wall_s
         if last and counts1 == counts0 and not len(hist):
@@ -633,6 +677,7 @@ class Pipeline:
             "minute": len(self.per_minute) + 1, "t_s": cpu1.wall_s - t_start, "span_s": span_s,
             "latency_ms_p50": percentile(hist, 50), "latency_ms_p95": percentile(hist, 95),
             "latency_ms_max": hist.max_ms if len(hist) else None, "latency_samples": len(hist),
+            "fused_latency_ms_p95": percentile(fused, 95),
             **{k: counts1[k] - counts0[k] for k in counts1},
             "cpu_utilisation": cpu["cpu_utilisation"], "rss_mb": rss_mb(),
         })
@@ -688,6 +733,10 @@ class Pipeline:
             "latency_ms_p50": percentile(self.latency_ms, 50), "latency_ms_p95": percentile(self.latency_ms, 95),
             "latency_ms_max": self.latency_ms.max_ms if len(self.latency_ms) else None,
             "latency_samples": len(self.latency_ms),
+            "fused_latency_ms_p50": percentile(self.fused_latency_ms, 50),
+            "fused_latency_ms_p95": percentile(self.fused_latency_ms, 95),
+            "fused_latency_ms_max": self.fused_latency_ms.max_ms if len(self.fused_latency_ms) else None,
+            "smoother_process": hasattr(est.fusion, "fused_frames"),
             "navdata_latency_ms_p50": percentile(self.nav_latency_ms, 50),
             "navdata_latency_ms_p95": percentile(self.nav_latency_ms, 95),
             "navdata_latency_ms_max": self.nav_latency_ms.max_ms if len(self.nav_latency_ms) else None,
@@ -753,6 +802,9 @@ class Pipeline:
                 metrics["ate_error"] = str(exc)
         metrics.update({"cpu_finish_s": CpuSnapshot.now().cpu_s - cpu_finish0.cpu_s,  # final BA, map
                         "rss_mb_end": rss_mb(), "rss_mb_peak": peak_rss_mb()})
+        close_fusion = getattr(est.fusion, "close", None)
+        if close_fusion is not None:
+            close_fusion()  # the smoother's process, if any (everything was read from it)
         self.run_folder.write(traj, extra, map_data, metrics, self.config, camera=self.camera)
         self._map_to_sinks(traj, extra.get("keyframes_ba", keyframes), with_map=map_data is not None)
         return metrics
