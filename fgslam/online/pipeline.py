@@ -218,7 +218,7 @@ class Pipeline:
 
         model = CameraModel.from_intrinsics(self.camera) if self.camera is not None else None
         # no frame results kept: each step carries its own (a flight's worth would grow without bound)
-        # backend.process "online" (the default) or true: the smoother in its own process, so that tracking and for a graph update (fgslam/backend/smoother/process.py)
+        # backend.process "online" (the default) or true: the smoother in its own process, so that tracking and
         # publishing never wait for a graph update (fgslam/backend/smoother/process.py); an unpaced recording has
         # no real time to keep up with: "online" fuses it here, true in lock-step (the same result either way)
         factory: Any = Isam2Fusion
