@@ -73,6 +73,7 @@ def test_publishing_goes_on_while_the_child_is_in_an_update(tmp_path: Path, monk
             fu.process(_nav(t, 0.4 * t))
             t += 0.005
         assert fu.trajectory().t_ns.size > 0
+        fu.call("n_states")  # the child has fused all of it
         updates = fu.n_updates
         # a frame the child blocks on (no camera model: the smoother only notes it), then navdata
         frame = SimpleNamespace(t_ns=int(t * 1e9), is_keyframe=True, new_landmarks=[], updated_landmarks=[],
@@ -86,7 +87,8 @@ def test_publishing_goes_on_while_the_child_is_in_an_update(tmp_path: Path, monk
         assert all(p is not None for p in poses)
         y = np.array([p.T_world_body[1, 3] for p in poses])
         assert np.all(np.diff(y) > 0) and y[-1] - y[0] == pytest.approx(0.4 * 39 * 0.005, rel=0.05)
-        assert fu.n_updates == updates and not fu.fused_frames or fu.fused_frames[-1][0] < frame.t_ns
+        assert fu.n_updates == updates
+        assert not fu.fused_frames or fu.fused_frames[-1][0] < frame.t_ns
         gate.touch()
         fu.call("n_states")  # the child has caught up: its snapshots and poses are applied
         assert fu.n_updates > updates
@@ -143,3 +145,34 @@ def test_paced_run_uses_the_child_and_reports_the_fused_latency(tmp_path: Path) 
     # an unpaced recording has no real time to keep up with: fused in this process
     unpaced = Pipeline(open_driver("log", log), Config(), tmp_path / "run2").run()
     assert unpaced["smoother_process"] is False
+
+
+class _Paced:
+    """Frames a few tens of ms apart, as a camera gives them (the child keeps up between them)."""
+
+    def __init__(self, fusion: SmootherProcess) -> None:
+        self.fusion = fusion
+
+    def process(self, m: Measurement):
+        out = self.fusion.process(m)
+        if m.sensor is Sensor.CAMERA:
+            time.sleep(0.04)
+        return out
+
+    def finish(self) -> None:
+        self.fusion.finish()
+
+
+def test_frames_are_refined_in_the_parent_without_waiting_for_the_child() -> None:
+    # each frame's pose is refined in the parent on the landmarks of the last snapshot, and the published output
+    # stays on the true path
+    cfg = Isam2Config()
+    fu = SmootherProcess(UCL_DRONE_BOTTOM.K, T_BODY_CAM_BOTTOM, cfg)
+    try:
+        p_true = fly(_Paced(fu), seconds=3.0)
+        traj = fu.trajectory()
+        assert fu.frames_refined > 0
+        assert fu.fused_frames and fu.fused_frames[-1][0] > 0
+        assert np.linalg.norm(traj.positions_m[-1] - p_true) < 0.05
+    finally:
+        fu.close()

@@ -63,6 +63,23 @@ POSE_WAIT_S = 0.003
 PARENT_NAV_BUFFER_S = 5.0
 
 
+def _grid_spread(uv: np.ndarray, cap: int) -> np.ndarray:
+    """Indices of at most ``cap`` observations spread over an 8x5 image grid (``Vision.select_observations`` for
+    landmarks that are all in the graph)."""
+    if cap <= 0 or len(uv) <= cap:
+        return np.arange(len(uv))
+    w = max(float(uv[:, 0].max()), 1.0) + 1.0
+    h = max(float(uv[:, 1].max()), 1.0) + 1.0
+    cell = np.clip(uv[:, 0] / w * 8, 0, 7).astype(int) * 5 + np.clip(uv[:, 1] / h * 5, 0, 4).astype(int)
+    rank = np.zeros(len(uv))
+    seen: dict[int, int] = {}
+    for i in range(len(uv)):
+        n = seen.get(int(cell[i]), 0)
+        seen[int(cell[i])] = n + 1
+        rank[i] = n * 100 + cell[i] * 1e-3
+    return np.argsort(rank, kind="stable")[:cap]
+
+
 # -- the child ---------------------------------------------------------------------------------------------------
 class _Server:
     """The child's side: the real fusion, and what it tells the parent after each measurement."""
@@ -123,9 +140,28 @@ class _Server:
                 "pending": _positions_to_arrays(f.pending_floor_points()),
                 "loop_events": list(getattr(f, "loop_events", None) or []),
                 "frame_t_ns": self.frame_t_ns}
+        snap.update(self.tracking_snapshot())
         if self.want_covariance:
             snap["covariance"] = f.marginal_covariance()
         return snap
+
+    def tracking_snapshot(self) -> dict[str, Any]:
+        """What the parent refines a frame with (as ``Vision.track_frame``): the newest state, the navdata
+        calibration, the landmarks a tracking frame may use (seen ``track_min_landmark_observations`` times)."""
+        from fgslam.factors.keys import L, X
+        from fgslam.frontend.process import _positions_to_arrays
+
+        f = self.fusion
+        vision, nav, est = getattr(f, "vision", None), getattr(f, "nav", None), getattr(f, "estimate", None)
+        if vision is None or nav is None or est is None or not f.states or not est.exists(X(f.states[-1].index)):
+            return {"state": None}
+        st = f.states[-1]
+        need = f.config.track_min_landmark_observations
+        track = {j: est.atPoint3(L(j)) for j, n in vision.n_obs.items() if n >= need and est.exists(L(j))}
+        return {"state": (int(st.t_ns), est.atPose3(X(st.index)).matrix()),
+                "calibration": (nav.vel_bias_mps.copy(), nav.vel_scale.copy()),
+                "trackable": _positions_to_arrays(track), "tracking_ready": bool(vision.tracking_ready),
+                "motion_tracks_frames": bool(getattr(f.motion, "tracks_frames", False))}
 
     def call(self, name: str, args: tuple[Any, ...]) -> Any:
         if name == "want_covariance":
@@ -242,6 +278,21 @@ class SmootherProcess:
         self.fused_frames: collections.deque[tuple[int, float]] = collections.deque(maxlen=10_000)
         self._fused_t_ns = -1
         self.parent_skipped: dict[str, int] = {}
+        # the parent's own refinement of each frame (as the child's Vision.track_frame), so that a frame's pose is
+        # published without waiting for the child; -1: the output follows the child's
+        self._local_frame_t_ns = -1
+        self.frames_refined = 0
+        self._trackable_ids: Any = None
+        self._trackable_rows: dict[int, int] = {}
+        self._K: Any = None
+        self._projection: Any = None
+        self._T_body_cam = np.eye(4) if T_body_cam is None else np.asarray(T_body_cam, dtype=float)
+        if K_px is not None:
+            from fgslam.factors.projection import ProjectionFactors, calibration
+
+            self._K = calibration(K_px[0, 0], K_px[1, 1], K_px[0, 2], K_px[1, 2])
+            self._projection = ProjectionFactors(self._K, self._T_body_cam, cfg.pixel_sigma_px, cfg.pixel_kernel,
+                                                 cfg.pixel_k)
         self.anchors_applied = 0
         self.posted = 0
         self._wait_ready()
@@ -364,12 +415,90 @@ class SmootherProcess:
         if newest is not None:
             self._apply_pose(*newest)
 
+    def _integrate(self, t_from: int, t_to: int, bias: np.ndarray, scale: np.ndarray) -> Any:
+        """The parent's navdata over (t_from, t_to] (as ``NavdataOdometry.integrate``); None if it has none."""
+        from fgslam.factors.navdata import NavdataIntegrator
+
+        nav = self._nav
+        i0 = next((k for k in range(len(nav) - 1, -1, -1) if nav[k][0] <= t_from), None)
+        if i0 is None:
+            return None
+        integ = NavdataIntegrator(self.config.navdata)
+        integ.reset(t_from, *nav[i0][2], vel_bias_mps=bias, vel_scale=scale)
+        for k in range(i0 + 1, len(nav)):
+            t, v, rpy, vz_known, airborne = nav[k]
+            if t > t_to:
+                break
+            integ.add(t, *v, *rpy, vz_known=vz_known, airborne=airborne)
+        integ.extend_to(t_to)
+        return integ
+
+    def _track_frame(self, fr: Any) -> None:
+        """A frame refined here on the landmarks of the last snapshot, from the newest state and the navdata since
+        (``Vision.refine_pose``'s problem and gates): its pose reaches the output without waiting for the child,
+        whose poses are applied again once it has fused the frame too."""
+        from fgslam.factors.projection import refine_pose_on_points
+
+        snap, cfg = self._sync, self.config
+        if self._projection is None or snap.get("state") is None or not snap.get("tracking_ready") or \
+                not snap.get("motion_tracks_frames") or not cfg.track_frames or not cfg.use_vision:
+            return
+        t_f = int(fr.t_ns)
+        t_s, T_s = snap["state"]
+        if t_f <= t_s or not self._nav or t_f > self._nav[-1][0] + int(cfg.keyframe_wait_s * 1e9):
+            return
+        ids_all = np.asarray(fr.obs_ids)
+        tids, tpos = snap["trackable"]
+        if len(ids_all) < cfg.frame_state_min_observations or not len(tids):
+            return
+        index = self._trackable_index(tids)
+        rows = np.array([index.get(int(j), -1) for j in ids_all.tolist()])
+        known = rows >= 0
+        if int(known.sum()) < cfg.frame_state_min_observations:
+            return
+        bias, scale = snap["calibration"]
+        odo = self._integrate(t_s, t_f, bias, scale)
+        if odo is None:
+            return
+        import gtsam
+
+        T_pred = gtsam.Pose3(T_s @ odo.delta().matrix())
+        if float(T_pred.translation()[2]) < cfg.min_vision_height_m:
+            return
+        uv = np.asarray(fr.obs_uv_px, dtype=float).reshape(-1, 2)[known]
+        keep = _grid_spread(uv, cfg.track_max_observations)
+        sig = np.maximum(odo.sigmas(), 2e-3)
+        try:
+            T_f = refine_pose_on_points(T_pred, sig, tpos[rows[known]][keep], uv[keep], self._K, self._T_body_cam,
+                                        self._projection.model, weights=self._projection.weights)
+        except (np.linalg.LinAlgError, RuntimeError):
+            return
+        if np.linalg.norm(T_pred.between(T_f).translation()) > cfg.track_max_correction_m:
+            return
+        now = self._integrate(t_f, max(self._nav[-1][0], t_f), bias, scale)
+        if now is None:
+            return
+        self.output.set_anchor(T_f.matrix(), now)
+        self._local_frame_t_ns = t_f
+        self.frames_refined += 1
+        if t_f > self._fused_t_ns:
+            self._fused_t_ns = t_f
+            self.fused_frames.append((t_f, time.perf_counter()))
+
+    def _trackable_index(self, ids: np.ndarray) -> dict[int, int]:
+        if self._trackable_ids is not ids:
+            self._trackable_ids = ids
+            self._trackable_rows = {int(j): k for k, j in enumerate(ids.tolist())}
+        return self._trackable_rows
+
     def _apply_pose(self, t_c: int, T_c: np.ndarray, bias: np.ndarray, scale: np.ndarray, frame_t_ns: int,
                     provisional: bool) -> None:
         """The child's published pose at navdata sample ``t_c``: the parent's output goes on from it with the
         samples the child has not fused yet."""
         from fgslam.factors.navdata import NavdataIntegrator
 
+        if frame_t_ns < self._local_frame_t_ns:
+            return  # the parent refined a frame the child has not fused yet: its anchor is the newer one
         i = next((k for k in range(len(self._nav) - 1, -1, -1) if self._nav[k][0] <= t_c), None)
         if i is None:
             return
@@ -378,7 +507,12 @@ class SmootherProcess:
         for k in range(i + 1, len(self._nav)):
             t, v, rpy, vz_known, airborne = self._nav[k]
             integ.add(t, *v, *rpy, vz_known=vz_known, airborne=airborne)
-        self.output.anchor, self.output.pred, self.output._blend = np.asarray(T_c), integ, None
+        if self._local_frame_t_ns >= 0:
+            # back on the child's output from a local anchor: the step between the two is blended out
+            self.output.set_anchor(np.asarray(T_c), integ)
+            self._local_frame_t_ns = -1
+        else:
+            self.output.anchor, self.output.pred, self.output._blend = np.asarray(T_c), integ, None
         self._provisional = provisional
         self._started = True
         self.anchors_applied += 1
@@ -393,6 +527,8 @@ class SmootherProcess:
         self._apply_inbox()
         self._send("m", m)
         self.posted += 1
+        if m.sensor is Sensor.CAMERA and not self.lockstep:
+            self._track_frame(m.data)
         if self.lockstep or (sample is not None and (not self._started or self._provisional)):
             # (until the alignment ends nothing is published: it waits for the child at no latency cost, and the
             # output starts at the sample it starts at in one process)
@@ -545,6 +681,7 @@ class SmootherProcess:
         s["smoother_process"] = True
         s["process_errors"] = self.call("process_errors")
         s["process_anchors_applied"] = self.anchors_applied
+        s["process_frames_refined"] = self.frames_refined
         return s
 
     def __getattr__(self, name: str) -> Any:
