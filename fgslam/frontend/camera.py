@@ -1,9 +1,15 @@
-"""Pinhole camera with Brown-Conrady (radial-tangential, OpenCV ``plumb_bob``) distortion.
+"""Pinhole camera with Brown-Conrady (radial-tangential, OpenCV ``plumb_bob``) or equidistant (OpenCV fisheye,
+ROS ``equidistant``) distortion.
 
 Loaded from a log's ``meta.yaml`` camera (:class:`~fgslam.types.CameraIntrinsics`), a ROS ``camera_info``
 YAML (ardrone_autonomy), an EuRoC ``sensor.yaml`` or a KITTI ``calib.txt``. Only *points* are undistorted
 (never whole images): :meth:`CameraModel.undistort_points` maps raw pixels to normalized image coordinates
 ``(x/z, y/z)``, :meth:`CameraModel.project` maps camera-frame points to raw (distorted) pixels.
+
+The equidistant model (``distortion_model="equidistant"``, from a ``camera_info`` written by ``fgslam calibrate
+--model fisheye``) keeps its ``[k1, k2, k3, k4]`` in ``intrinsics.distortion[:4]`` (the fifth is 0); only this
+class's own maths honours it: code that hands ``K`` and ``dist`` to OpenCV's pinhole functions itself (the vo2016
+front-end, the simulator's renderer, the COLMAP export) assumes ``plumb_bob``.
 """
 
 from __future__ import annotations
@@ -20,13 +26,26 @@ from fgslam.errors import FrontendError
 from fgslam.types import CameraIntrinsics
 
 _UNDISTORT_CRITERIA = (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 20, 1e-10)
+# the distortion_model names of a ROS camera_info that mean each model here
+PLUMB_BOB_NAMES = ("plumb_bob", "rational_polynomial", "radtan")
+EQUIDISTANT_NAMES = ("equidistant", "fisheye")
 
 
 @dataclass(frozen=True)
 class CameraModel:
-    """A calibrated camera: ``intrinsics`` (size, K, distortion ``[k1, k2, p1, p2, k3]``)."""
+    """A calibrated camera: ``intrinsics`` (size, K, distortion ``[k1, k2, p1, p2, k3]``; equidistant:
+    ``[k1, k2, k3, k4, 0]``) and ``distortion_model`` (``plumb_bob`` or ``equidistant``)."""
 
     intrinsics: CameraIntrinsics
+    distortion_model: str = "plumb_bob"
+
+    def __post_init__(self) -> None:
+        if self.distortion_model not in ("plumb_bob", "equidistant"):
+            raise ValueError(f"distortion_model must be plumb_bob or equidistant, got {self.distortion_model!r}")
+
+    @property
+    def is_fisheye(self) -> bool:
+        return self.distortion_model == "equidistant"
 
     # -- constructors ------------------------------------------------------------------------------------
     @classmethod
@@ -36,16 +55,23 @@ class CameraModel:
 
     @classmethod
     def from_ros_yaml(cls, path: str | Path, rate_hz: float = 30.0) -> CameraModel:
-        """A ROS ``camera_info`` YAML (``image_width``, ``camera_matrix``, ``distortion_coefficients``)."""
+        """A ROS ``camera_info`` YAML (``image_width``, ``camera_matrix``, ``distortion_coefficients``);
+        ``distortion_model`` ``plumb_bob`` (5 coefficients) or ``equidistant`` (4)."""
         d = _load_yaml(path)
         try:
             K = np.asarray(d["camera_matrix"]["data"], dtype=float).reshape(3, 3)
             dist = [float(v) for v in d.get("distortion_coefficients", {}).get("data", [])]
             model = str(d.get("distortion_model", "plumb_bob"))
-            if model not in ("plumb_bob", "rational_polynomial", "radtan"):
-                raise FrontendError(f"{path}: unsupported distortion_model {model!r} (plumb_bob only)")
+            if model in EQUIDISTANT_NAMES:
+                if len(dist) not in (0, 4):
+                    raise FrontendError(f"{path}: equidistant distortion needs 4 coefficients, got {len(dist)}")
+                coeffs, model = _five(dist, path), "equidistant"
+            elif model in PLUMB_BOB_NAMES:
+                coeffs, model = _five(dist[:5], path), "plumb_bob"
+            else:
+                raise FrontendError(f"{path}: unsupported distortion_model {model!r} (plumb_bob or equidistant)")
             return cls(CameraIntrinsics(int(d["image_width"]), int(d["image_height"]), K[0, 0], K[1, 1],
-                                        K[0, 2], K[1, 2], _five(dist[:5], path), rate_hz))
+                                        K[0, 2], K[1, 2], coeffs, rate_hz), model)
         except (KeyError, TypeError, ValueError) as exc:
             raise FrontendError(f"{path}: not a ROS camera_info file ({exc})") from exc
 
@@ -106,8 +132,8 @@ class CameraModel:
 
     @property
     def dist(self) -> np.ndarray:
-        """Distortion coefficients ``[k1, k2, p1, p2, k3]``."""
-        return self.intrinsics.dist
+        """Distortion coefficients ``[k1, k2, p1, p2, k3]`` (equidistant: the 4 ``[k1, k2, k3, k4]``)."""
+        return self.intrinsics.dist[:4] if self.is_fisheye else self.intrinsics.dist
 
     @property
     def focal_px(self) -> float:
@@ -120,12 +146,14 @@ class CameraModel:
         uv = np.asarray(uv_px, dtype=np.float64).reshape(-1, 1, 2)
         if len(uv) == 0:
             return np.zeros((0, 2))
-        if not self.intrinsics.has_distortion:
+        if not self.intrinsics.has_distortion and not self.is_fisheye:  # equidistant bends even at k = 0
             i = self.intrinsics
             out = uv.reshape(-1, 2).copy()
             out[:, 0] = (out[:, 0] - i.cx) / i.fx
             out[:, 1] = (out[:, 1] - i.cy) / i.fy
             return out
+        if self.is_fisheye:
+            return cv2.fisheye.undistortPoints(uv, self.K, self.dist, criteria=_UNDISTORT_CRITERIA).reshape(-1, 2)
         return cv2.undistortPoints(uv, self.K, self.dist, criteria=_UNDISTORT_CRITERIA).reshape(-1, 2)
 
     def undistort_pixels(self, uv_px: np.ndarray) -> np.ndarray:
@@ -141,6 +169,15 @@ class CameraModel:
     def distort_normalized(self, xy: np.ndarray) -> np.ndarray:
         """Normalized coordinates (N, 2) -> raw (distorted) pixels (N, 2)."""
         xy = np.asarray(xy, dtype=float).reshape(-1, 2)
+        if self.is_fisheye:
+            # equidistant: the image radius follows the angle theta off the axis, theta_d = theta (1 + k1 theta^2 ..)
+            k1, k2, k3, k4 = self.intrinsics.distortion[:4]
+            r = np.hypot(xy[:, 0], xy[:, 1])
+            theta = np.arctan(r)
+            t2 = theta * theta
+            theta_d = theta * (1.0 + t2 * (k1 + t2 * (k2 + t2 * (k3 + t2 * k4))))
+            scale = np.where(r > 1e-12, theta_d / np.where(r > 1e-12, r, 1.0), 1.0)
+            return self.normalized_to_pixels(xy * scale[:, None])
         k1, k2, p1, p2, k3 = self.intrinsics.distortion
         x, y = xy[:, 0], xy[:, 1]
         r2 = x * x + y * y
