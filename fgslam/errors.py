@@ -129,3 +129,7 @@ class SuiteError(ConfigError):
 
 class SplitError(SuiteError):
     """Tuning and evaluation mixed: a tuning run asked for an evaluation set, or the two sets share a flight."""
+
+
+class CalibrationError(FgslamError):
+    """``fgslam calibrate`` cannot calibrate: no images, a bad --board, no board found, too few good views."""
