@@ -16,4 +16,5 @@ COMMAND_MODULES: tuple[str, ...] = (
     "fgslam.commands.export",
     "fgslam.commands.run",
     "fgslam.commands.bench",
+    "fgslam.commands.calibrate",
 )

@@ -214,7 +214,8 @@ def detect_board(gray: np.ndarray, board: tuple[int, int], larger: bool = False)
     cols, rows = board
     corners: np.ndarray | None = None
     if larger:
-        ok, c, meta = cv2.findChessboardCornersSBWithMeta(gray, board, cv2.CALIB_CB_LARGER | cv2.CALIB_CB_NORMALIZE_IMAGE)
+        flags = cv2.CALIB_CB_LARGER | cv2.CALIB_CB_NORMALIZE_IMAGE
+        ok, c, meta = cv2.findChessboardCornersSBWithMeta(gray, board, flags)
         if ok:
             rows, cols = meta.shape[:2]  # the board found may be larger than asked; corners are row by row
             corners = c.reshape(-1, 2)
@@ -247,7 +248,8 @@ def view_features(v: View, width: int, height: int) -> np.ndarray:
     area = abs(cv2.contourArea(quad)) / (width * height)
     centre = v.corners_px.mean(axis=0)
     # the sign of a tilt depends on which corner the detector called first: only its size is compared
-    tilt = [3.0 * abs(np.log(max(top, 1e-6) / max(bottom, 1e-6))), 3.0 * abs(np.log(max(left, 1e-6) / max(right, 1e-6)))]
+    tilt = [3.0 * abs(np.log(max(top, 1e-6) / max(bottom, 1e-6))),
+            3.0 * abs(np.log(max(left, 1e-6) / max(right, 1e-6)))]
     return np.array([centre[0] / width, centre[1] / height, np.sqrt(area), *tilt])
 
 

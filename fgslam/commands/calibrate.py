@@ -1,0 +1,83 @@
+"""CLI command of camera calibration (registered by fgslam.cli): ``fgslam calibrate``."""
+
+from __future__ import annotations
+
+from enum import StrEnum
+from pathlib import Path
+from typing import Annotated
+
+import typer
+
+from fgslam.commands.common import JSON_HELP, QUIET_HELP, echo_json
+
+
+class ModelChoice(StrEnum):
+    __what__ = "lens model"
+    radtan = "radtan"
+    fisheye = "fisheye"
+
+
+def register(app: typer.Typer) -> None:
+    """Add this part's commands to the fgslam app."""
+    from fgslam.cli import known_errors
+
+    @app.command()
+    @known_errors
+    def calibrate(
+        source: Annotated[str, typer.Argument(help="A folder of images, a glob ('imgs/test*.png'), a video file or "
+                                                   "an fgslam log folder.")],
+        out: Annotated[Path, typer.Option("--out", "-o", help="Output folder (camera_info.yaml, report.json, "
+                                                              "undistorted.png).")],
+        board: Annotated[str, typer.Option("--board", metavar="COLSxROWS",
+                                           help="Inner corners of the checkerboard, e.g. 9x6.")] = "9x6",
+        square_m: Annotated[float, typer.Option("--square-m", help="Side of a square (m); it scales the board "
+                                                                   "poses only, not the intrinsics.")] = 1.0,
+        model: Annotated[ModelChoice, typer.Option(
+            "--model", help="radtan (OpenCV plumb_bob k1 k2 p1 p2 k3) or fisheye (equidistant k1..k4).")
+        ] = ModelChoice.radtan,
+        every: Annotated[int, typer.Option("--every", metavar="N", help="Search every N-th frame only.")] = 1,
+        max_frames: Annotated[int, typer.Option("--max-frames", metavar="N", help="Calibrate from at most N views, "
+                                                "chosen spread over the image and in tilt.")] = 40,
+        min_views: Annotated[int, typer.Option("--min-views", metavar="N",
+                                               help="Fail with fewer good views than N.")] = 5,
+        larger: Annotated[bool, typer.Option(
+            "--larger", help="Accept a board larger than --board (a checkerboard floor: the largest regular grid "
+                             "found is used).")] = False,
+        camera_name: Annotated[str, typer.Option("--camera-name", help="camera_name in the YAML.")] = "camera",
+        quiet: Annotated[bool, typer.Option("--quiet", "-q", help=QUIET_HELP)] = False,
+        as_json: Annotated[bool, typer.Option("--json", help=JSON_HELP)] = False,
+    ) -> None:
+        """Calibrate a camera from checkerboard views: intrinsics and lens distortion as a ROS camera_info.
+
+        Writes OUT/camera_info.yaml (read by fgslam's camera reader), OUT/report.json (RMS overall and per view,
+        views used and rejected, image coverage, parameters and their standard deviations) and OUT/undistorted.png.
+
+        Examples:
+
+          fgslam calibrate calib_images/ --board 9x6 --square-m 0.025 --out calib
+
+          fgslam calibrate calib.mp4 --board 8x6 --model fisheye --every 5 --max-frames 30 --out calib
+
+          fgslam calibrate 'images/test*.png' --board 4x3 --larger --out cityu-calib
+        """
+        from fgslam.frontend.calibrate import parse_board, run_calibration
+        from fgslam.progress import progress_counter
+
+        pattern = parse_board(board)
+        with progress_counter("calibrate", Path(source).name or source, quiet, unit="frames") as progress:
+            res = run_calibration(source, out, pattern, square_m=square_m, model=model.value, every=every,
+                                  max_frames=max_frames, min_views=min_views, larger=larger, camera_name=camera_name,
+                                  progress=progress)
+        r = res.report
+        f = r["frames"]
+        if f["unreadable"] and not quiet:
+            typer.echo(f"skipped {f['unreadable']} unreadable frames (e.g. {', '.join(f['unreadable_names'][:3])})",
+                       err=True)
+        if as_json:
+            echo_json({"path": str(res.out), **r})
+        elif not quiet:
+            p = r["parameters"]
+            typer.echo(f"wrote {res.out / 'camera_info.yaml'}: {model.value}, {f['used']} views used "
+                       f"({f['board_found']} with the board in {f['read']} frames, {f['rejected_outliers']} rejected), "
+                       f"RMS {r['rms_px']:.3f} px, fx {p['fx_px']:.2f} fy {p['fy_px']:.2f} cx {p['cx_px']:.2f} "
+                       f"cy {p['cy_px']:.2f} px, coverage {100 * r['coverage']['fraction']:.0f} %")
