@@ -132,22 +132,22 @@ def iter_frames(source: str | Path, every: int, stats: FrameStats) -> Iterator[t
         for k, f in enumerate(files):
             if k % every:
                 continue
-            img = cv2.imread(str(f), cv2.IMREAD_UNCHANGED)
-            if img is None or img.size == 0:
+            raw = cv2.imread(str(f), cv2.IMREAD_UNCHANGED)
+            if raw is None or raw.size == 0:
                 stats.bad(f.name)
                 continue
             stats.read += 1
-            yield f.name, _to_gray(img)
+            yield f.name, _to_gray(raw)
         return
     if not path.exists():
         raise CalibrationError(f"{path}: no such file or folder")
     if path.suffix.lower() in IMAGE_SUFFIXES:
         stats.kind = "images"
-        img = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
-        if img is None:
+        one = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
+        if one is None:
             raise CalibrationError(f"{path}: corrupt or unreadable image")
         stats.read += 1
-        yield path.name, _to_gray(img)
+        yield path.name, _to_gray(one)
         return
     yield from _iter_video(path, every, stats)
 
@@ -242,8 +242,8 @@ def view_features(v: View, width: int, height: int) -> np.ndarray:
     cols, rows = v.grid
     g = v.corners_px.reshape(rows, cols, 2)
     tl, tr, bl, br = g[0, 0], g[0, -1], g[-1, 0], g[-1, -1]
-    top, bottom = np.linalg.norm(tr - tl), np.linalg.norm(br - bl)
-    left, right = np.linalg.norm(bl - tl), np.linalg.norm(br - tr)
+    top, bottom = float(np.linalg.norm(tr - tl)), float(np.linalg.norm(br - bl))
+    left, right = float(np.linalg.norm(bl - tl)), float(np.linalg.norm(br - tr))
     quad = np.array([tl, tr, br, bl], dtype=np.float32)
     area = abs(cv2.contourArea(quad)) / (width * height)
     centre = v.corners_px.mean(axis=0)
@@ -320,7 +320,7 @@ def _solve(model: str, views: list[View], size: tuple[int, int]) -> Calibration:
                                                           criteria=_CRITERIA)
         else:
             res = cv2.calibrateCameraExtended([o.astype(np.float32) for o in obj], [i.astype(np.float32) for i in img],
-                                              size, None, None, criteria=_CRITERIA)
+                                              size, np.eye(3), np.zeros(5), criteria=_CRITERIA)
             _, K, D, rvecs, tvecs, sd = res[:6]
             names = ["fx_px", "fy_px", "cx_px", "cy_px", "k1", "k2", "p1", "p2", "k3"]
             std = {n: float(s) for n, s in zip(names, sd.ravel()[:9], strict=True)}
