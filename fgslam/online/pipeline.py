@@ -52,9 +52,12 @@ results (``keep_frame_results=False``: each step carries its own); what still gr
 estimator's own (the front-end's keyframes and landmarks, the fusion's pose per navdata sample and its graph;
 ``benchmarks/run_memory.py`` measures it).
 
-The GIL (``benchmarks/online.py gil``): the front-end + iSAM2 in a thread beside a 200 Hz driver loop cost 0-13 %
-more per frame (within the noise of a shared machine) and delay that loop by ~1-2 ms (p50), ~10 ms (p95) and up to
-~25 ms (max); timestamps come from the vehicle's clock, so that costs latency, not accuracy: threads, not processes.
+The GIL (``benchmarks/online.py gil``): the front-end in a thread beside a 200 Hz driver loop costs 0-13 % more per
+frame and delays that loop by ~1-2 ms (p50), ~10 ms (p95); but gtsam holds the GIL through a whole graph update,
+so the smoother runs in a child process by default (``backend.process``,
+:class:`~fgslam.backend.smoother.process.SmootherProcess`): tracking and publishing never wait for an update.
+``metrics["fused_latency_ms_*"]``: frame arrival to the first output whose anchor had fused (or, in the parent,
+refined) that frame.
 """
 
 from __future__ import annotations

@@ -9,19 +9,24 @@ uses, and runs the real one (``factory``, default ``Isam2Fusion``) in a spawned 
 (its graph holds Python ``CustomFactor``s, which cannot cross a process boundary: the factors are built where
 the graph lives).
 
-What the parent publishes (one pose per navdata sample, at once): the child's output anchor (the newest optimized
-state, or the newest tracking frame refined on the map, with the navdata integrator the child runs from it),
-sent after every re-anchoring and every ``SNAPSHOT_INTERVAL_NS`` of navdata, continued in the parent with the
-navdata samples the child has not fused yet (yaw re-references removed by the parent's own filter; a sample
-without vz integrates none, as the child's does once tracking runs). So while the child is in an update the
-output goes on from the last anchor on navdata alone, and re-anchors when the update is done (the step blended
-out over ``output_blend_s``, as in one process). ``predict`` (the front-end's prediction) reads that output.
+What the parent publishes (one pose per navdata sample, at once): the child sends the pose it published for each
+navdata sample. When the child kept up (it had answered the previous sample), the parent waits up to
+``POSE_WAIT_S`` for it and publishes it as is, so an idle child gives the one-process output; while the child is in
+an update, the parent publishes the child's newest pose moved on by the navdata the child has not fused yet (its own
+yaw re-reference filter; a sample without vz integrates none, as the child's does once tracking runs). Each frame
+is also refined here (``_track_frame``: the problem and gates of ``Vision.track_frame``, on the landmarks and newest
+state of the child's last snapshot), so a frame's pose is published without waiting; the child's poses are
+followed again once it has fused that frame (the step between the two blended out over ``output_blend_s``).
+``predict`` (the front-end's prediction) reads the published output. Until the alignment ends (nothing is
+published) and with ``lockstep`` every measurement waits for the child: the output then starts where it does in
+one process, and a lock-step run gives the one-process trajectory.
 
 What the parent knows of the graph (counts, the landmark estimates the front-end's map follows, the landmarks in
-the graph, the newest covariance) comes with each update's snapshot. Queries of the whole estimate
-(``keyframes``, ``landmarks``, ``batch_optimize``, ``map_data``, ``stats``) are calls answered by the child after
-everything posted before them. ``fused_frames`` lists, per camera frame, when the parent first held an anchor that
-had fused it: the online pipeline's ``fused_latency`` is measured from it.
+the graph, the newest state and the trackable landmarks, the covariance once asked for) comes with each update's
+snapshot. Queries of the whole estimate (``keyframes``, ``landmarks``, ``batch_optimize``, ``map_data``,
+``stats``) are calls answered by the child after everything posted before them. ``fused_frames`` lists, per
+camera frame, when the parent first held an output anchored on it (refined here or fused by the child): the
+online pipeline's ``fused_latency`` is measured from it.
 
 Errors: an exception of the child's fusion on one measurement is logged there and skipped (an online estimator
 keeps running; counted in ``stats()['process_errors']``); an exception in a call comes back as the same type; a
