@@ -29,9 +29,9 @@ the replay's wall time over the flight's duration and its ``update_ms_p99``. ``-
 ``datasets/tud_ardrone2.yaml``, the flight's own settings) goes to both; the default is none, the online defaults.
 
 ``soak``: ``fgslam simulate --scenario back-and-forth-y-2m --repeat N`` (N laps of 15 s, at least ``--minutes``)
-through ``fgslam run --driver log --speed 1 --duration`` for ``--minutes``, its resident memory sampled from
-``/proc/PID/status`` every few seconds; one JSON line per minute from the run's own ``metrics["per_minute"]``
-(resident memory, latency p50/p95, frames dropped) and the largest sampled memory of that minute, then one line:
+through ``fgslam run --driver log --speed 1 --duration`` for ``--minutes``, the resident memory of it and its
+child processes (the smoother's, the log writer's) sampled from ``/proc/PID/status`` every few seconds; one JSON
+line per minute from the run's own ``metrics["per_minute"]`` (resident memory, latency p50/p95, frames dropped) and the largest sampled memory of that minute, then one line:
 the memory growth after the first minute and whether latency p95 is steady (max/min over the full minutes after
 the first).
 
@@ -305,6 +305,38 @@ def _rss_mb(pid: int) -> float | None:
     return None
 
 
+def _tree_rss_mb(pid: int) -> float | None:
+    """Resident memory (MB) of ``pid`` and all its descendants (the smoother's and the log writer's processes)."""
+    total, todo, seen = 0.0, [pid], set()
+    while todo:
+        p = todo.pop()
+        if p in seen:
+            continue
+        seen.add(p)
+        mb = _rss_mb(p)
+        if mb is None:
+            if p == pid:
+                return None
+            continue
+        total += mb
+        try:
+            for task in Path(f"/proc/{p}/task").iterdir():
+                todo.extend(int(c) for c in (task / "children").read_text().split())
+        except (OSError, ValueError):
+            pass
+    return total
+
+
+def _tree_growth(samples: list[tuple[float, float]], full: list[dict[str, Any]]) -> float | None:
+    """The process tree's sampled RSS at the end of the last full minute minus at the end of the first."""
+    if len(full) < 2 or not samples:
+        return None
+
+    def at(t_s: float) -> float:
+        return min(samples, key=lambda s: abs(s[0] - t_s))[1]
+    return at(full[-1]["t_s"]) - at(full[0]["t_s"])
+
+
 def bench_soak(work: Path, minutes: float, seed: int, sample_s: float = 5.0, keep_log: bool = False
                ) -> dict[str, Any]:
     work.mkdir(parents=True, exist_ok=True)
@@ -317,9 +349,9 @@ def bench_soak(work: Path, minutes: float, seed: int, sample_s: float = 5.0, kee
     proc = _cli(["run", "--driver", "log", "--path", str(sim), "--speed", "1", "--duration", str(minutes * 60.0),
                  "--out", str(run), "--overwrite", "--quiet"], stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
     t0 = time.perf_counter()
-    samples: list[tuple[float, float]] = []  # (s since start, RSS MB)
+    samples: list[tuple[float, float]] = []  # (s since start, RSS MB of the run and its child processes)
     while proc.poll() is None:
-        rss = _rss_mb(proc.pid)
+        rss = _tree_rss_mb(proc.pid)
         if rss is not None:
             samples.append((time.perf_counter() - t0, rss))
         try:
@@ -339,7 +371,7 @@ def bench_soak(work: Path, minutes: float, seed: int, sample_s: float = 5.0, kee
         t_hi, t_lo = rec["t_s"], rec["t_s"] - rec["span_s"]
         sampled = [mb for t, mb in samples if t_lo <= t < t_hi + 1.0]  # (the process starts ~1 s before the run)
         rows.append({"minute": rec["minute"], "span_s": rec["span_s"], "rss_mb": rec["rss_mb"],
-                     "rss_mb_sampled_max": max(sampled) if sampled else None,
+                     "rss_mb_tree_sampled_max": max(sampled) if sampled else None,
                      "latency_ms_p50": rec["latency_ms_p50"], "latency_ms_p95": rec["latency_ms_p95"],
                      "frames_received": rec["frames_received"], "frames_dropped": rec["frames_dropped"],
                      "cpu_utilisation": rec["cpu_utilisation"]})
@@ -354,7 +386,9 @@ def bench_soak(work: Path, minutes: float, seed: int, sample_s: float = 5.0, kee
         "rss_mb_minute_1": full[0]["rss_mb"] if full else None, "rss_mb_last": full[-1]["rss_mb"] if full else None,
         "memory_growth_after_minute_1_mb": growth,
         "memory_growth_mb_per_minute": growth / (len(full) - 1) if growth is not None else None,
-        "rss_mb_sampled_max": max((mb for _, mb in samples), default=None),
+        "rss_mb_tree_sampled_max": max((mb for _, mb in samples), default=None),
+        # the whole process tree (run + smoother + log writer): its growth from the first full minute's end
+        "tree_memory_growth_after_minute_1_mb": _tree_growth(samples, full),
         "latency_ms_p95_max_over_min_after_minute_1": ratio,
         "latency_p95_steady": ratio is not None and ratio < STEADY_P95_RATIO,
         **online_summary(metrics),
