@@ -31,9 +31,9 @@ the replay's wall time over the flight's duration and its ``update_ms_p99``. ``-
 ``soak``: ``fgslam simulate --scenario back-and-forth-y-2m --repeat N`` (N laps of 15 s, at least ``--minutes``)
 through ``fgslam run --driver log --speed 1 --duration`` for ``--minutes``, the resident memory of it and its
 child processes (the smoother's, the log writer's) sampled from ``/proc/PID/status`` every few seconds; one JSON
-line per minute from the run's own ``metrics["per_minute"]`` (resident memory, latency p50/p95, frames dropped) and the largest sampled memory of that minute, then one line:
-the memory growth after the first minute and whether latency p95 is steady (max/min over the full minutes after
-the first).
+line per minute from the run's own ``metrics["per_minute"]`` (the run process's resident memory, latency
+p50/p95, frames dropped) and the largest sampled memory of the tree in that minute, then one line: the memory
+growth after the first minute and whether latency p95 is steady (max/min over the full minutes after the first).
 
 Both report the online run in the shape of ``ardrone``'s ``summary`` (:func:`online_summary`).
 
