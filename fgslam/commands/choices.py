@@ -52,6 +52,7 @@ class ReaderFormat(StrEnum):
     ulog = "ulog"
     mavlink = "mavlink"
     tud = "tud"
+    cityu = "cityu"
 
 
 class DriverName(StrEnum):
@@ -67,6 +68,7 @@ class DriverName(StrEnum):
     rosbag = "rosbag"
     ulog = "ulog"
     tud = "tud"
+    cityu = "cityu"
 
 
 class ExportFormat(StrEnum):

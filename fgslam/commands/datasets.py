@@ -27,19 +27,25 @@ def register(app: typer.Typer) -> None:
         ] = None,
         lenient: Annotated[bool, typer.Option("--lenient", help="Skip unreadable parts instead of failing.")] = False,
         overwrite: Annotated[bool, typer.Option("--overwrite", help="Replace an existing log in --out.")] = False,
+        camera_info: Annotated[Path | None, typer.Option(
+            "--camera-info", metavar="FILE", help="ROS camera_info YAML (plumb_bob) replacing the default camera of "
+                                                  "a reader without calibration (cityu).")] = None,
         as_json: Annotated[bool, typer.Option("--json", help=JSON_HELP)] = False,
         quiet: Annotated[bool, typer.Option("--quiet", "-q", help=QUIET_HELP)] = False,
     ) -> None:
         """Write a recording in the fgslam log format (images, ground truth and meta.yaml included).
 
-        Readers: EuRoC, TUM RGB-D, KITTI, ROS 1/2 bags, PX4 ULog, MAVLink .tlog and the TU Delft AR.Drone flight
-        (.mat); a recording's own estimate (an on-board odometry) is kept as reference.tum.
+        Readers: EuRoC, TUM RGB-D, KITTI, ROS 1/2 bags, PX4 ULog, MAVLink .tlog, the TU Delft AR.Drone flight
+        (.mat) and the CityU downward camera with mocap (cityu); a recording's own estimate (an on-board
+        odometry) is kept as reference.tum.
 
         Examples:
 
           fgslam convert ../shared/datasets/ardrone2_tud_optitrack/getExpData10_29_25.mat --out runs/tud
 
           fgslam convert ../shared/datasets/euroc_v101_micro --out runs/euroc && fgslam info runs/euroc
+
+          fgslam convert ../shared/datasets/cityu_downward_mocap --format cityu --out runs/cityu
         """
         from fgslam.io.convert import convert
         from fgslam.progress import progress_counter
@@ -47,7 +53,7 @@ def register(app: typer.Typer) -> None:
         # the readers do not know their total: a counter of the measurements written
         with progress_counter("convert", path.name or str(path), quiet, unit="measurements") as progress:
             res = convert(path, out, fmt.value if fmt else None, strict=not lenient, overwrite=overwrite,
-                          progress=progress)
+                          progress=progress, camera_info=camera_info)
         if as_json:
             echo_json({"path": str(res.path), "reader": res.driver, "counts": res.counts, "dropped": res.dropped,
                        "reference": res.reference, "problems": res.problems})

@@ -64,6 +64,12 @@ def _tud_driver(path: str | Path, **kwargs: Any) -> Driver:
     return TudFlightReader(path, **kwargs)
 
 
+def _cityu_driver(path: str | Path, **kwargs: Any) -> Driver:
+    from fgslam.io.cityu import CityuReader
+
+    return CityuReader(path, **kwargs)
+
+
 # name -> factory. Readers of datasets and live drivers register here as they are added.
 DRIVERS: dict[str, Callable[..., Driver]] = {
     "log": _log_driver,
@@ -75,6 +81,7 @@ DRIVERS: dict[str, Callable[..., Driver]] = {
     "rosbag": _rosbag_driver,
     "ulog": _ulog_driver,
     "tud": _tud_driver,
+    "cityu": _cityu_driver,
 }
 
 
@@ -92,8 +99,9 @@ def guess_driver(path: str | Path) -> str:
 
     An fgslam log folder (``meta.yaml``) -> ``log``; ``.tlog`` -> ``mavlink``; a folder holding ``mav0/`` (or
     ``mav0/`` itself) -> ``euroc``; ``.bag``/``.db3``/``.mcap`` or a rosbag2 folder -> ``rosbag``; ``.ulg`` ->
-    ``ulog``; ``.mat`` (the TU Delft ``topicsOut`` layout) -> ``tud``; ``image_0/``/``image_l/`` with
-    ``calib.txt`` -> ``kitti``; ``rgb.txt``/``groundtruth.txt`` or a trajectory text file -> ``tum``.
+    ``ulog``; ``.mat`` (the TU Delft ``topicsOut`` layout) -> ``tud``; a folder with ``mocap_data.mat`` and
+    ``images/`` -> ``cityu``; ``image_0/``/``image_l/`` with ``calib.txt`` -> ``kitti``;
+    ``rgb.txt``/``groundtruth.txt`` or a trajectory text file -> ``tum``.
     """
     p = Path(path)
     if (p / "meta.yaml").is_file():
@@ -111,6 +119,8 @@ def guess_driver(path: str | Path) -> str:
         return "ulog"
     if suffix == ".mat":  # the only .mat layout known; its reader says what is wrong with any other
         return "tud"
+    if p.is_dir() and (p / "mocap_data.mat").is_file() and (p / "images").is_dir():
+        return "cityu"
     if p.is_dir() and (p / "calib.txt").is_file() and any((p / d).is_dir() for d in ("image_0", "image_l")):
         return "kitti"
     if p.is_dir() and ((p / "rgb.txt").is_file() or (p / "groundtruth.txt").is_file()):
@@ -118,7 +128,7 @@ def guess_driver(path: str | Path) -> str:
     if suffix in (".txt", ".tum", ".csv"):
         return "tum"
     raise FgslamError(f"{p}: cannot tell what kind of recording this is (not a log folder with meta.yaml, .tlog, "
-                      f"EuRoC mav0/, ROS bag, .ulg, TU Delft .mat, KITTI or TUM layout; known drivers: "
+                      f"EuRoC mav0/, ROS bag, .ulg, TU Delft .mat, CityU, KITTI or TUM layout; known drivers: "
                       f"{', '.join(sorted(DRIVERS))})")
 
 

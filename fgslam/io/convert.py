@@ -27,6 +27,8 @@ from fgslam.types import Measurement, Sensor
 
 log = logging.getLogger(__name__)
 ProgressFn = Callable[[int], None]
+# readers whose recording has no calibration: the camera can be given as a ROS camera_info YAML
+CAMERA_INFO_READERS = ("cityu",)
 
 
 @dataclass
@@ -41,9 +43,16 @@ class ConvertResult:
     reference: bool = False
 
 
-def open_recording(path: str | Path, fmt: str | None = None, strict: bool = True) -> tuple[str, Driver]:
-    """The reader of ``path`` (``fmt`` a :data:`~fgslam.drivers.DRIVERS` name, or guessed) and its name."""
+def open_recording(path: str | Path, fmt: str | None = None, strict: bool = True,
+                   camera_info: str | Path | None = None) -> tuple[str, Driver]:
+    """The reader of ``path`` (``fmt`` a :data:`~fgslam.drivers.DRIVERS` name, or guessed) and its name;
+    ``camera_info`` (a ROS camera_info YAML) replaces the default camera of readers without a calibration."""
     name = fmt or guess_driver(path)
+    if camera_info is not None:
+        if name not in CAMERA_INFO_READERS:
+            raise FgslamError(f"--camera-info: the {name!r} reader has its own camera (only for "
+                              f"{', '.join(CAMERA_INFO_READERS)})")
+        return name, open_driver(name, path, strict=strict, camera_info=camera_info)
     if name in ("ardrone",):
         raise FgslamError(f"{name!r} is a live driver, not a recording reader")
     if name == "mavlink":
@@ -85,7 +94,8 @@ def _meta(name: str, reader: Driver, counts_rates: dict[str, float]) -> LogMeta:
 
 
 def convert(path: str | Path, out: str | Path, fmt: str | None = None, *, strict: bool = True,
-            overwrite: bool = False, png_compression: int = 1, progress: ProgressFn | None = None) -> ConvertResult:
+            overwrite: bool = False, png_compression: int = 1, progress: ProgressFn | None = None,
+            camera_info: str | Path | None = None) -> ConvertResult:
     """Write the recording at ``path`` as an fgslam log in ``out``; returns counts and what was dropped.
 
     Samples whose time stamp does not increase within a stream (duplicates in the source) are dropped and
@@ -93,7 +103,7 @@ def convert(path: str | Path, out: str | Path, fmt: str | None = None, *, strict
     """
     from fgslam.io.tum import write_tum
 
-    name, reader = open_recording(path, fmt, strict)
+    name, reader = open_recording(path, fmt, strict, camera_info=camera_info)
     with reader:
         rates: dict[str, float] = {}
         rates_fn = getattr(reader, "rates_hz", None)
