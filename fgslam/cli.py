@@ -201,6 +201,10 @@ def simulate(
         Path | None, typer.Option("--augment", help="Render a camera along this real log's ground truth instead, "
                                                     "keeping its real navdata, IMU, sonar and attitude.")
     ] = None,
+    sensors_from: Annotated[
+        Path | None, typer.Option("--sensors-from", help="Simulate navdata, sonar and attitude along this real "
+                                                         "log's ground truth instead, keeping its real camera.")
+    ] = None,
     exposure_ms: Annotated[float | None, typer.Option(
         "--exposure-ms", metavar="MS", help="Motion blur: integrate each frame over an exposure of MS around its "
                                             "stamp along the true motion (sim.render.exposure_ms; 0: sharp).")] = None,
@@ -222,7 +226,9 @@ def simulate(
     """Fly a simulated drone over a textured world and write a log with ground truth.
 
     It flies a scenario (--scenario, see --list) or any TUM trajectory (--trajectory) over the simulated floor;
-    --augment renders a camera along a real log's ground truth instead, keeping its real sensors.
+    --augment renders a camera along a real log's ground truth instead, keeping its real sensors;
+    --sensors-from does the reverse: it keeps a real log's camera and ground truth and simulates navdata, sonar and
+    attitude along that ground truth (--noise-profile, --seed; a flat floor at z = 0).
 
     --world replaces the floor (flat, ramp, steps, uneven, checkerboard) of any scenario or trajectory: the non-flat
     ones break the estimator's floor-at-z-0 model (the simulated sonar sees the true floor height), checkerboard
@@ -246,6 +252,8 @@ def simulate(
       fgslam simulate --scenario square-loop-4m --world uneven --out runs/sq-uneven
 
       fgslam simulate --augment runs/tud --out runs/tud-cam
+
+      fgslam simulate --sensors-from runs/cityu --out runs/cityu-sim --seed 0 --noise-profile tud
 
       fgslam simulate --scenario square-loop-4m --exposure-ms 8 --rolling-shutter-ms 10.8 --out runs/sq-blur-rs
 
@@ -276,6 +284,22 @@ def simulate(
         flags["noise_profile"] = noise_profile
     if time_jitter_ms is not None:
         flags["time_jitter_ms"] = time_jitter_ms
+    if sensors_from is not None:
+        if augment is not None or scenario is not None or trajectory is not None:
+            raise FgslamError("--sensors-from simulates sensors along a real log: not with --augment, --scenario "
+                              "or --trajectory")
+        unused = {"--repeat": repeat != 1, "--camera": camera is not None, "--distortion": distortion,
+                  "--imu": imu, "--world": world is not None, "--time-jitter-ms": time_jitter_ms is not None,
+                  "--exposure-ms/--rolling-shutter-ms/--auto-exposure": bool(render_flags)}
+        for opt, given in unused.items():
+            if given:
+                raise FgslamError(f"{opt} does not apply to --sensors-from (it keeps the real camera; navdata, "
+                                  "sonar and attitude only)")
+        from fgslam.sim.sensors_from import sensors_from_command
+
+        sensors_from_command(sensors_from, out, seed=seed, config_path=config, profile=noise_profile,
+                             overwrite=overwrite, quiet=quiet)
+        return
     if augment is not None:
         if repeat != 1:
             raise FgslamError("--repeat flies a --scenario or --trajectory again, not an --augment log")
