@@ -22,7 +22,7 @@ MAVLINK_PANEL = "MAVLink driver (--driver mavlink)"
 RECORDING_PANEL = "Recorded data (--driver log, euroc, tum, kitti, rosbag, ulog, tud)"
 
 # the recording readers among the drivers: they read a path
-RECORDING_DRIVERS: tuple[str, ...] = ("log", "euroc", "tum", "kitti", "rosbag", "ulog", "tud")
+RECORDING_DRIVERS: tuple[str, ...] = ("log", "euroc", "tum", "kitti", "rosbag", "ulog", "tud", "cityu")
 
 Driver = Annotated[DriverName, typer.Option(
     "--driver", "-d", metavar="DRIVER", help="A live vehicle (ardrone, mavlink) or a recording read as if live "
