@@ -131,5 +131,6 @@ def test_run_selfcal_with_tum_poses(tmp_path) -> None:
     rep = selfcal.run_selfcal(img_dir, tmp_path / "gt.tum", out, every=1, focal_px=225.0)
     cam = CameraModel.from_ros_yaml(out / "camera_info.yaml")
     assert abs(cam.intrinsics.fx - TRUE_RADTAN[0]) / TRUE_RADTAN[0] < 0.01, rep["parameters"]
-    assert json.loads((out / "report.json").read_text())["rms_px"] < 0.5
+    saved = json.loads((out / "report.json").read_text())
+    assert saved["rms_px"] < 0.5 and saved["reliable"], saved["warnings"]
     assert (out / "undistorted.png").is_file()

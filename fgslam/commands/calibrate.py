@@ -44,6 +44,23 @@ def register(app: typer.Typer) -> None:
             "--larger", help="Accept a board larger than --board (a checkerboard floor: the largest regular grid "
                              "found is used).")] = False,
         camera_name: Annotated[str, typer.Option("--camera-name", help="camera_name in the YAML.")] = "camera",
+        poses: Annotated[str | None, typer.Option(
+            "--poses", metavar="GROUNDTRUTH",
+            help="Self-calibrate at known poses instead of from a board: a CityU folder (mocap_data.mat) or a TUM "
+                 "file of the body; floor points are tracked (KLT) and bundle-adjusted with the calibration.")] = None,
+        plane_z: Annotated[float, typer.Option("--plane-z", metavar="M", help="--poses: the floor's height in the "
+                                               "poses' frame (m), the start of its fit (or held with --fix-plane).")
+                           ] = 0.0,
+        fix_plane: Annotated[bool, typer.Option("--fix-plane", help="--poses: hold the floor at --plane-z.")] = False,
+        time_offset_s: Annotated[float, typer.Option(
+            "--time-offset-s", help="--poses: sample the pose at image time + this (s; negative for a camera "
+                                    "whose images are stamped late).")] = 0.0,
+        stamps: Annotated[Path | None, typer.Option("--stamps", help="--poses TUM: 't image_name' lines (else the "
+                                                                      "image names are their stamps).")] = None,
+        min_track: Annotated[int, typer.Option("--min-track", help="--poses: tracks of fewer kept frames are "
+                                               "dropped.")] = 5,
+        max_tracks: Annotated[int, typer.Option("--max-tracks", help="--poses: solve with at most N tracks.")] = 3000,
+        focal_px: Annotated[float | None, typer.Option("--focal-px", help="--poses: the initial focal (px).")] = None,
         quiet: Annotated[bool, typer.Option("--quiet", "-q", help=QUIET_HELP)] = False,
         as_json: Annotated[bool, typer.Option("--json", help=JSON_HELP)] = False,
     ) -> None:
@@ -59,9 +76,33 @@ def register(app: typer.Typer) -> None:
           fgslam calibrate calib.mp4 --board 8x6 --model fisheye --every 5 --max-frames 30 --out calib
 
           fgslam calibrate 'images/test*.png' --board 4x3 --larger --out cityu-calib
+
+          fgslam calibrate cityu_downward_mocap --poses cityu_downward_mocap --every 3 --time-offset-s -0.084 \\
+              --out cityu-selfcal
         """
         from fgslam.frontend.calibrate import parse_board, run_calibration
         from fgslam.progress import progress_counter
+
+        if poses is not None:
+            from fgslam.frontend.selfcal import run_selfcal
+
+            with progress_counter("calibrate", Path(source).name or source, quiet, unit="frames") as progress:
+                rep = run_selfcal(source, poses, out, model=model.value, every=every, min_track=min_track,
+                                  max_tracks=max_tracks, time_offset_s=time_offset_s, plane_z_m=plane_z,
+                                  fit_plane=not fix_plane, focal_px=focal_px, stamps=stamps, camera_name=camera_name,
+                                  progress=progress)
+            if as_json:
+                echo_json({"path": str(out), **rep})
+            elif not quiet:
+                p = rep["parameters"]
+                for w in rep["warnings"]:
+                    typer.echo(f"warning: {w}", err=True)
+                typer.echo(f"wrote {Path(out) / 'camera_info.yaml'}: {model.value} at known poses, "
+                           f"{rep['observations']['used']} observations of {rep['tracks']['points_solved']} points "
+                           f"in {rep['frames']['used']} views, RMS {rep['rms_px']:.3f} px, fx {p['fx_px']:.2f} "
+                           f"+- {rep['std']['fx_px']:.2f} fy {p['fy_px']:.2f} cx {p['cx_px']:.2f} "
+                           f"cy {p['cy_px']:.2f} px, plane z {rep['plane_z_m']:.4f} m")
+            return
 
         pattern = parse_board(board)
         with progress_counter("calibrate", Path(source).name or source, quiet, unit="frames") as progress:

@@ -36,8 +36,15 @@ from fgslam.errors import CalibrationError
 
 log = logging.getLogger(__name__)
 
-# camera <- body rotation of the CityU downward camera (cam_x = -body_y, cam_y = -body_x, cam_z = -body_z)
-R_CAM_BODY_CITYU = np.array([[0.0, -1.0, 0.0], [-1.0, 0.0, 0.0], [0.0, 0.0, -1.0]])
+# camera <- body rotation of the CityU downward camera, determined on the data (docs/calibration.md): with the
+# quaternion read as QUAT_CITYU, the image moves along u with body y (translation) and rotation about body x, along
+# v with body x and rotation about body y: cam_x = body_y, cam_y = body_x, cam_z = -body_z. (SOURCE.md's
+# [[0,-1,0],[-1,0,0],[0,0,-1]] is this turned 180 deg about the optical axis, a sign convention of rates.)
+R_CAM_BODY_CITYU = np.array([[0.0, 1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, -1.0]])
+# the mocap quaternion's vector part as R_world_body's (x, y, z) = (-qy, qx, -qz), also determined on the data:
+# read as (qx, qy, qz) the yaw turns against the image's rotation and the translation/rotation couplings of the
+# image motion are not perpendicular; this is the one of the 48 signed permutations that fits best
+QUAT_CITYU = ((1, -1.0), (0, 1.0), (2, -1.0))
 # initial guess for the CityU camera (SOURCE.md: the authors' scripts use a focal of ~235.5 px)
 CITYU_FOCAL_PX = 235.5
 # pixel noise (px) and the Huber threshold (in sigmas) of a reprojection factor
@@ -50,6 +57,8 @@ PLANE_SIGMA_M = 0.0015
 PLANE_PRIOR_SIGMA_M = 0.1
 # observations whose reprojection error exceeds this after the first solve are dropped (px)
 OUTLIER_PX = 2.0
+# below this fraction of observations within OUTLIER_PX the model does not explain the data (flagged)
+MIN_INLIER_FRACTION = 0.5
 # a focal whose std / value exceeds this is not observable from the input
 DEGENERATE_REL_STD = 0.01
 MODELS = ("radtan", "fisheye")
@@ -116,8 +125,9 @@ def load_cityu(folder: str | Path) -> PoseSource:
             ("time", "frame", "X", "Y", "Z", "qx", "qy", "qz")}
     valid = cols["frame"] > 0  # the first row is all zeros (no sample)
     c = {k: v[valid] for k, v in cols.items()}
-    q = np.column_stack([c["qx"], c["qy"], c["qz"]])
-    qw = np.sqrt(np.clip(1.0 - (q * q).sum(axis=1), 0.0, None))
+    raw = np.column_stack([c["qx"], c["qy"], c["qz"]])
+    qw = np.sqrt(np.clip(1.0 - (raw * raw).sum(axis=1), 0.0, None))
+    q = np.column_stack([sign * raw[:, k] for k, sign in QUAT_CITYU])
     t_s, pos, quat = _dedupe(c["time"], np.column_stack([c["X"], c["Y"], c["Z"]]), np.column_stack([q, qw]))
     frame_ids, first = np.unique(c["frame"], return_index=True)
     frame_t = c["time"][first]
@@ -299,8 +309,12 @@ def _project(model: str, cal: Any, T_world_cam: np.ndarray, p_world_m: np.ndarra
         return None
 
 
-def _ray_on_plane(model: str, cal: Any, T_world_cam: np.ndarray, uv_px: np.ndarray, plane_z_m: float) -> np.ndarray | None:
-    xy = np.asarray(cal.calibrate(np.asarray(uv_px, dtype=float)), dtype=float)
+def _ray_on_plane(model: str, cal: Any, T_world_cam: np.ndarray, uv_px: np.ndarray,
+                  plane_z_m: float) -> np.ndarray | None:
+    try:
+        xy = np.asarray(cal.calibrate(np.asarray(uv_px, dtype=float)), dtype=float)
+    except RuntimeError:  # the inverse distortion did not converge (far outside the model's range)
+        return None
     d = T_world_cam[:3, :3] @ np.array([xy[0], xy[1], 1.0])
     o = T_world_cam[:3, 3]
     if abs(d[2]) < 1e-9:
@@ -309,13 +323,22 @@ def _ray_on_plane(model: str, cal: Any, T_world_cam: np.ndarray, uv_px: np.ndarr
     return o + s * d if s > 0 else None
 
 
+def _log_stage(stage: int, model: str, cal: Any, plane_z_m: float, err_px: np.ndarray) -> None:
+    e = err_px[np.isfinite(err_px)]
+    log.info("stage %d: %d obs, rms %.3f px, median %.3f px, cal %s, plane %.4f m", stage, len(err_px),
+             float(np.sqrt(np.mean(e ** 2))) if len(e) else np.nan, float(np.median(e)) if len(e) else np.nan,
+             np.round(_cal_vector(model, cal), 4).tolist(), plane_z_m)
+
+
 def solve_selfcal(tracks: Sequence[dict[int, np.ndarray]], T_world_cam: np.ndarray, size: tuple[int, int],
                   model: str = "radtan", focal_px: float | None = None, centre_px: tuple[float, float] | None = None,
                   dist0: Sequence[float] | None = None, plane_z_m: float = 0.0, fit_plane: bool = True,
-                  max_iterations: int = 100) -> SelfCalResult:
+                  max_iterations: int = 100, centre_radius_frac: float = 0.4) -> SelfCalResult:
     """Bundle-adjust the calibration, the floor points and (``fit_plane``) the plane height at fixed poses.
 
     ``tracks``: {view index: uv px} per floor point; ``T_world_cam``: (N, 4, 4) per view (NaN: no pose, unused).
+    Stage 1 solves from the observations within ``centre_radius_frac`` of the half-diagonal with the distortion
+    held at ``dist0``; stage 2 frees it over all observations; stage 3 drops those above ``OUTLIER_PX``.
     """
     import gtsam
     from gtsam.symbol_shorthand import K as Kk
@@ -347,7 +370,8 @@ def solve_selfcal(tracks: Sequence[dict[int, np.ndarray]], T_world_cam: np.ndarr
     if not obs:
         raise CalibrationError("no point track is seen at two views with a pose")
 
-    def build(use: np.ndarray) -> tuple[Any, Any, list[int]]:
+    def build(use: np.ndarray, cal_init: Any, points_init: dict[int, np.ndarray], plane_init: float,
+              hold_distortion: bool) -> tuple[Any, Any, list[int]]:
         graph = gtsam.NonlinearFactorGraph()
         values = gtsam.Values()
         pix = gtsam.noiseModel.Robust.Create(gtsam.noiseModel.mEstimator.Huber.Create(HUBER_K),
@@ -363,20 +387,21 @@ def solve_selfcal(tracks: Sequence[dict[int, np.ndarray]], T_world_cam: np.ndarr
         for (j, v, uv), u in zip(obs, use, strict=True):
             if u:
                 graph.add(factor_cls(np.asarray(uv, dtype=float), pix, X(v), L(j), Kk(0)))
-        # the plane: a Point3 whose z each point shares (x, y free), its own z free or held
+        # the plane: a Point3 whose z each point shares (x, y free), its own z free (within a prior) or held
         plane_sigmas = np.array([1.0, 1.0, PLANE_PRIOR_SIGMA_M if fit_plane else 1e-6])
-        values.insert(P(0), gtsam.Point3(0.0, 0.0, plane_z_m))
+        values.insert(P(0), gtsam.Point3(0.0, 0.0, plane_init))
         graph.add(gtsam.PriorFactorPoint3(P(0), gtsam.Point3(0.0, 0.0, plane_z_m),
                                           gtsam.noiseModel.Diagonal.Sigmas(plane_sigmas)))
         on_plane = gtsam.noiseModel.Diagonal.Sigmas(np.array([1e4, 1e4, PLANE_SIGMA_M]))
         for j in pts_used:
-            values.insert(L(j), gtsam.Point3(*points0[j]))
+            values.insert(L(j), gtsam.Point3(*points_init[j]))
             graph.add(gtsam.BetweenFactorPoint3(P(0), L(j), gtsam.Point3(0.0, 0.0, 0.0), on_plane))
-        # skew held at 0; the rest of the calibration is free (a weak prior keeps it well posed)
-        weak = np.array([1e3, 1e3, 1e-6, 1e3, 1e3, 10.0, 10.0, 10.0, 10.0])
-        values.insert(Kk(0), cal0)
+        # skew held at 0; the rest of the calibration is free (a weak prior keeps it well posed) or, in the
+        # first stage, the distortion held
+        weak = np.array([1e3, 1e3, 1e-6, 1e3, 1e3, *([1e-6] * 4 if hold_distortion else [10.0] * 4)])
+        values.insert(Kk(0), cal_init)
         graph.add((gtsam.PriorFactorCal3Fisheye if model == "fisheye" else gtsam.PriorFactorCal3DS2)(
-            Kk(0), cal0, gtsam.noiseModel.Diagonal.Sigmas(weak)))
+            Kk(0), cal_init, gtsam.noiseModel.Diagonal.Sigmas(weak)))
         return graph, values, pts_used
 
     def optimize(graph: Any, values: Any) -> tuple[Any, int, float, float]:
@@ -389,36 +414,66 @@ def solve_selfcal(tracks: Sequence[dict[int, np.ndarray]], T_world_cam: np.ndarr
         res = opt.optimize()
         return res, opt.iterations(), e0, graph.error(res)
 
-    def residuals(res: Any) -> np.ndarray:
-        cal = res.atCal3Fisheye(Kk(0)) if model == "fisheye" else res.atCal3DS2(Kk(0))
+    def get_cal(res: Any) -> Any:
+        return res.atCal3Fisheye(Kk(0)) if model == "fisheye" else res.atCal3DS2(Kk(0))
+
+    def residuals(res: Any, cal: Any, points: dict[int, np.ndarray]) -> np.ndarray:
         e = np.full(len(obs), np.inf)
         for i, (j, v, uv) in enumerate(obs):
-            if res.exists(L(j)):
-                q = _project(model, cal, T_world_cam[v], res.atPoint3(L(j)))
-                if q is not None:
-                    e[i] = float(np.linalg.norm(q - uv))
+            q = _project(model, cal, T_world_cam[v], points[j])
+            if q is not None:
+                e[i] = float(np.linalg.norm(q - uv))
         return e
 
+    def reinit(cal: Any, plane: float, keep: dict[int, np.ndarray]) -> dict[int, np.ndarray]:
+        """Points solved so far, the others on the plane through their rays (median) with ``cal``."""
+        out = dict(keep)
+        for j in range(len(points0)):
+            if j not in out:
+                hits = [x for x in (_ray_on_plane(model, cal, T_world_cam[v], uv, plane) for v, uv in obs_of[j])
+                        if x is not None]
+                out[j] = np.median(np.array(hits), axis=0) if hits else points0[j]
+        return out
+
+    def enough(use: np.ndarray) -> np.ndarray:
+        """``use`` less the observations of points left with fewer than two."""
+        counts = np.bincount([j for (j, _, _), u in zip(obs, use, strict=True) if u], minlength=len(points0))
+        return use & np.array([counts[j] >= 2 for j, _, _ in obs])
+
+    obs_of: list[list[tuple[int, np.ndarray]]] = [[] for _ in points0]
+    for j, v, uv in obs:
+        obs_of[j].append((v, uv))
+    # stage 1: the observations near the centre (little distortion) with the distortion held: focal, centre,
+    # plane and points from a well-posed start
+    uv_all = np.array([uv for _, _, uv in obs])
+    r_px = np.linalg.norm(uv_all - np.asarray(c0), axis=1)
+    use = enough(r_px <= centre_radius_frac * 0.5 * np.hypot(w, h))
+    iterations, e0 = 0, float("nan")
+    cal, plane, pts = cal0, plane_z_m, {j: points0[j] for j in range(len(points0))}
+    if use.sum() >= 50:
+        graph, values, used_pts = build(use, cal, pts, plane, hold_distortion=True)
+        res, it, e0, _ = optimize(graph, values)
+        iterations += it
+        cal, plane = get_cal(res), float(res.atPoint3(P(0))[2])
+        pts = reinit(cal, plane, {j: res.atPoint3(L(j)) for j in used_pts})
+        _log_stage(1, model, cal, plane, residuals(res, cal, pts)[use])
+    # stage 2: everything, the distortion free; stage 3: without the observations above OUTLIER_PX
     use = np.ones(len(obs), dtype=bool)
-    graph, values, _ = build(use)
-    res, it1, e0, _ = optimize(graph, values)
-    err = residuals(res)
-    use = err <= OUTLIER_PX
-    # a point left with fewer than two observations is dropped
-    counts = np.bincount([j for (j, _, _), u in zip(obs, use, strict=True) if u], minlength=len(points0))
-    use &= np.array([counts[j] >= 2 for j, _, _ in obs])
-    if use.sum() < 10:
-        raise CalibrationError(f"only {int(use.sum())} observations fit within {OUTLIER_PX} px after the first solve "
-                               "(a degenerate input, wrong poses or a wrong time offset)")
-    graph, values, pts_used = build(use)
-    # restart from the first solve's calibration and points
-    for key in (Kk(0),):
-        values.update(key, res.atCal3Fisheye(key) if model == "fisheye" else res.atCal3DS2(key))
-    for j in pts_used:
-        values.update(L(j), res.atPoint3(L(j)))
-    values.update(P(0), res.atPoint3(P(0)))
-    res, it2, _, e1 = optimize(graph, values)
-    err = residuals(res)
+    for stage in (2, 3):
+        if stage == 3:
+            use = enough(residuals(res, cal, pts) <= OUTLIER_PX)
+            if use.sum() < 10:
+                raise CalibrationError(f"only {int(use.sum())} observations fit within {OUTLIER_PX} px after the "
+                                       "first solve (a degenerate input, wrong poses or a wrong time offset)")
+        graph, values, used_pts = build(use, cal, pts, plane, hold_distortion=False)
+        res, it, e_start, e1 = optimize(graph, values)
+        e0 = e_start if not np.isfinite(e0) else e0
+        iterations += it
+        cal, plane = get_cal(res), float(res.atPoint3(P(0))[2])
+        pts = reinit(cal, plane, {j: res.atPoint3(L(j)) for j in used_pts})
+        _log_stage(stage, model, cal, plane, residuals(res, cal, pts)[use])
+    err = residuals(res, cal, pts)
+    pts_used = used_pts
 
     cal = res.atCal3Fisheye(Kk(0)) if model == "fisheye" else res.atCal3DS2(Kk(0))
     vec = _cal_vector(model, cal)
@@ -437,11 +492,11 @@ def solve_selfcal(tracks: Sequence[dict[int, np.ndarray]], T_world_cam: np.ndarr
     dist = vec[5:9] if model == "fisheye" else np.append(vec[5:9], 0.0)
     used_e = err[use]
     finite = err[np.isfinite(err)]
-    pts = np.array([res.atPoint3(L(j)) for j in pts_used])
+    pts_arr = np.array([res.atPoint3(L(j)) for j in pts_used])
     return SelfCalResult(model, w, h, K, dist, std, float(res.atPoint3(P(0))[2]), plane_sd,
                          float(np.sqrt(np.mean(used_e ** 2))), float(np.sqrt(np.mean(finite ** 2))),
                          len({v for (_, v, _), u in zip(obs, use, strict=True) if u}), len(pts_used),
-                         int(use.sum()), int(len(obs) - use.sum()), it1 + it2, float(e0), float(e1), pts, cal)
+                         int(use.sum()), int(len(obs) - use.sum()), iterations, float(e0), float(e1), pts_arr, cal)
 
 
 # -- the whole command -------------------------------------------------------------------------------------------
@@ -545,6 +600,11 @@ def run_selfcal(source: str | Path, poses: str | Path, out: str | Path, model: s
     if r.degenerate:
         warnings.append(f"the focal is not observable from this input (fx std {r.std.get('fx_px', np.inf):.3g} px "
                         f"> {100 * DEGENERATE_REL_STD:g} % of {r.K[0, 0]:.1f} px): vary the altitude or tilt")
+    inlier_fraction = r.observations / max(r.observations + r.outliers, 1)
+    if inlier_fraction < MIN_INLIER_FRACTION:
+        warnings.append(f"only {100 * inlier_fraction:.0f} % of the observations fit within {OUTLIER_PX} px: the "
+                        "poses, their time offset or the camera-body transform do not match the images; the "
+                        "standard deviations describe the inliers only and the result is not to be trusted")
     out_dir = Path(out)
     try:
         out_dir.mkdir(parents=True, exist_ok=True)
@@ -573,7 +633,8 @@ def run_selfcal(source: str | Path, poses: str | Path, out: str | Path, model: s
         "plane_z_m": r.plane_z_m, "plane_z_std_m": r.plane_z_std_m,
         "height_above_plane_m": {"min": float(heights.min()), "max": float(heights.max())},
         "tilt_deg": {"median": float(np.median(tilt_deg)), "max": float(tilt_deg.max())},
-        "degenerate": r.degenerate, "warnings": warnings,
+        "degenerate": r.degenerate, "inlier_fraction": inlier_fraction,
+        "reliable": bool(not r.degenerate and inlier_fraction >= MIN_INLIER_FRACTION), "warnings": warnings,
         "solver": {"iterations": r.iterations, "initial_error": r.initial_error, "final_error": r.final_error,
                    "pixel_sigma_px": PIXEL_SIGMA_PX, "huber_k": HUBER_K, "plane_sigma_m": PLANE_SIGMA_M,
                    "track_s": round(t_track, 2), "solve_s": round(t_solve, 2)},
