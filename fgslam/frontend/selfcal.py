@@ -21,10 +21,13 @@ altitude (or a known rotation) fixes ``f``.
 
 from __future__ import annotations
 
+import contextlib
 import json
 import logging
+import os
 import re
-from collections.abc import Callable, Sequence
+import sys
+from collections.abc import Callable, Iterator, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -499,6 +502,20 @@ def solve_selfcal(tracks: Sequence[dict[int, np.ndarray]], T_world_cam: np.ndarr
                          int(use.sum()), int(len(obs) - use.sum()), iterations, float(e0), float(e1), pts_arr, cal)
 
 
+@contextlib.contextmanager
+def _stdout_to_stderr() -> Iterator[None]:
+    """GTSAM's C++ prints a CheiralityException per point behind a camera to stdout: keep it off ``--json``."""
+    sys.stdout.flush()
+    saved = os.dup(1)
+    try:
+        os.dup2(2, 1)
+        yield
+    finally:
+        sys.stdout.flush()
+        os.dup2(saved, 1)
+        os.close(saved)
+
+
 # -- the whole command -------------------------------------------------------------------------------------------
 def select_tracks(tracks: list[dict[int, np.ndarray]], keep_view: np.ndarray, min_len: int, max_tracks: int,
                   seed: int = 0) -> list[dict[int, np.ndarray]]:
@@ -592,7 +609,8 @@ def run_selfcal(source: str | Path, poses: str | Path, out: str | Path, model: s
     if not sel:
         raise CalibrationError(f"no track of at least {min_track} kept frames (every {every}) with a pose")
     f0 = focal_px if focal_px is not None else (CITYU_FOCAL_PX if ps.kind == "cityu" else None)
-    r = solve_selfcal(sel, T, (w, h), model, focal_px=f0, plane_z_m=plane_z_m, fit_plane=fit_plane)
+    with _stdout_to_stderr():
+        r = solve_selfcal(sel, T, (w, h), model, focal_px=f0, plane_z_m=plane_z_m, fit_plane=fit_plane)
     t_solve = time.perf_counter() - t0 - t_track
     heights = T[keep][:, 2, 3] - r.plane_z_m
     tilt_deg = np.degrees(np.arccos(np.clip(-T[keep][:, 2, 2], -1.0, 1.0)))
