@@ -185,6 +185,11 @@ class Isam2Config:
     use_vision: bool = True
     # no camera factors below this height: a camera on the ground made the system indeterminate (TU Delft flight)
     min_vision_height_m: float = 0.25
+    # a new state started from the front-end's PnP pose takes its height from the sonar where they differ by more
+    # than this (0 = never): the front-end's own map can sit 20 cm low after the take-off, and a state started
+    # there fails every pending landmark's check; within it the PnP height stays (the sonar's scale is 4 % short).
+    # Off: 0.05 lost on the TU Delft tuning seeds, 0.1 changed none of them and did not cure the failure
+    pnp_init_sonar_gate_m: float = 0.0
     # fixed-lag window (0 = full smoother): 0, the full smoother; --method fixed-lag sets 10 s
     window_s: float = 0.0
     # the smoother in a child process (fgslam/backend/smoother/process.py: tracking and publishing never wait for

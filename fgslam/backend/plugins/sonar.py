@@ -270,6 +270,13 @@ class Sonar(PluginBase):
             core.add(gtsam.PriorFactorDouble(O(st.index), 0.0, gtsam.noiseModel.Isotropic.Sigma(
                 1, cfg.sonar_bias_prior_sigma_m if cfg.sonar_bias_prior_sigma_m > 0 else 1e-3)), (st.index,))
 
+    def height_at(self, t_ns: int) -> float | None:
+        """The world z the sonar gives a state at ``t_ns`` (its plausible height nearest in time, within
+        ``sonar_max_dt_s``); None without one, or where a bias or ground variable makes it another quantity."""
+        if self.has_bias or self.ground is not None:
+            return None
+        return nearest(self.heights, t_ns, self.config.sonar_max_dt_s)
+
     def _median_height(self, t_ns: int) -> float | None:
         """Median of the plausible sonar heights within ``sonar_max_dt_s`` of ``t_ns`` (None without any): an echo
         inside the gate moves a mean of three by centimetres, not their median."""

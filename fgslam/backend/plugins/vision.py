@@ -150,7 +150,8 @@ class Vision(PluginBase):
     config_keys = ("pixel_sigma_px", "pixel_kernel", "pixel_k", "min_landmark_observations",
                    "max_observations_per_keyframe", "landmark_floor_sigma_m", "landmark_floor_kernel",
                    "landmark_floor_k", "floor_z_m", "landmark_prior_sigma_m", "floor_gate_m", "min_triangulation_deg",
-                   "same_state_tolerance_s", "keyframe_wait_s", "max_landmark_reproj_px", "frame_state_interval_s",
+                   "same_state_tolerance_s", "keyframe_wait_s",
+                   "pnp_init_sonar_gate_m", "max_landmark_reproj_px", "frame_state_interval_s",
                    "frame_state_min_observations", "frame_state_max_observations", "track_frames",
                    "track_max_observations", "track_max_correction_m", "track_min_landmark_observations",
                    "bootstrap_state_interval_s", "sync_frontend_map", "use_vision", "min_vision_height_m",
@@ -284,7 +285,12 @@ class Vision(PluginBase):
         # in height would start the state, and every landmark initialised from it, off the graph
         gate_m = 3.0 * float(np.linalg.norm(np.asarray(sigmas, dtype=float)[3:]))
         if pose is not None and np.linalg.norm(pose.T_world_body[:3, 3] - T_init.translation()) <= gate_m:
-            return gtsam.Pose3(pose.T_world_body)
+            T = np.array(pose.T_world_body, dtype=float)
+            gate_z = self.config.pnp_init_sonar_gate_m
+            h = self.core.sonar.height_at(int(frame.t_ns)) if gate_z > 0 else None
+            if h is not None and abs(T[2, 3] - h) > gate_z:
+                T[2, 3] = h  # the front-end's map is offset in height: the sonar measures it
+            return gtsam.Pose3(T)
         return T_init
 
     # -- tracking frames ---------------------------------------------------------------------------------
