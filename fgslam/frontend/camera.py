@@ -70,8 +70,9 @@ class CameraModel:
                 coeffs, model = _five(dist[:5], path), "plumb_bob"
             else:
                 raise FrontendError(f"{path}: unsupported distortion_model {model!r} (plumb_bob or equidistant)")
-            return cls(CameraIntrinsics(int(d["image_width"]), int(d["image_height"]), K[0, 0], K[1, 1],
-                                        K[0, 2], K[1, 2], coeffs, rate_hz), model)
+            # plain floats: the intrinsics go on into YAML files (a log's meta.yaml) that take no numpy scalars
+            return cls(CameraIntrinsics(int(d["image_width"]), int(d["image_height"]), float(K[0, 0]),
+                                        float(K[1, 1]), float(K[0, 2]), float(K[1, 2]), coeffs, rate_hz), model)
         except (KeyError, TypeError, ValueError) as exc:
             raise FrontendError(f"{path}: not a ROS camera_info file ({exc})") from exc
 

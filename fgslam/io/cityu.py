@@ -90,7 +90,10 @@ class CityuReader(RecordingReader):
 
         # samples: all-zero rows carry nothing
         xyz = np.stack([mocap["X"], mocap["Y"], mocap["Z"]], axis=1)
-        qv = np.stack([mocap["qx"], mocap["qy"], mocap["qz"]], axis=1)
+        # the quaternion's vector part as R_world_body's (x, y, z) = (-qy, qx, -qz): read as (qx, qy, qz) the yaw
+        # turns against the images' rotation (fgslam.frontend.selfcal, docs/calibration.md); with it isam2 on
+        # simulate --sensors-from seed 0 went 55 -> 26 cm and the navdata scale it estimates from 0.55 to 1.5
+        qv = np.stack([-mocap["qy"], mocap["qx"], -mocap["qz"]], axis=1)
         valid = np.any(xyz != 0.0, axis=1) & np.all(np.isfinite(xyz), axis=1) & np.all(np.isfinite(qv), axis=1)
         valid &= np.isfinite(mocap["time"]) & ((qv**2).sum(axis=1) <= 1.0)
         if valid.sum() < 2:
