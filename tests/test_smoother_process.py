@@ -89,6 +89,10 @@ def test_publishing_goes_on_while_the_child_is_in_an_update(tmp_path: Path, monk
         assert np.all(np.diff(y) > 0) and y[-1] - y[0] == pytest.approx(0.4 * 39 * 0.005, rel=0.05)
         assert fu.n_updates == updates
         assert not fu.fused_frames or fu.fused_frames[-1][0] < frame.t_ns
+        # a viewer's queries meanwhile are answered from the snapshots, not by the blocked child
+        t_q = time.monotonic()
+        assert len(fu.keyframes()) == fu.n_states and isinstance(fu.landmarks(), dict)
+        assert time.monotonic() - t_q < 5.0
         gate.touch()
         fu.call("n_states")  # the child has caught up: its snapshots and poses are applied
         assert fu.n_updates > updates

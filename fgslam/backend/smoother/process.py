@@ -62,6 +62,8 @@ CALL_TIMEOUT_S = 600.0
 CLOSE_TIMEOUT_S = 2.0
 # the pipe's send buffer asked for (bytes): posting a frame result never waits for the child
 SEND_BUFFER_BYTES = 4 << 20
+# the newest states whose estimates each snapshot carries (a viewer's keyframe path while the run goes on)
+WINDOW_STATES_SENT = 40
 # how long the parent waits for the child's pose of a navdata sample when the child kept up so far (s)
 POSE_WAIT_S = 0.003
 # navdata the parent keeps to continue the child's integrator (s); the child is never this far behind
@@ -163,7 +165,9 @@ class _Server:
         st = f.states[-1]
         need = f.config.track_min_landmark_observations
         track = {j: est.atPoint3(L(j)) for j, n in vision.n_obs.items() if n >= need and est.exists(L(j))}
-        return {"state": (int(st.t_ns), est.atPose3(X(st.index)).matrix()),
+        window = [(int(x.t_ns), est.atPose3(X(x.index)).matrix()) for x in f.states[-WINDOW_STATES_SENT:]
+                  if est.exists(X(x.index))]
+        return {"state": (int(st.t_ns), est.atPose3(X(st.index)).matrix()), "window": window,
                 "calibration": (nav.vel_bias_mps.copy(), nav.vel_scale.copy()),
                 "trackable": _positions_to_arrays(track), "tracking_ready": bool(vision.tracking_ready),
                 "motion_tracks_frames": bool(getattr(f.motion, "tracks_frames", False))}
@@ -277,6 +281,11 @@ class SmootherProcess:
                                       "landmarks": (np.zeros(0, np.int64), np.zeros((0, 3))),
                                       "pending": (np.zeros(0, np.int64), np.zeros((0, 3)))}
         self._in_graph: frozenset[int] = frozenset()
+        # while the run goes on: the states' and landmarks' newest estimates from the snapshots (a viewer reads
+        # them at every keyframe; a call would wait for the child's update); after finish() the child answers
+        self._keyframes: dict[int, np.ndarray] = {}
+        self._landmarks: dict[int, np.ndarray] = {}
+        self._finished = False
         self.covariance: np.ndarray | None = None
         self._want_covariance = False
         # (frame t_ns, wall time) of each frame when an anchor that fused it reached the parent
@@ -407,6 +416,10 @@ class SmootherProcess:
             if op == "sync":
                 self._sync = payload
                 self._in_graph = frozenset(payload["in_graph"].tolist())
+                for t, T in payload.get("window", ()):
+                    self._keyframes[int(t)] = T
+                ids, pos = payload["landmarks"]
+                self._landmarks.update(zip(ids.tolist(), pos, strict=True))
                 if "covariance" in payload:
                     self.covariance = payload["covariance"]
             elif op == "restart":
@@ -660,6 +673,7 @@ class SmootherProcess:
     def finish(self) -> None:
         """Everything posted fused, the child's own end of stream; the parent's state follows it."""
         self.call("finish")
+        self._finished = True
 
     def trajectory(self) -> Any:
         """What the parent published: one pose per navdata sample."""
@@ -670,10 +684,19 @@ class SmootherProcess:
         return self.call("trajectory")
 
     def keyframes(self) -> Any:
-        return self.call("keyframes")
+        """The states' estimates: the child's after :meth:`finish`; before, the newest each snapshot carried."""
+        if self._finished or self._dead is not None:
+            return self.call("keyframes")
+        from fgslam.backend.smoother.output import to_trajectory
+
+        ts = sorted(self._keyframes)
+        return to_trajectory(ts, [self._keyframes[t] for t in ts], f"{self.name}-keyframes")
 
     def landmarks(self) -> dict[int, np.ndarray]:
-        return self.call("landmarks")
+        """The landmarks' estimates: the child's after :meth:`finish`; before, the newest of the snapshots."""
+        if self._finished or self._dead is not None:
+            return self.call("landmarks")
+        return dict(self._landmarks)
 
     def batch_optimize(self, max_iterations: int = 50) -> Any:
         return self.call("batch_optimize", max_iterations)
