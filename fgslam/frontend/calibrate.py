@@ -272,6 +272,17 @@ def select_views(views: list[View], width: int, height: int, max_frames: int,
 
 
 # -- solving -----------------------------------------------------------------------------------------------------
+def camera_parameter_names(model: str) -> list[str]:
+    """The distortion coefficients' names of ``model`` (fisheye: equidistant k1..k4; radtan: plumb_bob)."""
+    return ["k1", "k2", "k3", "k4"] if model == "fisheye" else ["k1", "k2", "p1", "p2", "k3"]
+
+
+def camera_parameters(model: str, K: np.ndarray, dist: np.ndarray) -> dict[str, Any]:
+    """A solved camera's parameters for a report (px; the distortion by name)."""
+    return {"fx_px": float(K[0, 0]), "fy_px": float(K[1, 1]), "cx_px": float(K[0, 2]), "cy_px": float(K[1, 2]),
+            "distortion": dict(zip(camera_parameter_names(model), (float(v) for v in dist), strict=True))}
+
+
 @dataclass
 class Calibration:
     """A solved camera: ``model`` (radtan/fisheye), K, distortion, per-view RMS, std devs (radtan only)."""
@@ -292,12 +303,10 @@ class Calibration:
         return MODELS[self.model]
 
     def distortion_names(self) -> list[str]:
-        return ["k1", "k2", "k3", "k4"] if self.model == "fisheye" else ["k1", "k2", "p1", "p2", "k3"]
+        return camera_parameter_names(self.model)
 
     def parameters(self) -> dict[str, Any]:
-        return {"fx_px": float(self.K[0, 0]), "fy_px": float(self.K[1, 1]), "cx_px": float(self.K[0, 2]),
-                "cy_px": float(self.K[1, 2]),
-                "distortion": dict(zip(self.distortion_names(), (float(v) for v in self.dist), strict=True))}
+        return camera_parameters(self.model, self.K, self.dist)
 
 
 def _project(model: str, pts: np.ndarray, rvec: np.ndarray, tvec: np.ndarray, K: np.ndarray,

@@ -270,12 +270,14 @@ class SelfCalResult:
     cal: Any = field(repr=False, default=None)  # the gtsam calibration
 
     def distortion_names(self) -> list[str]:
-        return ["k1", "k2", "k3", "k4"] if self.model == "fisheye" else ["k1", "k2", "p1", "p2", "k3"]
+        from fgslam.frontend.calibrate import camera_parameter_names
+
+        return camera_parameter_names(self.model)
 
     def parameters(self) -> dict[str, Any]:
-        return {"fx_px": float(self.K[0, 0]), "fy_px": float(self.K[1, 1]), "cx_px": float(self.K[0, 2]),
-                "cy_px": float(self.K[1, 2]),
-                "distortion": dict(zip(self.distortion_names(), (float(v) for v in self.dist), strict=True))}
+        from fgslam.frontend.calibrate import camera_parameters
+
+        return camera_parameters(self.model, self.K, self.dist)
 
     @property
     def degenerate(self) -> bool:

@@ -52,14 +52,13 @@ from typing import Any
 import numpy as np
 
 from fgslam.errors import SmootherProcessError
-from fgslam.frontend.process import _pack_error, _unpack_error
+from fgslam.frontend.process import _pack_error, _stop_child, _unpack_error
 from fgslam.types import Measurement, PoseEstimate, Sensor
 
 log = logging.getLogger(__name__)
 
 # how long a call may take before the child is declared hung (s): a bundle adjustment takes seconds
 CALL_TIMEOUT_S = 600.0
-CLOSE_TIMEOUT_S = 2.0
 # the pipe's send buffer asked for (bytes): posting a frame result never waits for the child
 SEND_BUFFER_BYTES = 4 << 20
 # the newest states whose estimates each snapshot carries (a viewer's keyframe path while the run goes on)
@@ -209,23 +208,6 @@ def _serve(conn: multiprocessing.connection.Connection, args: tuple[Any, ...]) -
             return
 
 
-def _stop_child(proc: Any, conn: multiprocessing.connection.Connection) -> None:
-    """Ask the child to exit, then terminate, then kill it; reap it; close the pipe."""
-    if proc.is_alive():
-        try:
-            conn.send(("close", None))
-        except (OSError, ValueError):
-            pass
-        proc.join(CLOSE_TIMEOUT_S)
-    if proc.is_alive():
-        proc.terminate()
-        proc.join(CLOSE_TIMEOUT_S)
-    if proc.is_alive():
-        proc.kill()
-    proc.join()
-    conn.close()
-
-
 # -- the parent --------------------------------------------------------------------------------------------------
 class SmootherProcess:
     """A smoother (``factory(K_px, T_body_cam, config, T_world_body0)``) in a child process; see the module
@@ -256,7 +238,7 @@ class SmootherProcess:
                 sock.setsockopt(socket.SOL_SOCKET, socket.SO_SNDBUF, SEND_BUFFER_BYTES)
         except OSError:
             pass
-        self._finalizer = weakref.finalize(self, _stop_child, self._proc, self._conn)
+        self._finalizer = weakref.finalize(self, _stop_child, self._proc, self._conn, [])  # (no shared memory)
         self._send_lock = threading.Lock()
         self._inbox: collections.deque[tuple[str, Any]] = collections.deque()
         self._replies: collections.deque[tuple[str, Any]] = collections.deque()
