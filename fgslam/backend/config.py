@@ -137,6 +137,9 @@ class Isam2Config:
     keyframe_wait_s: float = 0.2
     # a new landmark's initial position must reproject within this in every view (px): twice the PnP threshold
     max_landmark_reproj_px: float = 4.0
+    # that check (and the floor point) only in views of optimized states, not the new state's initial pose (a PnP
+    # pose from an offset front-end map fails every check); at least two such views, so entry waits a keyframe
+    landmark_check_optimized_views: bool = False
     # prior on the first state's x, y: it is the world origin
     prior_position_sigma_m: float = 0.001
     # prior on the first state's height (<= 0: prior_position_sigma_m): vision ties the map's scale to it

@@ -151,7 +151,8 @@ class Vision(PluginBase):
                    "max_observations_per_keyframe", "landmark_floor_sigma_m", "landmark_floor_kernel",
                    "landmark_floor_k", "floor_z_m", "landmark_prior_sigma_m", "floor_gate_m", "min_triangulation_deg",
                    "same_state_tolerance_s", "keyframe_wait_s",
-                   "pnp_init_sonar_gate_m", "max_landmark_reproj_px", "frame_state_interval_s",
+                   "pnp_init_sonar_gate_m", "max_landmark_reproj_px",
+                   "landmark_check_optimized_views", "frame_state_interval_s",
                    "frame_state_min_observations", "frame_state_max_observations", "track_frames",
                    "track_max_observations", "track_max_correction_m", "track_min_landmark_observations",
                    "bootstrap_state_interval_s", "sync_frontend_map", "use_vision", "min_vision_height_m",
@@ -471,6 +472,10 @@ class Vision(PluginBase):
         a floor landmark then starts consistent with them, also without parallax, e.g. during a pure yaw turn),
         else the front-end's position if it reprojects well, else a two-view triangulation; None if none does."""
         cfg = self.config
+        if cfg.landmark_check_optimized_views:
+            obs = [(i, u) for i, u in obs if self.core.estimate.exists(X(i))]
+            if len(obs) < 2:
+                return None
         T_cams = [self.pose_of(i, values) @ self.T_body_cam for i, _ in obs]
         uv = np.array([u for _, u in obs])
         Kmat = self.K.K()
