@@ -45,3 +45,22 @@ def test_a_pnp_height_far_from_the_sonar_takes_the_sonar_height() -> None:
 def test_off_by_default_the_pnp_height_stays() -> None:
     assert Isam2Config().pnp_init_sonar_gate_m == 0.0
     assert abs(_init_z(_hovering(0.0), 0.8) - 0.8) < 1e-9
+
+
+def test_the_optimized_views_check_waits_for_two_optimized_views() -> None:
+    from fgslam.factors.keys import X
+
+    for flag, expect_none in ((False, False), (True, True)):
+        fu = Isam2Fusion(UCL_DRONE_BOTTOM.K, T_BODY_CAM_BOTTOM, Isam2Config(landmark_check_optimized_views=flag))
+        for k in range(400):
+            t_ns = k * 5_000_000
+            fu.process(Measurement(t_ns, Sensor.NAVDATA, Navdata(0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 1.0)))
+            if k % 8 == 0:
+                fu.process(Measurement(t_ns, Sensor.ALTITUDE, SonarAltitude(1.0)))
+        old = fu.states[-1].index
+        new = old + 1  # a new state's initial value, not optimized yet
+        values = gtsam.Values()
+        values.insert(X(new), fu.estimate.atPose3(X(old)))
+        uv = np.array([UCL_DRONE_BOTTOM.cx, UCL_DRONE_BOTTOM.cy])
+        p = fu.vision.initial_landmark(7, [(old, uv), (new, uv)], values)
+        assert (p is None) == expect_none
