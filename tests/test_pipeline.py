@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import json
-import threading
 import time
 from pathlib import Path
 
@@ -87,15 +86,26 @@ def test_unpaced_recording_fuses_every_frame_however_slow_the_estimator(sim_log:
     assert metrics["frames_dropped"] == 0 and metrics["frames_processed"] == n_frames
 
 
+class _StopAfter(_CountingSink):
+    """Stops the pipeline after ``n`` poses (a stop mid-flight, whatever the start-up of the smoother's process
+    cost)."""
+
+    def __init__(self, n: int) -> None:
+        super().__init__()
+        self.n = n
+        self.pipe: Pipeline | None = None
+
+    def write(self, pose: PoseEstimate) -> None:
+        super().write(pose)
+        if len(self.poses) == self.n and self.pipe is not None:
+            self.pipe.stop("SIGTERM")
+
+
 def test_pipeline_stop_is_clean(sim_log: Path, tmp_path: Path) -> None:
-    pipe = Pipeline(open_driver("log", sim_log), Config(), tmp_path / "run", replay_speed=1.0)
-    timer = threading.Timer(0.8, pipe.stop, args=("SIGTERM",))
-    timer.start()
-    try:
-        metrics = pipe.run()
-    finally:
-        timer.cancel()
-        timer.join()
+    sink = _StopAfter(50)
+    pipe = sink.pipe = Pipeline(open_driver("log", sim_log), Config(), tmp_path / "run", replay_speed=1.0,
+                                sinks=[sink])
+    metrics = pipe.run()
     assert metrics["end_reason"] == "SIGTERM"
     assert 0 < metrics["outputs"] < len(LogReader(sim_log).times(Sensor.NAVDATA))
     for name in RUN_FILES:

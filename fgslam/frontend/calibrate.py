@@ -324,9 +324,12 @@ def _solve(model: str, views: list[View], size: tuple[int, int]) -> Calibration:
     std: dict[str, float] | None = None
     try:
         if model == "fisheye":
-            flags = cv2.fisheye.CALIB_RECOMPUTE_EXTRINSIC | cv2.fisheye.CALIB_FIX_SKEW
-            _, K, D, rvecs, tvecs = cv2.fisheye.calibrate(obj, img, size, np.eye(3), np.zeros(4), flags=flags,
-                                                          criteria=_CRITERIA)
+            # (the top-level names: OpenCV 5.0 has no cv2.fisheye.CALIB_*; 5.1 has both, the same values)
+            flags = cv2.CALIB_RECOMPUTE_EXTRINSIC | cv2.CALIB_FIX_SKEW
+            # (each view as 1 x N points: OpenCV 5.0's fisheye.calibrate fails on N x 1, 5.1 takes both)
+            _, K, D, rvecs, tvecs = cv2.fisheye.calibrate([o.reshape(1, -1, 3) for o in obj],
+                                                          [i.reshape(1, -1, 2) for i in img], size, np.eye(3),
+                                                          np.zeros((4, 1)), flags=flags, criteria=_CRITERIA)
         else:
             res = cv2.calibrateCameraExtended([o.astype(np.float32) for o in obj], [i.astype(np.float32) for i in img],
                                               size, np.eye(3), np.zeros(5), criteria=_CRITERIA)
