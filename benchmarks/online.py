@@ -370,7 +370,7 @@ def bench_soak(work: Path, minutes: float, seed: int, sample_s: float = 5.0, kee
             continue  # the run's last moments after its last full minute (the BA's start, the final poses)
         t_hi, t_lo = rec["t_s"], rec["t_s"] - rec["span_s"]
         sampled = [mb for t, mb in samples if t_lo <= t < t_hi + 1.0]  # (the process starts ~1 s before the run)
-        rows.append({"minute": rec["minute"], "span_s": rec["span_s"], "rss_mb": rec["rss_mb"],
+        rows.append({"minute": rec["minute"], "t_s": t_hi, "span_s": rec["span_s"], "rss_mb": rec["rss_mb"],
                      "rss_mb_tree_sampled_max": max(sampled) if sampled else None,
                      "latency_ms_p50": rec["latency_ms_p50"], "latency_ms_p95": rec["latency_ms_p95"],
                      "frames_received": rec["frames_received"], "frames_dropped": rec["frames_dropped"],
