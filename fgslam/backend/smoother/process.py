@@ -63,7 +63,8 @@ CALL_TIMEOUT_S = 600.0
 SEND_BUFFER_BYTES = 4 << 20
 # the newest states whose estimates each snapshot carries (a viewer's keyframe path while the run goes on)
 WINDOW_STATES_SENT = 40
-# how long the parent waits for the child's pose of a navdata sample when the child kept up so far (s)
+# how long the parent waits for the child's pose of a navdata sample when the child kept up so far (s): an idle child
+# answers in well under 1 ms, so this only bounds the wait when it has just started an update
 POSE_WAIT_S = 0.003
 # navdata the parent keeps to continue the child's integrator (s); the child is never this far behind
 PARENT_NAV_BUFFER_S = 5.0
@@ -142,19 +143,20 @@ class _Server:
         snap = {"n_states": f.n_states, "n_updates": f.n_updates, "n_skipped": f.n_skipped,
                 "n_landmarks": f.n_landmarks, "restarts": int(getattr(f, "restarts", 0) or 0),
                 "in_graph": np.fromiter(f.landmarks_in_graph, dtype=np.int64),
-                "landmarks": _positions_to_arrays(f.landmark_estimates()),
+                "landmarks": _positions_to_arrays(lms := f.landmark_estimates()),
                 "pending": _positions_to_arrays(f.pending_floor_points()),
                 "loop_events": list(getattr(f, "loop_events", None) or []),
                 "frame_t_ns": self.frame_t_ns}
-        snap.update(self.tracking_snapshot())
+        snap.update(self.tracking_snapshot(lms))
         if self.want_covariance:
             snap["covariance"] = f.marginal_covariance()
         return snap
 
-    def tracking_snapshot(self) -> dict[str, Any]:
+    def tracking_snapshot(self, estimates: dict[int, np.ndarray]) -> dict[str, Any]:
         """What the parent refines a frame with (as ``Vision.track_frame``): the newest state, the navdata
-        calibration, the landmarks a tracking frame may use (seen ``track_min_landmark_observations`` times)."""
-        from fgslam.factors.keys import L, X
+        calibration, the landmarks a tracking frame may use (seen ``track_min_landmark_observations`` times) out of
+        ``estimates`` (the graph's: bounded by the window, where the observation counts grow with the flight)."""
+        from fgslam.factors.keys import X
         from fgslam.frontend.process import _positions_to_arrays
 
         f = self.fusion
@@ -163,7 +165,7 @@ class _Server:
             return {"state": None}
         st = f.states[-1]
         need = f.config.track_min_landmark_observations
-        track = {j: est.atPoint3(L(j)) for j, n in vision.n_obs.items() if n >= need and est.exists(L(j))}
+        track = {j: p for j, p in estimates.items() if vision.n_obs.get(j, 0) >= need}
         window = [(int(x.t_ns), est.atPose3(X(x.index)).matrix()) for x in f.states[-WINDOW_STATES_SENT:]
                   if est.exists(X(x.index))]
         return {"state": (int(st.t_ns), est.atPose3(X(st.index)).matrix()), "window": window,
