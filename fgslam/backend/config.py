@@ -170,6 +170,14 @@ class Isam2Config:
     bootstrap_state_interval_s: float = 0.1
     # the front-end's landmarks take the graph's estimates after each update: its own map drifts from the graph's
     sync_frontend_map: bool = True
+    # ... and the front-end's own tracked landmarks move in height to the graph's where its PnP height of the
+    # newest state's frame is off by more than this (m; 0 = never): the take-off can leave its map 20 cm low.
+    # 5 cm: above the 4 % the sonar's scale can put the graph off at a 1 m hover (physics; 3 cm never engaged on
+    # the tuning set either)
+    frontend_height_sync_m: float = 0.05
+    # ... for this many updates in a row (by their median): the take-off climb (about 1 s, 10 states) puts the
+    # two apart for a few states; moving on one update cost TU Delft tuning seed 3 4.86 -> 6.33 cm
+    frontend_height_sync_updates: int = 10
     # no camera frame for this long means no camera, then sensor-only states: 30 missed frames at 30 Hz
     camera_timeout_s: float = 1.0
     # iSAM2 relinearisation threshold (m, rad): 10x below GTSAM's 0.1, a 10 cm step is too coarse here

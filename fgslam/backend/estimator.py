@@ -127,6 +127,13 @@ class Estimator:
         self.frontend_ms: list[float] = []
         self.frames_rejected = 0
         self.frames_before_navdata = 0
+        # backend.frontend_height_sync_m: the height the front-end's map has been moved by in all, that total when
+        # each frame was submitted, each tracked frame's PnP body height (t_ns -> (z, total then)), the moves
+        self._fe_shift_m = 0.0
+        self._fe_shift_at: dict[int, float] = {}
+        self._fe_heights: collections.OrderedDict[int, tuple[float, float]] = collections.OrderedDict()
+        self.frontend_height_syncs = 0
+        self._fe_dz_run: list[float] = []
         # the latency model a replay delivered the images with (run_estimator), and its delays
         self.replay_latency: Any = None
         self.replay_latency_stats: dict[str, Any] = {}
@@ -427,8 +434,49 @@ class Estimator:
     def _sync_frontend_map(self) -> None:
         """The front-end's landmarks follow the graph's estimates after a graph update (``sync_frontend_map``)."""
         if self.frontend is not None and self.backend_config.sync_frontend_map:
+            self._sync_frontend_height()
             self.frontend.set_landmark_positions(self.fusion.landmark_estimates())
             self.frontend.set_landmark_positions(self.fusion.pending_floor_points(), keep_method=True)
+
+    def _sync_frontend_height(self) -> None:
+        """``frontend_height_sync_m``: where the front-end's PnP height of the newest state's frame (with the moves
+        made since that frame was submitted) is off the graph's by more than the gate, its own tracked landmarks
+        move by the difference (vision alone cannot see a height offset of a floor map; the sonar in the graph
+        can)."""
+        gate = self.backend_config.frontend_height_sync_m
+        newest = getattr(self.fusion, "newest_state", None)
+        if gate <= 0 or newest is None or (state := newest()) is None:
+            return
+        t_ns, T_graph = state
+        rec = self._fe_heights.get(int(t_ns))
+        if rec is None:
+            return
+        z_fe, shift_then = rec
+        dz = float(T_graph[2, 3]) - (z_fe + self._fe_shift_m - shift_then)
+        # only an offset that lasts: a climb makes the two disagree for a few states (timing, not the map)
+        runs = self._fe_dz_run
+        if abs(dz) <= gate or (runs and np.sign(runs[-1]) != np.sign(dz)):
+            runs.clear()
+        if abs(dz) > gate:
+            runs.append(dz)
+        if len(runs) >= self.backend_config.frontend_height_sync_updates:
+            move = float(np.median(runs))
+            runs.clear()
+            log.info("front-end map moved %+.3f m in height at t_ns=%d (graph %.3f m, PnP %.3f m)", move, t_ns,
+                     T_graph[2, 3], z_fe + self._fe_shift_m - shift_then)
+            self.frontend.shift_landmarks_z(move)
+            self._fe_shift_m += move
+            self.frontend_height_syncs += 1
+
+    def _note_frontend_height(self, t_ns: int, fr: FrameResult) -> None:
+        """A tracked frame's PnP body height, for :meth:`_sync_frontend_height` (the last 256 frames)."""
+        shift_then = self._fe_shift_at.pop(int(t_ns), self._fe_shift_m)
+        if fr.pose is None or self.backend_config.frontend_height_sync_m <= 0 or self.T_body_cam is None:
+            return
+        z = float((fr.pose.T_world_cam @ inv_T(np.asarray(self.T_body_cam, dtype=float)))[2, 3])
+        self._fe_heights[int(t_ns)] = (z, shift_then)
+        while len(self._fe_heights) > 256:
+            self._fe_heights.popitem(last=False)
 
     def _track(self, m: Measurement) -> PoseEstimate | None:
         assert isinstance(m.data, CameraFrame)
@@ -454,6 +502,9 @@ class Estimator:
         # went to the child after each update; (c) submit frame k; (d) fuse frame k-D while the child tracks
         prev = self._collect_frame() if len(self._in_flight) >= self.frontend_config.process_frames_ahead else None
         self.frontend.submit(m.t_ns, image, pred, float(pred[2, 3]))
+        self._fe_shift_at[int(m.t_ns)] = self._fe_shift_m
+        if len(self._fe_shift_at) > 64:  # frames the child rejected are never collected
+            self._fe_shift_at.pop(next(iter(self._fe_shift_at)))
         self._in_flight.append((int(m.t_ns), pred, image))
         return self._fuse_frame(*prev) if prev is not None else None
 
@@ -477,6 +528,7 @@ class Estimator:
     def _fuse_frame(self, t_ns: int, fr: FrameResult, pred: np.ndarray, image: np.ndarray) -> PoseEstimate | None:
         """A tracked frame into the fusion (with the map's landmarks announced and anchored); the step reports it."""
         self.frontend_ms.append(fr.ms)
+        self._note_frontend_height(t_ns, fr)
         self._newest_frame = self._last_frame = fr
         self._last_frame_pred = pred
         self._last_frame_image = image
@@ -516,6 +568,8 @@ class Estimator:
             s["frontend_wait_s"] = float(np.sum(self.frontend_wait_ms) / 1e3)
         s["frames_rejected"] = self.frames_rejected
         s["frames_before_navdata"] = self.frames_before_navdata
+        s["frontend_height_syncs"] = self.frontend_height_syncs
+        s["frontend_height_shift_m"] = self._fe_shift_m
         if self.frontend is not None:
             s["loop_merged_tracks"] = self.frontend.loop_merged_tracks
         if self.prior_map is not None:

@@ -241,6 +241,28 @@ class Frontend:
             n += 1
         return n
 
+    def shift_landmarks_z(self, dz_m: float) -> int:
+        """Move the front-end's own landmarks among the active tracks (those neither in the back-end's graph nor of
+        a prior map) by ``dz_m`` in height, with the views that place them and the birth poses of the tracks not
+        mapped yet: the map follows the back-end's height where its own PnP height went off (a downward camera
+        over a floor cannot see a height offset of the whole map). Returns how many landmarks moved."""
+        dz = float(dz_m)
+        if not np.isfinite(dz) or dz == 0.0:
+            return 0
+        n = 0
+        for j in self._ids.tolist():
+            lm = self._landmarks.get(int(j))
+            if lm is None or lm.method not in ("floor", "triangulated"):
+                continue
+            lm.p_world_m = lm.p_world_m + np.array([0.0, 0.0, dz])
+            for T in lm.kf_poses:
+                T[2, 3] += dz
+            n += 1
+        if len(self._birth_pose):
+            self._birth_pose = self._birth_pose.copy()
+            self._birth_pose[self._birth_has_pose, 2, 3] += dz
+        return n
+
     def close(self) -> None:
         """Nothing to release here (:class:`~fgslam.frontend.process.FrontendProcess` stops its child)."""
 

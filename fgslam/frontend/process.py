@@ -428,6 +428,10 @@ class FrontendProcess:
         """Posted, like :meth:`set_landmark_positions`."""
         self._post("drop_tracks", ())
 
+    def shift_landmarks_z(self, dz_m: float) -> None:
+        """Posted, like :meth:`set_landmark_positions`."""
+        self._post("shift_landmarks_z", (float(dz_m),))
+
     def seed_map(self, ids: np.ndarray, positions_m: np.ndarray, descriptors: np.ndarray) -> None:
         self._call("seed_map", ids, positions_m, descriptors)
 

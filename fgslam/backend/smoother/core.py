@@ -92,6 +92,7 @@ class Smoother:
         self.recoveries = 0
         self.restarts = 0
         self.extra_iterations = 0  # updates that iterated again (update_iterations_max)
+        self.last_reeliminated = 0  # variables the last update re-eliminated (the window schedules by it)
         for p in self.plugins:
             p.bind(self)
 
@@ -180,6 +181,7 @@ class Smoother:
                 self.isam.update()
                 self.extra_iterations += 1
             self.estimate = self.isam.calculateEstimate()
+            self.last_reeliminated = int(result.getVariablesReeliminated())
             self.all_factors.push_back(graph)
             strategy.after_update(result, graph)
         except RuntimeError as exc:
@@ -279,6 +281,13 @@ class Smoother:
                 ts.append(s.t_ns)
                 Ts.append(self.frozen_poses[s.index])
         return to_trajectory(ts, Ts, f"{self.name}-keyframes")
+
+    def newest_state(self) -> tuple[int, np.ndarray] | None:
+        """``(t_ns, T_world_body)`` of the newest state as the graph estimates it (None before one)."""
+        if not self.states or not self.estimate.exists(X(self.states[-1].index)):
+            return None
+        st = self.states[-1]
+        return int(st.t_ns), self.estimate.atPose3(X(st.index)).matrix()
 
     def landmarks(self) -> dict[int, np.ndarray]:
         return self.vision.landmarks()

@@ -603,6 +603,11 @@ class SmootherProcess:
             T[:3, 3] += T[:3, :3] @ (self._nav[-1][1] - bias) * ahead_s
         return T
 
+    def newest_state(self) -> tuple[int, np.ndarray] | None:
+        """The newest state of the child's last snapshot (``Smoother.newest_state``)."""
+        state = self._sync.get("state")
+        return None if state is None else (int(state[0]), state[1])
+
     def landmark_estimates(self) -> dict[int, np.ndarray]:
         ids, pos = self._sync["landmarks"]
         return dict(zip(ids.tolist(), pos, strict=True))
