@@ -167,6 +167,20 @@ class WorldChoice(StrEnum):
     checkerboard = "checkerboard"
 
 
+def parse_start(text: str) -> tuple[float, float, float]:
+    """``"X,Y,YAW"`` (m, m, degrees) as ``(x_m, y_m, yaw_rad)``; FgslamError naming the problem otherwise."""
+    import math
+
+    parts = [p.strip() for p in text.split(",")]
+    try:
+        x, y, yaw_deg = (float(p) for p in parts)
+    except ValueError:
+        raise FgslamError(f"--start must be X,Y,YAW (metres, metres, degrees), got {text!r}") from None
+    if not all(math.isfinite(v) for v in (x, y, yaw_deg)):
+        raise FgslamError(f"--start must be finite numbers, got {text!r}")
+    return x, y, math.radians(yaw_deg)
+
+
 @app.command()
 @known_errors
 def simulate(
@@ -176,6 +190,13 @@ def simulate(
         Path | None, typer.Option("--trajectory", "-t", help="Fly this TUM trajectory (t x y z qx qy qz qw, s).")
     ] = None,
     seed: Annotated[int, typer.Option("--seed", help="Seed of every random draw (world, sensors, noise).")] = 0,
+    start: Annotated[str | None, typer.Option(
+        "--start", metavar="X,Y,YAW", help="Fly from this pose of the world (m, m, degrees): the ground truth and "
+                                           "images are in the world frame, the AHRS yaw relative to take-off "
+                                           "(the estimator is not told the start).")] = None,
+    world_seed: Annotated[int | None, typer.Option(
+        "--world-seed", help="Seed of the world alone (default: from --seed), so that flights with different "
+                             "--seed fly over one world.")] = None,
     repeat: Annotated[int, typer.Option("--repeat", min=1, help="Fly the scenario or trajectory this many times back "
                                                                 "to back (one that ends where it starts, at rest; "
                                                                 "e.g. a long soak flight).")] = 1,
@@ -247,6 +268,8 @@ def simulate(
 
       fgslam simulate --trajectory my_flight.tum --out runs/mine
 
+      fgslam simulate --scenario translate-x-2m --start 1.2,0.3,20 --seed 2 --world-seed 0 --out runs/f2
+
       fgslam simulate --scenario back-and-forth-y-2m --repeat 40 --out runs/bf-10min
 
       fgslam simulate --scenario square-loop-4m --world uneven --out runs/sq-uneven
@@ -284,6 +307,8 @@ def simulate(
         flags["noise_profile"] = noise_profile
     if time_jitter_ms is not None:
         flags["time_jitter_ms"] = time_jitter_ms
+    if (start is not None or world_seed is not None) and (augment is not None or sensors_from is not None):
+        raise FgslamError("--start and --world-seed apply to --scenario or --trajectory flights only")
     if sensors_from is not None:
         if augment is not None or scenario is not None or trajectory is not None:
             raise FgslamError("--sensors-from simulates sensors along a real log: not with --augment, --scenario "
@@ -331,8 +356,10 @@ def simulate(
     if world is not None:
         cfg = merge(cfg, {"world": {"floor": world.value}}, "sim")
 
+    start_pose = parse_start(start) if start is not None else None
     with progress_bar("simulate", sc.name, quiet) as progress:
-        res = run_simulation(sc, out, seed=seed, config=cfg, progress=progress, overwrite=overwrite)
+        res = run_simulation(sc, out, seed=seed, config=cfg, progress=progress, overwrite=overwrite,
+                             start=start_pose, world_seed=world_seed)
     from fgslam.config import Config, dump_config
 
     dump_config(Config(sim=cfg), Path(out) / "config.yaml")

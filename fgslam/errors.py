@@ -137,3 +137,7 @@ class SplitError(SuiteError):
 
 class CalibrationError(FgslamError):
     """``fgslam calibrate`` cannot calibrate: no images, a bad --board, no board found, too few good views."""
+
+
+class MapMergeError(FgslamError):
+    """Maps that cannot be merged at all: another camera or descriptor type, no descriptors, fewer than two."""

@@ -11,6 +11,8 @@
     descriptors.csv   id,descriptor_hex                              one row per landmark (same ids as
                       landmarks.csv): the descriptor's raw bytes (``dtype``, little-endian) as hexadecimal digits;
                       ORB: 32 bytes = 64 digits, SIFT: 128 float32 = 1024 digits
+    flights.csv       keyframe_index,flight                          optional (a merged map, ``fgslam merge``):
+                      the flight (log folder name) of every keyframe; absent: one flight, named after ``source``
 
 Version 1 maps (no ``descriptors.csv``, no ``descriptor`` key) are still read: ``MapData.descriptors`` is then
 ``None`` and relocalising in such a map raises a clear error. Written by ``fgslam replay --method isam2`` and
@@ -40,6 +42,7 @@ _KEYFRAMES_HEADER = ("index", "t_ns", "px_m", "py_m", "pz_m", "qw", "qx", "qy", 
 _LANDMARKS_HEADER = ("id", "x_m", "y_m", "z_m", "n_obs")
 _OBSERVATIONS_HEADER = ("landmark_id", "keyframe_index", "u_px", "v_px")
 _DESCRIPTORS_HEADER = ("id", "descriptor_hex")
+_FLIGHTS_HEADER = ("keyframe_index", "flight")
 
 
 @dataclass
@@ -61,6 +64,25 @@ class MapData:
     descriptors: np.ndarray | None = None  # (L, 32) uint8 (ORB) or (L, 128) float32 (SIFT)
     features: str = ""  # "orb" or "sift" when descriptors are present
     version: int = MAP_VERSION
+    keyframe_flight: list[str] | None = None  # flights.csv: the flight (log folder name) of each keyframe
+
+    def flights(self) -> list[str]:
+        """The flights of the map in order of first appearance (one, named after ``source``, when unlabelled)."""
+        if self.keyframe_flight is None:
+            return [flight_name(self.source)]
+        return list(dict.fromkeys(self.keyframe_flight))
+
+    def flight_of_keyframes(self) -> list[str]:
+        """The flight of each keyframe (``keyframe_flight``, or the ``source``'s name for every keyframe)."""
+        if self.keyframe_flight is None:
+            return [flight_name(self.source)] * len(self.keyframe_index)
+        return list(self.keyframe_flight)
+
+
+def flight_name(source: str) -> str:
+    """A flight's name: the name of its log folder (``runs/f1`` -> ``f1``); ``flight`` when unknown."""
+    name = Path(str(source).rstrip("/")).name if source else ""
+    return name or "flight"
 
 
 def _descriptor_spec(m: MapData) -> tuple[str, np.dtype, int]:
@@ -115,7 +137,41 @@ def write_map(path: str | Path, m: MapData) -> Path:
                 w.writerow((int(j), row.tobytes().hex()))
     elif desc_path.exists():
         desc_path.unlink()  # a stale file of an earlier map in the same folder
+    flights_path = p / "flights.csv"
+    if m.keyframe_flight is not None:
+        if len(m.keyframe_flight) != len(m.keyframe_index):
+            raise ValueError(f"MapData.keyframe_flight must have one name per keyframe ({len(m.keyframe_index)}), "
+                             f"got {len(m.keyframe_flight)}")
+        with flights_path.open("w", newline="") as f:
+            w = csv.writer(f, lineterminator="\n")
+            w.writerow(_FLIGHTS_HEADER)
+            for k, name in zip(m.keyframe_index.tolist(), m.keyframe_flight, strict=True):
+                w.writerow((int(k), str(name)))
+    elif flights_path.exists():
+        flights_path.unlink()
     return p
+
+
+def _read_flights(path: Path, keyframe_index: np.ndarray) -> list[str]:
+    """``flights.csv``: one flight name per keyframe of keyframes.csv, in its order."""
+    by_kf: dict[int, str] = {}
+    known = set(keyframe_index.tolist())
+    for n, (k_cell, name) in _rows(path, _FLIGHTS_HEADER):
+        try:
+            k = int(k_cell)
+        except ValueError:
+            raise LogFormatError(path, f"keyframe_index must be an integer, got {k_cell!r}", n) from None
+        if k not in known:
+            raise LogFormatError(path, f"keyframe_index {k} is not in keyframes.csv", n)
+        if k in by_kf:
+            raise LogFormatError(path, f"duplicate keyframe_index {k}", n)
+        if not name.strip():
+            raise LogFormatError(path, "flight must not be empty", n)
+        by_kf[k] = name.strip()
+    missing = [k for k in keyframe_index.tolist() if k not in by_kf]
+    if missing:
+        raise LogFormatError(path, f"no flight for {len(missing)} keyframe(s), e.g. index {missing[0]}")
+    return [by_kf[k] for k in keyframe_index.tolist()]
 
 
 def _rows(path: Path, header: tuple[str, ...]) -> list[tuple[int, list[str]]]:
@@ -239,6 +295,8 @@ def read_map(path: str | Path) -> MapData:
     descriptors, features = None, ""
     if version >= 2 and meta.get("descriptor") is not None:
         descriptors, features = _read_descriptors(p / "descriptors.csv", meta_path, meta["descriptor"], landmark_ids)
-    return MapData(kf[:, 0].astype(np.int64), t_ns, kf[:, 2:9], landmark_ids, lm[:, 1:4],
+    kf_index = kf[:, 0].astype(np.int64)
+    flights = _read_flights(p / "flights.csv", kf_index) if (p / "flights.csv").is_file() else None
+    return MapData(kf_index, t_ns, kf[:, 2:9], landmark_ids, lm[:, 1:4],
                    lm[:, 4].astype(np.int64), obs, meta.get("camera") or {}, T_body_cam, str(meta.get("source", "")),
-                   descriptors, features, int(version))
+                   descriptors, features, int(version), flights)

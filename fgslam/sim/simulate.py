@@ -133,29 +133,63 @@ def _rates(cfg: SimConfig) -> dict[str, float]:
     return rates
 
 
+def _yaw_from_take_off(streams: SensorStreams, start_yaw_rad: float) -> None:
+    """The AHRS yaw (navdata and attitude) relative to the heading at take-off, ``start_yaw_rad``."""
+    from fgslam.sim.sensors import NAVDATA_COLUMNS
+
+    i = NAVDATA_COLUMNS.index("yaw_rad")
+    streams.navdata[:, i] = _wrap(streams.navdata[:, i] - start_yaw_rad)
+    streams.attitude[:, 2] = _wrap(streams.attitude[:, 2] - start_yaw_rad)
+
+
+def _wrap(a: np.ndarray) -> np.ndarray:
+    return (a + np.pi) % (2.0 * np.pi) - np.pi
+
+
 def _write_sensor_streams(w: LogWriter, streams: SensorStreams) -> None:
     for m in streams.measurements():
         w.write(m)
 
 
 def simulate(scenario: Scenario, out: str | Path, seed: int = 0, config: SimConfig | None = None,
-             progress: ProgressFn | None = None, overwrite: bool = False) -> SimResult:
-    """Simulate ``scenario`` with ``seed`` and write the log to ``out``; returns counts and timings."""
+             progress: ProgressFn | None = None, overwrite: bool = False,
+             start: tuple[float, float, float] | None = None, world_seed: int | None = None) -> SimResult:
+    """Simulate ``scenario`` with ``seed`` and write the log to ``out``; returns counts and timings.
+
+    ``start = (x_m, y_m, yaw_rad)`` flies the scenario from that pose of the world (its trajectory moved by
+    :meth:`~fgslam.sim.trajectory.SimTrajectory.moved`): the ground truth and the rendered images are in the
+    world frame, so the truth of several flights over one world shares one frame, while the AHRS yaw (navdata and
+    attitude) is reported relative to the take-off heading, as the AR.Drone's is: nothing the estimator reads
+    gives the start away. ``world_seed`` (default: derived from ``seed``) chooses the world alone, so that
+    flights with different ``seed`` (sensor noise) fly over one world.
+    """
     t0 = time.perf_counter()
     cfg = config or SimConfig()
     seq = np.random.SeedSequence(seed)
     rng_traj, rng_sensors = (np.random.default_rng(s) for s in seq.spawn(2))
-    world_seed = int(seq.generate_state(1)[0])
+    derived_world_seed = int(seq.generate_state(1)[0])
+    if world_seed is not None:
+        world_seed = int(np.random.SeedSequence(world_seed).generate_state(1)[0])
+    else:
+        world_seed = derived_world_seed
 
     traj = scenario.trajectory(rng_traj)
+    if start is not None:
+        traj = traj.moved(*start)
     camera, T_body_cam = camera_for(cfg.camera.model, cfg.camera.distortion, cfg.camera.rate_hz)
     spec = scenario.world if cfg.world.floor is None else dataclasses.replace(scenario.world, floor=cfg.world.floor)
     world = World(spec, seed=world_seed, extent_m=world_extent(traj, camera, cfg.camera.model))
     renderer = Renderer(world, camera, T_body_cam, cfg.render, seed=world_seed)
     streams = simulate_sensors(traj, world.height_at, cfg.sensors, rng_sensors)
+    if start is not None:
+        _yaw_from_take_off(streams, start[2])
 
     extra: dict[str, Any] = {"seed": seed, "duration_s": float(traj.duration_s),
                              "camera_model": cfg.camera.model, "description": scenario.description}
+    if start is not None:
+        extra["start"] = {"x_m": float(start[0]), "y_m": float(start[1]), "yaw_rad": float(start[2])}
+    if world_seed != derived_world_seed:
+        extra["world_seed"] = world_seed
     if spec.floor != "flat":  # a flat world's log stays byte for byte what it was before floors had kinds
         extra["world_floor"] = spec.floor
     meta = LogMeta(camera=camera, T_body_cam=T_body_cam, rates_hz=_rates(cfg),

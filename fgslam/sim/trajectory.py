@@ -154,6 +154,20 @@ class SimTrajectory:
         out.name = f"{self.name} x{n}" if n > 1 else self.name
         return out
 
+    def moved(self, x_m: float, y_m: float, yaw_rad: float) -> SimTrajectory:
+        """This trajectory started at another place of the world: every pose left-multiplied by the planar
+        transform ``(x_m, y_m, yaw_rad)`` (a rotation about the world z axis, then a translation in x, y).
+
+        Body-frame quantities (body velocity, angular velocity, roll, pitch) are unchanged; world-frame ones
+        (position, velocity, acceleration, yaw) are moved. ``fgslam simulate --start``.
+        """
+        out = copy.copy(self)
+        out._pos = _MovedVector(self._pos, x_m, y_m, yaw_rad, translate=True)
+        out._vel = _MovedVector(self._vel, x_m, y_m, yaw_rad, translate=False)
+        out._acc = _MovedVector(self._acc, x_m, y_m, yaw_rad, translate=False)
+        out._rot = _MovedRotation(self._rot, yaw_rad)
+        return out
+
     def position(self, t_s: np.ndarray | float) -> np.ndarray:
         """Body origin in the world frame (m), shape ``t.shape + (3,)``."""
         return self._pos(self._clamp(t_s))
@@ -209,6 +223,34 @@ class SimTrajectory:
         """Length of the position path sampled at ``rate_hz`` (m)."""
         p = self.position(self.sample_times_s(rate_hz))
         return float(np.linalg.norm(np.diff(p, axis=0), axis=1).sum())
+
+
+class _MovedVector:
+    """A world-frame vector spline (position or a derivative) rotated about z by ``yaw_rad`` and, for the
+    position, translated by ``(x_m, y_m)``; called like the spline."""
+
+    def __init__(self, spline: object, x_m: float, y_m: float, yaw_rad: float, translate: bool) -> None:
+        self._spline = spline
+        c, s = math.cos(yaw_rad), math.sin(yaw_rad)
+        self._R = np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
+        self._t = np.array([x_m, y_m, 0.0]) if translate else np.zeros(3)
+
+    def __call__(self, t_s: np.ndarray | float) -> np.ndarray:
+        v = np.asarray(self._spline(t_s))  # type: ignore[operator]
+        return v @ self._R.T + self._t
+
+
+class _MovedRotation:
+    """``R_world_body`` left-multiplied by a yaw rotation; the angular rate (order 1, body frame) is unchanged."""
+
+    def __init__(self, spline: RotationSpline, yaw_rad: float) -> None:
+        self._spline = spline
+        self._Rz = Rotation.from_euler("z", yaw_rad)
+
+    def __call__(self, t_s: np.ndarray | float, order: int = 0) -> Rotation | np.ndarray:
+        if order == 0:
+            return self._Rz * self._spline(t_s)
+        return self._spline(t_s, order)
 
 
 # a trajectory repeated by SimTrajectory.repeated must end this close to its start, this slow
