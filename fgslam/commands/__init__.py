@@ -14,6 +14,7 @@ COMMAND_MODULES: tuple[str, ...] = (
     "fgslam.commands.mavlink",
     "fgslam.commands.datasets",
     "fgslam.commands.export",
+    "fgslam.commands.merge",
     "fgslam.commands.run",
     "fgslam.commands.bench",
     "fgslam.commands.calibrate",

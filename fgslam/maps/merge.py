@@ -11,7 +11,9 @@
 4. One joint bundle adjustment (GTSAM Levenberg-Marquardt) over all keyframes and landmarks: a reprojection
    factor per observation (the map's camera K and ``T_body_cam``, Huber), each map's relative keyframe poses
    (the consecutive keyframes' ``BetweenFactorPose3``, from the map's own bundle adjustment with navdata and sonar:
-   they keep its metric scale and its odometry), and a tight prior on the first map's first keyframe (the gauge).
+   they keep its metric scale and its odometry), each keyframe's roll, pitch and height as its own map has them
+   (gravity from the AHRS, height from the sonar: visual factors alone would let a map tilt or sink), and a tight
+   prior on the first map's first keyframe (the gauge).
 5. The merged :class:`~fgslam.io.mapformat.MapData`: keyframes renumbered in map order, the first map's landmark
    ids kept and the others' shifted above them, a fused landmark keeping the id (and descriptor) of its member
    in the earliest map, and every keyframe labelled with its flight (``flights.csv``).
@@ -26,7 +28,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from fgslam.errors import MapMergeError
-from fgslam.geometry import inv_T, quat_wxyz_from_rot
+from fgslam.geometry import euler_from_rot, inv_T, quat_wxyz_from_rot
 from fgslam.io.mapformat import MapData
 from fgslam.maps.index import PlaceIndex
 from fgslam.maps.verify import Verification, VerifyConfig, keyframe_T, verify_maps
@@ -41,9 +43,11 @@ class MergeConfig:
     verify: VerifyConfig = field(default_factory=VerifyConfig)
     pixel_sigma_px: float = 1.0
     huber_k: float = 1.345
-    odometry_sigma_m: float = 0.01  # consecutive keyframes of one map, per axis
-    odometry_sigma_rad: float = 0.01
+    odometry_sigma_m: float = 0.002  # consecutive keyframes of one map, per axis
+    odometry_sigma_rad: float = 0.002
     gauge_sigma: float = 1e-4  # the first map's first keyframe (m and rad)
+    tilt_sigma_rad: float = 0.005  # each keyframe's roll/pitch as its own map has it (AHRS: gravity)
+    height_sigma_m: float = 0.01  # each keyframe's height as its own map has it (sonar), moved by the map's pose
     fuse_distance_m: float = 0.03
     max_iterations: int = 100
 
@@ -257,6 +261,8 @@ def _bundle_adjust(maps: list[MapData], merged_ids: list[int], kf_new: dict[tupl
     """Levenberg-Marquardt over every keyframe and (fused) landmark; returns poses, points and figures."""
     import gtsam
 
+    from fgslam.factors.altitude import altitude_factor
+    from fgslam.factors.attitude import attitude_factor
     from fgslam.factors.keys import L, X
     from fgslam.factors.projection import ProjectionFactors, calibration
 
@@ -296,6 +302,13 @@ def _bundle_adjust(maps: list[MapData], merged_ids: list[int], kf_new: dict[tupl
         for k1, k2 in zip(ks[:-1], ks[1:], strict=True):
             graph.add(gtsam.BetweenFactorPose3(X(kf_new[(i, k1)]), X(kf_new[(i, k2)]),
                                                gtsam.Pose3(inv_T(Tm[k1]) @ Tm[k2]), odo))
+    # what each map knows absolutely: gravity (roll, pitch) and height, from its AHRS and sonar
+    for i in merged_ids:
+        for k, T in keyframe_T(maps[i]).items():
+            g = kf_new[(i, k)]
+            roll, pitch, _ = euler_from_rot(T[:3, :3])
+            graph.add(attitude_factor(X(g), float(roll), float(pitch), cfg.tilt_sigma_rad))
+            graph.add(altitude_factor(X(g), float(kf_init[g][2, 3]), cfg.height_sigma_m, kernel=None))
     g0 = kf_new[(merged_ids[0], int(first.keyframe_index[0]))]
     graph.add(gtsam.PriorFactorPose3(X(g0), gtsam.Pose3(kf_init[g0]),
                                      gtsam.noiseModel.Isotropic.Sigma(6, cfg.gauge_sigma)))
