@@ -20,6 +20,7 @@ Heavy libraries (open3d, rerun, cv2) are imported inside the functions that need
 
 from __future__ import annotations
 
+import dataclasses
 import json
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -249,6 +250,8 @@ def _image_names(m: MapData, images: _SourceImages) -> list[str]:
     for t in m.keyframe_t_ns.tolist():
         f = images.file_for(int(t))
         names.append(f.name if f is not None else f"{int(t)}.png")
+    if m.keyframe_flight is not None:  # a merged map: the flights' stamps may coincide, each has its folder
+        names = [f"{flight}/{n}" for flight, n in zip(m.keyframe_flight, names, strict=True)]
     return names
 
 
@@ -370,7 +373,38 @@ def export_colmap(m: MapData, folder: str | Path) -> ExportResult:
 
 
 def export_trajectory(m: MapData, path: str | Path, fmt: str) -> ExportResult:
-    """Write the keyframe poses ``T_world_body`` as TUM or KITTI (KITTI also ``<stem>.times.txt``)."""
+    """Write the keyframe poses ``T_world_body`` as TUM or KITTI (KITTI also ``<stem>.times.txt``).
+
+    A merged map (``flights.csv``) is written per flight into the folder ``path``: ``<flight>.tum`` (or
+    ``<flight>.txt`` and ``<flight>.times.txt``), each flight's keyframes in the merged frame with its own log's
+    stamps."""
+    if m.keyframe_flight is not None:
+        return _export_trajectory_per_flight(m, Path(path), fmt)
+    return _export_one_trajectory(m, path, fmt)
+
+
+def _export_trajectory_per_flight(m: MapData, folder: Path, fmt: str) -> ExportResult:
+    if folder.exists() and not folder.is_dir():
+        raise FgslamError(f"{folder}: a merged map's {fmt} export is a folder (one file per flight); a file is there")
+    try:
+        folder.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        raise FgslamError(f"{folder}: cannot create the folder ({exc.strerror or exc})") from exc
+    flight_of = np.asarray(m.flight_of_keyframes())
+    files: list[Path] = []
+    n = 0
+    for flight in m.flights():
+        rows = np.flatnonzero(flight_of == flight)
+        rows = rows[np.argsort(m.keyframe_t_ns[rows], kind="stable")]
+        sub = dataclasses.replace(m, keyframe_index=m.keyframe_index[rows], keyframe_t_ns=m.keyframe_t_ns[rows],
+                                  keyframe_poses=m.keyframe_poses[rows], keyframe_flight=None)
+        r = _export_one_trajectory(sub, folder / f"{flight}.{'tum' if fmt == 'tum' else 'txt'}", fmt)
+        files += [r.path, *r.extra_files]
+        n += r.n_keyframes
+    return ExportResult(folder, 0, n, "", tuple(files), note=f"{len(m.flights())} flights: {', '.join(m.flights())}")
+
+
+def _export_one_trajectory(m: MapData, path: str | Path, fmt: str) -> ExportResult:
     from fgslam.io.tum import trajectory_from_poses, write_kitti, write_tum
 
     p = Path(path)
@@ -408,11 +442,16 @@ def export_rrd(m: MapData, path: str | Path) -> ExportResult:
     rec.log("world", rr.ViewCoordinates.RIGHT_HAND_Z_UP, static=True)
     rec.log("world/landmarks", rr.Points3D(np.asarray(m.landmark_xyz_m, dtype=np.float32), colors=colours,
                                            radii=0.01), static=True)
-    rec.log("world/trajectory", rr.LineStrips3D([T_wb[:, :3, 3].astype(np.float32)], colors=[(255, 160, 0)]),
-            static=True)
+    flight_of = np.asarray(m.flight_of_keyframes())
+    labelled = m.keyframe_flight is not None  # a merged map: one trajectory and keyframe folder per flight
+    for flight in m.flights():
+        rows = np.flatnonzero(flight_of == flight)
+        rows = rows[np.argsort(m.keyframe_t_ns[rows], kind="stable")]
+        rec.log(f"world/trajectory/{flight}" if labelled else "world/trajectory",
+                rr.LineStrips3D([T_wb[rows, :3, 3].astype(np.float32)], colors=[(255, 160, 0)]), static=True)
     for r, k in enumerate(m.keyframe_index.tolist()):
         T_wc = T_wb[r] @ T_bc
-        entity = f"world/keyframes/{int(k)}"
+        entity = f"world/keyframes/{flight_of[r]}/{int(k)}" if labelled else f"world/keyframes/{int(k)}"
         rec.log(entity, rr.Transform3D(translation=T_wc[:3, 3], mat3x3=T_wc[:3, :3]), static=True)
         rec.log(entity, rr.Pinhole(image_from_camera=K, width=width, height=height,
                                    camera_xyz=rr.ViewCoordinates.RDF, image_plane_distance=0.1), static=True)

@@ -14,6 +14,7 @@ starts from: a place is only a candidate until PnP and 3-D-3-D RANSAC agree on i
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 
@@ -74,6 +75,16 @@ def keyframe_descriptors(m: MapData, keyframe_index: int) -> tuple[np.ndarray, n
     return ids, np.asarray(m.descriptors)[[row[int(j)] for j in ids.tolist()]]
 
 
+def _faiss() -> Any:
+    """faiss, imported on first use (its loader probes numpy.core, a DeprecationWarning under numpy 2)."""
+    import warnings
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", DeprecationWarning)
+        import faiss
+    return faiss
+
+
 def _row_of(m: MapData) -> dict[int, int]:
     return {int(j): i for i, j in enumerate(m.landmark_ids.tolist())}
 
@@ -86,7 +97,7 @@ class PlaceIndex:
     """
 
     def __init__(self, m: MapData, ratio: float = RATIO, orb_max_hamming: int = ORB_MAX_HAMMING) -> None:
-        import faiss
+        faiss = _faiss()
 
         if m.descriptors is None or m.features not in ("orb", "sift"):
             raise ValueError("a place index needs a map with ORB or SIFT descriptors (map format version 2)")
