@@ -13,7 +13,9 @@ All flights fly over one world (``fgslam simulate --world-seed``) from starts th
 3. the merged map's keyframes (all flights) against ground truth, one SE(3) alignment (Umeyama): RMSE;
 4. ``fgslam merge`` of the first flight and the far one alone: nothing merged;
 5. a 4th flight: ``fgslam replay --map MERGED``: when it relocalised, its ATE (SE(3)-aligned, as alone) and in the
-   merged frame (the world placed on it by step 3's alignment, no alignment of its own), against its ATE alone.
+   merged frame (the world placed on it by step 3's alignment, no alignment of its own), against its ATE alone and
+   relocalised in the first flight's map alone;
+6. the 4th flight with ``--update-map``: the grown map (4 flights) against ground truth, as in step 3.
 
 Two sets of flights: ``tuning`` (the starts the verification's thresholds were chosen on) and ``report`` (other
 starts, other sensor seeds): report figures on the one you did not tune on. Prints one JSON document.
@@ -68,6 +70,61 @@ def ground_truth(log: Path):  # -> Trajectory
     return Trajectory(a[:, 0].astype(np.int64), a[:, 1:4], a[:, 4:8])
 
 
+def footprint_cells(log: Path, cell_m: float = 0.02) -> set[tuple[int, int]]:
+    """Floor cells (``cell_m`` squares) the bottom camera saw along the flight's ground truth (every 10th sample):
+    the pixel grid's rays from the true camera, cut with the floor z = 0."""
+    import yaml
+
+    from fgslam.geometry import make_T, rot_from_quat_wxyz
+
+    meta = yaml.safe_load((log / "meta.yaml").read_text())
+    cam = meta["camera"]
+    T_bc = np.asarray(meta["T_body_cam"], dtype=float)
+    u, v = np.meshgrid(np.linspace(0, cam["width"], 33), np.linspace(0, cam["height"], 19))
+    rays = np.stack([(u.ravel() - cam["cx"]) / cam["fx"], (v.ravel() - cam["cy"]) / cam["fy"],
+                     np.ones(u.size)], axis=1)
+    a = np.loadtxt(log / "groundtruth.csv", delimiter=",", skiprows=1)[::10]
+    cells: set[tuple[int, int]] = set()
+    for row in a:
+        T_wc = make_T(rot_from_quat_wxyz(row[4:8]), row[1:4]) @ T_bc
+        d = rays @ T_wc[:3, :3].T
+        s = -T_wc[2, 3] / d[:, 2]
+        p = T_wc[:3, 3] + s[:, None] * d
+        xs = np.arange(np.floor(p[:, 0].min() / cell_m), np.ceil(p[:, 0].max() / cell_m))
+        ys = np.arange(np.floor(p[:, 1].min() / cell_m), np.ceil(p[:, 1].max() / cell_m))
+        # the footprint is a convex quadrilateral: keep the grid cells inside its corners' hull
+        import cv2
+
+        hull = cv2.convexHull((p[:, :2] / cell_m).astype(np.float32))
+        for x in xs:
+            for y in ys:
+                if cv2.pointPolygonTest(hull, (float(x + 0.5), float(y + 0.5)), False) >= 0:
+                    cells.add((int(x), int(y)))
+    return cells
+
+
+def keyframe_rmse(m, gts) -> dict:  # noqa: ANN001 (MapData, {flight: Trajectory})
+    """RMSE (cm) of a map's keyframe positions, all flights at once, after one SE(3) alignment (Umeyama) to the
+    ground truth; per flight too; ``R``, ``t``: the alignment (merged frame -> world)."""
+    from fgslam.eval.metrics import _kabsch_umeyama, interpolate
+
+    flight_of = np.asarray(m.flight_of_keyframes())
+    est_p, gt_p = [], []
+    for n in m.flights():
+        rows = np.flatnonzero(flight_of == n)
+        est_p.append(m.keyframe_poses[rows, :3])
+        gt_p.append(interpolate(gts[n], m.keyframe_t_ns[rows]).positions_m)
+    ep, gp = np.concatenate(est_p), np.concatenate(gt_p)
+    R, t, _ = _kabsch_umeyama(ep, gp, with_scale=False)
+    res = np.linalg.norm(ep @ R.T + t - gp, axis=1)
+    per, k = {}, 0
+    for n, e in zip(m.flights(), est_p, strict=True):
+        per[n] = 100 * float(np.sqrt(np.mean(res[k:k + len(e)] ** 2)))
+        k += len(e)
+    return {"n": len(ep), "rmse_cm": 100 * float(np.sqrt(np.mean(res ** 2))), "max_cm": 100 * float(res.max()),
+            "rmse_cm_per_flight": per, "R": R, "t": t}
+
+
 def rot_deg(R: np.ndarray) -> float:
     return math.degrees(math.acos(max(-1.0, min(1.0, (np.trace(R) - 1.0) / 2.0))))
 
@@ -79,7 +136,7 @@ def main() -> int:
     ap.add_argument("--set", choices=sorted(FLIGHT_SETS), default="report")
     ap.add_argument("--json", type=Path, default=None)
     args = ap.parse_args()
-    from fgslam.eval.metrics import _kabsch_umeyama, interpolate
+    from fgslam.eval.metrics import interpolate
     from fgslam.io.mapformat import read_map
     from fgslam.io.tum import read_tum
 
@@ -102,6 +159,14 @@ def main() -> int:
                 sys.exit(r.stderr)
     merged_names = [f[0] for f in flights[:3]]
     f4, far = flights[3][0], flights[4][0]
+    # overlap of the floor seen (ground truth): each flight's share of its floor that another flight saw too
+    cells = {n: footprint_cells(work / n) for n, *_ in flights}
+    out["overlap_percent"] = {}
+    for n, *_ in flights:
+        others = set().union(*(cells[o] for o in merged_names if o != n))
+        out["overlap_percent"][n] = 100.0 * len(cells[n] & others) / len(cells[n])
+    out["overlap_percent_pairs"] = {f"{a}-{b}": 100.0 * len(cells[a] & cells[b]) / min(len(cells[a]), len(cells[b]))
+                                    for i, a in enumerate(merged_names) for b in merged_names[i + 1:]}
     merged = work / "merged"
     # 1. merge three overlapping flights and the far one
     t0 = time.perf_counter()
@@ -134,23 +199,9 @@ def main() -> int:
                                           "true_start_relative_m": G[:3, 3].tolist(),
                                           "true_yaw_deg": math.degrees(math.atan2(G[1, 0], G[0, 0]))}
     # 3. merged keyframes against ground truth: one SE(3) alignment for all flights
-    est_p, gt_p = [], []
-    for n in m.flights():
-        rows = np.flatnonzero(flight_of == n)
-        g = interpolate(gts[n], m.keyframe_t_ns[rows])
-        est_p.append(m.keyframe_poses[rows, :3])
-        gt_p.append(g.positions_m)
-    ep, gp = np.concatenate(est_p), np.concatenate(gt_p)
-    R, t, _ = _kabsch_umeyama(ep, gp, with_scale=False)
-    res = np.linalg.norm(ep @ R.T + t - gp, axis=1)
-    out["merged_keyframes"] = {"n": len(ep), "rmse_cm": 100 * float(np.sqrt(np.mean(res ** 2))),
-                               "max_cm": 100 * float(res.max())}
-    per = {}
-    k = 0
-    for n, e in zip(m.flights(), est_p, strict=True):
-        per[n] = 100 * float(np.sqrt(np.mean(res[k:k + len(e)] ** 2)))
-        k += len(e)
-    out["merged_keyframes"]["rmse_cm_per_flight"] = per
+    score = keyframe_rmse(m, gts)
+    R, t = score.pop("R"), score.pop("t")
+    out["merged_keyframes"] = score
     # 4. the far flight alone with the first: nothing merged
     r = fgslam("merge", str(work / f"run-{merged_names[0]}" / "map"), str(work / f"run-{far}" / "map"), "--out",
                str(work / "merged-far"), "--overwrite", "--json", "-q")
@@ -184,6 +235,33 @@ def main() -> int:
         "ate_rmse_cm_alone_anchored": 100 * alone["keyframes"]["ate_rmse_m"],
         "output_rmse_cm_in_merged_frame": 100 * float(np.sqrt(np.mean(d ** 2))),
         "replay_wall_s": wall}
+    # the same flight relocalised in the first flight's map alone (the single-map relocalisation, for comparison)
+    run4s = work / f"run-{f4}-in-{merged_names[0]}"
+    if not (run4s / "metrics.json").exists():
+        r = fgslam("replay", str(work / f4), "--method", "isam2", "--map", str(work / f"run-{merged_names[0]}" / "map"),
+                   "--out", str(run4s), "-q")
+        if r.returncode:
+            sys.exit(r.stderr)
+    single = json.loads((run4s / "metrics.json").read_text())
+    out["fourth_flight"].update(
+        ate_rmse_cm_in_single_map_se3=100 * single["keyframes"]["ate_rmse_se3_m"],
+        ate_rmse_cm_in_single_map_anchored=100 * single["keyframes"]["ate_rmse_m"],
+        relocalised_at_s_in_single_map=single.get("relocalised_at_s"))
+    # 6. the 4th flight grows the merged map (--update-map): the grown map's keyframes against ground truth
+    run4g = work / f"run-{f4}-grown"
+    if run4g.exists():
+        import shutil
+
+        shutil.rmtree(run4g)
+    r = fgslam("replay", str(work / f4), "--method", "isam2", "--map", str(merged), "--update-map", "--out",
+               str(run4g), "-q")
+    if r.returncode:
+        sys.exit(r.stderr)
+    grown = read_map(run4g / "map")
+    gmet = json.loads((run4g / "metrics.json").read_text())
+    out["grown_map"] = {"flights": grown.flights(), "keyframes": int(len(grown.keyframe_index)),
+                        "landmarks": int(len(grown.landmark_ids)), "shared_landmarks": gmet.get("map_shared_landmarks"),
+                        **keyframe_rmse(grown, gts)}
     out["load_avg_end"] = os.getloadavg()
     text = json.dumps(out, indent=2)
     print(text)

@@ -15,6 +15,7 @@ time plus ``backend.replay_latency`` (:mod:`fgslam.backend.latency`; default ``n
 
 from __future__ import annotations
 
+import logging
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -30,6 +31,8 @@ from fgslam.errors import FgslamError
 from fgslam.io.logformat import LogReader
 from fgslam.types import Trajectory
 from fgslam.viz.viewer import NULL_VIEWER, Viewer
+
+logger = logging.getLogger(__name__)
 
 
 @dataclass
@@ -233,13 +236,17 @@ METHODS: dict[str, Callable[[LogReader, Config], MethodOutput]] = {
 
 def replay(log: str | Path, method: str, out: str | Path, config: Config | None = None,
            overwrite: bool = True, viewer: Viewer = NULL_VIEWER, prior_map: str | Path | None = None,
-           source: str | Path | None = None) -> RunResult:
+           source: str | Path | None = None, update_map: bool = False) -> RunResult:
     """Run ``method`` on the log at ``log`` and write the RUN folder ``out``; returns what was written.
 
     ``viewer`` (:class:`~fgslam.viz.viewer.Viewer`, e.g. the rerun view) sees every measurement of the isam2 /
     fixed-lag methods; the caller closes it.
     ``prior_map``: a map folder (``RUN/map``) to relocalise in first (isam2 and fixed-lag only). ``source``: the
-    recording the log was converted from, named in ``metrics.json`` instead of the log."""
+    recording the log was converted from, named in ``metrics.json`` instead of the log. ``update_map`` (with
+    ``prior_map``): ``RUN/map`` is the prior map grown by this flight (:func:`~fgslam.maps.merge.grow_map`), the
+    flight's own map going to ``RUN/flight-map``; a flight that did not relocalise leaves the map as it was."""
+    if update_map and prior_map is None:
+        raise FgslamError("--update-map grows the map given with --map: give --map too")
     if method not in METHODS:
         raise FgslamError(f"unknown method {method!r} (known: {', '.join(sorted(METHODS))})")
     map_data = None
@@ -275,7 +282,28 @@ def replay(log: str | Path, method: str, out: str | Path, config: Config | None 
             if len(traj) > 1:
                 metrics[name] = trajectory_metrics(traj, gt)
     run.write(result.trajectory, result.extra, result.map_data, metrics, config, camera=reader.meta.camera)
+    if update_map and map_data is not None:
+        _grow_map(run, map_data, result.map_data, metrics)
     return RunResult(run.path, result.trajectory, metrics)
+
+
+def _grow_map(run: Any, prior: Any, flight: Any, metrics: dict[str, Any]) -> None:
+    """``RUN/map`` = ``prior`` grown by the flight (relocalised in it), ``RUN/flight-map`` = the flight's own."""
+    from fgslam.io.mapformat import write_map
+    from fgslam.maps.merge import grow_map
+
+    if flight is None or not metrics.get("relocalised"):
+        metrics["map_updated"] = False
+        logger.warning("--update-map: the flight did not relocalise in the map: the map is not grown")
+        run.write_metrics(metrics)
+        return
+    write_map(run.path / "flight-map", flight)
+    grown, shared, ba = grow_map(prior, flight)
+    write_map(run.path / "map", grown)
+    metrics.update(map_updated=True, map_keyframes=int(len(grown.keyframe_index)),
+                   map_landmarks=int(len(grown.landmark_ids)), map_shared_landmarks=shared, map_flights=grown.flights(),
+                   map_reprojection_rms_px=ba["reprojection_rms_px_after"])
+    run.write_metrics(metrics)
 
 
 __all__ = ["FIXED_LAG_DEFAULT_WINDOW_S", "METHODS", "ONLINE_METHODS", "MethodOutput", "RunResult", "frontend_arrivals",

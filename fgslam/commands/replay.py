@@ -117,6 +117,10 @@ def register(app: typer.Typer) -> None:
             Path | None, typer.Option("--map", help="Relocalise in this saved map (a RUN/map folder) first "
                                                     "and estimate in its frame (isam2, fixed-lag).")
         ] = None,
+        update_map: Annotated[bool, typer.Option(
+            "--update-map", help="With --map: RUN/map is that map grown by this flight (its keyframes and new "
+                                 "landmarks, one joint bundle adjustment), the flight's own map RUN/flight-map.")
+        ] = False,
         rerun: Annotated[RerunMode | None, typer.Option("--rerun", help=RERUN_HELP)] = None,
     ) -> None:
         """Run a method on a log; write RUN/trajectory.tum, RUN/metrics.json and RUN/config.yaml.
@@ -132,6 +136,8 @@ def register(app: typer.Typer) -> None:
 
           fgslam replay runs/bf --method isam2 --map runs/ty2-isam2/map --out runs/bf-in-map
 
+          fgslam replay runs/f4 --method isam2 --map runs/merged --update-map --out runs/f4-grown
+
           fgslam replay runs/ty2 --method isam2 --out runs/ty2-isam2 --rerun save
 
           fgslam replay ../shared/datasets/ardrone2_tud_optitrack/getExpData10_29_25.mat -m isam2 --out runs/tud
@@ -146,7 +152,8 @@ def register(app: typer.Typer) -> None:
             if rerun is None:
                 with ExitStack() as bars:
                     viewer = replay_progress(bars, log_dir, log.name or str(log), name, quiet)
-                    res = run_replay(log_dir, name, out, cfg, prior_map=prior_map, source=log, viewer=viewer)
+                    res = run_replay(log_dir, name, out, cfg, prior_map=prior_map, source=log, viewer=viewer,
+                                     update_map=update_map)
             else:
                 from fgslam.viz.rerun_view import log_replay, open_view, serve_until_interrupted
 
@@ -154,7 +161,8 @@ def register(app: typer.Typer) -> None:
                 try:
                     with ExitStack() as bars:
                         viewer = replay_progress(bars, log_dir, log.name or str(log), name, quiet, inner=view)
-                        res = run_replay(log_dir, name, out, cfg, prior_map=prior_map, source=log, viewer=viewer)
+                        res = run_replay(log_dir, name, out, cfg, prior_map=prior_map, source=log, viewer=viewer,
+                                     update_map=update_map)
                     log_replay(view, log_dir, name, res.trajectory)
                 finally:
                     view.close()

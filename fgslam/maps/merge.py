@@ -178,6 +178,41 @@ def merge_maps(maps: list[MapData], names: list[str] | None = None, config: Merg
                 ka, kb = (pr.first, int(ja)), (pr.second, int(jb))
                 if np.linalg.norm(xyz[ka] - xyz[kb]) < cfg.fuse_distance_m:
                     uf.union(ka, kb)
+    merged, T_after, n_fused, ba = _combine(maps, merged_ids, T0, uf, cfg, say)
+    return MergeResult(merged, names, merged_ids, unmerged, pairs, T_after, n_fused, ba)
+
+
+def grow_map(prior: MapData, flight: MapData, config: MergeConfig | None = None,
+             progress: ProgressFn | None = None) -> tuple[MapData, int, dict[str, float]]:
+    """The map ``prior`` grown by a flight relocalised in it (``fgslam replay --map PRIOR --update-map``).
+
+    ``flight`` is the flight's own map, already in ``prior``'s frame, whose landmarks of ``prior`` kept their ids:
+    they are fused by id (when they lie within ``fuse_distance_m``), the flight's keyframes and new landmarks are
+    added (labelled with its flight) and the whole is bundle-adjusted once, as :func:`merge_maps` does. Returns
+    the grown map, the number of landmarks shared and the bundle adjustment's figures."""
+    cfg = config or MergeConfig()
+    _check_compatible([prior, flight], ["the map", "the flight's map"])
+    T0 = {0: np.eye(4), 1: np.eye(4)}
+    uf = _UnionFind()
+    prior_xyz = {int(j): x for j, x in zip(prior.landmark_ids.tolist(), np.asarray(prior.landmark_xyz_m),
+                                           strict=True)}
+    for j, x in zip(flight.landmark_ids.tolist(), np.asarray(flight.landmark_xyz_m), strict=True):
+        p = prior_xyz.get(int(j))
+        if p is not None and np.linalg.norm(p - x) < cfg.fuse_distance_m:
+            uf.union((0, int(j)), (1, int(j)))
+    merged, _, n_fused, ba = _combine([prior, flight], [0, 1], T0, uf, cfg, progress or (lambda _msg: None))
+    return merged, n_fused, ba
+
+
+def _combine(maps: list[MapData], merged_ids: list[int], T0: dict[int, np.ndarray], uf: _UnionFind,
+             cfg: MergeConfig, say: ProgressFn) -> tuple[MapData, dict[int, np.ndarray], int, dict[str, float]]:
+    """Maps placed by ``T0`` with the landmarks ``uf`` joins: renumbered, bundle-adjusted, one MapData."""
+    xyz: dict[tuple[int, int], np.ndarray] = {}
+    for i in merged_ids:
+        m = maps[i]
+        p = np.asarray(m.landmark_xyz_m) @ T0[i][:3, :3].T + T0[i][:3, 3]
+        for j, x in zip(m.landmark_ids.tolist(), p, strict=True):
+            xyz[(i, int(j))] = x
     # landmark ids: map 0's kept, the others' shifted above every earlier id; a fused one keeps its root's
     new_id: dict[tuple[int, int], int] = {}
     offset = 0
@@ -251,7 +286,7 @@ def merge_maps(maps: list[MapData], names: list[str] | None = None, config: Merg
     for i in merged_ids:
         k0 = int(maps[i].keyframe_index[0])
         T_after[i] = poses[kf_new[(i, k0)]] @ inv_T(keyframe_T(maps[i])[k0])
-    return MergeResult(merged, names, merged_ids, unmerged, pairs, T_after, n_fused, ba)
+    return merged, T_after, n_fused, ba
 
 
 def _bundle_adjust(maps: list[MapData], merged_ids: list[int], kf_new: dict[tuple[int, int], int],
