@@ -235,3 +235,52 @@ def test_simulate_start_moves_the_trajectory_not_the_body_motion() -> None:
     assert parse_start("1,2,90") == (1.0, 2.0, math.pi / 2)
     with pytest.raises(FgslamError, match="X,Y,YAW"):
         parse_start("1,2")
+
+
+def test_grow_map_adds_a_relocalised_flight(maps: dict[str, MapData], tmp_path: Path) -> None:
+    from fgslam.backend.run import replay
+    from fgslam.errors import FgslamError
+    from fgslam.maps.merge import grow_map
+
+    a = maps["a"]
+    rng = np.random.default_rng(3)
+    # a flight relocalised in a: its map is in a's frame and a's landmarks keep their ids (new ones above them)
+    pts = np.vstack([a.landmark_xyz_m, _floor(rng, 200, (1.2, 2.6), (-0.8, 0.8))])
+    ids = np.concatenate([a.landmark_ids, np.arange(200) + 10_000])
+    desc = np.vstack([np.asarray(a.descriptors), rng.integers(0, 256, (200, 32), dtype=np.uint8)])
+    flight = _map(pts, desc, ids, np.eye(4), _line(1.0, 2.0, 0.05, 0.1, 6), rng, "logs/c")
+    shared = len(set(flight.landmark_ids.tolist()) & set(a.landmark_ids.tolist()))
+    grown, n_shared, ba = grow_map(a, flight)
+    assert n_shared == shared > 30
+    assert grown.flights() == ["a", "c"] and len(grown.keyframe_index) == 14
+    assert len(grown.landmark_ids) == len(a.landmark_ids) + len(flight.landmark_ids) - shared
+    assert ba["reprojection_rms_px_after"] < 0.5
+    assert np.allclose(grown.keyframe_poses[8, :3], flight.keyframe_poses[0, :3], atol=0.003)
+    with pytest.raises(FgslamError, match="--update-map grows the map given with --map"):
+        replay(tmp_path / "nolog", "isam2", tmp_path / "run", update_map=True)
+
+
+def test_simulate_start_and_world_seed(tmp_path: Path) -> None:
+    import cv2
+
+    from fgslam.io.logformat import LogReader
+    from fgslam.sim.scenarios import scenario_from_trajectory_file
+    from fgslam.sim.simulate import simulate
+    from fgslam.types import Sensor
+
+    t = np.linspace(0.0, 0.5, 11)
+    (tmp_path / "t.tum").write_text("".join(f"{tk:.3f} {0.2 * tk:.4f} 0.0 1.0 0 0 0 1\n" for tk in t))
+    sc = scenario_from_trajectory_file(tmp_path / "t.tum")
+    start = (1.0, -2.0, math.radians(90.0))
+    simulate(sc, tmp_path / "a", seed=1, start=start, world_seed=5)
+    simulate(sc, tmp_path / "b", seed=2, start=start, world_seed=5)
+    ra, rb = LogReader(tmp_path / "a"), LogReader(tmp_path / "b")
+    gt = ra.values(Sensor.GROUND_TRUTH)
+    assert np.allclose(gt[0, :3], [1.0, -2.0, 1.0])  # the truth is in the world frame
+    assert np.allclose(gt[-1, :3], [1.0, -1.9, 1.0], atol=1e-6)  # +x of the flight is the world's +y
+    nav = ra.values(Sensor.NAVDATA)
+    assert abs(nav[0, 5]) < 0.02  # the AHRS yaw starts near 0: the start's 90 deg is not given away
+    # one world: other sensor noise, the same floor under the same pose
+    fa, fb = (sorted((p / "cam0" / "data").iterdir())[0] for p in (tmp_path / "a", tmp_path / "b"))
+    assert np.array_equal(cv2.imread(str(fa)), cv2.imread(str(fb)))
+    assert not np.array_equal(nav, rb.values(Sensor.NAVDATA))
