@@ -261,7 +261,7 @@ def main() -> int:
     gmet = json.loads((run4g / "metrics.json").read_text())
     out["grown_map"] = {"flights": grown.flights(), "keyframes": int(len(grown.keyframe_index)),
                         "landmarks": int(len(grown.landmark_ids)), "shared_landmarks": gmet.get("map_shared_landmarks"),
-                        **keyframe_rmse(grown, gts)}
+                        **{k: v for k, v in keyframe_rmse(grown, gts).items() if k not in ("R", "t")}}
     out["load_avg_end"] = os.getloadavg()
     text = json.dumps(out, indent=2)
     print(text)

@@ -143,6 +143,7 @@ def test_merge_two_small_maps(maps: dict[str, MapData], tmp_path: Path) -> None:
     assert res.ba["reprojection_rms_px_after"] < 0.5
     back = read_map(write_map(tmp_path / "merged", m))
     assert back.keyframe_flight == m.keyframe_flight
+    assert back.flight_sources == {"a": "logs/a", "b": "logs/b"} and back.source_of("b") == "logs/b"
     assert np.array_equal(back.landmark_ids, m.landmark_ids)
 
 

@@ -18,9 +18,11 @@ def register(app: typer.Typer) -> None:
     @app.command()
     @known_errors
     def export(
-        run: Annotated[Path, typer.Argument(help="A RUN folder with a map/ (fgslam replay --method isam2).")],
+        run: Annotated[Path, typer.Argument(help="A RUN folder with a map/ (fgslam replay --method isam2), or a map "
+                                                 "folder (fgslam merge's).")],
         fmt: Annotated[ExportFormat, typer.Option("--format", "-f", help="What to write (see above).")],
-        out: Annotated[Path, typer.Option("--out", "-o", help="File to write (a folder for colmap, rosbag2).")],
+        out: Annotated[Path, typer.Option("--out", "-o", help="File to write (a folder for colmap, rosbag2, and "
+                                                              "for a merged map's tum/kitti: one file per flight).")],
         voxel_m: Annotated[
             float | None, typer.Option("--voxel-m", help="ply/pcd: voxel size (m) of a downsampling.")
         ] = None,
@@ -50,6 +52,8 @@ def register(app: typer.Typer) -> None:
           fgslam export runs/ty-map --format ply --out ty.ply --voxel-m 0.02
 
           fgslam export runs/ty-map --format colmap --out ty-colmap
+
+          fgslam export runs/merged --format tum --out merged-tum      # merged-tum/<flight>.tum
 
           fgslam export runs/ty-map --format rosbag2 --out ty-bag --storage mcap --images
         """

@@ -182,16 +182,22 @@ def landmark_colours(m: MapData) -> tuple[np.ndarray, str]:
     whose pixel cannot be read (no observation, image missing, outside the image) keeps that colour too.
     """
     colours = _count_colours(m.landmark_n_obs)
-    images = _SourceImages(m.source)
-    if not images.available:
+    # each flight's images from its own log (a merged map's flights have their own logs and stamps)
+    per_flight = {f: _SourceImages(m.source_of(f)) for f in m.flights()}
+    if not any(im.available for im in per_flight.values()):
         return colours, "n_obs colour map"
     first = _first_observations(m)
-    t_of_kf = {int(i): int(t) for i, t in zip(m.keyframe_index.tolist(), m.keyframe_t_ns.tolist(), strict=True)}
+    t_of_kf = {int(i): (int(t), f) for i, t, f in zip(m.keyframe_index.tolist(), m.keyframe_t_ns.tolist(),
+                                                      m.flight_of_keyframes(), strict=True)}
     for row, j in enumerate(m.landmark_ids.tolist()):
         obs = first.get(int(j))
         if obs is None or obs[0] not in t_of_kf:
             continue
-        img = images.image(t_of_kf[obs[0]])
+        t_ns, flight = t_of_kf[obs[0]]
+        images = per_flight[flight]
+        if not images.available:
+            continue
+        img = images.image(t_ns)
         if img is None:
             continue
         u, v = images.raw_pixel(m, obs[1], obs[2])

@@ -4,7 +4,8 @@
 
     meta.yaml         format: fgslam-map, version: 2, camera (undistorted pinhole: width, height, fx, fy, cx, cy),
                       T_body_cam (4x4 row-major), source (the log), frames (world z up, body FLU, camera OpenCV),
-                      descriptor: {type: orb|sift, dtype: uint8|float32, length: 32|128} (absent: no descriptors)
+                      descriptor: {type: orb|sift, dtype: uint8|float32, length: 32|128} (absent: no descriptors),
+                      flight_sources: {flight: log} (optional: a merged map's logs)
     keyframes.csv     index,t_ns,px_m,py_m,pz_m,qw,qx,qy,qz          T_world_body of each keyframe
     landmarks.csv     id,x_m,y_m,z_m,n_obs                           world positions, observation counts
     observations.csv  landmark_id,keyframe_index,u_px,v_px           undistorted pixels
@@ -65,6 +66,11 @@ class MapData:
     features: str = ""  # "orb" or "sift" when descriptors are present
     version: int = MAP_VERSION
     keyframe_flight: list[str] | None = None  # flights.csv: the flight (log folder name) of each keyframe
+    flight_sources: dict[str, str] | None = None  # meta.yaml flight_sources: each flight's log (a merged map)
+
+    def source_of(self, flight: str) -> str:
+        """The log a flight of the map was made from (``flight_sources``, else ``source``)."""
+        return (self.flight_sources or {}).get(flight, self.source)
 
     def flights(self) -> list[str]:
         """The flights of the map in order of first appearance (one, named after ``source``, when unlabelled)."""
@@ -106,6 +112,8 @@ def write_map(path: str | Path, m: MapData) -> Path:
         "format": MAP_FORMAT, "version": MAP_VERSION, "camera": m.camera,
         "T_body_cam": [[float(v) for v in row] for row in np.asarray(m.T_body_cam)], "source": m.source,
         "frames": "world z up, body x forward y left z up (FLU), camera OpenCV (x right, y down, z forward)"}
+    if m.flight_sources:
+        meta["flight_sources"] = {str(k): str(v) for k, v in m.flight_sources.items()}
     spec = _descriptor_spec(m) if m.descriptors is not None else None
     if spec is not None:
         meta["descriptor"] = {"type": spec[0], "dtype": spec[1].name, "length": spec[2]}
@@ -297,6 +305,10 @@ def read_map(path: str | Path) -> MapData:
         descriptors, features = _read_descriptors(p / "descriptors.csv", meta_path, meta["descriptor"], landmark_ids)
     kf_index = kf[:, 0].astype(np.int64)
     flights = _read_flights(p / "flights.csv", kf_index) if (p / "flights.csv").is_file() else None
+    sources = meta.get("flight_sources")
+    if sources is not None and not (isinstance(sources, dict) and all(isinstance(v, str) for v in sources.values())):
+        raise LogFormatError(meta_path, "flight_sources must map each flight to its log's path")
     return MapData(kf_index, t_ns, kf[:, 2:9], landmark_ids, lm[:, 1:4],
                    lm[:, 4].astype(np.int64), obs, meta.get("camera") or {}, T_body_cam, str(meta.get("source", "")),
-                   descriptors, features, int(version), flights)
+                   descriptors, features, int(version), flights,
+                   {str(k): v for k, v in sources.items()} if sources else None)

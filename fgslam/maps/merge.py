@@ -235,6 +235,7 @@ def _combine(maps: list[MapData], merged_ids: list[int], T0: dict[int, np.ndarra
     kf_t: list[int] = []
     kf_flight: list[str] = []
     used_names: set[str] = set()
+    sources: dict[str, str] = {}
     for i in merged_ids:
         m = maps[i]
         Tm = keyframe_T(m)
@@ -245,6 +246,7 @@ def _combine(maps: list[MapData], merged_ids: list[int], T0: dict[int, np.ndarra
                 name, n = f"{f}-{n}", n + 1
             used_names.add(name)
             rename[f] = name
+            sources[name] = m.source_of(f)
         for k, t, fl in zip(m.keyframe_index.tolist(), m.keyframe_t_ns.tolist(), m.flight_of_keyframes(),
                             strict=True):
             g = len(kf_new)
@@ -281,7 +283,8 @@ def _combine(maps: list[MapData], merged_ids: list[int], T0: dict[int, np.ndarra
         landmark_xyz_m=np.stack([points[c] for c in lm_ids]),
         landmark_n_obs=np.asarray([int(n_obs.get(c, 0)) for c in lm_ids], dtype=np.int64),
         observations=obs, camera=dict(first.camera), T_body_cam=np.asarray(first.T_body_cam), source=first.source,
-        descriptors=np.stack([root_desc[c] for c in lm_ids]), features=first.features, keyframe_flight=kf_flight)
+        descriptors=np.stack([root_desc[c] for c in lm_ids]), features=first.features, keyframe_flight=kf_flight,
+        flight_sources=sources)
     T_after = {}
     for i in merged_ids:
         k0 = int(maps[i].keyframe_index[0])
