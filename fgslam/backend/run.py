@@ -283,15 +283,18 @@ def replay(log: str | Path, method: str, out: str | Path, config: Config | None 
                 metrics[name] = trajectory_metrics(traj, gt)
     run.write(result.trajectory, result.extra, result.map_data, metrics, config, camera=reader.meta.camera)
     if update_map and map_data is not None:
-        _grow_map(run, map_data, result.map_data, metrics)
+        grow_run_map(run, map_data, metrics)
     return RunResult(run.path, result.trajectory, metrics)
 
 
-def _grow_map(run: Any, prior: Any, flight: Any, metrics: dict[str, Any]) -> None:
-    """``RUN/map`` = ``prior`` grown by the flight (relocalised in it), ``RUN/flight-map`` = the flight's own."""
-    from fgslam.io.mapformat import write_map
+def grow_run_map(run: Any, prior: Any, metrics: dict[str, Any]) -> None:
+    """``--update-map``: ``RUN/map`` becomes the map ``prior`` grown by the run's flight (relocalised in it), the
+    flight's own map moves to ``RUN/flight-map``; ``metrics.json`` gets ``map_updated`` (false, with a warning,
+    when the flight did not relocalise or made no map) and the grown map's figures."""
+    from fgslam.io.mapformat import read_map, write_map
     from fgslam.maps.merge import grow_map
 
+    flight = read_map(run.path / "map") if (run.path / "map" / "meta.yaml").is_file() else None
     if flight is None or not metrics.get("relocalised"):
         metrics["map_updated"] = False
         logger.warning("--update-map: the flight did not relocalise in the map: the map is not grown")
@@ -307,4 +310,4 @@ def _grow_map(run: Any, prior: Any, flight: Any, metrics: dict[str, Any]) -> Non
 
 
 __all__ = ["FIXED_LAG_DEFAULT_WINDOW_S", "METHODS", "ONLINE_METHODS", "MethodOutput", "RunResult", "frontend_arrivals",
-           "method_backend", "online_config", "replay", "run_fusion_fe"]
+           "grow_run_map", "method_backend", "online_config", "replay", "run_fusion_fe"]

@@ -45,6 +45,9 @@ def register(app: typer.Typer) -> None:
                             ] = 10.0,
         prior_map: Annotated[Path | None, typer.Option("--map", help="Relocalise in this saved map (a RUN/map "
                                                        "folder) first and estimate in its frame.")] = None,
+        update_map: Annotated[bool, typer.Option(
+            "--update-map", help="With --map: RUN/map is that map grown by this flight, the flight's own map "
+                                 "RUN/flight-map.")] = False,
         quiet: Annotated[bool, typer.Option("--quiet", "-q", help="No status line, no summary (errors only).")
                          ] = False,
         # accepted as on every command: the summary is JSON anyway
@@ -129,13 +132,15 @@ def register(app: typer.Typer) -> None:
         online(driver.value, options, out, duration=duration, config=config,
                method=method.value if method is not None else None, speed=speed, camera_from=camera_from,
                camera_source=camera_source, overwrite=overwrite, max_idle=max_idle, quiet=quiet,
-               rerun=rerun.value if rerun is not None else None, prior_map=prior_map, rosbag2=rosbag2,
+               rerun=rerun.value if rerun is not None else None, prior_map=prior_map, update_map=update_map,
+               rosbag2=rosbag2,
                rosbag2_storage=rosbag2_storage.value, takeoff=takeoff)
 
 
 def online(driver: str, options: dict[str, Any], out: Path, *, duration: float | None, config: Path | None,
            speed: float | None, method: str | None = None, camera_from: Path | None, camera_source: str | None,
            overwrite: bool, max_idle: float, quiet: bool, rerun: str | None, prior_map: Path | None,
+           update_map: bool = False,
            rosbag2: Path | None, rosbag2_storage: str, takeoff: bool = False) -> None:
     """What ``fgslam run`` does once its options are read: open the driver, run the pipeline, print the summary.
 
@@ -143,8 +148,11 @@ def online(driver: str, options: dict[str, Any], out: Path, *, duration: float |
     from fgslam.backend.run import online_config
     from fgslam.config import Config, load_config, user_section
     from fgslam.drivers import open_driver
+    from fgslam.errors import FgslamError
     from fgslam.online import Pipeline
 
+    if update_map and prior_map is None:
+        raise FgslamError("--update-map grows the map given with --map: give --map too")
     cfg = load_config(config) if config is not None else Config()
     cfg = online_config(cfg, method, user_section(config, "backend") if config is not None else {})
     drv = open_driver(driver, **options)
@@ -209,6 +217,10 @@ def online(driver: str, options: dict[str, Any], out: Path, *, duration: float |
     previous = {s: signal.signal(s, on_signal) for s in (signal.SIGINT, signal.SIGTERM)}
     try:
         metrics = pipeline.run(duration_s=duration)
+        if update_map and map_data is not None:
+            from fgslam.backend.run import grow_run_map
+
+            grow_run_map(pipeline.run_folder, map_data, metrics)
     except BaseException:
         if bag is not None:  # the pipeline closed its sinks, unless it failed before it started: no bag then
             bag.abort()

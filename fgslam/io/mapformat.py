@@ -86,8 +86,12 @@ class MapData:
 
 
 def flight_name(source: str) -> str:
-    """A flight's name: the name of its log folder (``runs/f1`` -> ``f1``); ``flight`` when unknown."""
-    name = Path(str(source).rstrip("/")).name if source else ""
+    """A flight's name: the name of its log folder (``runs/f1`` -> ``f1``; a run's recording ``runs/r2/log`` ->
+    ``r2``, the run's name); ``flight`` when unknown."""
+    p = Path(str(source).rstrip("/")) if source else Path()
+    name = p.name
+    if name == "log" and p.parent.name:  # fgslam run records its log in RUN/log
+        name = p.parent.name
     return name or "flight"
 
 
