@@ -285,3 +285,25 @@ def test_simulate_start_and_world_seed(tmp_path: Path) -> None:
     fa, fb = (sorted((p / "cam0" / "data").iterdir())[0] for p in (tmp_path / "a", tmp_path / "b"))
     assert np.array_equal(cv2.imread(str(fa)), cv2.imread(str(fb)))
     assert not np.array_equal(nav, rb.values(Sensor.NAVDATA))
+
+
+def test_a_floor_that_repeats_is_refused_not_merged_at_an_aliased_pose() -> None:
+    from fgslam.maps.verify import self_similarity
+
+    rng = np.random.default_rng(4)
+    # identical 1 m mats: the same points and descriptors every metre along x
+    tile = _floor(rng, 150, (0.0, 1.0), (-1.0, 1.0))
+    tile_desc = rng.integers(0, 256, (150, 32), dtype=np.uint8)
+    pts = np.vstack([tile + [k, 0.0, 0.0] for k in range(-1, 5)])
+    desc = np.vstack([_flip_bits(tile_desc, rng, 2) for _ in range(-1, 5)])
+    ids = np.arange(len(pts))
+    a = _map(pts, desc, ids, np.eye(4), _line(0.0, 1.5, 0.0, 0.0, 8), rng, "logs/mats-a")
+    # b flies 2 m further: in truth no common floor point, but the same look
+    b = _map(pts, desc, ids + 5000, make_T(np.eye(3), [-2.0, 0.0, 0.0]), _line(2.0, 3.5, 0.0, 0.0, 8), rng,
+             "logs/mats-b")
+    n_rep, shift_m = self_similarity(a)
+    assert n_rep >= 25 and 0.5 < shift_m < 1.5
+    v = verify_maps(a, b)
+    assert not v.accepted and "repeats itself" in v.reason
+    res = merge_maps([a, b], ["a", "b"])
+    assert res.merged is None and res.unmerged == [1]

@@ -31,7 +31,7 @@ from fgslam.errors import MapMergeError
 from fgslam.geometry import euler_from_rot, inv_T, quat_wxyz_from_rot
 from fgslam.io.mapformat import MapData
 from fgslam.maps.index import PlaceIndex
-from fgslam.maps.verify import Verification, VerifyConfig, keyframe_T, verify_maps
+from fgslam.maps.verify import Verification, VerifyConfig, keyframe_T, self_similarity, verify_maps
 
 ProgressFn = Callable[[str], None]
 
@@ -151,10 +151,12 @@ def merge_maps(maps: list[MapData], names: list[str] | None = None, config: Merg
 
     # 1. verify every pair
     indices = [PlaceIndex(m) for m in maps]
+    repeats = [self_similarity(m, cfg.verify) for m in maps]
     pairs: list[PairReport] = []
     for i in range(len(maps)):
         for j in range(i + 1, len(maps)):
-            v = verify_maps(maps[i], maps[j], cfg.verify, indices[i])
+            v = verify_maps(maps[i], maps[j], cfg.verify, indices[i],
+                            repeats={"first": repeats[i], "second": repeats[j]})
             pairs.append(PairReport(i, j, v))
             say(f"{names[i]} - {names[j]}: " + (f"overlap, {v.inliers} shared landmarks ({v.pnp_inliers} PnP "
                                                  f"inliers)" if v.accepted else f"no overlap ({v.reason})"))

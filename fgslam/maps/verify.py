@@ -16,7 +16,9 @@
    ``inlier_distance_m`` after it.
 
 A look-alike place (the same texture, a different layout, or a few chance matches) fails step 3, 4 or the
-agreement test and is rejected with the reason.
+agreement test and is rejected with the reason. A place that repeats with its layout (identical floor mats) would
+pass them at the wrong pose: a map that matches itself shifted (:func:`self_similarity`: descriptor twins within
+the map that one rigid shift explains) is refused first.
 """
 
 from __future__ import annotations
@@ -29,7 +31,7 @@ import numpy as np
 
 from fgslam.geometry import inv_T, make_T
 from fgslam.io.mapformat import MapData
-from fgslam.maps.index import PlaceIndex, keyframe_landmarks
+from fgslam.maps.index import RATIO, PlaceIndex, keyframe_landmarks
 
 
 @dataclass(frozen=True)
@@ -47,6 +49,10 @@ class VerifyConfig:
     icp_max_distance_m: float = 0.01
     inlier_distance_m: float = 0.02
     ransac_iterations: int = 20000
+    # self-similarity (a floor that repeats, e.g. identical mats): landmark twins within one map at least this far
+    # apart, at most this many bits apart, that one shift explains for at least min_3d_inliers of them
+    repeat_min_shift_m: float = 0.15
+    repeat_max_hamming: int = 12
 
 
 @dataclass
@@ -81,6 +87,46 @@ def mutual_matches(a: MapData, b: MapData, index_a: PlaceIndex | None = None) ->
         if b_to_a.get(int(j)) == j_a:
             out.append((j_a, int(j)))
     return np.array(out, dtype=np.int64).reshape(-1, 2)
+
+
+def self_similarity(m: MapData, cfg: VerifyConfig | None = None) -> tuple[int, float]:
+    """Does the map look like itself somewhere else? Each landmark's nearest other landmark of the same map by
+    descriptor (within ``repeat_max_hamming`` bits for ORB; the ratio test cannot apply: it is the twin we look for)
+    at least ``repeat_min_shift_m`` away; 3-D RANSAC over those twin pairs: the inliers of the best rigid motion
+    and their median displacement (m). Many inliers (``>= min_3d_inliers``) mean the texture and its layout
+    repeat: a place in another map could then match several places of this one, and no merge with it can be
+    trusted."""
+    import open3d as o3d
+
+    cfg = cfg or VerifyConfig()
+    d = np.asarray(m.descriptors)
+    if len(d) < 3:
+        return 0, 0.0
+    index = PlaceIndex(m)
+    if m.features == "orb":
+        dist, nn = index._index.search(np.ascontiguousarray(d.astype(np.uint8)), 2)
+        close = dist[:, 1] <= cfg.repeat_max_hamming
+    else:
+        d2, nn = index._index.search(np.ascontiguousarray(d.astype(np.float32)), 2)
+        close = np.sqrt(np.maximum(d2[:, 1], 0.0)) < RATIO * np.sqrt(np.maximum(np.median(d2[:, 1]), 0.0))
+    xyz = np.asarray(m.landmark_xyz_m, dtype=float)
+    i = np.flatnonzero(close & (nn[:, 1] >= 0))
+    j = nn[i, 1]
+    far = np.linalg.norm(xyz[j] - xyz[i], axis=1) >= cfg.repeat_min_shift_m
+    i, j = i[far], j[far]
+    if len(i) < cfg.min_3d_inliers:
+        return int(len(i)), 0.0
+    src, dst = o3d.geometry.PointCloud(), o3d.geometry.PointCloud()
+    src.points, dst.points = o3d.utility.Vector3dVector(xyz[i]), o3d.utility.Vector3dVector(xyz[j])
+    corr = o3d.utility.Vector2iVector(np.stack([np.arange(len(i)), np.arange(len(i))], axis=1))
+    reg = o3d.pipelines.registration
+    o3d.utility.random.seed(0)
+    rr = reg.registration_ransac_based_on_correspondence(
+        src, dst, corr, cfg.ransac_distance_m, reg.TransformationEstimationPointToPoint(False), 3, [],
+        reg.RANSACConvergenceCriteria(min(cfg.ransac_iterations, 2000), 0.999))  # a repeat is no subtle fit
+    inl = np.asarray(rr.correspondence_set)[:, 0] if len(np.asarray(rr.correspondence_set)) else np.zeros(0, int)
+    shift_m = float(np.median(np.linalg.norm(xyz[j[inl]] - xyz[i[inl]], axis=1))) if len(inl) else 0.0
+    return int(len(inl)), shift_m
 
 
 def _K(m: MapData) -> np.ndarray:
@@ -133,15 +179,22 @@ def _disagreement(T1: np.ndarray, T2: np.ndarray) -> tuple[float, float]:
     return float(np.linalg.norm(D[:3, 3])), ang
 
 
-def verify_maps(a: MapData, b: MapData, cfg: VerifyConfig | None = None,
-                index_a: PlaceIndex | None = None) -> Verification:
-    """Find map ``b``'s pose in map ``a``'s frame (see the module docstring), or say why not."""
+def verify_maps(a: MapData, b: MapData, cfg: VerifyConfig | None = None, index_a: PlaceIndex | None = None,
+                repeats: dict[str, tuple[int, float]] | None = None) -> Verification:
+    """Find map ``b``'s pose in map ``a``'s frame (see the module docstring), or say why not. ``repeats``: the
+    maps' :func:`self_similarity` (``{"first": ..., "second": ...}``) when already known."""
     import open3d as o3d
 
     cfg = cfg or VerifyConfig()
     ia = index_a or PlaceIndex(a)
     mm = mutual_matches(a, b, ia)
     res = Verification(False, "", mutual_matches=len(mm))
+    for which, m in (("first", a), ("second", b)):
+        n_rep, shift_m = (repeats or {}).get(which) or self_similarity(m, cfg)
+        if n_rep >= cfg.min_3d_inliers:
+            res.reason = (f"the {which} map repeats itself ({n_rep} landmarks look alike {shift_m:.2f} m apart): "
+                          "a look-alike place cannot be told apart")
+            return res
     if len(mm) < cfg.min_3d_inliers:
         res.reason = f"{len(mm)} mutual descriptor matches (< {cfg.min_3d_inliers})"
         return res
