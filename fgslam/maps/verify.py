@@ -166,7 +166,7 @@ def _pnp(a: MapData, b: MapData, kf_b: int, pairs: dict[int, int], cfg: VerifyCo
                                              flags=cv2.SOLVEPNP_AP3P)
     if not ok or inl is None or len(inl) < 6:
         return 0 if inl is None else len(inl), None
-    idx = inl.reshape(-1)
+    idx = np.asarray(inl, dtype=np.int64).reshape(-1)
     rvec, tvec = cv2.solvePnPRefineLM(p3[idx], p2[idx], _K(a), None, rvec, tvec)
     T_cam_a = make_T(cv2.Rodrigues(rvec)[0], tvec.reshape(3))
     T_a_body = inv_T(T_cam_a) @ inv_T(np.asarray(a.T_body_cam))
