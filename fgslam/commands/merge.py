@@ -53,10 +53,12 @@ def register(app: typer.Typer) -> None:
 
         if len(maps) < 2:
             raise FgslamError(f"merge needs at least two maps, got {len(maps)}")
-        if out.exists() and any(out.iterdir()) if out.is_dir() else out.exists():
+        if out.exists() and not out.is_dir():
+            raise FgslamError(f"{out} exists and is not a folder")
+        if out.is_dir() and any(out.iterdir()):
             if not overwrite:
                 raise FgslamError(f"{out} exists (use --overwrite to replace it)")
-            if not (out / "meta.yaml").is_file() and out.is_dir():
+            if not (out / "meta.yaml").is_file():
                 raise FgslamError(f"{out} is not an fgslam map folder: not replaced")
         loaded = [load_run_map(p) for p in maps]
         names = [str(p) for p in maps]
