@@ -307,3 +307,28 @@ def test_a_floor_that_repeats_is_refused_not_merged_at_an_aliased_pose() -> None
     assert not v.accepted and "repeats itself" in v.reason
     res = merge_maps([a, b], ["a", "b"])
     assert res.merged is None and res.unmerged == [1]
+
+
+def test_shared_frame_places_a_drone_once_its_map_overlaps(maps: dict[str, MapData]) -> None:
+    from fgslam.maps.fleet import FleetConfig, SharedFrame
+
+    frame = SharedFrame(["a", "b", "far"], FleetConfig())
+    # b's map not there yet, far's does not overlap: nothing placed
+    assert frame.try_merge({"a": maps["a"], "b": None, "far": maps["far"]}, 1.0) == []
+    assert frame.unmerged() == ["b", "far"] and frame.to_shared("b", np.eye(4)) is None
+    assert frame.try_merge({"a": maps["a"], "b": maps["b"], "far": maps["far"]}, 2.0) == ["b"]
+    assert frame.merged_at_s["b"] == 2.0 and frame.unmerged() == ["far"]
+    T = frame.to_shared("b", np.eye(4))
+    assert T is not None and np.linalg.norm(T[:3, 3] - T_A_B[:3, 3]) < 0.005
+    assert [e.drone for e in frame.events] == ["far", "b", "far", "far"]  # far is tried against a, then b too
+
+
+def test_fleet_sources() -> None:
+    from fgslam.commands.fleet import parse_source
+    from fgslam.errors import FgslamError
+
+    assert parse_source("ardrone:127.0.0.1:47554") == ("ardrone", {"host": "127.0.0.1", "port_base": 47554})
+    with pytest.raises(FgslamError, match="ardrone:HOST:PORT_BASE"):
+        parse_source("ardrone:127.0.0.1")
+    with pytest.raises(FgslamError, match="not an fgslam log folder"):
+        parse_source("/nonexistent/log")
