@@ -15,6 +15,7 @@ time plus ``backend.replay_latency`` (:mod:`fgslam.backend.latency`; default ``n
 
 from __future__ import annotations
 
+import logging
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -30,6 +31,8 @@ from fgslam.errors import FgslamError
 from fgslam.io.logformat import LogReader
 from fgslam.types import Trajectory
 from fgslam.viz.viewer import NULL_VIEWER, Viewer
+
+logger = logging.getLogger(__name__)
 
 
 @dataclass
@@ -233,13 +236,17 @@ METHODS: dict[str, Callable[[LogReader, Config], MethodOutput]] = {
 
 def replay(log: str | Path, method: str, out: str | Path, config: Config | None = None,
            overwrite: bool = True, viewer: Viewer = NULL_VIEWER, prior_map: str | Path | None = None,
-           source: str | Path | None = None) -> RunResult:
+           source: str | Path | None = None, update_map: bool = False) -> RunResult:
     """Run ``method`` on the log at ``log`` and write the RUN folder ``out``; returns what was written.
 
     ``viewer`` (:class:`~fgslam.viz.viewer.Viewer`, e.g. the rerun view) sees every measurement of the isam2 /
     fixed-lag methods; the caller closes it.
     ``prior_map``: a map folder (``RUN/map``) to relocalise in first (isam2 and fixed-lag only). ``source``: the
-    recording the log was converted from, named in ``metrics.json`` instead of the log."""
+    recording the log was converted from, named in ``metrics.json`` instead of the log. ``update_map`` (with
+    ``prior_map``): ``RUN/map`` is the prior map grown by this flight (:func:`~fgslam.maps.merge.grow_map`), the
+    flight's own map going to ``RUN/flight-map``; a flight that did not relocalise leaves the map as it was."""
+    if update_map and prior_map is None:
+        raise FgslamError("--update-map grows the map given with --map: give --map too")
     if method not in METHODS:
         raise FgslamError(f"unknown method {method!r} (known: {', '.join(sorted(METHODS))})")
     map_data = None
@@ -275,8 +282,32 @@ def replay(log: str | Path, method: str, out: str | Path, config: Config | None 
             if len(traj) > 1:
                 metrics[name] = trajectory_metrics(traj, gt)
     run.write(result.trajectory, result.extra, result.map_data, metrics, config, camera=reader.meta.camera)
+    if update_map and map_data is not None:
+        grow_run_map(run, map_data, metrics)
     return RunResult(run.path, result.trajectory, metrics)
 
 
+def grow_run_map(run: Any, prior: Any, metrics: dict[str, Any]) -> None:
+    """``--update-map``: ``RUN/map`` becomes the map ``prior`` grown by the run's flight (relocalised in it), the
+    flight's own map moves to ``RUN/flight-map``; ``metrics.json`` gets ``map_updated`` (false, with a warning,
+    when the flight did not relocalise or made no map) and the grown map's figures."""
+    from fgslam.io.mapformat import read_map, write_map
+    from fgslam.maps.merge import grow_map
+
+    flight = read_map(run.path / "map") if (run.path / "map" / "meta.yaml").is_file() else None
+    if flight is None or not metrics.get("relocalised"):
+        metrics["map_updated"] = False
+        logger.warning("--update-map: the flight did not relocalise in the map: the map is not grown")
+        run.write_metrics(metrics)
+        return
+    write_map(run.path / "flight-map", flight)
+    grown, shared, ba = grow_map(prior, flight)
+    write_map(run.path / "map", grown)
+    metrics.update(map_updated=True, map_keyframes=int(len(grown.keyframe_index)),
+                   map_landmarks=int(len(grown.landmark_ids)), map_shared_landmarks=shared, map_flights=grown.flights(),
+                   map_reprojection_rms_px=ba["reprojection_rms_px_after"])
+    run.write_metrics(metrics)
+
+
 __all__ = ["FIXED_LAG_DEFAULT_WINDOW_S", "METHODS", "ONLINE_METHODS", "MethodOutput", "RunResult", "frontend_arrivals",
-           "method_backend", "online_config", "replay", "run_fusion_fe"]
+           "grow_run_map", "method_backend", "online_config", "replay", "run_fusion_fe"]
