@@ -38,10 +38,10 @@ def test_a_shifted_map_moves_the_pnp_height_with_it(simulated_log) -> None:
 
 class _FakeFusion:
     def __init__(self) -> None:
-        self.state: tuple[int, np.ndarray] | None = None
+        self.states: dict[int, np.ndarray] = {}
 
-    def newest_state(self) -> tuple[int, np.ndarray] | None:
-        return self.state
+    def state_pose(self, t_ns: int) -> np.ndarray | None:
+        return self.states.get(t_ns)
 
 
 class _FakeFrontend:
@@ -57,7 +57,7 @@ def _estimator(gate_m: float, updates: int) -> Estimator:
     est.backend_config = Isam2Config(frontend_height_sync_m=gate_m, frontend_height_sync_updates=updates)
     est.T_body_cam = T_BODY_CAM_BOTTOM
     est.fusion, est.frontend = _FakeFusion(), _FakeFrontend()
-    est._fe_shift_m, est._fe_shift_at, est._fe_dz_run = 0.0, {}, []
+    est._fe_shift_m, est._fe_shift_at, est._fe_dz_run, est._fe_dz_t_ns = 0.0, {}, [], None
     est._fe_heights = collections.OrderedDict()
     est.frontend_height_syncs = 0
     return est
@@ -70,7 +70,7 @@ def _frame(est: Estimator, t_ns: int, z_fe_m: float, z_graph_m: float) -> None:
     est._note_frontend_height(t_ns, fr)
     T_graph = np.eye(4)
     T_graph[2, 3] = z_graph_m
-    est.fusion.state = (t_ns, T_graph)
+    est.fusion.states[t_ns] = T_graph
     est._sync_frontend_height()
 
 
@@ -88,6 +88,21 @@ def test_only_a_lasting_offset_moves_the_map_once() -> None:
     for t in (7, 8, 9):
         _frame(est, t, 0.50 if t == 7 else 0.71, 0.71)
     assert len(est.frontend.shifts) == 1
+
+
+def test_the_same_state_counts_once_and_frames_without_a_state_are_passed_over() -> None:
+    est = _estimator(0.05, 3)
+    for _ in range(5):  # one state re-estimated at every update: one difference
+        _frame(est, 1, 0.50, 0.70)
+    assert est.frontend.shifts == [] and len(est._fe_dz_run) == 1
+    T_body = np.eye(4)
+    T_body[2, 3] = 0.5
+    est._note_frontend_height(2, SimpleNamespace(pose=SimpleNamespace(T_world_cam=T_body @ T_BODY_CAM_BOTTOM)))
+    est._sync_frontend_height()  # frame 2 is no state: state 1 again
+    assert len(est._fe_dz_run) == 1
+    _frame(est, 3, 0.50, 0.70)
+    _frame(est, 4, 0.50, 0.70)
+    assert np.allclose(est.frontend.shifts, [0.2])
 
 
 def test_a_zero_gate_turns_it_off() -> None:

@@ -37,6 +37,7 @@ from __future__ import annotations
 
 import collections
 import dataclasses
+import itertools
 import logging
 import time
 from typing import Any
@@ -134,6 +135,7 @@ class Estimator:
         self._fe_heights: collections.OrderedDict[int, tuple[float, float]] = collections.OrderedDict()
         self.frontend_height_syncs = 0
         self._fe_dz_run: list[float] = []
+        self._fe_dz_t_ns: int | None = None
         # the latency model a replay delivered the images with (run_estimator), and its delays
         self.replay_latency: Any = None
         self.replay_latency_stats: dict[str, Any] = {}
@@ -440,21 +442,27 @@ class Estimator:
 
     def _sync_frontend_height(self) -> None:
         """``frontend_height_sync_m``: where the front-end's PnP height of the newest state's frame (with the moves
-        made since that frame was submitted) is off the graph's by more than the gate, its own tracked landmarks
-        move by the difference (vision alone cannot see a height offset of a floor map; the sonar in the graph
-        can)."""
+        made since that frame was submitted) is off the graph's by more than the gate for
+        ``frontend_height_sync_updates`` states in a row, its own tracked landmarks move by the difference (vision
+        alone cannot see a height offset of a floor map; the sonar in the graph can)."""
         gate = self.backend_config.frontend_height_sync_m
-        newest = getattr(self.fusion, "newest_state", None)
-        if gate <= 0 or newest is None or (state := newest()) is None:
+        state_pose = getattr(self.fusion, "state_pose", None)
+        if gate <= 0 or state_pose is None:
             return
-        t_ns, T_graph = state
-        rec = self._fe_heights.get(int(t_ns))
-        if rec is None:
+        # the newest tracked frame that is a state (frames that are not, and sensor-only states, have no pair)
+        T_graph = None
+        for t_ns in itertools.islice(reversed(self._fe_heights), 32):
+            if (T_graph := state_pose(t_ns)) is not None:
+                break
+        if T_graph is None:
             return
-        z_fe, shift_then = rec
+        z_fe, shift_then = self._fe_heights[t_ns]
         dz = float(T_graph[2, 3]) - (z_fe + self._fe_shift_m - shift_then)
-        # only an offset that lasts: a climb makes the two disagree for a few states (timing, not the map)
         runs = self._fe_dz_run
+        if t_ns == self._fe_dz_t_ns and runs:
+            runs.pop()  # the same state again, re-estimated: its newest difference counts, once
+        self._fe_dz_t_ns = t_ns
+        # only an offset that lasts: a climb makes the two disagree for a few states (timing, not the map)
         if abs(dz) <= gate or (runs and np.sign(runs[-1]) != np.sign(dz)):
             runs.clear()
         if abs(dz) > gate:

@@ -155,7 +155,8 @@ class Vision(PluginBase):
                    "landmark_check_optimized_views", "frame_state_interval_s",
                    "frame_state_min_observations", "frame_state_max_observations", "track_frames",
                    "track_max_observations", "track_max_correction_m", "track_min_landmark_observations",
-                   "bootstrap_state_interval_s", "sync_frontend_map", "use_vision", "min_vision_height_m",
+                   "bootstrap_state_interval_s", "sync_frontend_map", "frontend_height_sync_m",
+                   "frontend_height_sync_updates", "use_vision", "min_vision_height_m",
                    "floor_check_deg", "floor_check_window", "floor_distrust_fraction")
 
     def __init__(self, K_px: np.ndarray | None, T_body_cam: np.ndarray | None, strategy: Any = None) -> None:

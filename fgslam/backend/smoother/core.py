@@ -17,6 +17,7 @@ camera measurement carries the front-end's ``FrameResult``.
 
 from __future__ import annotations
 
+import bisect
 import logging
 import math
 import time
@@ -282,12 +283,14 @@ class Smoother:
                 Ts.append(self.frozen_poses[s.index])
         return to_trajectory(ts, Ts, f"{self.name}-keyframes")
 
-    def newest_state(self) -> tuple[int, np.ndarray] | None:
-        """``(t_ns, T_world_body)`` of the newest state as the graph estimates it (None before one)."""
-        if not self.states or not self.estimate.exists(X(self.states[-1].index)):
+    def state_pose(self, t_ns: int) -> np.ndarray | None:
+        """``T_world_body`` of the state at exactly ``t_ns`` as the graph estimates it (None: no such state, or it
+        left the graph)."""
+        k = bisect.bisect_left(self.state_times, int(t_ns))
+        if k == len(self.state_times) or self.state_times[k] != int(t_ns):
             return None
-        st = self.states[-1]
-        return int(st.t_ns), self.estimate.atPose3(X(st.index)).matrix()
+        key = X(self.states[k].index)
+        return self.estimate.atPose3(key).matrix() if self.estimate.exists(key) else None
 
     def landmarks(self) -> dict[int, np.ndarray]:
         return self.vision.landmarks()

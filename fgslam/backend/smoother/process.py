@@ -603,10 +603,9 @@ class SmootherProcess:
             T[:3, 3] += T[:3, :3] @ (self._nav[-1][1] - bias) * ahead_s
         return T
 
-    def newest_state(self) -> tuple[int, np.ndarray] | None:
-        """The newest state of the child's last snapshot (``Smoother.newest_state``)."""
-        state = self._sync.get("state")
-        return None if state is None else (int(state[0]), state[1])
+    def state_pose(self, t_ns: int) -> np.ndarray | None:
+        """A state's estimate of the child's snapshots (``Smoother.state_pose``): the newest states' only."""
+        return self._keyframes.get(int(t_ns))
 
     def landmark_estimates(self) -> dict[int, np.ndarray]:
         ids, pos = self._sync["landmarks"]
