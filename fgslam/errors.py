@@ -137,3 +137,11 @@ class SplitError(SuiteError):
 
 class CalibrationError(FgslamError):
     """``fgslam calibrate`` cannot calibrate: no images, a bad --board, no board found, too few good views."""
+
+
+class MissionError(ConfigError):
+    """A mission file (``fgslam fly --mission``) is missing or malformed; the message names the bad key."""
+
+
+class FlightAbort(FgslamError):
+    """A flight under fgslam's control was ended early (and landed): the estimate failed, a step timed out, ..."""

@@ -218,6 +218,13 @@ def register(app: typer.Typer) -> None:
         clock_jump_s: fopt.ClockJumpS = 0.0,
         clock_jump_at_s: fopt.ClockJumpAtS = 3.0,
         fault_seed: fopt.FaultSeed = 0,
+        dynamics: Annotated[bool, typer.Option(
+            "--dynamics", help="Fly the PCMDs received (a first-order model of the AR.Drone's own attitude and "
+                               "vertical-speed loops, fgslam/sim/dynamics.py) instead of a scripted flight; starts "
+                               "landed; --scenario then only picks the world.")] = False,
+        truth_out: Annotated[Path | None, typer.Option(
+            "--truth-out", help="With --dynamics: write the true path here (TUM, origin at take-off, host wall "
+                                "clock), appended as it flies.")] = None,
     ) -> None:
         """Serve a simulated AR.Drone 2.0 on the drone's ports (navdata, PaVE/H.264 video, AT commands).
 
@@ -233,19 +240,32 @@ def register(app: typer.Typer) -> None:
           fgslam fake-drone --log runs/ty2 --port-base 47554 --duration 20
 
           fgslam fake-drone --scenario translate-y-2m --wait-takeoff --loss 0.3 --port-base 47554
+
+          fgslam fake-drone --dynamics --seed 1 --truth-out runs/truth.tum --port-base 47554
         """
         import time
 
         from fgslam.drivers.ardrone.fake import FakeDrone, FakeDroneConfig, flight_from_log, flight_from_scenario
         from fgslam.errors import FgslamError
 
-        if (scenario is None) == (log is None):
+        flight: Any
+        if dynamics:
+            from fgslam.drivers.ardrone.dynamic import DynamicFlight
+
+            if log is not None:
+                raise FgslamError("--dynamics flies the commands it gets: it serves no --log")
+            flight = DynamicFlight(seed=seed, scenario=scenario or "translate-x-2m", truth_out=truth_out)
+        elif truth_out is not None:
+            raise FgslamError("--truth-out needs --dynamics (a scripted flight's truth is its scenario)")
+        elif (scenario is None) == (log is None):
             raise FgslamError("give exactly one of --scenario NAME or --log LOG")
-        flight = flight_from_scenario(scenario, seed) if scenario is not None else flight_from_log(log)  # type: ignore[arg-type]
+        else:
+            flight = flight_from_scenario(scenario, seed) if scenario is not None else flight_from_log(log)  # type: ignore[arg-type]
         faults = fopt.fault_config(loss, reorder, duplicate, delay_ms, jitter_ms, clock_jump_s, clock_jump_at_s,
                                    fault_seed)
         cfg = FakeDroneConfig.with_port_base(port_base, host=host, pave_header_size=int(pave_header.value),
-                                             airborne=not wait_takeoff, duration_s=duration, faults=faults)
+                                             airborne=not (wait_takeoff or dynamics), duration_s=duration,
+                                             faults=faults, transition_s=2.5 if dynamics else 1.0)
         fake = FakeDrone(flight, cfg)
 
         def say(line: str) -> None:
@@ -255,7 +275,8 @@ def register(app: typer.Typer) -> None:
         signals: list[str] = []
         try:
             with fake, fopt.stop_on_signals(fake.signal_stop) as signals:
-                say(f"fake-drone: serving {flight.name} ({flight.duration_s:.1f} s) on {host} navdata "
+                span = "until stopped" if dynamics else f"{flight.duration_s:.1f} s"
+                say(f"fake-drone: serving {flight.name} ({span}) on {host} navdata "
                     f"{cfg.navdata_port}, video {cfg.video_port}, AT {cfg.at_port}")
                 if duration is not None:
                     fake.wait(duration)

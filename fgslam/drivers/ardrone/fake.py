@@ -329,6 +329,9 @@ class FakeDrone:
         for t in self._threads:
             t.join(timeout=2.0)
         self._threads = []
+        close_flight = getattr(self.flight, "close", None)
+        if close_flight is not None:
+            close_flight()
         self._nav_link.close()
         self._at_link.close()
         for s in self._socks:
@@ -391,6 +394,9 @@ class FakeDrone:
                 st.ctrl = CTRL_FLYING if st.ctrl == CTRL_TAKEOFF else CTRL_LANDED
             if st.client is not None and st.ctrl in (CTRL_FLYING, CTRL_TAKEOFF, CTRL_LANDING) and not st.emergency:
                 st.flight_t_s = min(st.flight_t_s + dt, self.flight.duration_s)
+            set_ctrl = getattr(self.flight, "set_ctrl", None)
+            if set_ctrl is not None:  # a flight that flies (fake-drone --dynamics) follows take-off and landing
+                set_ctrl(st.ctrl, st.emergency)
         return st
 
     def _drone_state_bits(self, st: _DroneState) -> int:
@@ -553,6 +559,9 @@ class FakeDrone:
                     st.channel = "front" if value.strip() == "0" else "bottom"
             elif cmd.name == "CTRL" and cmd.args and cmd.args[0] == 5:
                 st.command_ack = False
+            elif cmd.name == "PCMD" and len(cmd.args) == 5 and hasattr(self.flight, "command"):
+                # a flight that answers commands (fake-drone --dynamics): flag 0 is the drone's own hover
+                self.flight.command(*(cmd.float_arg(i) for i in range(1, 5)), hover=cmd.args[0] == 0)
         return True
 
     def _video_loop(self) -> None:
