@@ -15,6 +15,7 @@ COMMAND_MODULES: tuple[str, ...] = (
     "fgslam.commands.datasets",
     "fgslam.commands.export",
     "fgslam.commands.run",
+    "fgslam.commands.fly",
     "fgslam.commands.bench",
     "fgslam.commands.calibrate",
 )

@@ -32,6 +32,17 @@ class Method(StrEnum):
     isam2_smart = "isam2-smart"
 
 
+class FlyMethod(StrEnum):
+    """The estimators fgslam fly can put in the loop (fgslam.control.fly.FLY_METHODS)."""
+
+    __what__ = "method"
+    isam2 = "isam2"
+    fixed_lag = "fixed-lag"
+    replace_ = "replace"
+    ekf = "ekf"
+    navdata = "navdata"
+
+
 class OnlineMethod(StrEnum):
     """The smoothers of fgslam run (fgslam.backend.run.ONLINE_METHODS)."""
 

@@ -119,11 +119,14 @@ class Pipeline:
                  status: Callable[[str], None] | None = None, replay_speed: float | None = None,
                  overwrite: bool = False, max_idle_s: float | None = 10.0, camera_source: Any = None,
                  prior_map: Any = None, viewer: Viewer = NULL_VIEWER, minute_s: float = MINUTE_S,
-                 takeoff: bool = False) -> None:
+                 takeoff: bool = False, fusion_factory: Any = None, method: str | None = None) -> None:
         if takeoff and not callable(getattr(driver, "takeoff", None)):
             raise FgslamError(f"--takeoff: the {getattr(driver, 'name', type(driver).__name__)} driver cannot "
                               "command a flight (only ardrone can)")
         self.driver = driver
+        # another fusion than the smoother (fgslam fly's baselines, fgslam.control.fusions), and its name
+        self.fusion_factory = fusion_factory
+        self.method = method
         # command the take-off once the links are up; the driver lands the drone when it is closed (end of run,
         # Ctrl-C, a failure): without it fgslam never commands flight
         self.takeoff = takeoff
@@ -227,7 +230,9 @@ class Pipeline:
         factory: Any = Isam2Fusion
         unpaced = hasattr(self.driver, "meta") and self.replay_speed is None
         process = self.config.backend.process
-        if model is not None and (process is True or (process == "online" and not unpaced)):
+        if self.fusion_factory is not None:
+            factory = self.fusion_factory
+        elif model is not None and (process is True or (process == "online" and not unpaced)):
             import functools
 
             from fgslam.backend.smoother.process import SmootherProcess
@@ -726,7 +731,8 @@ class Pipeline:
         keyframes = est.keyframes()
         window_s = self.config.backend.window_s
         metrics: dict[str, Any] = {"driver": getattr(self.driver, "name", ""), "end_reason": end_reason,
-                                   "method": "fixed-lag" if window_s > 0 else "isam2", "window_s": window_s,
+                                   "method": self.method or ("fixed-lag" if window_s > 0 else "isam2"),
+                                   "window_s": window_s,
                                    "wall_s": wall_s, **est.stats()}
         metrics.update({
             "counts": dict(self.counts), "outputs": self.outputs, "frames_received": self.counts.get("cam0", 0),

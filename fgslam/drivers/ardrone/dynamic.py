@@ -1,13 +1,14 @@
 """``fake-drone --dynamics``: a loopback AR.Drone that flies the PCMDs it receives instead of a scripted flight.
 
 :class:`DynamicFlight` has the :class:`~fgslam.drivers.ardrone.fake.FlightData` interface the fake serves from
-(``navdata_at``, ``sonar_at``, ``imu_at``, ``render``) plus ``command`` (each PCMD the fake obeys) and
-``set_ctrl`` (the fake's take-off / landing state). The true state is :class:`~fgslam.sim.dynamics.DroneDynamics`,
-integrated lazily up to the wall clock (``time.monotonic``) in its ``dt_s`` steps (200 Hz) whenever the fake reads
-it or a command arrives, under one lock; navdata, sonar (at 25 Hz) and IMU come from it through
+(``navdata_at``, ``sonar_at``, ``imu_at``, ``render``) plus ``command`` (each PCMD the fake obeys) and ``set_ctrl``
+(the fake's take-off / landing state). The true state is :class:`~fgslam.sim.dynamics.DroneDynamics`, integrated
+lazily up to the wall clock (``time.monotonic``) in its ``dt_s`` steps (200 Hz) whenever the fake reads it or a
+command arrives, under one lock; navdata, sonar (at 25 Hz) and IMU come from it through
 :class:`~fgslam.sim.dynamics.NavdataNoise`; the camera is rendered from the true pose by the simulator's
-:class:`~fgslam.sim.render.Renderer` over the world of a scenario (``textured-floor`` world of ``translate-x-2m`` by
-default), except below ``min_render_height_m`` (landed the bottom camera sees nothing usable: no frame is served).
+:class:`~fgslam.sim.render.Renderer` over the world of a scenario (``translate-x-2m``'s textured floor with posters
+by default; ``extent_m`` x0, x1, y0, y1: the floor built, by default 3 m around a 4 m square from the take-off
+point), except below ``min_render_height_m`` (landed the bottom camera sees nothing usable: no frame is served).
 
 The true path (``truth_out``, TUM, origin at the take-off point, the world frame the flight starts in: x along the
 drone's heading at take-off) is appended at ``truth_rate_hz`` from the first take-off on, stamped with the host's
@@ -39,7 +40,8 @@ class DynamicFlight:
 
     def __init__(self, seed: int = 0, config: DynamicsConfig | None = None, scenario: str = "translate-x-2m",
                  truth_out: str | Path | None = None, truth_rate_hz: float = 100.0,
-                 min_render_height_m: float = 0.25, extent_m: float = 8.0, render: bool = True) -> None:
+                 min_render_height_m: float = 0.25,
+                 extent_m: tuple[float, float, float, float] = (-3.0, 7.0, -3.0, 7.0), render: bool = True) -> None:
         from fgslam.config import SimConfig
         from fgslam.sim.scenarios import get_scenario
         from fgslam.sim.simulate import camera_for, resolve_sim_config
@@ -61,10 +63,14 @@ class DynamicFlight:
         self._camera, self._T_body_cam = camera_for(model, cfg.camera.distortion, cfg.camera.rate_hz)
         self.width, self.height = self._camera.width, self._camera.height
         self._world_spec = sc.world
-        self._extent = (-extent_m, extent_m, -extent_m, extent_m)
+        self._extent = tuple(float(v) for v in extent_m)
         self._renderers: dict[str, Any] = {}
         self._world: Any = None
         self._render_enabled = render
+        if render:  # built now (seconds): the first frame must not stall the video link
+            from fgslam.sim.world import World
+
+            self._world = World(self._world_spec, seed=self.world_seed, extent_m=self._extent)
         self.min_render_height_m = float(min_render_height_m)
         self._lock = threading.RLock()
         self._mono0 = time.monotonic()
@@ -166,10 +172,7 @@ class DynamicFlight:
             return None
         from fgslam.sim.render import Renderer
         from fgslam.sim.simulate import camera_for
-        from fgslam.sim.world import World
 
-        if self._world is None:
-            self._world = World(self._world_spec, seed=self.world_seed, extent_m=self._extent)
         r = self._renderers.get(channel)
         if r is None:
             cam, T_bc = camera_for(channel, self.sim_config.camera.distortion, self.sim_config.camera.rate_hz)
