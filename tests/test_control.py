@@ -77,7 +77,9 @@ def test_an_estimate_that_fails_lands_the_drone() -> None:
     assert f.runner.phase == "done"
     assert f.truth_m[-1][2] <= 0.05
     aborted = next(e["t_s"] for e in f.runner.events if e["event"] == "abort")
-    assert 6.0 < aborted < 6.0 + 0.5 + 0.1  # within the pose timeout
+    cfg = f.runner.config
+    assert 5.9 + cfg.pose_timeout_s < aborted < 6.0 + cfg.pose_timeout_s + 0.1  # at the pose timeout
+    assert f.runner.stale_ticks > 0  # it hovered on its own meanwhile
 
 
 def test_a_diverged_estimate_and_a_goto_timeout_abort() -> None:

@@ -36,6 +36,9 @@ def register(app: typer.Typer) -> None:
                                                    "RUN/truth.tum and scored in RUN/control.json.")] = None,
         max_time: Annotated[float | None, typer.Option("--max-time", help="Land after this many seconds whatever "
                                                        "the mission says.")] = None,
+        sim_camera: Annotated[bool, typer.Option("--sim-camera", help="The video is fgslam fake-drone's simulated "
+                                                 "bottom camera: use its intrinsics (default: the AR.Drone's "
+                                                 "ardrone_autonomy calibration).")] = False,
         config: Annotated[Path | None, typer.Option("--config", "-c", help="YAML configuration file.")] = None,
         overwrite: Annotated[bool, typer.Option("--overwrite", help="Replace an existing RUN folder.")] = False,
         quiet: Annotated[bool, typer.Option("--quiet", "-q", help="No status lines, no summary (errors only).")
@@ -54,7 +57,7 @@ def register(app: typer.Typer) -> None:
           fgslam fake-drone --dynamics --truth-out /tmp/truth.tum --port-base 47554 &
 
           fgslam fly --host 127.0.0.1 --port-base 47554 --mission mission.yaml --method isam2 \\
-              --truth /tmp/truth.tum --out runs/fly-isam2
+              --sim-camera --truth /tmp/truth.tum --out runs/fly-isam2
         """
         from fgslam.config import Config, load_config
         from fgslam.control.fly import fly
@@ -75,7 +78,7 @@ def register(app: typer.Typer) -> None:
                 sys.stderr.flush()
 
         figures = fly(options, m, method.value, out, config=cfg, truth=truth, max_time_s=max_time,
-                      overwrite=overwrite, status=status)
+                      overwrite=overwrite, status=status, sim_camera=sim_camera)
         if not quiet:
             keys = ("method", "completed", "abort_reason", "hold_rms_m", "path_error_rms_m", "overshoot_max_m",
                     "settling_time_s_max", "goto_time_s_total", "command_jerk_mps3_rms", "publish_to_command_ms_p95",

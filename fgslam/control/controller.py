@@ -19,7 +19,8 @@ and square missions in closed loop with isam2); the other seeds and estimators w
 
 :class:`MissionRunner` is the mission as a state machine fed one ``(t_s, pose)`` per control tick: wait for the
 estimate, take off (the caller commands it, :meth:`MissionRunner.takeoff_confirmed`), climb to the take-off height,
-the steps, land. Any failure (:meth:`MissionRunner.abort`: the estimate stale, not finite or far from the setpoint,
+the steps, land. A pose older than ``hover_after_s`` makes the drone hover on its own (PCMD flag 0) until a fresh
+one comes; any failure (:meth:`MissionRunner.abort`: the estimate stale, not finite or far from the setpoint,
 a goto's timeout, the caller's own reasons) switches to landing with the reason kept.
 """
 
@@ -161,8 +162,11 @@ class PositionController:
 class RunnerConfig:
     """The mission runner's failure limits."""
 
-    # the newest pose older than this (s, by the caller's clock): the estimate failed
-    pose_timeout_s: float = 0.5
+    # the newest pose older than this (s, by the caller's clock): hover (PCMD flag 0, the drone's own velocity hold)
+    # instead of flying on a stale pose
+    hover_after_s: float = 0.25
+    # ... and older than this: the estimate failed, land
+    pose_timeout_s: float = 1.5
     # the estimate this far from the current setpoint (m): something is wrong (a diverged estimate)
     max_setpoint_error_m: float = 3.0
     # the climb is done within this of the take-off height (m)
@@ -172,8 +176,8 @@ class RunnerConfig:
 
 
 class Decision(NamedTuple):
-    """What the runner says at one tick: the phase, the command to send (None: none / hover), an action for the
-    caller (``takeoff``, ``land`` or None) and the setpoint and step index in force."""
+    """What the runner says at one tick: the phase, the command to send (None: none), an action for the caller
+    (``takeoff``, ``land``, ``hover``: PCMD flag 0 this tick, or None) and the setpoint and step index in force."""
 
     phase: str
     command: Command | None
@@ -199,6 +203,7 @@ class MissionRunner:
         self._t0: float | None = None
         self._land_sent = False
         self._last_tick: float | None = None
+        self.stale_ticks = 0  # control ticks that hovered because the newest pose was older than hover_after_s
 
     # --- from the caller -------------------------------------------------------------------------------------
     def takeoff_confirmed(self, t_s: float) -> None:
@@ -310,6 +315,9 @@ class MissionRunner:
             return self.update(t_s, pose, pose_age_s)
         sp = self._setpoint()
         assert sp is not None
+        if pose_age_s > c.hover_after_s:
+            self.stale_ticks += 1
+            return Decision(self.phase, None, "hover", sp, self.step_index)
         cmd = self.controller.update(pose, sp, dt)
         return Decision(self.phase, cmd, None, sp, self.step_index)
 

@@ -8,9 +8,10 @@ driver's :meth:`~fgslam.drivers.ardrone.driver.ArdroneDriver.move` (the driver's
 
 Take-off and landing are the driver's flight-safety commands (AT*REF re-sent until navdata confirms them;
 ``takeoff()`` / ``land()``); the loop lands the drone on any failure: the estimate stale (no pose for
-``pose_timeout_s``), not finite or far from the setpoint, a goto's timeout, the estimator's error (the pipeline
-stopping), the driver's failsafe (navdata lost: the driver lands by itself), the mission's ``--max-time``, an
-exception in the loop, Ctrl-C / SIGTERM. The driver's own close lands a drone it took off as a last resort.
+``pose_timeout_s``; from ``hover_after_s`` on the drone hovers by itself meanwhile), not finite or far from the
+setpoint, a goto's timeout, the estimator's error (the pipeline stopping), the driver's failsafe (navdata lost: the
+driver lands by itself), the mission's ``--max-time``, an exception in the loop, Ctrl-C / SIGTERM. The driver's own
+close lands a drone it took off as a last resort.
 
 ``RUN/`` holds the pipeline's folder (``log/``, ``trajectory.tum``: the estimate, ``metrics.json``, ...) plus
 ``commands.csv`` (every control tick: time, phase, step, the PCMD, the setpoint, the estimate used and the
@@ -179,6 +180,9 @@ class FlightLoop:
             self._land_now()
             self._landing_since = time.perf_counter()
             return
+        if d.action == "hover":
+            self.driver.hover()
+            return
         if r.phase == "land":
             flying = self.driver.flying()
             if not flying or (self._landing_since is not None and time.perf_counter() - self._landing_since > 15):
@@ -211,8 +215,12 @@ def commands_columns(rows: list[list[Any]]) -> dict[str, np.ndarray]:
 
 def fly(options: dict[str, Any], mission: Mission, method: str, out: Path, *, config: Any = None,
         truth: Path | None = None, max_time_s: float | None = None, overwrite: bool = False,
-        status: Any = None, controller: ControllerConfig | None = None) -> dict[str, Any]:
-    """Fly ``mission`` on the AR.Drone driver (``options``) with ``method``'s estimate; write ``out``; the figures."""
+        status: Any = None, controller: ControllerConfig | None = None, sim_camera: bool = False
+        ) -> dict[str, Any]:
+    """Fly ``mission`` on the AR.Drone driver (``options``) with ``method``'s estimate; write ``out``; the figures.
+
+    ``sim_camera``: the frames are fake-drone's simulated bottom camera (its intrinsics, not the AR.Drone's
+    calibration the pipeline assumes for a real drone)."""
     import dataclasses
 
     from fgslam.backend.run import method_backend
@@ -241,8 +249,13 @@ def fly(options: dict[str, Any], mission: Mission, method: str, out: Path, *, co
     options = {"reorder_s": FLY_REORDER_S, **options}
     drv = open_driver("ardrone", **options)
     sink = ControlSink()
+    camera = T_body_cam = None
+    if sim_camera:
+        from fgslam.sim.simulate import camera_for
+
+        camera, T_body_cam = camera_for("bottom", False, 30.0)
     pipeline = Pipeline(drv, cfg, out, sinks=[sink], status=say, overwrite=overwrite, max_idle_s=10.0,
-                        fusion_factory=factory, method=method)
+                        fusion_factory=factory, method=method, camera=camera, T_body_cam=T_body_cam)
     runner = MissionRunner(mission, PositionController(ctrl_cfg), RunnerConfig())
     loop = FlightLoop(drv, pipeline, sink, runner, max_time_s=max_time_s, status=say)
     loop.start()
@@ -278,6 +291,7 @@ def fly(options: dict[str, Any], mission: Mission, method: str, out: Path, *, co
         truth_t, truth_p = read_truth(run / "truth.tum")
     figures = control_figures(commands_columns(loop.rows), runner.events, mission, truth_t, truth_p)
     figures.update({"method": method, "mission": mission.name, "completed": runner.abort_reason is None,
+                    "stale_hover_ticks": runner.stale_ticks,
                     "abort_reason": runner.abort_reason, "end_phase": runner.phase,
                     "estimator_outputs": metrics.get("outputs"), "frames_processed": metrics.get("frames_processed"),
                     "frames_dropped": metrics.get("frames_dropped"),

@@ -93,6 +93,8 @@ def fly_in_sim(mission: Mission, estimate: Estimate = truth_estimate, seed: int 
             runner.takeoff_confirmed(t)
         if d.command is not None:
             dyn.command(*d.command)
+        elif d.action == "hover":
+            dyn.command(0, 0, 0, 0, hover=True)
         elif runner.phase not in ("takeoff",):
             dyn.command(0, 0, 0, 0, hover=True)
         out.t_s.append(t)
