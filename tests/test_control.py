@@ -131,3 +131,66 @@ def test_mission_yaml_file(tmp_path) -> None:  # noqa: ANN001
     with pytest.raises(MissionError, match="cannot read"):
         load_mission(tmp_path / "none.yaml")
     assert len(square_mission().steps) == 9
+
+
+def _sim_commands(f) -> dict[str, np.ndarray]:  # noqa: ANN001
+    rows = [(t, ph, st, *(c or (np.nan,) * 4), *(sp or (np.nan,) * 4), *(e if e is not None else (np.nan,) * 3),
+             0.0, 0.0, 0.0)
+            for t, ph, st, c, sp, e in zip(f.t_s, f.phases, f.steps, f.commands, f.setpoints, f.estimate_m,
+                                           strict=True)]
+    from fgslam.control.figures import COMMAND_COLUMNS
+
+    return {k: np.asarray([r[i] for r in rows], dtype=object if k == "phase" else float)
+            for i, k in enumerate(COMMAND_COLUMNS)}
+
+
+def test_control_figures_of_a_sim_flight() -> None:
+    from fgslam.control.figures import control_figures
+
+    m = mission_from_dict(ISSUE_MISSION)
+    f = fly_in_sim(m, truth_estimate, seed=0, max_s=60.0)
+    fig = control_figures(_sim_commands(f), f.runner.events, m, np.asarray(f.t_s), np.asarray(f.truth_m))
+    assert fig["truth"] and fig["steps_flown"] == 2
+    assert 0.0 < fig["hold_rms_m"] < 0.1
+    g = fig["goto"][0]
+    assert g["leg_m"] == pytest.approx(1.0) and 0.0 <= g["overshoot_m"] < 0.2
+    assert g["path_error_rms_m"] < 0.1 and g["time_s"] > 1.0
+    assert fig["command_jerk_mps3_rms"] > 0.0
+    assert fig["command_period_ms_p50"] == pytest.approx(30.0, abs=0.5)
+    # an estimate offset by 0.3 m: the true hold error shows it
+    f2 = fly_in_sim(m, lambda t, st, nav: truth_estimate(t, st, nav)._replace(x_m=float(st.p_m[0]) + 0.3),
+                    seed=0, max_s=60.0)
+    fig2 = control_figures(_sim_commands(f2), f2.runner.events, m, np.asarray(f2.t_s), np.asarray(f2.truth_m))
+    assert fig2["hold_rms_m"] == pytest.approx(0.3, abs=0.06)
+
+
+def test_compare_tabulates_fly_runs(tmp_path) -> None:  # noqa: ANN001
+    import json
+
+    from typer.testing import CliRunner
+
+    from fgslam.cli import app
+
+    for name, rms in (("a", 0.05), ("b", 0.2)):
+        (tmp_path / name).mkdir()
+        (tmp_path / name / "control.json").write_text(json.dumps({"method": name, "hold_rms_m": rms,
+                                                                  "completed": True}))
+    res = CliRunner().invoke(app, ["compare", str(tmp_path / "a"), "--run", str(tmp_path / "b"), "--json"])
+    assert res.exit_code == 0, res.output
+    assert json.loads(res.output)["runs"][str(tmp_path / "b")]["hold_rms_m"] == 0.2
+    res = CliRunner().invoke(app, ["compare", str(tmp_path / "a"), "--run", str(tmp_path / "none")])
+    assert res.exit_code == 1 and "not a fgslam fly RUN" in res.output
+
+
+def test_fly_cli_bad_mission_is_one_line(tmp_path) -> None:  # noqa: ANN001
+    from typer.testing import CliRunner
+
+    from fgslam.cli import app
+
+    p = tmp_path / "m.yaml"
+    p.write_text("takeoff_height_m: 1.0\nsteps:\n  - hold: {x_m: 0, y_m: 0, duration: 3}\n")
+    res = CliRunner().invoke(app, ["fly", "--mission", str(p), "--out", str(tmp_path / "run")])
+    assert res.exit_code == 1
+    assert "unknown key 'duration'" in res.output and "Traceback" not in res.output
+    res = CliRunner().invoke(app, ["fake-drone", "--scenario", "translate-x-2m", "--truth-out", str(p)])
+    assert res.exit_code == 1 and "--truth-out needs --dynamics" in res.output

@@ -22,7 +22,12 @@ def register(app: typer.Typer) -> None:
     @known_errors
     def compare(
         log: Annotated[Path, typer.Argument(help=LOG_HELP)],
-        out: Annotated[Path, typer.Option("--out", "-o", help="Folder to write (one sub-folder per method).")],
+        out: Annotated[Path | None, typer.Option("--out", "-o", help="Folder to write (one sub-folder per method; "
+                                                                     "required unless LOG is a fgslam fly RUN).")
+                       ] = None,
+        runs: Annotated[list[Path] | None, typer.Option(
+            "--run", metavar="RUN", help="With a fgslam fly RUN folder as LOG: more fly RUN folders to tabulate "
+                                         "beside it (repeat the option).")] = None,
         method: Annotated[
             list[Method] | None,
             typer.Option("--method", "-m", metavar="METHOD", help=f"A method to run (repeat the option): "
@@ -66,11 +71,28 @@ def register(app: typer.Typer) -> None:
 
           fgslam compare ../shared/datasets/ardrone2_tud_optitrack/getExpData10_29_25.mat --out runs/tud-compare
 
+          fgslam compare runs/fly-isam2 --run runs/fly-replace --run runs/fly-navdata
+
+        Given fgslam fly RUN folders (each with control.json), it tabulates their control figures instead (hold RMS
+        error, waypoint overshoot and settling time, path error, command jerk, latencies; see
+        fgslam/control/figures.py) and with --out writes OUT/compare-control.json.
+
         A log with a reference.tum (the recording's own estimate, such as the AR.Drone driver's
         /ardrone/odometry, kept by convert) gets it as an extra row, "reference".
         """
         from rich.console import Console
         from rich.table import Table
+
+        if (log / "control.json").is_file() or runs:
+            # the control sub-mode: fly RUN folders' control figures, nothing is re-run
+            from fgslam.control.compare import compare_flights
+
+            compare_flights([log, *(runs or [])], out, as_json=as_json, quiet=quiet)
+            return
+        if out is None:
+            from fgslam.errors import FgslamError
+
+            raise FgslamError("--out is needed to compare methods on a log")
 
         from fgslam.config import load_config
         from fgslam.eval.compare import (
