@@ -115,3 +115,19 @@ def test_a_take_off_with_unreported_vz_is_followed_on_the_sonar_not_gated_out():
     f = take_off(EkfConfig())
     assert f.counts["sonar_gated"] == 0 and abs(f.x[2] - 0.7) < 0.01
     assert take_off(EkfConfig(vz_unreported_noise_mps=0.05)).counts["sonar_gated"] > 20
+
+
+def test_yaw_follows_navdata_with_irregular_stamps() -> None:
+    """Online stamps are irregular (0.3-10 ms apart): the yaw must still telescope to the navdata yaw."""
+    import numpy as np
+
+    from fgslam.backend.ekf import IX_YAW, Event, LaggedEkf, NavInput
+
+    rng = np.random.default_rng(0)
+    f = LaggedEkf()
+    t = 0
+    for k in range(3000):
+        t += int(rng.uniform(0.3e6, 10e6))
+        yaw = 0.0005 * k + float(rng.normal(0.0, 0.0017))
+        f.process(Event(t, NavInput(0.0, 0.0, 0.0, 0.0, 0.0, yaw, 1.0)))
+    assert abs(float(f.ekf.x[IX_YAW]) - 1.5) < 0.05

@@ -182,7 +182,11 @@ class Ekf:
         assert self._nav_yaw_rad is not None and self._nav_t_ns is not None
         dt_s = (t_ns - self._nav_t_ns) / 1e9
         if dt_s > 0:
-            self.wz_radps = float(wrap_angle(nav.yaw_rad - self._nav_yaw_rad)) / dt_s
+            dyaw = float(wrap_angle(nav.yaw_rad - self._nav_yaw_rad))
+            # the interval just predicted used the rate of the one before: its yaw takes the measured increment
+            # instead (with irregular stamps, rate x next interval turns the navdata yaw noise into a random walk)
+            self.x[IX_YAW] = float(wrap_angle(self.x[IX_YAW] + dyaw - self.wz_radps * dt_s))
+            self.wz_radps = dyaw / dt_s
         self._nav_yaw_rad = nav.yaw_rad
         self._nav_t_ns = t_ns
         self.v_body_mps = np.array([nav.vx_mps, nav.vy_mps, nav.vz_mps])
