@@ -111,7 +111,9 @@ class Pipeline:
     the estimator: no frame is dropped). A run also ends after
     ``max_idle_s`` without any measurement (a live vehicle that went silent).
     ``camera_source`` (a :class:`~fgslam.drivers.camera.CameraSource`) replaces the driver's own video; give its
-    intrinsics with ``camera``. ``minute_s`` is the span of one ``metrics["per_minute"]`` record (tests shorten it).
+    intrinsics with ``camera``. ``fusion_factory`` replaces the smoother (``fgslam fly``'s baselines,
+    :mod:`fgslam.control.fusions`; ``method`` names it in ``metrics.json``). ``minute_s`` is the span of one
+    ``metrics["per_minute"]`` record (tests shorten it).
     """
 
     def __init__(self, driver: Any, config: Config | None, out: str | Path, sinks: Sequence[PoseSink] | None = None,
