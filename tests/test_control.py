@@ -194,3 +194,10 @@ def test_fly_cli_bad_mission_is_one_line(tmp_path) -> None:  # noqa: ANN001
     assert "unknown key 'duration'" in res.output and "Traceback" not in res.output
     res = CliRunner().invoke(app, ["fake-drone", "--scenario", "translate-x-2m", "--truth-out", str(p)])
     assert res.exit_code == 1 and "--truth-out needs --dynamics" in res.output
+
+
+def test_fly_methods_choice_is_the_registry() -> None:
+    from fgslam.commands.choices import FlyMethod
+    from fgslam.control.fly import FLY_METHODS
+
+    assert tuple(m.value for m in FlyMethod) == FLY_METHODS
