@@ -40,6 +40,7 @@ class _BaselineFusion:
         self.visual_used = 0
         self.visual_offered = 0
         self.visual_age_ms: list[float] = []
+        self.clock_ns = time.time_ns  # when a visual pose arrives: now, on the host clock the driver stamps with
 
     # --- the estimate ----------------------------------------------------------------------------------------
     def _publish(self, pose: PoseEstimate | None) -> PoseEstimate | None:
@@ -92,7 +93,7 @@ class _BaselineFusion:
             pose = getattr(m.data, "pose", None)
             if pose is not None:
                 self.visual_offered += 1
-                now_ns = time.time_ns()
+                now_ns = self.clock_ns()
                 self.visual_age_ms.append((now_ns - int(m.t_ns)) / 1e6)
                 if self._visual(now_ns, int(m.t_ns), np.asarray(pose.T_world_body, dtype=float)):
                     self.visual_used += 1
