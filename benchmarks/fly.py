@@ -12,7 +12,8 @@ run (``bench.json`` in the RUN folder): the fake (renderer, H.264 encoder) and f
 smoother process) share the machine's cores with whatever else runs.
 
 Missions: ``hover60`` (take off to 1 m, hold (0, 0, 1) for 60 s, land: the thesis's 5.3 hover, in closed loop),
-``square4`` (a 4 m square of goto waypoints, 3 s holds at the corners, tolerance 0.15 m).
+``square4`` (a 4 m square of goto waypoints, 3 s holds at the corners, tolerance 0.15 m), ``issue`` (the issue's
+mission form: hold 30 s, then a 1 m goto).
 """
 
 from __future__ import annotations
@@ -34,6 +35,9 @@ import numpy as np
 FGSLAM = [sys.executable, "-m", "fgslam.cli"]
 METHODS = ("isam2", "fixed-lag", "replace", "ekf", "navdata")
 MISSIONS = {
+    "issue": "takeoff_height_m: 1.0\nname: issue\nsteps:\n"
+             "  - hold: {x_m: 0.0, y_m: 0.0, z_m: 1.0, yaw_deg: 0.0, duration_s: 30}\n"
+             "  - goto: {x_m: 1.0, y_m: 0.0, z_m: 1.0, tolerance_m: 0.1, timeout_s: 20}\nland: true\n",
     "hover60": "takeoff_height_m: 1.0\nname: hover60\nsteps:\n"
                "  - hold: {x_m: 0.0, y_m: 0.0, z_m: 1.0, yaw_deg: 0.0, duration_s: 60}\nland: true\n",
     "square4": "takeoff_height_m: 1.0\nname: square4\nsteps:\n"
