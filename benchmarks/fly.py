@@ -12,8 +12,8 @@ run (``bench.json`` in the RUN folder): the fake (renderer, H.264 encoder) and f
 smoother process) share the machine's cores with whatever else runs.
 
 Missions: ``hover60`` (take off to 1 m, hold (0, 0, 1) for 60 s, land: the thesis's 5.3 hover, in closed loop),
-``square4`` (a 4 m square of goto waypoints, 3 s holds at the corners, tolerance 0.15 m), ``issue`` (the issue's
-mission form: hold 30 s, then a 1 m goto).
+``square4`` (a 4 m square of goto waypoints, 3 s holds at the corners, tolerance 0.15 m), ``square4-slow`` (the same at
+0.4 m/s instead of the controller's 0.8 m/s), ``issue`` (the issue's mission form: hold 30 s, then a 1 m goto).
 """
 
 from __future__ import annotations
@@ -47,6 +47,7 @@ MISSIONS = {
                          for x, y in ((4.0, 0.0), (4.0, 4.0), (0.0, 4.0), (0.0, 0.0)))
                + "land: true\n",
 }
+MISSIONS["square4-slow"] = MISSIONS["square4"].replace("name: square4\n", "name: square4-slow\nmax_speed_mps: 0.4\n")
 COLUMNS = ("completed", "hold_rms_m", "hold_rms_xy_m", "estimate_error_rms_m", "path_error_rms_m", "overshoot_max_m",
            "settling_time_s_max", "goto_time_s_total", "command_jerk_mps3_rms", "command_jerk_mps3_p95",
            "publish_to_command_ms_p50", "publish_to_command_ms_p95", "measurement_to_command_ms_p50",
