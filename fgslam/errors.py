@@ -141,3 +141,11 @@ class CalibrationError(FgslamError):
 
 class MapMergeError(FgslamError):
     """Maps that cannot be merged at all: another camera or descriptor type, no descriptors, fewer than two."""
+
+
+class MissionError(ConfigError):
+    """A mission file (``fgslam fly --mission``) is missing or malformed; the message names the bad key."""
+
+
+class FlightAbort(FgslamError):
+    """A flight under fgslam's control was ended early (and landed): the estimate failed, a step timed out, ..."""

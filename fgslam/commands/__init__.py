@@ -17,6 +17,7 @@ COMMAND_MODULES: tuple[str, ...] = (
     "fgslam.commands.merge",
     "fgslam.commands.fleet",
     "fgslam.commands.run",
+    "fgslam.commands.fly",
     "fgslam.commands.bench",
     "fgslam.commands.calibrate",
 )
