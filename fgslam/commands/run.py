@@ -141,10 +141,14 @@ def online(driver: str, options: dict[str, Any], out: Path, *, duration: float |
            speed: float | None, method: str | None = None, camera_from: Path | None, camera_source: str | None,
            overwrite: bool, max_idle: float, quiet: bool, rerun: str | None, prior_map: Path | None,
            update_map: bool = False,
-           rosbag2: Path | None, rosbag2_storage: str, takeoff: bool = False) -> None:
-    """What ``fgslam run`` does once its options are read: open the driver, run the pipeline, print the summary.
+           rosbag2: Path | None, rosbag2_storage: str, takeoff: bool = False,
+           extra_sinks: list[Any] | None = None, viewer: Any = None) -> dict[str, Any]:
+    """What ``fgslam run`` does once its options are read: open the driver, run the pipeline, print the summary;
+    returns the run's metrics.
 
-    ``method`` (fixed-lag, isam2 or None) picks the smoother as :func:`fgslam.backend.run.online_config` does."""
+    ``method`` (fixed-lag, isam2 or None) picks the smoother as :func:`fgslam.backend.run.online_config` does.
+    ``extra_sinks`` (pose sinks beside the driver's) and ``viewer`` (instead of none) are how a fleet's drone
+    process (:mod:`fgslam.maps.fleet_proc`) publishes its poses and map snapshots to the merger."""
     from fgslam.backend.run import online_config
     from fgslam.config import Config, load_config, user_section
     from fgslam.drivers import open_driver
@@ -187,6 +191,9 @@ def online(driver: str, options: dict[str, Any], out: Path, *, duration: float |
     pipeline = Pipeline(drv, cfg, out, camera=camera, T_body_cam=T_body_cam, status=status, replay_speed=speed,
                         overwrite=overwrite, max_idle_s=max_idle, prior_map=map_data, camera_source=source,
                         takeoff=takeoff)
+    pipeline.sinks.extend(extra_sinks or [])
+    if viewer is not None:
+        pipeline.viewer = viewer
     bag = None
     if rosbag2 is not None:  # one more pose sink, beside the driver's (send_pose to the autopilot)
         from fgslam.io.rosbag2_export import Rosbag2Sink
@@ -245,3 +252,4 @@ def online(driver: str, options: dict[str, Any], out: Path, *, duration: float |
 
         status(f"rerun: {view.path or view.url or 'viewer'} ({rerun}); view cost {view.stats()}")
         serve_until_interrupted(view, status)
+    return metrics

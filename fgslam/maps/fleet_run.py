@@ -163,3 +163,129 @@ def fleet_command(specs: list[tuple[str, dict[str, Any]]], sources: list[str], o
                                                                                            mr.unmerged]}
     (out / "fleet.json").write_text(json.dumps(report, indent=2, default=str) + "\n")
     return report
+
+
+def _pct(values: list[float], q: float) -> float | None:
+    return float(np.percentile(values, q)) if values else None
+
+
+def fleet_processes_command(specs: list[tuple[str, dict[str, Any]]], sources: list[str], out: Path, *,
+                            settings: Any = None, merge_every_s: float = 1.0, print_poses: bool = False,
+                            say: Any = None) -> dict[str, Any]:
+    """One ``fgslam run`` process per drone and the merger (:mod:`fgslam.maps.fleet_proc`); write ``out``.
+
+    ``OUT/<drone>/`` is each drone's RUN folder (as ``fgslam run`` writes it) plus ``shared.tum`` (its poses in the
+    shared frame, from its placement on); ``OUT/shared_poses.jsonl`` every pose the merger published (drone, t_ns,
+    position, quaternion wxyz, in the shared frame or ``null`` before the drone is placed; also on stdout with
+    ``print_poses``); ``OUT/map`` the drones' final maps merged; ``OUT/fleet.json`` the report: per drone the
+    pipeline's frames received/dropped/fused, output rate, latencies (frame arrival to pose, in the drone's
+    process; and the hop to the merger), when it was placed (wall seconds since the start), the failures."""
+    import sys
+
+    from fgslam.errors import FgslamError
+    from fgslam.geometry import quat_wxyz_from_rot
+    from fgslam.io.logformat import LogReader
+    from fgslam.io.mapformat import read_map, write_map
+    from fgslam.io.tum import write_tum
+    from fgslam.maps.fleet_proc import DroneSpec, FleetProcesses, RunSettings, SharedPose
+
+    if out.exists() and not out.is_dir():
+        raise FgslamError(f"{out} exists and is not a folder")
+    names = _drone_names(sources)
+    out.mkdir(parents=True, exist_ok=True)
+    jsonl = (out / "shared_poses.jsonl").open("w")
+
+    def on_pose(sp: SharedPose) -> None:
+        p = sp.pose
+        T = p.T_shared_body
+        row = {"drone": p.drone, "t_ns": p.t_ns,
+               "shared": None if T is None else {"xyz": [round(float(v), 5) for v in T[:3, 3]],
+                                                 "q_wxyz": [round(float(v), 6) for v in quat_wxyz_from_rot(
+                                                     T[:3, :3])]}}
+        line = json.dumps(row)
+        jsonl.write(line + "\n")
+        if print_poses:
+            sys.stdout.write(line + "\n")
+
+    fleet = FleetProcesses([DroneSpec(n, kind, opts) for n, (kind, opts) in zip(names, specs, strict=True)], out,
+                           settings or RunSettings(), FleetConfig(merge_every_s=merge_every_s), on_pose=on_pose,
+                           say=say)
+    import signal
+
+    def on_signal(signum: int, frame: object) -> None:
+        fleet.stop()
+
+    previous = {s: signal.signal(s, on_signal) for s in (signal.SIGINT, signal.SIGTERM)}
+    try:
+        res = fleet.run()
+    finally:
+        for s, handler in previous.items():
+            signal.signal(s, handler)
+        jsonl.close()
+    truths = {n: LogReader(opts["path"], load_images=False).ground_truth() if kind == "log" else None
+              for n, (kind, opts) in zip(names, specs, strict=True)}
+    report: dict[str, Any] = {"mode": "processes", "drones": {}, "shared_frame": names[0], "wall_s": res.wall_s,
+                              "merge_every_s": merge_every_s,
+                              "errors": [{"drone": e.drone, "error": str(e), "kind": e.kind, "exitcode": e.exitcode}
+                                         for e in res.errors], "warnings": res.warnings}
+    mine_all = {n: [sp for sp in res.poses if sp.pose.drone == n] for n in names}
+    align = None
+    first_gt = truths.get(names[0])
+    if first_gt is not None and len(first_gt) > 1 and mine_all[names[0]]:
+        align = _world_from_shared(_trajectory([sp.pose for sp in mine_all[names[0]]], False), first_gt)
+    for name in names:
+        mine = mine_all[name]
+        shared = [sp.pose for sp in mine if sp.pose.T_shared_body is not None]
+        d = out / name
+        d.mkdir(exist_ok=True)
+        if shared:
+            write_tum(d / "shared.tum", _trajectory(shared, True))
+        m = res.metrics.get(name, {})
+        hop = [1e3 * (sp.t_merged - sp.t_published) for sp in mine]
+        info: dict[str, Any] = {
+            "ok": name in res.metrics, "end_reason": m.get("end_reason"), "poses": len(mine),
+            "shared_poses": len(shared), "output_rate_hz": m.get("output_rate_hz"),
+            "frames_received": m.get("frames_received"), "frames_processed": m.get("frames_processed"),
+            "frames_dropped": m.get("frames_dropped"), "frames_dropped_in_driver": m.get("frames_dropped_in_driver"),
+            "latency_ms_p50": m.get("latency_ms_p50"), "latency_ms_p95": m.get("latency_ms_p95"),
+            "navdata_latency_ms_p50": m.get("navdata_latency_ms_p50"),
+            "navdata_latency_ms_p95": m.get("navdata_latency_ms_p95"),
+            "merger_hop_ms_p50": _pct(hop, 50), "merger_hop_ms_p95": _pct(hop, 95),
+            "keyframes": m.get("keyframes"), "wall_s": m.get("wall_s"), "cpu_utilisation": m.get("cpu_utilisation"),
+            "first_pose_s": res.first_pose_s.get(name), "snapshots": res.snapshots.get(name, 0),
+            "merged_at_s": res.frame.merged_at_s.get(name),
+            "T_shared_drone": res.frame.T[name].tolist() if name in res.frame.T else None,
+            "merge_attempts": sum(1 for ev in res.frame.events if ev.drone == name),
+            "merge_attempt_ms_max": max((ev.wall_ms for ev in res.frame.events if ev.drone == name), default=0.0),
+            "error": next((str(e) for e in res.errors if e.drone == name), None)}
+        gt = truths.get(name)
+        if align is not None and gt is not None and shared:
+            from fgslam.eval.metrics import associate
+
+            e, g = associate(_trajectory(shared, True), gt)
+            R, t = align
+            err = np.linalg.norm(e.positions_m @ R.T + t - g.positions_m, axis=1)
+            info["shared_rmse_m"] = float(np.sqrt(np.mean(err ** 2)))
+        report["drones"][name] = info
+    finals = {}
+    for name in names:
+        if (out / name / "map" / "meta.yaml").is_file() or (out / name / "map").is_dir():
+            try:
+                finals[name] = read_map(out / name / "map")
+            except (FgslamError, OSError) as exc:
+                report["warnings"].append(f"{name}: its map could not be read: {exc}")
+    if len(finals) >= 2:
+        from fgslam.maps.merge import merge_maps
+
+        order = [n for n in names if n in finals]
+        try:
+            mr = merge_maps([finals[n] for n in order], order)
+        except FgslamError as exc:
+            report["map_error"] = str(exc)
+        else:
+            if mr.merged is not None:
+                write_map(out / "map", mr.merged)
+            report["map"] = {"merged": [order[i] for i in mr.merged_maps],
+                             "not_merged": [order[i] for i in mr.unmerged]}
+    (out / "fleet.json").write_text(json.dumps(report, indent=2, default=str) + "\n")
+    return report
