@@ -15,11 +15,12 @@ import typer
 
 from fgslam.cli import known_errors
 from fgslam.commands import driver_options as dopt  # the driver options, shared with fgslam record
-from fgslam.commands.choices import BagStorage, OnlineMethod
+from fgslam.commands.choices import BagStorage, DriverName, OnlineMethod
 from fgslam.viz import RerunMode
 
 CAMERA_PANEL = "Camera"
 OUTPUT_PANEL = "Outputs and views"
+FLEET_PANEL = "Several drones (--drone, repeated)"
 
 
 def register(app: typer.Typer) -> None:
@@ -29,7 +30,23 @@ def register(app: typer.Typer) -> None:
     @known_errors
     def run(
         ctx: typer.Context,
-        driver: dopt.Driver,
+        driver: Annotated[DriverName | None, typer.Option(
+            "--driver", "-d", metavar="DRIVER", help="A live vehicle (ardrone, mavlink) or a recording read as if "
+                                                     f"live ({', '.join(dopt.RECORDING_DRIVERS)}). Several drones: "
+                                                     "--drone instead.", show_default=False)] = None,
+        drones: Annotated[list[str] | None, typer.Option(
+            "--drone", metavar="SPEC", help="Several drones at once (give it two or more times instead of --driver): "
+                                            "ardrone:HOST:PORT_BASE (a live or fake AR.Drone) or a log folder. Each "
+                                            "runs this pipeline in its own process (OUT/<drone>/ its RUN folder); a "
+                                            "merger places each in the first drone's frame as their maps overlap "
+                                            "(OUT/<drone>/shared.tum, OUT/shared_poses.jsonl, OUT/fleet.json).",
+            rich_help_panel=FLEET_PANEL)] = None,
+        merge_every: Annotated[float, typer.Option(
+            "--merge-every", help="--drone: try to place an unplaced drone's current map every this many seconds.",
+            rich_help_panel=FLEET_PANEL)] = 1.0,
+        print_poses: Annotated[bool, typer.Option(
+            "--print-poses", help="--drone: print every pose in the shared frame as a JSON line on stdout.",
+            rich_help_panel=FLEET_PANEL)] = False,
         out: Annotated[Path, typer.Option("--out", "-o", help="RUN folder to write.")] = Path("runs/online"),
         duration: Annotated[float | None, typer.Option("--duration", help="Stop after this many seconds (default: "
                                                        "at the end of the stream, or Ctrl-C).")] = None,
@@ -127,7 +144,42 @@ def register(app: typer.Typer) -> None:
           fgslam run --driver log --path runs/ty2 --speed 1 --method isam2 --out runs/ty2-online-full
 
           fgslam run --driver log --path runs/bf --map runs/ty2-online/map --out runs/bf-in-map
+
+          fgslam run --drone ardrone:127.0.0.1:47554 --drone ardrone:127.0.0.1:47564 --camera-from runs/f1
+          --duration 20 --out runs/two
         """
+        if drones:
+            from fgslam.commands.fleet import parse_source
+            from fgslam.errors import FgslamError
+            from fgslam.maps.fleet_proc import RunSettings
+            from fgslam.maps.fleet_run import fleet_processes_command
+
+            if driver is not None or ctx.args:
+                raise FgslamError("--drone runs several drones: give no --driver (nor driver options) with it")
+            if len(drones) < 2:
+                raise FgslamError("--drone: give two or more (one drone: --driver)")
+            if prior_map is not None or camera_source is not None or rosbag2 is not None or rerun is not None \
+                    or takeoff:
+                raise FgslamError("--drone: --map, --camera, --rosbag2, --rerun and --takeoff are for one drone")
+            settings = RunSettings(duration_s=duration, config=config, method=method.value if method else None,
+                                   speed=speed, camera_from=camera_from, overwrite=overwrite, max_idle_s=max_idle,
+                                   snapshot_every_s=merge_every)
+            say = None if quiet else (lambda line: typer.echo(line, err=True))
+            report = fleet_processes_command([parse_source(s) for s in drones], drones, out, settings=settings,
+                                             merge_every_s=merge_every, print_poses=print_poses, say=say)
+            if not quiet and not print_poses:
+                typer.echo(json.dumps({n: {k: d[k] for k in ("poses", "shared_poses", "output_rate_hz",
+                                                             "frames_received", "frames_dropped", "frames_processed",
+                                                             "latency_ms_p50", "latency_ms_p95", "merged_at_s",
+                                                             "shared_rmse_m", "error") if k in d}
+                                       for n, d in report["drones"].items()}, indent=2))
+            if report["errors"]:
+                raise FgslamError("; ".join(e["error"] for e in report["errors"]))
+            return
+        if driver is None:
+            from fgslam.errors import FgslamError
+
+            raise FgslamError("give --driver (one drone) or --drone two or more times")
         options = dopt.driver_kwargs(ctx, driver.value, list(ctx.args))
         online(driver.value, options, out, duration=duration, config=config,
                method=method.value if method is not None else None, speed=speed, camera_from=camera_from,
