@@ -124,7 +124,7 @@ def shared_errors(out: Path, names: list[str], logs: list[Path]) -> dict[str, di
 
 
 def run_live(work: Path, logs: list[Path], names: list[str], duration: float, port_base: int,
-             merge_every: float) -> tuple[dict, float]:
+             merge_every: float, extra: list[str]) -> tuple[dict, float]:
     out = work / "live"
     fakes = []
     bases = [port_base + 10 * i for i in range(len(logs))]
@@ -134,7 +134,7 @@ def run_live(work: Path, logs: list[Path], names: list[str], duration: float, po
                                       stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True))
     time.sleep(3.0)  # the fakes' imports (a flight's clock starts at its first client only)
     args = ["run", "--out", str(out), "--overwrite", "--camera-from", str(logs[0]), "--duration", str(duration),
-            "--max-idle", "3", "--merge-every", str(merge_every), "--quiet"]
+            "--max-idle", "3", "--merge-every", str(merge_every), "--quiet", *extra]
     for base in bases:
         args += ["--drone", f"ardrone:127.0.0.1:{base}"]
     t0 = time.perf_counter()
@@ -153,9 +153,9 @@ def run_live(work: Path, logs: list[Path], names: list[str], duration: float, po
     return report, wall
 
 
-def run_logs(work: Path, logs: list[Path], merge_every: float) -> tuple[dict, float]:
-    out = work / "logs"
-    args = ["run", "--out", str(out), "--overwrite", "--merge-every", str(merge_every), "--quiet"]
+def run_logs(work: Path, logs: list[Path], merge_every: float, extra: list[str]) -> tuple[dict, float]:
+    out = work / ("paced" if "--speed" in extra else "logs")
+    args = ["run", "--out", str(out), "--overwrite", "--merge-every", str(merge_every), "--quiet", *extra]
     for log in logs:
         args += ["--drone", str(log)]
     t0 = time.perf_counter()
@@ -165,10 +165,13 @@ def run_logs(work: Path, logs: list[Path], merge_every: float) -> tuple[dict, fl
         raise SystemExit(f"fgslam run failed ({proc.returncode}): {proc.stderr[-2000:]}")
     report = json.loads((out / "fleet.json").read_text())
     report["exit_code"] = proc.returncode
+    if "--speed" in extra:  # paced: the same clock-offset fit as live (the log's own clock: offset ~0)
+        report["truth"] = shared_errors(out, list(report["drones"]), logs)
     return report, wall
 
 
-KEYS = ("poses", "shared_poses", "output_rate_hz", "frames_received", "frames_dropped", "frames_dropped_in_driver",
+KEYS = ("snapshots", "poses", "shared_poses",
+        "output_rate_hz", "frames_received", "frames_dropped", "frames_dropped_in_driver",
         "frames_processed", "latency_ms_p50", "latency_ms_p95", "navdata_latency_ms_p50", "navdata_latency_ms_p95",
         "merger_hop_ms_p50", "merger_hop_ms_p95", "first_pose_s", "merged_at_s", "merge_attempts",
         "merge_attempt_ms_max", "shared_rmse_m", "cpu_utilisation", "error")
@@ -182,18 +185,22 @@ def main() -> None:
     ap.add_argument("--port-base", type=int, default=48954)
     ap.add_argument("--merge-every", type=float, default=1.0)
     ap.add_argument("--logs", action="store_true", help="the flights as logs (unpaced) instead of fake drones")
+    ap.add_argument("--paced", action="store_true", help="with --logs: each log paced at real time (--speed 1)")
+    ap.add_argument("--config", type=Path, help="the pipelines' fgslam config (e.g. frontend.process: true)")
     ap.add_argument("--json", type=Path)
     a = ap.parse_args()
+    extra = ["--config", str(a.config)] if a.config is not None else []
     a.work.mkdir(parents=True, exist_ok=True)
     logs = simulate(a.work, a.set)
     names = [log.name for log in logs]
     load0 = os.getloadavg()
     if a.logs:
-        report, wall = run_logs(a.work, logs, a.merge_every)
+        report, wall = run_logs(a.work, logs, a.merge_every, extra + (["--speed", "1"] if a.paced else []))
     else:
-        report, wall = run_live(a.work, logs, names, a.duration, a.port_base, a.merge_every)
+        report, wall = run_live(a.work, logs, names, a.duration, a.port_base, a.merge_every, extra)
     load1 = os.getloadavg()
-    summary = {"mode": "logs" if a.logs else "live fake AR.Drones", "set": a.set, "flights": names,
+    mode = ("logs paced at real time" if a.paced else "logs, unpaced") if a.logs else "live fake AR.Drones"
+    summary = {"mode": mode, "config": str(a.config) if a.config else None, "set": a.set, "flights": names,
                "wall_s": wall, "loadavg_before": load0, "loadavg_after": load1, "cpus": os.cpu_count(),
                "exit_code": report.get("exit_code"), "errors": report.get("errors"),
                "drones": {n: {k: d.get(k) for k in KEYS} | report.get("truth", {}).get(n, {})

@@ -9,11 +9,12 @@ to the merger (this process):
   pipeline published it (CLOCK_MONOTONIC is the machine's, so the merger's hop is measured across processes);
 - every ``snapshot_every_s`` its current map (:class:`SnapshotViewer`: the estimator's keyframes and landmarks with
   their front-end descriptors, :meth:`~fgslam.backend.estimator.Estimator.map_data`, taken in the pipeline's
-  estimator thread after a keyframe step), and one last snapshot when the stream ends.
+  estimator thread between two steps), and one last snapshot when the stream ends.
 
 The merger keeps each drone's newest snapshot; every ``merge_every_s`` (wall time) it verifies each drone not yet
 in the shared frame (the first drone's) against the placed ones (:class:`~fgslam.maps.fleet.SharedFrame`, on a
-worker thread: a verification takes ~0.5-4 s and the poses keep flowing meanwhile). Once placed, each pose the
+worker thread: a verification takes ~0.5-4 s and the poses keep flowing meanwhile), when a snapshot has changed
+since the last try. Once placed, each pose the
 drone publishes is also published in the shared frame (``on_pose``, :class:`~fgslam.maps.fleet.FleetPose`).
 When every drone has ended, a drone still unplaced gets one last try with the final snapshots.
 
@@ -104,20 +105,29 @@ class QueuePoseSink:
 
 
 class SnapshotViewer:
-    """The drone pipeline's viewer: every ``every_s`` (wall), after a keyframe step, the estimator's current map to
-    the merger; one last one when the run closes its viewer (the stream ended, before the final adjustment)."""
+    """The drone pipeline's viewer: every ``every_s`` (wall; at the first step after that with no frame in the
+    front-end's child, ``frontend.process``), the estimator's current map to the merger; one last one when the run
+    closes its viewer (the stream ended, before the final adjustment)."""
 
     def __init__(self, q: Any, drone: str, every_s: float, min_keyframes: int) -> None:
         self.q, self.drone, self.every_s, self.min_keyframes = q, drone, every_s, min_keyframes
         self._est: Any = None
         self._next = time.monotonic() + every_s
         self.sent = 0
+        self.failed = 0
         self.snapshot_ms: list[float] = []
 
     def step(self, m: Any, step: Any, estimate: Any) -> None:
         self._est = estimate
-        if step.keyframe and time.monotonic() >= self._next:
-            self._send()
+        # (frontend.process: the front-end's map cannot be read while its child tracks a frame)
+        if time.monotonic() >= self._next and not getattr(estimate, "frame_in_flight", False):
+            try:
+                self._send()
+            except Exception as exc:  # noqa: BLE001 - a snapshot is skipped, the drone's run goes on
+                self.failed += 1
+                if self.failed <= 3:
+                    self.q.put(("warning", self.drone, f"map snapshot skipped: {type(exc).__name__}: {exc}"))
+                self._next = time.monotonic() + self.every_s
 
     def _send(self) -> None:
         t0 = time.monotonic()
@@ -236,6 +246,7 @@ class FleetProcesses:
         next_try = t0 + self.config.merge_every_s
         n_events = 0
         next_check = t0
+        snap_version = tried_version = 0
         try:
             while len(ended) < len(names):
                 try:
@@ -244,13 +255,17 @@ class FleetProcesses:
                     msg = None
                 if msg is not None:
                     self._handle(msg, frame, snaps, ended, res, t0)
+                    snap_version += msg[0] == "map"
                 now = time.monotonic()
                 if pending is not None and pending.done():
                     for name in pending.result():
                         frame.merged_at_s[name] = now - t0  # wall time of the run (not the try's start)
                     pending = None
-                if now >= next_try and pending is None and frame.unmerged():
+                if now >= next_try and pending is None and frame.unmerged() and snap_version != tried_version:
+                    # (only when a snapshot changed since the last try: a verification costs ~0.5-4 s of CPU
+                    # that the drones' pipelines would lose for nothing)
                     next_try = now + self.config.merge_every_s
+                    tried_version = snap_version
                     pending = worker.submit(frame.try_merge, dict(snaps), now - t0)
                 n_events = self._report_events(frame, n_events)
                 if now >= next_check:

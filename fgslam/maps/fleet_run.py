@@ -253,6 +253,7 @@ def fleet_processes_command(specs: list[tuple[str, dict[str, Any]]], sources: li
             "merger_hop_ms_p50": _pct(hop, 50), "merger_hop_ms_p95": _pct(hop, 95),
             "keyframes": m.get("keyframes"), "wall_s": m.get("wall_s"), "cpu_utilisation": m.get("cpu_utilisation"),
             "first_pose_s": res.first_pose_s.get(name), "snapshots": res.snapshots.get(name, 0),
+            "snapshot_ms_max": m.get("snapshot_ms_max"),
             "merged_at_s": res.frame.merged_at_s.get(name),
             "T_shared_drone": res.frame.T[name].tolist() if name in res.frame.T else None,
             "merge_attempts": sum(1 for ev in res.frame.events if ev.drone == name),
