@@ -4,12 +4,13 @@
     python benchmarks/fleet.py --logs   # the same two flights as logs (driver log, unpaced): the offline reference
 
 Two overlapping flights over one world (``fgslam simulate --start X,Y,YAW --world-seed 0``: the first two of
-``benchmarks/merge.py``'s set) are served by two ``fgslam fake-drone --log`` on this machine (port bases B and
-B+10); ``fgslam run --drone ardrone:127.0.0.1:B --drone ardrone:127.0.0.1:B+10`` runs one pipeline process per
-drone and the merger. Reported per drone: frames received / dropped (pipeline queue and driver) / fused, output
-rate (wall), pose latency p50/p95 (frame arrival to pose, in the drone's process; navdata arrival to pose; and the
-hop from the drone's pipeline to the merger's shared-frame pose), when it was placed (wall seconds since the run
-started) and its shared-frame position error against the truth.
+``benchmarks/merge.py``'s set, 8 s each; or ``--set back-and-forth``: 30 s each over the same 2 m) are served by two
+``fgslam fake-drone --log`` on this machine (port bases B and B+10); ``fgslam run --drone ardrone:127.0.0.1:B
+--drone ardrone:127.0.0.1:B+10`` runs one pipeline process per drone and the merger. Reported per drone: frames
+received / dropped (pipeline queue and driver) / fused, output rate (wall), pose latency p50/p95 (frame arrival to
+pose, in the drone's process; navdata arrival to pose; and the hop from the drone's pipeline to the merger's shared-
+frame pose), when it was placed (wall seconds since the run started) and its shared-frame position error against the
+truth.
 
 The error: a live drone's poses are stamped on the host clock, the truth on the flight's; each drone's clock offset
 is found by fitting its own-frame trajectory to its truth (grid search of the offset, SE(3) alignment, the least
@@ -39,13 +40,23 @@ def fgslam_cmd(*args: str) -> list[str]:
     return [sys.executable, "-m", "fgslam.cli", *args]
 
 
+# two drones flying back and forth over the same 2 m for 30 s (their maps overlap from the start and keep growing
+# over the same floor: a pipeline that fuses few frames per second still builds an overlapping map)
+SETS: dict[str, list[tuple[str, str, str, int, int]]] = {
+    **{k: [(*f, 1) for f in v[:2]] for k, v in FLIGHT_SETS.items()},
+    "back-and-forth": [("b1", "back-and-forth-y-2m", "0,0,0", 21, 2),
+                       ("b2", "back-and-forth-y-2m", "0.3,0.2,20", 22, 2)],
+}
+
+
 def simulate(work: Path, set_name: str) -> list[Path]:
     logs = []
-    for name, scenario, start, seed in FLIGHT_SETS[set_name][:2]:
+    for name, scenario, start, seed, repeat in SETS[set_name]:
         log = work / name
         if not (log / "meta.yaml").is_file():
             subprocess.run(fgslam_cmd("simulate", "--scenario", scenario, "--start", start, "--seed", str(seed),
-                                      "--world-seed", "0", "--out", str(log)), check=True, capture_output=True)
+                                      "--world-seed", "0", "--repeat", str(repeat), "--out", str(log)), check=True,
+                           capture_output=True)
         logs.append(log)
     return logs
 
@@ -180,7 +191,7 @@ KEYS = ("snapshots", "poses", "shared_poses",
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--work", type=Path, default=Path("/tmp/fgslam-fleet-bench"))
-    ap.add_argument("--set", choices=sorted(FLIGHT_SETS), default="tuning")
+    ap.add_argument("--set", choices=sorted(SETS), default="tuning")
     ap.add_argument("--duration", type=float, default=14.0, help="live: seconds of fgslam run")
     ap.add_argument("--port-base", type=int, default=48954)
     ap.add_argument("--merge-every", type=float, default=1.0)
