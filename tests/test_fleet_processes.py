@@ -80,3 +80,22 @@ def test_a_drone_that_dies_or_fails_is_a_typed_error_and_the_others_run_on(fleet
     assert errors["killed"].exitcode == -signal.SIGKILL and errors["killed"].kind is None
     assert errors["broken"].kind is not None and "broken" in str(errors["broken"])
     assert res.metrics["a"]["end_reason"] == "stream ended"  # ran on after the deaths
+
+
+def test_run_drone_options_are_checked(tmp_path: Path) -> None:
+    from typer.testing import CliRunner
+
+    from fgslam.cli import app
+
+    runner = CliRunner()
+    one = runner.invoke(app, ["run", "--drone", "ardrone:127.0.0.1:47554", "--out", str(tmp_path / "o")])
+    assert one.exit_code == 1 and "two or more" in one.output
+    both = runner.invoke(app, ["run", "--driver", "log", "--drone", "ardrone:127.0.0.1:47554", "--drone",
+                               "ardrone:127.0.0.1:47564", "--out", str(tmp_path / "o")])
+    assert both.exit_code == 1 and "no --driver" in both.output
+    bad = runner.invoke(app, ["run", "--drone", "ardrone:127.0.0.1", "--drone", "ardrone:127.0.0.1:47564",
+                              "--out", str(tmp_path / "o")])
+    assert bad.exit_code == 1 and "ardrone:HOST:PORT_BASE" in bad.output
+    neither = runner.invoke(app, ["run", "--out", str(tmp_path / "o")])
+    assert neither.exit_code == 1 and "--drone" in neither.output
+    assert not (tmp_path / "o").exists()
