@@ -185,7 +185,7 @@ KEYS = ("snapshots", "poses", "shared_poses",
         "output_rate_hz", "frames_received", "frames_dropped", "frames_dropped_in_driver",
         "frames_processed", "latency_ms_p50", "latency_ms_p95", "navdata_latency_ms_p50", "navdata_latency_ms_p95",
         "merger_hop_ms_p50", "merger_hop_ms_p95", "first_pose_s", "merged_at_s", "merge_attempts",
-        "merge_attempt_ms_max", "shared_rmse_m", "cpu_utilisation", "error")
+        "merge_attempt_ms_max", "merge_reasons", "shared_rmse_m", "cpu_utilisation", "error")
 
 
 def main() -> None:
@@ -198,9 +198,11 @@ def main() -> None:
     ap.add_argument("--logs", action="store_true", help="the flights as logs (unpaced) instead of fake drones")
     ap.add_argument("--paced", action="store_true", help="with --logs: each log paced at real time (--speed 1)")
     ap.add_argument("--config", type=Path, help="the pipelines' fgslam config (e.g. frontend.process: true)")
+    ap.add_argument("--navdata-demo", action="store_true", help="live: the drones' 15 Hz navdata_demo mode")
     ap.add_argument("--json", type=Path)
     a = ap.parse_args()
-    extra = ["--config", str(a.config)] if a.config is not None else []
+    ap_extra = ["--navdata-demo"] if a.navdata_demo else []
+    extra = (["--config", str(a.config)] if a.config is not None else []) + ap_extra
     a.work.mkdir(parents=True, exist_ok=True)
     logs = simulate(a.work, a.set)
     names = [log.name for log in logs]
@@ -211,7 +213,8 @@ def main() -> None:
         report, wall = run_live(a.work, logs, names, a.duration, a.port_base, a.merge_every, extra)
     load1 = os.getloadavg()
     mode = ("logs paced at real time" if a.paced else "logs, unpaced") if a.logs else "live fake AR.Drones"
-    summary = {"mode": mode, "config": str(a.config) if a.config else None, "set": a.set, "flights": names,
+    summary = {"mode": mode, "config": str(a.config) if a.config else None, "navdata_demo": a.navdata_demo,
+               "set": a.set, "flights": names,
                "wall_s": wall, "loadavg_before": load0, "loadavg_after": load1, "cpus": os.cpu_count(),
                "exit_code": report.get("exit_code"), "errors": report.get("errors"),
                "drones": {n: {k: d.get(k) for k in KEYS} | report.get("truth", {}).get(n, {})

@@ -154,8 +154,8 @@ def register(app: typer.Typer) -> None:
             from fgslam.maps.fleet_proc import RunSettings
             from fgslam.maps.fleet_run import fleet_processes_command
 
-            if driver is not None or ctx.args:
-                raise FgslamError("--drone runs several drones: give no --driver (nor driver options) with it")
+            if driver is not None:
+                raise FgslamError("--drone runs several drones: give no --driver with it")
             if len(drones) < 2:
                 raise FgslamError("--drone: give two or more (one drone: --driver)")
             if prior_map is not None or camera_source is not None or rosbag2 is not None or rerun is not None \
@@ -165,7 +165,15 @@ def register(app: typer.Typer) -> None:
                                    speed=speed, camera_from=camera_from, overwrite=overwrite, max_idle_s=max_idle,
                                    snapshot_every_s=merge_every)
             say = None if quiet else (lambda line: typer.echo(line, err=True))
-            report = fleet_processes_command([parse_source(s) for s in drones], drones, out, settings=settings,
+            sources = [parse_source(s) for s in drones]
+            # the AR.Drone driver options given (e.g. --navdata-demo) go to every ardrone drone; its spec's host
+            # and port base win
+            shared = dopt.driver_kwargs(ctx, "ardrone", list(ctx.args)) if any(
+                k == "ardrone" for k, _ in sources) else {}
+            for key in ("host", "port_base", "navdata_port", "video_port", "at_port"):
+                shared.pop(key, None)
+            sources = [(k, {**shared, **o} if k == "ardrone" else o) for k, o in sources]
+            report = fleet_processes_command(sources, drones, out, settings=settings,
                                              merge_every_s=merge_every, print_poses=print_poses, say=say)
             if not quiet and not print_poses:
                 typer.echo(json.dumps({n: {k: d[k] for k in ("poses", "shared_poses", "output_rate_hz",

@@ -258,6 +258,8 @@ def fleet_processes_command(specs: list[tuple[str, dict[str, Any]]], sources: li
             "T_shared_drone": res.frame.T[name].tolist() if name in res.frame.T else None,
             "merge_attempts": sum(1 for ev in res.frame.events if ev.drone == name),
             "merge_attempt_ms_max": max((ev.wall_ms for ev in res.frame.events if ev.drone == name), default=0.0),
+            "merge_reasons": [f"{ev.t_s:.1f} s: {ev.verification.reason or 'placed'}" for ev in res.frame.events
+                              if ev.drone == name],
             "error": next((str(e) for e in res.errors if e.drone == name), None)}
         gt = truths.get(name)
         if align is not None and gt is not None and shared:
