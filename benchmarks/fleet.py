@@ -14,9 +14,11 @@ truth.
 
 The error: a live drone's poses are stamped on the host clock, the truth on the flight's; each drone's clock offset
 is found by fitting its own-frame trajectory to its truth (grid search of the offset, SE(3) alignment, the least
-RMSE: a time association only). The shared frame (the first drone's) is placed in the world by the first drone's
-own fit; the second drone's shared-frame poses are then compared with its truth with no alignment of their own.
-The machine's load (``os.getloadavg``) is printed with the figures.
+RMSE: a time association only; ambiguous for a poor own trajectory or a repeated path). The shared frame (the first
+drone's) is placed in the world by the first drone's own fit; the second drone's shared-frame poses are then
+compared with its truth with no alignment of their own. Clock-free: the placement itself (``T_shared_drone``)
+against the true relative start poses (``placement_error_cm``, ``placement_yaw_error_deg``). The machine's load
+(``os.getloadavg``) is printed with the figures.
 """
 
 from __future__ import annotations
@@ -134,6 +136,31 @@ def shared_errors(out: Path, names: list[str], logs: list[Path]) -> dict[str, di
     return res
 
 
+def placement_errors(report: dict, starts: list[str]) -> dict[str, dict[str, float]]:
+    """Each placed drone's ``T_shared_drone`` against the truth, clock-free: a drone's estimate frame is its start
+    (position at take-off, yaw 0 there; the same floor height), so the true one is ``start_1^-1 start_k``."""
+    import math
+
+    def planar(text: str) -> np.ndarray:
+        x, y, yaw = (float(v) for v in text.split(","))
+        c, s = math.cos(math.radians(yaw)), math.sin(math.radians(yaw))
+        return np.array([[c, -s, x], [s, c, y], [0.0, 0.0, 1.0]])
+
+    S1 = planar(starts[0])
+    out = {}
+    for (name, d), start in zip(report["drones"].items(), starts, strict=True):
+        T = d.get("T_shared_drone")
+        if T is None or name == next(iter(report["drones"])):
+            continue
+        true = np.linalg.inv(S1) @ planar(start)
+        T = np.asarray(T)
+        yaw = math.degrees(math.atan2(T[1, 0], T[0, 0]) - math.atan2(true[1, 0], true[0, 0]))
+        out[name] = {"placement_error_cm": 100 * float(np.linalg.norm(T[:2, 3] - true[:2, 2])),
+                     "placement_yaw_error_deg": (yaw + 180.0) % 360.0 - 180.0,
+                     "placement_height_cm": 100 * float(T[2, 3])}
+    return out
+
+
 def run_live(work: Path, logs: list[Path], names: list[str], duration: float, port_base: int,
              merge_every: float, extra: list[str]) -> tuple[dict, float]:
     out = work / "live"
@@ -212,6 +239,8 @@ def main() -> None:
     else:
         report, wall = run_live(a.work, logs, names, a.duration, a.port_base, a.merge_every, extra)
     load1 = os.getloadavg()
+    for name, v in placement_errors(report, [f[2] for f in SETS[a.set]]).items():
+        report.setdefault("truth", {}).setdefault(name, {}).update(v)
     mode = ("logs paced at real time" if a.paced else "logs, unpaced") if a.logs else "live fake AR.Drones"
     summary = {"mode": mode, "config": str(a.config) if a.config else None, "navdata_demo": a.navdata_demo,
                "set": a.set, "flights": names,
