@@ -80,11 +80,25 @@ def interp_truth(gt_t: np.ndarray, gt_p: np.ndarray, t: np.ndarray) -> np.ndarra
     return np.stack([np.interp(t, gt_t, gt_p[:, k]) for k in range(3)], axis=1)
 
 
-def fit_offset(t_ns: np.ndarray, p: np.ndarray, gt_t: np.ndarray, gt_p: np.ndarray) -> tuple[int, float]:
-    """The clock offset (ns, estimate minus truth) whose SE(3)-aligned RMSE is least, and that RMSE."""
+def planar(text: str) -> np.ndarray:
+    """``X,Y,YAW_DEG`` as a 3x3 planar pose."""
+    import math
+
+    x, y, yaw = (float(v) for v in text.split(","))
+    c, s = math.cos(math.radians(yaw)), math.sin(math.radians(yaw))
+    return np.array([[c, -s, x], [s, c, y], [0.0, 0.0, 1.0]])
+
+
+def to_world(S: np.ndarray, p: np.ndarray) -> np.ndarray:
+    """Positions in a drone's estimate frame (its start: x, y and yaw there, z the height) to the world."""
+    return np.column_stack([p[:, :2] @ S[:2, :2].T + S[:2, 2], p[:, 2]])
+
+
+def fit_offset(t_ns: np.ndarray, p_world: np.ndarray, gt_t: np.ndarray, gt_p: np.ndarray) -> tuple[int, float]:
+    """The clock offset (ns, estimate minus truth) whose RMSE (no alignment: the positions are in the world by the
+    drone's true start) is least, and that RMSE."""
     span = gt_t[-1] - gt_t[0]
-    base = int(t_ns[0] - gt_t[0])
-    best = (base, np.inf)
+    best = (int(t_ns[0] - gt_t[0]), np.inf)
     for step, half in ((50_000_000, span), (2_000_000, 100_000_000)):
         center = best[0]
         for off in range(int(center - half), int(center + half) + 1, step):
@@ -93,44 +107,34 @@ def fit_offset(t_ns: np.ndarray, p: np.ndarray, gt_t: np.ndarray, gt_p: np.ndarr
             if ok.sum() < max(20, len(tt) // 2):
                 continue
             g = interp_truth(gt_t, gt_p, tt[ok])
-            R, tr = umeyama(p[ok], g)
-            rmse = float(np.sqrt(np.mean(np.sum((p[ok] @ R.T + tr - g) ** 2, axis=1))))
+            rmse = float(np.sqrt(np.mean(np.sum((p_world[ok] - g) ** 2, axis=1))))
             if rmse < best[1]:
                 best = (off, rmse)
     return best
 
 
-def shared_errors(out: Path, names: list[str], logs: list[Path]) -> dict[str, dict[str, float]]:
-    """Per drone: its clock offset fit (own-frame RMSE) and its shared-frame RMSE / max against the truth."""
+def shared_errors(out: Path, names: list[str], logs: list[Path], starts: list[str]) -> dict[str, dict[str, float]]:
+    """Per drone: its clock offset (fitted on its own poses put in the world by its true start) with that own-frame
+    RMSE, and its shared-frame poses (put in the world by the first drone's true start) RMSE / max at that offset."""
     res: dict[str, dict[str, float]] = {}
-    fits = {}
-    for name, log in zip(names, logs, strict=True):
+    S1 = planar(starts[0])
+    for name, log, start in zip(names, logs, starts, strict=True):
         gt = ground_truth(log)
         traj = out / name / "trajectory.tum"
         if not traj.is_file():
             continue
         t, p = read_tum(traj)
-        off, rmse = fit_offset(t, p, gt.t_ns, gt.positions_m)
-        fits[name] = (off, gt)
+        off, rmse = fit_offset(t, to_world(planar(start), p), gt.t_ns, gt.positions_m)
         res[name] = {"clock_offset_s": off / 1e9, "own_frame_rmse_m": rmse}
-    first = names[0]
-    if first not in fits:
-        return res
-    off1, gt1 = fits[first]
-    t1, p1 = read_tum(out / first / "trajectory.tum")
-    ok = (t1 - off1 >= gt1.t_ns[0]) & (t1 - off1 <= gt1.t_ns[-1])
-    R, tr = umeyama(p1[ok], interp_truth(gt1.t_ns, gt1.positions_m, t1[ok] - off1))
-    for name in names:
         shared = out / name / "shared.tum"
-        if name not in fits or not shared.is_file():
+        if not shared.is_file():
             continue
-        off, gt = fits[name]
         t, p = read_tum(shared)
         tt = t - off
         ok = (tt >= gt.t_ns[0]) & (tt <= gt.t_ns[-1])
         if not ok.any():
             continue
-        err = np.linalg.norm(p[ok] @ R.T + tr - interp_truth(gt.t_ns, gt.positions_m, tt[ok]), axis=1)
+        err = np.linalg.norm(to_world(S1, p[ok]) - interp_truth(gt.t_ns, gt.positions_m, tt[ok]), axis=1)
         res[name].update({"shared_rmse_m": float(np.sqrt(np.mean(err ** 2))), "shared_max_m": float(err.max()),
                           "shared_poses_scored": int(ok.sum())})
     return res
@@ -140,11 +144,6 @@ def placement_errors(report: dict, starts: list[str]) -> dict[str, dict[str, flo
     """Each placed drone's ``T_shared_drone`` against the truth, clock-free: a drone's estimate frame is its start
     (position at take-off, yaw 0 there; the same floor height), so the true one is ``start_1^-1 start_k``."""
     import math
-
-    def planar(text: str) -> np.ndarray:
-        x, y, yaw = (float(v) for v in text.split(","))
-        c, s = math.cos(math.radians(yaw)), math.sin(math.radians(yaw))
-        return np.array([[c, -s, x], [s, c, y], [0.0, 0.0, 1.0]])
 
     S1 = planar(starts[0])
     out = {}
@@ -161,7 +160,7 @@ def placement_errors(report: dict, starts: list[str]) -> dict[str, dict[str, flo
     return out
 
 
-def run_live(work: Path, logs: list[Path], names: list[str], duration: float, port_base: int,
+def run_live(work: Path, logs: list[Path], starts: list[str], duration: float, port_base: int,
              merge_every: float, extra: list[str]) -> tuple[dict, float]:
     out = work / "live"
     fakes = []
@@ -187,11 +186,12 @@ def run_live(work: Path, logs: list[Path], names: list[str], duration: float, po
     report["exit_code"] = proc.returncode
     report["errors_stderr"] = proc.stderr[-1000:] if proc.returncode else ""
     renamed = list(report["drones"])
-    report["truth"] = shared_errors(out, renamed, logs)
+    report["truth"] = shared_errors(out, renamed, logs, starts)
     return report, wall
 
 
-def run_logs(work: Path, logs: list[Path], merge_every: float, extra: list[str]) -> tuple[dict, float]:
+def run_logs(work: Path, logs: list[Path], starts: list[str], merge_every: float,
+             extra: list[str]) -> tuple[dict, float]:
     out = work / ("paced" if "--speed" in extra else "logs")
     args = ["run", "--out", str(out), "--overwrite", "--merge-every", str(merge_every), "--quiet", *extra]
     for log in logs:
@@ -204,7 +204,7 @@ def run_logs(work: Path, logs: list[Path], merge_every: float, extra: list[str])
     report = json.loads((out / "fleet.json").read_text())
     report["exit_code"] = proc.returncode
     if "--speed" in extra:  # paced: the same clock-offset fit as live (the log's own clock: offset ~0)
-        report["truth"] = shared_errors(out, list(report["drones"]), logs)
+        report["truth"] = shared_errors(out, list(report["drones"]), logs, starts)
     return report, wall
 
 
@@ -233,13 +233,14 @@ def main() -> None:
     a.work.mkdir(parents=True, exist_ok=True)
     logs = simulate(a.work, a.set)
     names = [log.name for log in logs]
+    starts = [f[2] for f in SETS[a.set]]
     load0 = os.getloadavg()
     if a.logs:
-        report, wall = run_logs(a.work, logs, a.merge_every, extra + (["--speed", "1"] if a.paced else []))
+        report, wall = run_logs(a.work, logs, starts, a.merge_every, extra + (["--speed", "1"] if a.paced else []))
     else:
-        report, wall = run_live(a.work, logs, names, a.duration, a.port_base, a.merge_every, extra)
+        report, wall = run_live(a.work, logs, starts, a.duration, a.port_base, a.merge_every, extra)
     load1 = os.getloadavg()
-    for name, v in placement_errors(report, [f[2] for f in SETS[a.set]]).items():
+    for name, v in placement_errors(report, starts).items():
         report.setdefault("truth", {}).setdefault(name, {}).update(v)
     mode = ("logs paced at real time" if a.paced else "logs, unpaced") if a.logs else "live fake AR.Drones"
     summary = {"mode": mode, "config": str(a.config) if a.config else None, "navdata_demo": a.navdata_demo,
