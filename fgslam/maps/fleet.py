@@ -11,7 +11,8 @@ descriptors: :meth:`~fgslam.backend.estimator.Estimator.map_data`) verified agai
 
 What it does not do (yet): re-estimate ``T_shared_drone`` after the first verification (the drones' frames are each
 one smoother's, which drifts little over minutes but does drift), feed one drone's landmarks to the other's
-smoother, or run the drones' estimators in parallel processes (one loop steps all of them).
+smoother, or run the drones' estimators in parallel processes (one loop steps all of them: for that, one
+``fgslam run`` pipeline process per drone and a merger, see :mod:`fgslam.maps.fleet_proc`, ``fgslam run --drone``).
 """
 
 from __future__ import annotations
