@@ -12,8 +12,9 @@ to the merger (this process):
   estimator thread between two steps), and one last snapshot when the stream ends.
 
 The merger keeps each drone's newest snapshot; every ``merge_every_s`` (wall time) it verifies each drone not yet
-in the shared frame (the first drone's) against the placed ones (:class:`~fgslam.maps.fleet.SharedFrame`, on a
-worker thread: a verification takes ~0.5-4 s and the poses keep flowing meanwhile), when a snapshot has changed
+in the shared frame (the first drone's) against the placed ones (:class:`~fgslam.maps.fleet.SharedFrame`, in a
+verification process of its own: a verification takes ~0.5-6 s, which in a thread would hold the merger's GIL
+while the poses wait), when a snapshot has changed
 since the last try. Once placed, each pose the
 drone publishes is also published in the shared frame (``on_pose``, :class:`~fgslam.maps.fleet.FleetPose`).
 When every drone has ended, a drone still unplaced gets one last try with the final snapshots.
@@ -30,7 +31,7 @@ import queue
 import threading
 import time
 from collections.abc import Callable
-from concurrent.futures import Future, ThreadPoolExecutor
+from concurrent.futures import Future, ProcessPoolExecutor
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -198,6 +199,17 @@ class FleetProcessResult:
     snapshots: dict[str, int] = field(default_factory=dict)  # map snapshots received, by drone
 
 
+def _try_place(names: list[str], placed: dict[str, np.ndarray], snapshots: dict[str, Any], t_s: float,
+               config: FleetConfig) -> tuple[dict[str, np.ndarray], list[MergeEvent]]:
+    """:meth:`SharedFrame.try_merge` in the merger's verification process: the drones placed now (their ``T``) and
+    the attempts, for the merger to apply."""
+    frame = SharedFrame(names, config)
+    frame.T = dict(placed)
+    before = set(frame.T)
+    frame.try_merge(snapshots, t_s)
+    return {n: T for n, T in frame.T.items() if n not in before}, frame.events
+
+
 class FleetProcesses:
     """One ``fgslam run`` process per drone (``OUT/<drone>/`` its RUN folder) and the merger (:meth:`run`, here)."""
 
@@ -241,8 +253,10 @@ class FleetProcesses:
         snaps: dict[str, Any] = {}
         ended: dict[str, str] = {}  # drone -> "done" | "error"
         res = FleetProcessResult([], frame, {}, [], [], 0.0)
-        worker = ThreadPoolExecutor(max_workers=1, thread_name_prefix="fleet-merge")
-        pending: Future[list[str]] | None = None
+        # the verifications in a process of their own: in a thread they would hold the merger's GIL for seconds
+        # while the poses wait to be re-published
+        worker = ProcessPoolExecutor(max_workers=1, mp_context=self._ctx)
+        pending: Future[tuple[dict[str, np.ndarray], list[MergeEvent]]] | None = None
         next_try = t0 + self.config.merge_every_s
         n_events = 0
         next_check = t0
@@ -258,7 +272,10 @@ class FleetProcesses:
                     snap_version += msg[0] == "map"
                 now = time.monotonic()
                 if pending is not None and pending.done():
-                    for name in pending.result():
+                    placed, events = pending.result()
+                    frame.events.extend(events)
+                    for name, T in placed.items():
+                        frame.T[name] = T
                         frame.merged_at_s[name] = now - t0  # wall time of the run (not the try's start)
                     pending = None
                 if now >= next_try and pending is None and frame.unmerged() and snap_version != tried_version:
@@ -266,13 +283,18 @@ class FleetProcesses:
                     # that the drones' pipelines would lose for nothing)
                     next_try = now + self.config.merge_every_s
                     tried_version = snap_version
-                    pending = worker.submit(frame.try_merge, dict(snaps), now - t0)
+                    pending = worker.submit(_try_place, names, dict(frame.T),
+                                            {n: v for n, v in snaps.items()}, now - t0, self.config)
                 n_events = self._report_events(frame, n_events)
                 if now >= next_check:
                     next_check = now + 0.2
                     self._check_dead(ended, res)
             if pending is not None:
-                pending.result()
+                placed, events = pending.result()
+                frame.events.extend(events)
+                for name, T in placed.items():
+                    frame.T[name] = T
+                    frame.merged_at_s[name] = time.monotonic() - t0
             if frame.unmerged():  # every drone ended: one last try with their last snapshots
                 for name in frame.try_merge(dict(snaps), time.monotonic() - t0):
                     frame.merged_at_s[name] = time.monotonic() - t0
