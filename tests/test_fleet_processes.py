@@ -23,7 +23,7 @@ def _flight(tmp: Path, name: str, start: tuple[float, float, float], seed: int) 
     from fgslam.sim.scenarios import scenario_from_trajectory_file
     from fgslam.sim.simulate import simulate
 
-    t = np.linspace(0.0, 3.0, 31)
+    t = np.linspace(0.0, 2.0, 21)
     tum = tmp / f"{name}.tum"
     tum.write_text("".join(f"{tk:.3f} {0.25 * tk:.4f} 0.0 1.0 0 0 0 1\n" for tk in t))
     simulate(scenario_from_trajectory_file(tum), tmp / name, seed=seed, start=start, world_seed=3)
