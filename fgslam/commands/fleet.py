@@ -47,13 +47,14 @@ def register(app: typer.Typer) -> None:
     ) -> None:
         """Several drones at once: one estimator each, their maps merged into a shared frame as they overlap.
 
-        Each drone's stream (a log, or a live/fake AR.Drone) runs through its own estimator; all streams are
-        stepped in time order by one loop. The shared frame is the first drone's; every --merge-every seconds an
-        unmerged drone's current map is verified against the merged drones' (as fgslam merge does), and once it
+        Each drone's stream (a log, or a live/fake AR.Drone) runs through its own estimator; all streams are stepped
+        in time order by one loop (reproducible on logs; live drones: fgslam run --drone SOURCE --drone SOURCE runs
+        one pipeline process per drone instead). The shared frame is the first drone's; every --merge-every seconds
+        an unmerged drone's current map is verified against the merged drones' (as fgslam merge does), and once it
         verifies the drone's poses are published in the shared frame too. Writes OUT/<drone>/trajectory.tum (its own
         frame), OUT/<drone>/shared.tum (the poses published in the shared frame, from its merge on), OUT/map (the
-        drones' final maps merged) and OUT/fleet.json (merge times, output rates, step latencies, and against
-        ground truth when the logs have it).
+        drones' final maps merged) and OUT/fleet.json (merge times, output rates, step latencies, and against ground
+        truth when the logs have it).
 
         Examples:
 
