@@ -1,7 +1,9 @@
 """Two drones at once (issue #26, item 3): two fake AR.Drones, one ``fgslam run`` process each, merged live.
 
-    python benchmarks/fleet.py [--work DIR] [--set tuning|report] [--duration 14] [--port-base 48954] [--json OUT]
-    python benchmarks/fleet.py --logs   # the same two flights as logs (driver log, unpaced): the offline reference
+    python benchmarks/fleet.py [--work DIR] [--set tuning|report|back-and-forth] [--duration 14] [--port-base 48954]
+                               [--navdata-demo] [--config C] [--json OUT]
+    python benchmarks/fleet.py --set back-and-forth --duration 40   # two 30 s flights over the same floor
+    python benchmarks/fleet.py --logs [--paced]   # the same flights as logs (unpaced: every frame; or real time)
 
 Two overlapping flights over one world (``fgslam simulate --start X,Y,YAW --world-seed 0``: the first two of
 ``benchmarks/merge.py``'s set, 8 s each; or ``--set back-and-forth``: 30 s each over the same 2 m) are served by two
