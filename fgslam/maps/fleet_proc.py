@@ -2,8 +2,8 @@
 
 :class:`FleetProcesses` starts one process per drone (``multiprocessing`` spawn). Each runs exactly what
 ``fgslam run`` runs (:func:`fgslam.commands.run.online`: the driver thread, the estimator thread, the smoother in a
-child process of its own when live, the RUN folder ``OUT/<drone>/`` at the end), with two more outputs on one queue
-to the merger (this process):
+child process of its own when live, the RUN folder ``OUT/<drone>/`` at the end), with two more outputs on its own
+pipe to the merger (this process; :class:`DroneLink`):
 
 - every fused pose (:class:`QueuePoseSink`, batched every ~20 ms), stamped with ``time.monotonic()`` when the
   pipeline published it (CLOCK_MONOTONIC is the machine's, so the merger's hop is measured across processes);
@@ -19,7 +19,7 @@ since the last try. Once placed, each pose the
 drone publishes is also published in the shared frame (``on_pose``, :class:`~fgslam.maps.fleet.FleetPose`).
 When every drone has ended, a drone still unplaced gets one last try with the final snapshots.
 
-A drone process that fails (its pipeline raised: the error's type and text come over the queue) or dies (killed,
+A drone process that fails (its pipeline raised: the error's type and text come over its pipe) or dies (killed,
 crashed: no message, a non-zero exit code) is reported as a :class:`DroneProcessError` in
 :attr:`FleetProcessResult.errors`; the other drones keep running.
 """
@@ -27,7 +27,7 @@ crashed: no message, a non-zero exit code) is reported as a :class:`DroneProcess
 from __future__ import annotations
 
 import multiprocessing
-import queue
+import multiprocessing.connection
 import threading
 import time
 from collections.abc import Callable
@@ -43,7 +43,7 @@ from fgslam.maps.fleet import FleetConfig, FleetPose, MergeEvent, SharedFrame, _
 
 # a pose batch goes to the merger at least this often
 POSE_FLUSH_S = 0.02
-# a drone process found ended without its report: wait this long for the report still in the queue's pipe
+# a drone process found dead with its pipe still open: wait this long for what is still in the pipe
 DEAD_GRACE_S = 1.0
 
 
@@ -81,8 +81,36 @@ class RunSettings:
     min_keyframes: int = 5
 
 
+class DroneLink:
+    """A drone process's end of its own pipe to the merger (``put``: one message, pickled, from any of its threads).
+
+    One pipe per drone, not one queue for all: a ``multiprocessing.Queue`` shares one write lock between its
+    writers, and a drone killed while holding it would block every other drone's messages for good."""
+
+    def __init__(self, conn: Any) -> None:
+        self.conn = conn
+        self._lock = threading.Lock()
+        self.broken = False
+
+    def put(self, msg: tuple[Any, ...]) -> None:
+        """Send ``msg``; once the merger is gone (a broken pipe) nothing more is sent and the drone's run goes on
+        (its RUN folder is still written)."""
+        with self._lock:
+            if self.broken:
+                return
+            try:
+                self.conn.send(msg)
+            except OSError:  # BrokenPipeError, ConnectionResetError: the merger ended
+                self.broken = True
+
+    def close(self) -> None:
+        with self._lock:
+            self.conn.close()
+
+
 class QueuePoseSink:
-    """A pose sink of a drone's pipeline: its poses to the merger's queue, batched (``POSE_FLUSH_S``)."""
+    """A pose sink of a drone's pipeline: its poses to the merger (a :class:`DroneLink`), batched
+    (``POSE_FLUSH_S``)."""
 
     def __init__(self, q: Any, drone: str) -> None:
         self.q, self.drone = q, drone
@@ -146,9 +174,11 @@ class SnapshotViewer:
             self.q.put(("warning", self.drone, f"last map snapshot failed: {type(exc).__name__}: {exc}"))
 
 
-def _drone_main(spec: DroneSpec, out: Path, settings: RunSettings, q: Any) -> None:
-    """A drone's process: ``fgslam run`` with the merger's sink and viewer; its metrics (or error) to the queue."""
+def _drone_main(spec: DroneSpec, out: Path, settings: RunSettings, conn: Any) -> None:
+    """A drone's process: ``fgslam run`` with the merger's sink and viewer; its metrics (or error) to the merger."""
     import sys
+
+    q = DroneLink(conn)
 
     import fgslam.cli  # noqa: F401 - registers the commands first (fgslam.commands.run imports the app)
     from fgslam.commands.run import online
@@ -163,7 +193,6 @@ def _drone_main(spec: DroneSpec, out: Path, settings: RunSettings, q: Any) -> No
     except BaseException as exc:  # noqa: BLE001 - reported to the merger, then this process ends with 1
         q.put(("error", spec.name, type(exc).__name__, str(exc)))
         q.close()
-        q.join_thread()
         sys.exit(1)
     keep = {k: v for k, v in metrics.items() if isinstance(v, (int, float, str, bool, type(None)))}
     keep["driver_stats"] = metrics.get("driver_stats")
@@ -171,7 +200,6 @@ def _drone_main(spec: DroneSpec, out: Path, settings: RunSettings, q: Any) -> No
     keep["snapshot_ms_max"] = max(viewer.snapshot_ms, default=0.0)
     q.put(("done", spec.name, keep))
     q.close()
-    q.join_thread()
 
 
 @dataclass
@@ -227,7 +255,7 @@ class FleetProcesses:
         self.config = config or FleetConfig()
         self.on_pose, self.on_merge, self.say = on_pose, on_merge, say or (lambda line: None)
         self._ctx = multiprocessing.get_context("spawn")
-        self.q: Any = self._ctx.Queue()
+        self.links: dict[str, Any] = {}  # drone -> the merger's end of its pipe, while open
         self.procs: dict[str, Any] = {}
         self._stop = threading.Event()
         self._grace: dict[str, float] = {}
@@ -246,10 +274,14 @@ class FleetProcesses:
         self.out.mkdir(parents=True, exist_ok=True)
         t0 = time.monotonic()
         for s in self.specs:
-            p = self._ctx.Process(target=_drone_main, args=(s, self.out / s.name, self.settings, self.q),
+            reader, writer = self._ctx.Pipe(duplex=False)
+            p = self._ctx.Process(target=_drone_main, args=(s, self.out / s.name, self.settings, writer),
                                   name=f"fgslam-drone-{s.name}")
             p.start()
+            writer.close()  # the drone's process holds the only write end: its end is this pipe's EOF
             self.procs[s.name] = p
+            self.links[s.name] = reader
+        owner = {id(c): n for n, c in self.links.items()}
         snaps: dict[str, Any] = {}
         ended: dict[str, str] = {}  # drone -> "done" | "error"
         res = FleetProcessResult([], frame, {}, [], [], 0.0)
@@ -263,13 +295,19 @@ class FleetProcesses:
         snap_version = tried_version = 0
         try:
             while len(ended) < len(names):
-                try:
-                    msg = self.q.get(timeout=0.05)
-                except queue.Empty:
-                    msg = None
-                if msg is not None:
-                    self._handle(msg, frame, snaps, ended, res, t0)
-                    snap_version += msg[0] == "map"
+                for conn in multiprocessing.connection.wait(list(self.links.values()), timeout=0.05):
+                    name = owner[id(conn)]
+                    for _ in range(100):  # what is there now, then the others' turn
+                        try:
+                            msg = conn.recv()
+                        except (EOFError, OSError):  # the process ended (its report, if any, came before)
+                            del self.links[name]
+                            conn.close()
+                            break
+                        self._handle(msg, frame, snaps, ended, res, t0)
+                        snap_version += msg[0] == "map"
+                        if not conn.poll():
+                            break
                 now = time.monotonic()
                 if pending is not None and pending.done():
                     placed, events = pending.result()
@@ -301,6 +339,9 @@ class FleetProcesses:
             self._report_events(frame, n_events)
         finally:
             worker.shutdown(wait=True)
+            for conn in self.links.values():
+                conn.close()
+            self.links.clear()
             for p in self.procs.values():
                 p.join(timeout=30)
                 if p.is_alive():
@@ -347,16 +388,18 @@ class FleetProcesses:
             res.warnings.append(f"{name}: {msg[2]}")
 
     def _check_dead(self, ended: dict[str, str], res: FleetProcessResult) -> None:
-        """A process that ended without its report (killed, crashed): an error, once the queue had a moment to
-        bring a report still in its pipe (``DEAD_GRACE_S``)."""
+        """A drone that ended without its report (killed, crashed): an error. Its pipe's end (EOF) comes after
+        everything it sent; a process found dead with its pipe still open gets ``DEAD_GRACE_S`` for the rest."""
         now = time.monotonic()
         for name, p in self.procs.items():
-            if name in ended or p.is_alive():
+            if name in ended:
                 continue
-            deadline = self._grace.setdefault(name, now + DEAD_GRACE_S)
-            if now < deadline:
-                continue
-            p.join(timeout=0.1)
+            if name in self.links:
+                if p.is_alive():
+                    continue
+                if now < self._grace.setdefault(name, now + DEAD_GRACE_S):
+                    continue
+            p.join(timeout=2.0)
             err = DroneProcessError(name, f"its process died without a report (exit code {p.exitcode})",
                                     exitcode=p.exitcode)
             res.errors.append(err)
