@@ -15,11 +15,12 @@ import typer
 
 from fgslam.cli import known_errors
 from fgslam.commands import driver_options as dopt  # the driver options, shared with fgslam record
-from fgslam.commands.choices import BagStorage, OnlineMethod
+from fgslam.commands.choices import BagStorage, DriverName, OnlineMethod
 from fgslam.viz import RerunMode
 
 CAMERA_PANEL = "Camera"
 OUTPUT_PANEL = "Outputs and views"
+FLEET_PANEL = "Several drones (--drone, repeated)"
 
 
 def register(app: typer.Typer) -> None:
@@ -29,7 +30,23 @@ def register(app: typer.Typer) -> None:
     @known_errors
     def run(
         ctx: typer.Context,
-        driver: dopt.Driver,
+        driver: Annotated[DriverName | None, typer.Option(
+            "--driver", "-d", metavar="DRIVER", help="A live vehicle (ardrone, mavlink) or a recording read as if "
+                                                     f"live ({', '.join(dopt.RECORDING_DRIVERS)}). Several drones: "
+                                                     "--drone instead.", show_default=False)] = None,
+        drones: Annotated[list[str] | None, typer.Option(
+            "--drone", metavar="SPEC", help="Several drones at once (give it two or more times instead of --driver): "
+                                            "ardrone:HOST:PORT_BASE (a live or fake AR.Drone) or a log folder. Each "
+                                            "runs this pipeline in its own process (OUT/<drone>/ its RUN folder); a "
+                                            "merger places each in the first drone's frame as their maps overlap "
+                                            "(OUT/<drone>/shared.tum, OUT/shared_poses.jsonl, OUT/fleet.json).",
+            rich_help_panel=FLEET_PANEL)] = None,
+        merge_every: Annotated[float, typer.Option(
+            "--merge-every", help="--drone: try to place an unplaced drone's current map every this many seconds.",
+            rich_help_panel=FLEET_PANEL)] = 1.0,
+        print_poses: Annotated[bool, typer.Option(
+            "--print-poses", help="--drone: print every pose in the shared frame as a JSON line on stdout.",
+            rich_help_panel=FLEET_PANEL)] = False,
         out: Annotated[Path, typer.Option("--out", "-o", help="RUN folder to write.")] = Path("runs/online"),
         duration: Annotated[float | None, typer.Option("--duration", help="Stop after this many seconds (default: "
                                                        "at the end of the stream, or Ctrl-C).")] = None,
@@ -127,7 +144,50 @@ def register(app: typer.Typer) -> None:
           fgslam run --driver log --path runs/ty2 --speed 1 --method isam2 --out runs/ty2-online-full
 
           fgslam run --driver log --path runs/bf --map runs/ty2-online/map --out runs/bf-in-map
+
+          fgslam run --drone ardrone:127.0.0.1:47554 --drone ardrone:127.0.0.1:47564 --camera-from runs/f1
+          --duration 20 --out runs/two
         """
+        if drones:
+            from fgslam.commands.fleet import parse_source
+            from fgslam.errors import FgslamError
+            from fgslam.maps.fleet_proc import RunSettings
+            from fgslam.maps.fleet_run import fleet_processes_command
+
+            if driver is not None:
+                raise FgslamError("--drone runs several drones: give no --driver with it")
+            if len(drones) < 2:
+                raise FgslamError("--drone: give two or more (one drone: --driver)")
+            if prior_map is not None or camera_source is not None or rosbag2 is not None or rerun is not None \
+                    or takeoff:
+                raise FgslamError("--drone: --map, --camera, --rosbag2, --rerun and --takeoff are for one drone")
+            settings = RunSettings(duration_s=duration, config=config, method=method.value if method else None,
+                                   speed=speed, camera_from=camera_from, overwrite=overwrite, max_idle_s=max_idle,
+                                   snapshot_every_s=merge_every)
+            say = None if quiet else (lambda line: typer.echo(line, err=True))
+            sources = [parse_source(s) for s in drones]
+            # the AR.Drone driver options given (e.g. --navdata-demo) go to every ardrone drone; its spec's host
+            # and port base win
+            shared = dopt.driver_kwargs(ctx, "ardrone", list(ctx.args)) if any(
+                k == "ardrone" for k, _ in sources) else {}
+            for key in ("host", "port_base", "navdata_port", "video_port", "at_port"):
+                shared.pop(key, None)
+            sources = [(k, {**shared, **o} if k == "ardrone" else o) for k, o in sources]
+            report = fleet_processes_command(sources, drones, out, settings=settings,
+                                             merge_every_s=merge_every, print_poses=print_poses, say=say)
+            if not quiet and not print_poses:
+                typer.echo(json.dumps({n: {k: d[k] for k in ("poses", "shared_poses", "output_rate_hz",
+                                                             "frames_received", "frames_dropped", "frames_processed",
+                                                             "latency_ms_p50", "latency_ms_p95", "merged_at_s",
+                                                             "shared_rmse_m", "error") if k in d}
+                                       for n, d in report["drones"].items()}, indent=2))
+            if report["errors"]:
+                raise FgslamError("; ".join(e["error"] for e in report["errors"]))
+            return
+        if driver is None:
+            from fgslam.errors import FgslamError
+
+            raise FgslamError("give --driver (one drone) or --drone two or more times")
         options = dopt.driver_kwargs(ctx, driver.value, list(ctx.args))
         online(driver.value, options, out, duration=duration, config=config,
                method=method.value if method is not None else None, speed=speed, camera_from=camera_from,
@@ -141,10 +201,14 @@ def online(driver: str, options: dict[str, Any], out: Path, *, duration: float |
            speed: float | None, method: str | None = None, camera_from: Path | None, camera_source: str | None,
            overwrite: bool, max_idle: float, quiet: bool, rerun: str | None, prior_map: Path | None,
            update_map: bool = False,
-           rosbag2: Path | None, rosbag2_storage: str, takeoff: bool = False) -> None:
-    """What ``fgslam run`` does once its options are read: open the driver, run the pipeline, print the summary.
+           rosbag2: Path | None, rosbag2_storage: str, takeoff: bool = False,
+           extra_sinks: list[Any] | None = None, viewer: Any = None) -> dict[str, Any]:
+    """What ``fgslam run`` does once its options are read: open the driver, run the pipeline, print the summary;
+    returns the run's metrics.
 
-    ``method`` (fixed-lag, isam2 or None) picks the smoother as :func:`fgslam.backend.run.online_config` does."""
+    ``method`` (fixed-lag, isam2 or None) picks the smoother as :func:`fgslam.backend.run.online_config` does.
+    ``extra_sinks`` (pose sinks beside the driver's) and ``viewer`` (instead of none) are how a fleet's drone
+    process (:mod:`fgslam.maps.fleet_proc`) publishes its poses and map snapshots to the merger."""
     from fgslam.backend.run import online_config
     from fgslam.config import Config, load_config, user_section
     from fgslam.drivers import open_driver
@@ -187,6 +251,9 @@ def online(driver: str, options: dict[str, Any], out: Path, *, duration: float |
     pipeline = Pipeline(drv, cfg, out, camera=camera, T_body_cam=T_body_cam, status=status, replay_speed=speed,
                         overwrite=overwrite, max_idle_s=max_idle, prior_map=map_data, camera_source=source,
                         takeoff=takeoff)
+    pipeline.sinks.extend(extra_sinks or [])
+    if viewer is not None:
+        pipeline.viewer = viewer
     bag = None
     if rosbag2 is not None:  # one more pose sink, beside the driver's (send_pose to the autopilot)
         from fgslam.io.rosbag2_export import Rosbag2Sink
@@ -245,3 +312,4 @@ def online(driver: str, options: dict[str, Any], out: Path, *, duration: float |
 
         status(f"rerun: {view.path or view.url or 'viewer'} ({rerun}); view cost {view.stats()}")
         serve_until_interrupted(view, status)
+    return metrics
