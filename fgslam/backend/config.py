@@ -214,8 +214,10 @@ class Isam2Config:
     replay_latency: str | float = "none"
     # fixed-lag: states between rebases onto a new iSAM2; tuning set: benchmarks/backend_scaling.py, 2000 keyframes
     window_rebase_every: int = 40
-    # keyframes over which a new window's iSAM2 is filled (0 = one batch): the lowest p99 that leaves p50 alone
-    window_catchup_steps: int = 2
+    # keyframes over which a new window's iSAM2 is filled (0 = one batch at the rebase): 1, a batch of the window
+    # at one keyframe and the replay at the next; on the TU Delft tuning seeds 2 steps' second chunk re-eliminated
+    # the first (57-133 ms a step) (docs/decisions.md, "Fixed-lag window 6 s")
+    window_catchup_steps: int = 1
     # rebase prior sigma of the boundary state's position and landmarks: fixed, exact marginals take seconds
     window_boundary_sigma_m: float = 0.01
     # the same for the boundary state's rotation and AHRS bias (rad)
