@@ -4,7 +4,7 @@
     python benchmarks/backend_scaling.py --keyframes 2000 --method isam2   # the full smoother instead
 
 ``--method fixed-lag`` (the default: what a long flight runs, ``fgslam replay --method fixed-lag``, with its
-default window of 10 s unless ``--backend`` sets ``window_s``) or ``isam2`` (the full smoother, whose cost grows
+default window (6 s) unless ``--backend`` sets ``window_s``) or ``isam2`` (the full smoother, whose cost grows
 with the graph).
 
 A drone flies a Lissajous path at 1 m over a floor strewn with landmarks (density ``--landmarks-per-m2``);

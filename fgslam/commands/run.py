@@ -52,7 +52,7 @@ def register(app: typer.Typer) -> None:
                                                        "at the end of the stream, or Ctrl-C).")] = None,
         config: Annotated[Path | None, typer.Option("--config", "-c", help="YAML configuration file.")] = None,
         method: Annotated[OnlineMethod | None, typer.Option(
-            "--method", "-m", help="The smoother: fixed-lag (the config's backend.window_s, 10 s when it is 0) or "
+            "--method", "-m", help="The smoother: fixed-lag (the config's backend.window_s, 6 s when it is 0) or "
                                    "isam2 (the full smoother, cost growing with the flight). Default: fixed-lag, "
                                    "unless the --config file sets backend.window_s (0 = isam2).",
             show_default=False)] = None,
@@ -121,7 +121,7 @@ def register(app: typer.Typer) -> None:
 
         The driver's options are below, one panel per driver; any other --name value goes to the driver as a
         keyword (--reorder-s 0.2 -> reorder_s=0.2). Ctrl-C or SIGTERM stops cleanly (log flushed, map written).
-        The smoother is fixed-lag (a 10 s window: its cost per frame stays bounded over a flight) unless --method
+        The smoother is fixed-lag (a 6 s window: its cost per frame stays bounded over a flight) unless --method
         isam2 or the config's backend.window_s says otherwise; the final bundle adjustment refines the window,
         the states that left it keep their fixed-lag estimate.
 
