@@ -1,9 +1,9 @@
 """Several drones at once, one process each: every drone runs the ``fgslam run`` pipeline, a merger places them.
 
 :class:`FleetProcesses` starts one process per drone (``multiprocessing`` spawn). Each runs exactly what
-``fgslam run`` runs (:func:`fgslam.commands.run.online`: the driver thread, the estimator thread, the smoother in a
-child process of its own when live, the RUN folder ``OUT/<drone>/`` at the end), with two more outputs on its own
-pipe to the merger (this process; :class:`DroneLink`):
+``fgslam run`` runs (:func:`fgslam.commands.online_session.online`: the driver thread, the estimator thread, the
+smoother in a child process of its own when live, the RUN folder ``OUT/<drone>/`` at the end), with two more outputs
+on its own pipe to the merger (this process; :class:`DroneLink`):
 
 - every fused pose (:class:`QueuePoseSink`, batched every ~20 ms), stamped with ``time.monotonic()`` when the
   pipeline published it (CLOCK_MONOTONIC is the machine's, so the merger's hop is measured across processes);
@@ -180,8 +180,7 @@ def _drone_main(spec: DroneSpec, out: Path, settings: RunSettings, conn: Any) ->
 
     q = DroneLink(conn)
 
-    import fgslam.cli  # noqa: F401 - registers the commands first (fgslam.commands.run imports the app)
-    from fgslam.commands.run import online
+    from fgslam.commands.online_session import online
 
     viewer = SnapshotViewer(q, spec.name, settings.snapshot_every_s, settings.min_keyframes)
     try:
