@@ -216,11 +216,18 @@ def verify_maps(a: MapData, b: MapData, cfg: VerifyConfig | None = None, index_a
     # PnP on the best candidates
     T_b = keyframe_T(b)
     best: tuple[int, np.ndarray | None, int, int] = (0, None, -1, -1)
+    most_matched = 0  # the most matched observations (or RANSAC inliers) of a candidate keyframe PnP could not use
     for _, k_b, k_a in ranked[:cfg.candidate_keyframes]:
         n, T = _pnp(a, b, k_b, b_to_a, cfg, T_b)
-        if T is not None and n > best[0]:
+        if T is None:
+            most_matched = max(most_matched, n)
+        elif n > best[0]:
             best = (n, T, k_b, k_a)
     res.pnp_inliers, res.pnp_keyframe_b, res.place_keyframe_a = best[0], best[2], best[3]
+    if best[1] is None and most_matched < cfg.min_pnp_inliers:
+        res.reason = (f"PnP: at best {most_matched} matched observations (or inliers) in a candidate keyframe "
+                      f"(< {cfg.min_pnp_inliers})")
+        return res
     if best[1] is None or best[0] < cfg.min_pnp_inliers:
         res.reason = f"PnP: {best[0]} inliers at best (< {cfg.min_pnp_inliers})"
         return res
