@@ -21,9 +21,7 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import random
 import signal
-import socket
 import subprocess
 import sys
 import time
@@ -31,6 +29,9 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from online import free_port_base  # noqa: E402 - the benchmarks' one
 
 FGSLAM = [sys.executable, "-m", "fgslam.cli"]
 METHODS = ("isam2", "fixed-lag", "replace", "ekf", "navdata")
@@ -54,26 +55,6 @@ COLUMNS = ("completed", "hold_rms_m", "hold_rms_xy_m", "estimate_error_rms_m", "
            "measurement_to_command_ms_p95", "command_period_ms_p50", "command_period_ms_p95",
            "drone_pcmd_period_ms_p50", "drone_pcmd_period_ms_p95", "frames_processed", "frames_dropped",
            "load_before", "load_after")
-
-
-def free_port_base(n: int = 3) -> int:
-    """A port p with p .. p+n-1 free for UDP and TCP on 127.0.0.1."""
-    for _ in range(200):
-        base = random.randint(20000, 60000)
-        socks: list[socket.socket] = []
-        try:
-            for i in range(n):
-                for kind in (socket.SOCK_DGRAM, socket.SOCK_STREAM):
-                    s = socket.socket(socket.AF_INET, kind)
-                    socks.append(s)
-                    s.bind(("127.0.0.1", base + i))
-            return base
-        except OSError:
-            continue
-        finally:
-            for s in socks:
-                s.close()
-    raise RuntimeError("no free port base")
 
 
 def pcmd_period(report_path: Path) -> dict[str, float]:
