@@ -172,11 +172,10 @@ class Isam2Config:
     sync_frontend_map: bool = True
     # ... and the front-end's own tracked landmarks move in height to the graph's where its PnP height of the
     # newest state's frame is off by more than this (m; 0 = never): the take-off can leave its map 20 cm low.
-    # 5 cm: above the 4 % the sonar's scale can put the graph off at a 1 m hover (physics; 3 cm never engaged on
-    # the tuning set either)
+    # 5 cm: above the sonar's 4 % scale error at a 1 m hover (physics; docs/decisions.md, "Front-end height sync")
     frontend_height_sync_m: float = 0.05
-    # ... for this many updates in a row (by their median): the take-off climb (about 1 s, 10 states) puts the
-    # two apart for a few states; moving on one update cost TU Delft tuning seed 3 4.86 -> 6.33 cm
+    # ... for this many states in a row (by their median): the take-off climb (about 1 s) puts the two apart
+    # for a few states (tuning set)
     frontend_height_sync_updates: int = 10
     # no camera frame for this long means no camera, then sensor-only states: 30 missed frames at 30 Hz
     camera_timeout_s: float = 1.0
@@ -214,9 +213,8 @@ class Isam2Config:
     replay_latency: str | float = "none"
     # fixed-lag: states between rebases onto a new iSAM2; tuning set: benchmarks/backend_scaling.py, 2000 keyframes
     window_rebase_every: int = 40
-    # keyframes over which a new window's iSAM2 is filled (0 = one batch at the rebase): 1, a batch of the window
-    # at one keyframe and the replay at the next; on the TU Delft tuning seeds 2 steps' second chunk re-eliminated
-    # the first (57-133 ms a step) (docs/decisions.md, "Fixed-lag window 6 s")
+    # keyframes over which a new window's iSAM2 is filled (0 = one batch at the rebase): 1, the window in one batch
+    # and the replay at the next keyframe (tuning set; docs/decisions.md, "Fixed-lag window 6 s")
     window_catchup_steps: int = 1
     # rebase prior sigma of the boundary state's position and landmarks: fixed, exact marginals take seconds
     window_boundary_sigma_m: float = 0.01

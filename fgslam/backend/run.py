@@ -79,8 +79,8 @@ def _run_isam2(reader: LogReader, config: Config, fixed_lag: bool = False, viewe
     return MethodOutput(traj, stats, extra, map_data)
 
 
-# the window of the fixed-lag method when the config leaves backend.window_s at 0: 6 s, on the TU Delft tuning seeds
-# the update p99 132-139 -> 65-80 ms (1 catch-up step) at the same mean ATE (docs/decisions.md, "Fixed-lag window 6 s")
+# the window of the fixed-lag method when the config leaves backend.window_s at 0: 6 s halves the update p99 at the
+# same ATE on the tuning set (docs/decisions.md, "Fixed-lag window 6 s")
 FIXED_LAG_DEFAULT_WINDOW_S = 6.0
 # the smoothers of fgslam run (and of replay's estimator methods); fgslam run's default is the first
 ONLINE_METHODS = ("fixed-lag", "isam2")
