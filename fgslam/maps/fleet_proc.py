@@ -15,8 +15,8 @@ The merger keeps each drone's newest snapshot; every ``merge_every_s`` (wall tim
 in the shared frame (the first drone's) against the placed ones (:class:`~fgslam.maps.fleet.SharedFrame`, in a
 verification process of its own: a verification takes ~0.5-6 s, which in a thread would hold the merger's GIL
 while the poses wait), when a snapshot has changed
-since the last try. Once placed, each pose the
-drone publishes is also published in the shared frame (``on_pose``, :class:`~fgslam.maps.fleet.FleetPose`).
+since the last try. Once placed, the drone's latest pose and each pose it publishes after are also published in
+the shared frame (``on_pose``, :class:`~fgslam.maps.fleet.FleetPose`).
 When every drone has ended, a drone still unplaced gets one last try with the final snapshots.
 
 A drone process that fails (its pipeline raised: the error's type and text come over its pipe) or dies (killed,
@@ -258,6 +258,7 @@ class FleetProcesses:
         self.procs: dict[str, Any] = {}
         self._stop = threading.Event()
         self._grace: dict[str, float] = {}
+        self._last_pose: dict[str, tuple[int, np.ndarray, float]] = {}  # drone -> its latest (t_ns, T, t_pub)
 
     def stop(self) -> None:
         """End every drone's run cleanly (SIGTERM: each pipeline writes its RUN folder), then the merger's."""
@@ -312,8 +313,7 @@ class FleetProcesses:
                     placed, events = pending.result()
                     frame.events.extend(events)
                     for name, T in placed.items():
-                        frame.T[name] = T
-                        frame.merged_at_s[name] = now - t0  # wall time of the run (not the try's start)
+                        self._place(frame, name, T, now - t0, res)  # wall time of the run (not the try's start)
                     pending = None
                 if now >= next_try and pending is None and frame.unmerged() and snap_version != tried_version:
                     # (only when a snapshot changed since the last try: a verification costs ~0.5-4 s of CPU
@@ -330,11 +330,10 @@ class FleetProcesses:
                 placed, events = pending.result()
                 frame.events.extend(events)
                 for name, T in placed.items():
-                    frame.T[name] = T
-                    frame.merged_at_s[name] = time.monotonic() - t0
+                    self._place(frame, name, T, time.monotonic() - t0, res)
             if frame.unmerged():  # every drone ended: one last try with their last snapshots
                 for name in frame.try_merge(dict(snaps), time.monotonic() - t0):
-                    frame.merged_at_s[name] = time.monotonic() - t0
+                    self._place(frame, name, frame.T[name], time.monotonic() - t0, res)
             self._report_events(frame, n_events)
         finally:
             worker.shutdown(wait=True)
@@ -348,6 +347,19 @@ class FleetProcesses:
                     p.join()
         res.wall_s = time.monotonic() - t0
         return res
+
+    def _place(self, frame: SharedFrame, name: str, T: np.ndarray, wall_s: float, res: FleetProcessResult) -> None:
+        """Place ``name``'s frame and publish its latest pose in the shared frame at once (its next pose may be
+        a while away, or never come: a drone whose run ended before the verification finished)."""
+        frame.T[name] = T
+        frame.merged_at_s[name] = wall_s
+        last = self._last_pose.get(name)
+        if last is not None:
+            t_ns, T_own, t_pub = last
+            sp = SharedPose(FleetPose(name, t_ns, T_own, frame.to_shared(name, T_own)), t_pub, time.monotonic())
+            res.poses.append(sp)
+            if self.on_pose is not None:
+                self.on_pose(sp)
 
     def _report_events(self, frame: SharedFrame, n_events: int) -> int:
         events = list(frame.events)
@@ -365,6 +377,7 @@ class FleetProcesses:
         kind, name = msg[0], msg[1]
         if kind == "poses":
             for t_ns, T, t_pub in msg[2]:
+                self._last_pose[name] = (t_ns, T, t_pub)
                 fp = FleetPose(name, t_ns, T, frame.to_shared(name, T))
                 sp = SharedPose(fp, t_pub, time.monotonic())
                 res.poses.append(sp)

@@ -73,6 +73,12 @@ class Verification:
     pairs: np.ndarray = field(default_factory=lambda: np.zeros((0, 2), dtype=np.int64))
 
 
+def _identity_correspondences(o3d, n: int):
+    """open3d correspondences (k, k) for k < n, as the int32 pairs Vector2iVector holds."""
+    k = np.arange(n, dtype=np.int32)
+    return o3d.utility.Vector2iVector(np.stack([k, k], axis=1))
+
+
 def mutual_matches(a: MapData, b: MapData, index_a: PlaceIndex | None = None) -> np.ndarray:
     """Mutual nearest-neighbour descriptor matches between the landmarks of ``a`` and ``b``: (N, 2) ids (a, b)."""
     ia = index_a or PlaceIndex(a)
@@ -118,7 +124,7 @@ def self_similarity(m: MapData, cfg: VerifyConfig | None = None) -> tuple[int, f
         return int(len(i)), 0.0
     src, dst = o3d.geometry.PointCloud(), o3d.geometry.PointCloud()
     src.points, dst.points = o3d.utility.Vector3dVector(xyz[i]), o3d.utility.Vector3dVector(xyz[j])
-    corr = o3d.utility.Vector2iVector(np.stack([np.arange(len(i)), np.arange(len(i))], axis=1))
+    corr = _identity_correspondences(o3d, len(i))
     reg = o3d.pipelines.registration
     o3d.utility.random.seed(0)
     rr = reg.registration_ransac_based_on_correspondence(
@@ -238,7 +244,7 @@ def verify_maps(a: MapData, b: MapData, cfg: VerifyConfig | None = None, index_a
     pb = np.asarray([b.landmark_xyz_m[b_row[jb]] for _, jb in mm.tolist()])
     src, dst = o3d.geometry.PointCloud(), o3d.geometry.PointCloud()
     src.points, dst.points = o3d.utility.Vector3dVector(pb), o3d.utility.Vector3dVector(pa)
-    corr = o3d.utility.Vector2iVector(np.stack([np.arange(len(mm)), np.arange(len(mm))], axis=1))
+    corr = _identity_correspondences(o3d, len(mm))
     reg = o3d.pipelines.registration
     o3d.utility.random.seed(0)
     rr = reg.registration_ransac_based_on_correspondence(
