@@ -122,3 +122,23 @@ def test_anchoring_on_the_first_pose_or_on_its_position_and_yaw():
     assert np.abs(tilted - p_gt).max() > 0.005  # a 1 deg tilt of the whole 2 m flight
     m = trajectory_metrics(est, gt)
     assert m["ate_rmse_posyaw_m"] < 1e-9 < m["ate_rmse_m"]
+
+
+def test_position_yaw_error_split_and_tilt_error():
+    """The position + yaw ATE splits into a horizontal and a vertical part; the tilt error is the roll/pitch error
+    alone, blind to a yaw offset of the whole estimate's world."""
+    t_ns = np.arange(40, dtype=np.int64) * 100_000_000
+    p_gt = np.column_stack([np.linspace(0, 1, 40), np.zeros(40), np.full(40, 0.8)])
+    gt = Trajectory(t_ns, p_gt, np.tile(quat_wxyz_from_rot(rot_from_euler(0.0, 0.0, 0.2)), (40, 1)))
+    # the estimate reads 3 cm low after its first pose (a sonar offset), 4 cm to the side, and is rolled by 2 deg,
+    # in a world turned by 40 deg
+    R = rot_from_euler(0.0, 0.0, math.radians(40.0))
+    p_est = p_gt + np.where(np.arange(40)[:, None] > 0, [0.0, 0.04, -0.03], 0.0)
+    q_est = np.tile(quat_wxyz_from_rot(R @ rot_from_euler(math.radians(2.0), 0.0, 0.2)), (40, 1))
+    est = Trajectory(t_ns, p_est @ R.T, q_est)
+    m = trajectory_metrics(est, gt)
+    rms = math.sqrt(39 / 40)
+    assert m["ate_rmse_posyaw_z_m"] == pytest.approx(0.03 * rms, abs=1e-9)
+    assert m["ate_rmse_posyaw_xy_m"] == pytest.approx(0.04 * rms, abs=1e-9)
+    assert m["ate_rmse_posyaw_m"] == pytest.approx(0.05 * rms, abs=1e-9)
+    assert m["tilt_rmse_deg"] == pytest.approx(2.0, abs=1e-6)

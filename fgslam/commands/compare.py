@@ -150,8 +150,8 @@ def register(app: typer.Typer) -> None:
         for row, m in zip(table_rows(res.metrics), res.metrics.values(), strict=True):
             table.add_row(row[0], row_kind(m), *row[1:])
         out_console = Console()
-        if out_console.width < 140:  # the table needs about 140 columns: let it overflow rather than truncate
-            out_console = Console(width=150)
+        if out_console.width < 170:  # the table needs about 170 columns: let it overflow rather than truncate
+            out_console = Console(width=180)
         out_console.print(table)
         typer.echo(f"wrote {res.path}/compare.json, <method>/trajectory.tum + metrics.json"
                    + (f", {len(res.plots)} plots (*.png)" if res.plots else ""))

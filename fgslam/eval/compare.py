@@ -57,12 +57,15 @@ ROWS_2016 = "2016"
 ROWS_LIKE_FOR_LIKE = "like-for-like"
 # the columns of the comparison table, in order
 # ate_rmse_posyaw_m beside ate_rmse_m: a smoother that estimates the AHRS bias makes its later poses level while
-# its first pose keeps the AHRS's tilt, which the first-pose anchoring turns the whole flight by
-TABLE_COLUMNS: tuple[str, ...] = ("ate_rmse_m", "ate_rmse_posyaw_m", "ate_rmse_se3_m", "final_position_error_m",
-                                  "drift_percent", "max_jump_m", "rpe_trans_rmse_m", "wall_s")
+# its first pose keeps the AHRS's tilt, which the first-pose anchoring turns the whole flight by; its vertical
+# part (a height sensor's error is every method's) and the tilt error beside it
+TABLE_COLUMNS: tuple[str, ...] = ("ate_rmse_m", "ate_rmse_posyaw_m", "ate_rmse_posyaw_z_m", "tilt_rmse_deg",
+                                  "ate_rmse_se3_m", "final_position_error_m", "drift_percent", "max_jump_m",
+                                  "rpe_trans_rmse_m", "wall_s")
 # short headers of those columns (the table's caption names them in full)
 TABLE_HEADERS: dict[str, str] = {
-    "ate_rmse_m": "ATE (m)", "ate_rmse_posyaw_m": "ATE pos+yaw (m)", "ate_rmse_se3_m": "ATE SE3 (m)",
+    "ate_rmse_m": "ATE (m)", "ate_rmse_posyaw_m": "ATE pos+yaw (m)", "ate_rmse_posyaw_z_m": "of it z (m)",
+    "tilt_rmse_deg": "tilt (deg)", "ate_rmse_se3_m": "ATE SE3 (m)",
     "final_position_error_m": "final (m)", "drift_percent": "drift (%)", "max_jump_m": "max jump (m)",
     "rpe_trans_rmse_m": "RPE (m)", "wall_s": "wall (s)",
 }

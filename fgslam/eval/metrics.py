@@ -7,7 +7,11 @@ matching within ``max_diff_s``). Then :func:`trajectory_metrics` gives
 * ``ate_rmse_m``: position RMSE after *anchoring* (the estimate expressed relative to its first pose and
   put on the ground truth's first pose; no fitting), the figure a pilot sees;
 * ``ate_rmse_posyaw_m``: the same anchored on the first position and yaw only (both worlds are z-up, so these
-  are the gauge; the first estimate's roll and pitch error is then not spread over the whole flight);
+  are the gauge; the first estimate's roll and pitch error is then not spread over the whole flight), and its
+  horizontal and vertical parts ``ate_rmse_posyaw_xy_m``, ``ate_rmse_posyaw_z_m`` (a height sensor's error is
+  common to every method that uses it: the vertical part tells it from the fusion's);
+* ``tilt_rmse_deg``: RMS of the angle between the estimated and the true gravity direction in the body (roll and
+  pitch error together, blind to yaw and to the worlds' yaw offset);
 * ``ate_rmse_se3_m``: position RMSE after an SE(3) Umeyama alignment (evo);
 * ``final_position_error_m``, ``path_length_m`` (of the ground truth), ``drift_percent`` (final error
   over path length, x 100), and their horizontal parts ``final_position_error_xy_m``, ``drift_xy_percent``;
@@ -109,6 +113,15 @@ def anchor_to_first(est: Trajectory, gt: Trajectory, full_pose: bool = True) -> 
     return est.positions_m @ R.T + t
 
 
+def tilt_rmse_deg(est: Trajectory, gt: Trajectory) -> float:
+    """RMS angle (deg) between the world's up axis seen in the estimated and in the true body frame, over
+    associated poses: the roll/pitch error, whatever the yaw and the two worlds' yaw offset (both z-up)."""
+    up_e = Rotation.from_quat(est.quats_wxyz, scalar_first=True).inv().apply([0.0, 0.0, 1.0])
+    up_g = Rotation.from_quat(gt.quats_wxyz, scalar_first=True).inv().apply([0.0, 0.0, 1.0])
+    cosang = np.clip(np.sum(up_e * up_g, axis=1), -1.0, 1.0)
+    return float(np.degrees(np.sqrt(np.mean(np.arccos(cosang) ** 2))))
+
+
 def _yaw(R: np.ndarray) -> float:
     """Heading of a rotation (ZYX Euler yaw): the direction its x axis points to in the horizontal plane."""
     return float(np.arctan2(R[1, 0], R[0, 0]))
@@ -191,8 +204,11 @@ def trajectory_metrics(est: Trajectory, gt: Trajectory, max_diff_s: float | None
     err = np.linalg.norm(p_e - g.positions_m, axis=1)
     out["ate_rmse_m"] = float(np.sqrt(np.mean(err**2)))
     out["ate_max_m"] = float(err.max())
-    err_posyaw = np.linalg.norm(anchor_to_first(e, g, full_pose=False) - g.positions_m, axis=1)
-    out["ate_rmse_posyaw_m"] = float(np.sqrt(np.mean(err_posyaw**2)))
+    d_posyaw = anchor_to_first(e, g, full_pose=False) - g.positions_m
+    out["ate_rmse_posyaw_m"] = float(np.sqrt(np.mean(np.sum(d_posyaw**2, axis=1))))
+    out["ate_rmse_posyaw_xy_m"] = float(np.sqrt(np.mean(np.sum(d_posyaw[:, :2] ** 2, axis=1))))
+    out["ate_rmse_posyaw_z_m"] = float(np.sqrt(np.mean(d_posyaw[:, 2] ** 2)))
+    out["tilt_rmse_deg"] = tilt_rmse_deg(e, g)
     out["final_position_error_m"] = float(err[-1])
     span = (gt.t_ns >= e.t_ns[0]) & (gt.t_ns <= e.t_ns[-1])
     g_path = np.vstack([g.positions_m[:1], gt.positions_m[span], g.positions_m[-1:]])
@@ -216,4 +232,4 @@ def trajectory_metrics(est: Trajectory, gt: Trajectory, max_diff_s: float | None
 
 
 __all__ = ["ALIGNMENTS", "anchor_to_first", "ape_statistics", "associate", "interpolate", "rpe_statistics",
-           "trajectory_metrics"]
+           "tilt_rmse_deg", "trajectory_metrics"]
