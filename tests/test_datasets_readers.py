@@ -22,7 +22,7 @@ TUD = "ardrone2_tud_optitrack/getExpData10_29_25.mat"
 
 def test_guess_driver_on_every_sample(datasets_dir: Path) -> None:
     expected = {
-        "euroc_v101_micro": "euroc", "euroc_v101_micro/mav0": "euroc",
+        "euroc_v101_micro": "euroc", "euroc_v101_micro/mav0": "euroc", "euroc_v101_moving_90": "euroc",
         "kitti_mono_snippets/KITTI_sequence_1": "kitti", "evo_test_data/ROS_example.bag": "rosbag",
         "evo_test_data/tf_example": "rosbag", "evo_test_data/tf_example/tf_example.db3": "rosbag",
         "evo_test_data/nav2_turtlebot.mcap": "rosbag", "px4_ulog_samples/sample.ulg": "ulog",
@@ -49,6 +49,20 @@ def test_euroc_full_reader_in_flu(datasets_dir: Path) -> None:
     assert r.T_body_cam[0, 2] > 0.99  # camera looks forward (+x body)
     first = next(iter(r.stream((Sensor.CAMERA,))))
     assert first.data.image.shape == (480, 752)
+
+
+def test_euroc_cut_laid_out_as_mav0_without_it(datasets_dir: Path) -> None:
+    """euroc_v101_moving_90 holds cam0/, imu0/, vicon0/ and groundtruth/ side by side: read as it is, with the
+    body-frame TUM ground truth preferred to vicon0's marker poses (which span the whole sequence)."""
+    r = EurocReader(datasets_dir / "euroc_v101_moving_90")
+    s = r.summary()["streams"]
+    assert (s["cam0"]["count"], s["imu0"]["count"], s["groundtruth"]["count"]) == (90, 1291, 1292)
+    assert r.source == "EuRoC/ASL euroc_v101_moving_90" and r.camera.fx == pytest.approx(458.654)
+    gt = r.ground_truth()
+    cam_t = r.times(Sensor.CAMERA)
+    assert gt.t_ns[0] <= cam_t[0] and cam_t[-1] <= gt.t_ns[-1]  # the window's ground truth, not vicon0's
+    i = slice(int(np.searchsorted(gt.t_ns, cam_t[0])), int(np.searchsorted(gt.t_ns, cam_t[-1])))
+    assert np.linalg.norm(np.diff(gt.positions_m[i], axis=0), axis=1).sum() > 1.0  # the 1.42 m it moves
 
 
 def test_kitti_and_tum_readers(datasets_dir: Path, tmp_path: Path) -> None:

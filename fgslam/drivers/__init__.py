@@ -98,10 +98,10 @@ def guess_driver(path: str | Path) -> str:
     """Name of the reader for a recording on disk, from its path and layout.
 
     An fgslam log folder (``meta.yaml``) -> ``log``; ``.tlog`` -> ``mavlink``; a folder holding ``mav0/`` (or
-    ``mav0/`` itself) -> ``euroc``; ``.bag``/``.db3``/``.mcap`` or a rosbag2 folder -> ``rosbag``; ``.ulg`` ->
-    ``ulog``; ``.mat`` (the TU Delft ``topicsOut`` layout) -> ``tud``; a folder with ``mocap_data.mat`` and
-    ``images/`` -> ``cityu``; ``image_0/``/``image_l/`` with ``calib.txt`` -> ``kitti``;
-    ``rgb.txt``/``groundtruth.txt`` or a trajectory text file -> ``tum``.
+    ``mav0/`` itself, or ``cam0/``/``imu0/`` with ``sensor.yaml``) -> ``euroc``; ``.bag``/``.db3``/``.mcap`` or a
+    rosbag2 folder -> ``rosbag``; ``.ulg`` -> ``ulog``; ``.mat`` (the TU Delft ``topicsOut`` layout) -> ``tud``; a
+    folder with ``mocap_data.mat`` and ``images/`` -> ``cityu``; ``image_0/``/``image_l/`` with ``calib.txt`` ->
+    ``kitti``; ``rgb.txt``/``groundtruth.txt`` or a trajectory text file -> ``tum``.
     """
     p = Path(path)
     if (p / "meta.yaml").is_file():
@@ -109,7 +109,9 @@ def guess_driver(path: str | Path) -> str:
     suffix = p.suffix.lower() if p.is_file() else ""
     if suffix == ".tlog":
         return "mavlink"
-    if p.is_dir() and ((p / "mav0").is_dir() or (p.name == "mav0" and any(p.glob("*/data.csv")))):
+    from fgslam.io.datasets import is_euroc_flat
+
+    if p.is_dir() and ((p / "mav0").is_dir() or (p.name == "mav0" and any(p.glob("*/data.csv"))) or is_euroc_flat(p)):
         return "euroc"
     from fgslam.io.rosbag import is_rosbag
 

@@ -417,11 +417,13 @@ def _read_numeric_csv(path: Path, n_cols: int, reader: RecordingReader) -> tuple
 
 
 class EurocReader(RecordingReader):
-    """An EuRoC/ASL sequence (the folder holding ``mav0/``, or ``mav0/`` itself).
+    """An EuRoC/ASL sequence (the folder holding ``mav0/``, ``mav0/`` itself, or a cut of one laid out as ``mav0/``'s
+    contents: ``cam0/``, ``imu0/``, ``groundtruth/`` side by side, as ``euroc_v101_moving_90``).
 
     Streams: ``cam0`` (images, camera and ``T_body_cam`` from ``sensor.yaml``), ``imu0`` and ground truth from
-    ``state_groundtruth_estimate0/data.csv``, else ``vicon0/data.csv``, else a TUM file (``groundtruth_tum`` or
-    one ``groundtruth/*.txt`` beside ``mav0/``). ``leica0`` has positions only and is not used as ground truth.
+    ``state_groundtruth_estimate0/data.csv``, else a TUM file of the body (``groundtruth_tum`` or one
+    ``groundtruth/*.txt`` beside or inside ``mav0/``), else ``vicon0/data.csv`` (the Vicon marker frame, not the
+    body's). ``leica0`` has positions only and is not used as ground truth.
     With ``flu=True`` (default) the body frame is the IMU frame relabelled to FLU (``R_FLU_EUROC_IMU``), so the
     IMU reads +9.81 m/s^2 on z when level; ``flu=False`` keeps EuRoC's own body frame.
     """
@@ -431,12 +433,14 @@ class EurocReader(RecordingReader):
     def __init__(self, path: str | Path, groundtruth_tum: str | Path | None = None, strict: bool = True,
                  flu: bool = True) -> None:
         p = Path(path)
-        mav0 = p if p.name == "mav0" else p / "mav0"
+        mav0 = p if p.name == "mav0" or is_euroc_flat(p) else p / "mav0"
         if not mav0.is_dir():
-            raise DatasetError(p, "no mav0/ folder (is this an EuRoC/ASL sequence?)")
-        super().__init__(mav0.parent, strict)
+            raise DatasetError(p, "no mav0/ folder and no cam0/ or imu0/ with data.csv "
+                                  "(is this an EuRoC/ASL sequence?)")
+        root = mav0 if mav0 == p and p.name != "mav0" else mav0.parent  # the sequence's folder
+        super().__init__(root, strict)
         R_fb = R_FLU_EUROC_IMU if flu else np.eye(3)
-        self.source = f"EuRoC/ASL {mav0.parent.name}"
+        self.source = f"EuRoC/ASL {root.name}"
         if (mav0 / "cam0" / "data.csv").is_file():
             cam = EurocCameraReader(mav0 / "cam0", strict=strict)
             self.problems.extend(cam.problems)
@@ -460,19 +464,32 @@ class EurocReader(RecordingReader):
             raise DatasetError(mav0, "no cam0, imu0 or ground truth found")
 
     def _read_ground_truth(self, mav0: Path, groundtruth_tum: str | Path | None) -> Trajectory | None:
-        for sub in ("state_groundtruth_estimate0", "vicon0"):
+        def euroc_csv(sub: str) -> Trajectory | None:
             f = mav0 / sub / "data.csv"
-            if f.is_file():
-                traj = _read_trajectory_lenient(self, f, "euroc", Sensor.GROUND_TRUTH.value)
-                self._count_messages(sub, traj.t_ns)
-                return traj
+            if not f.is_file():
+                return None
+            traj = _read_trajectory_lenient(self, f, "euroc", Sensor.GROUND_TRUTH.value)
+            self._count_messages(sub, traj.t_ns)
+            return traj
+
+        traj = euroc_csv("state_groundtruth_estimate0")
+        if traj is not None:
+            return traj
+        # a body-frame TUM file before vicon0, whose poses are the Vicon marker's
         candidates = [Path(groundtruth_tum)] if groundtruth_tum is not None else sorted(
-            (mav0.parent / "groundtruth").glob("*.txt"))
+            f for d in dict.fromkeys((mav0.parent / "groundtruth", mav0 / "groundtruth")) for f in d.glob("*.txt"))
         if candidates:
             traj = _read_trajectory_lenient(self, candidates[0], "tum", Sensor.GROUND_TRUTH.value)
             self._count_messages(f"groundtruth/{candidates[0].name}", traj.t_ns)
             return traj
-        return None
+        return euroc_csv("vicon0")
+
+
+def is_euroc_flat(path: Path) -> bool:
+    """A folder laid out as an EuRoC ``mav0/`` without being named so: ``cam0/`` or ``imu0/`` with ``data.csv`` and
+    ``sensor.yaml``."""
+    return path.is_dir() and any((path / s / "data.csv").is_file() and (path / s / "sensor.yaml").is_file()
+                                 for s in ("cam0", "imu0"))
 
 
 # TUM RGB-D color cameras (from the benchmark's page), by the sequence name's "freiburgN".
@@ -581,5 +598,5 @@ class KittiReader(RecordingReader):
 __all__ = [
     "R_FLU_EUROC_IMU", "R_FLU_OPTICAL", "TUM_RGBD_CAMERAS", "EurocCameraReader", "EurocReader", "ImageLoader",
     "KittiOdometryReader", "KittiReader", "Payload", "RecordingReader", "TumReader", "read_image_file",
-    "rebody_trajectory", "trajectory_poses",
+    "is_euroc_flat", "rebody_trajectory", "trajectory_poses",
 ]
