@@ -5,8 +5,9 @@
 
 COLMAP side (pycolmap): SIFT features on the CPU with the dataset's own camera (``OPENCV`` model, the
 ``sensor.yaml`` intrinsics and radtan coefficients, held fixed in the bundle adjustment), sequential (or exhaustive)
-matching, incremental mapping; the largest model is scored. fgslam side: ``fgslam replay LOG --method METHOD`` on
-the same frames (the recording read as it is). Both are scored on the *camera centres* at the image times against
+matching, incremental mapping; the largest model is scored. fgslam side: its bundle adjustment on the frames alone
+(``fgslam.frontend.sfm``: KLT tracks, a two-view start, PnP, GTSAM), and ``fgslam replay LOG --method METHOD`` on
+the recording read as it is. Both are scored on the *camera centres* at the image times against
 the ground truth's (body poses moved by ``T_body_cam``), Sim(3)-aligned (a monocular model has no scale of its
 own), with evo's Umeyama alignment; printed side by side with the wall times, written to ``OUT/colmap_peer.json``.
 """
@@ -125,6 +126,27 @@ def run_fgslam(log: Path, work: Path, method: str) -> dict[str, Any]:
             "trajectory": res.trajectory}
 
 
+def run_fgslam_sfm(frames: list[tuple[int, Path]], camera: Any) -> dict[str, Any]:
+    """fgslam's bundle adjustment on the frames alone (``fgslam.frontend.sfm``: KLT, two-view start, PnP, GTSAM)."""
+    import cv2
+
+    from fgslam.frontend.camera import CameraModel
+    from fgslam.frontend.sfm import incremental_sfm
+    from fgslam.geometry import quat_wxyz_from_rot
+    from fgslam.types import Trajectory
+
+    t0 = time.perf_counter()
+    images = [cv2.imread(str(f), cv2.IMREAD_GRAYSCALE) for _, f in frames]
+    res = incremental_sfm(images, CameraModel.from_intrinsics(camera))
+    wall = time.perf_counter() - t0
+    rows = [(t, T) for (t, _), T in zip(frames, res.T_world_cam, strict=True) if T is not None]
+    traj = Trajectory(np.array([t for t, _ in rows], dtype=np.int64), np.array([T[:3, 3] for _, T in rows]),
+                      np.array([quat_wxyz_from_rot(T[:3, :3]) for _, T in rows]), name="fgslam sfm")
+    return {"wall_s": wall, "images": len(frames), "registered": res.registered, "points": len(res.points_m),
+            "observations": res.observations, "rms_px_before_ba": res.rms_px_before,
+            "rms_px_after_ba": res.rms_px_after, "init_pair": list(res.init_pair), "trajectory": traj}
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--dataset", type=Path, default=DEFAULT_DATASET)
@@ -151,8 +173,10 @@ def main(argv: list[str] | None = None) -> int:
     results: dict[str, dict[str, Any]] = {}
 
     col = run_colmap(frames, camera, a.out / "colmap", a.matcher)
+    sfm = run_fgslam_sfm(frames, camera)
     fg = run_fgslam(log, a.out / "fgslam", a.method)
-    for name, r, is_body in (("colmap", col, False), (f"fgslam {a.method}", fg, True)):
+    for name, r, is_body in (("colmap", col, False), ("fgslam sfm + BA", sfm, False),
+                             (f"fgslam {a.method}", fg, True)):
         traj = r.pop("trajectory", None)
         row = dict(r)
         if traj is not None and len(traj) >= 2 and is_body:
