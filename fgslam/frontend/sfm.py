@@ -36,6 +36,8 @@ class SfmResult:
     rms_px_after: float
     init_pair: tuple[int, int]
     stats: dict[str, float] = field(default_factory=dict)
+    # every KLT track: id -> {frame index: normalized coordinates} (the points' ids are track ids)
+    tracks: dict[int, dict[int, np.ndarray]] = field(default_factory=dict)
 
     @property
     def registered(self) -> int:
@@ -154,7 +156,7 @@ def incremental_sfm(images: Sequence[np.ndarray], camera: CameraModel, *, max_co
     rms_before, rms_after = _bundle_adjust(gtsam, poses, points, tracks, camera, (a, b))
     n_obs = sum(1 for t in points for j in tracks[t] if poses[j] is not None)
     return SfmResult(poses, points, n_obs, rms_before, rms_after, (a, b),
-                     {"tracks": float(len(tracks)), "points": float(len(points))})
+                     {"tracks": float(len(tracks)), "points": float(len(points))}, tracks)
 
 
 def _bundle_adjust(gtsam: object, poses: list[np.ndarray | None], points: dict[int, np.ndarray],
