@@ -232,7 +232,14 @@ METHODS: dict[str, Callable[[LogReader, Config], MethodOutput]] = {
     "ekf-fe": lambda reader, config: run_fusion_fe(reader, config, "ekf"),
     "isam2-imu": lambda reader, config: _run_variant(reader, config, "imu"),
     "isam2-smart": lambda reader, config: _run_variant(reader, config, "smart"),
+    "vi-window": lambda reader, config: _run_vi_window(reader, config),
 }
+
+
+def _run_vi_window(reader: LogReader, config: Config) -> MethodOutput:
+    from fgslam.backend.vi_window import run_vi_window
+
+    return run_vi_window(reader, config)
 
 
 def replay(log: str | Path, method: str, out: str | Path, config: Config | None = None,

@@ -13,12 +13,18 @@
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from typing import TYPE_CHECKING
 
 import numpy as np
 
 from fgslam.errors import FgslamError
 from fgslam.frontend.camera import CameraModel
 from fgslam.geometry import inv_T
+
+if TYPE_CHECKING:
+    from fgslam.backend.method import MethodOutput
+    from fgslam.config import Config
+    from fgslam.io.logformat import LogReader
 
 
 @dataclass
@@ -238,4 +244,45 @@ def scale_points(points_visual: dict[int, np.ndarray], T_world_cam_visual0: np.n
     return {pid: R @ (win.scale * (p - c0)) + T_wc0[:3, 3] for pid, p in points_visual.items()}
 
 
-__all__ = ["ViWindow", "extend_window", "scale_points", "vi_align", "vi_bundle_adjust"]
+# the alignment's frames: about 1.5 s at 20 Hz, VINS-Mono's window of about 1-2 s (set before any run)
+INIT_FRAMES = 30
+
+
+def run_vi_window(reader: LogReader, config: Config) -> MethodOutput:
+    """``fgslam replay LOG --method vi-window``: the whole log as one window (camera + IMU, a calibrated camera):
+    SfM, the alignment on its first :data:`INIT_FRAMES` frames, the joint adjustment; body poses at the frame
+    times. A batch over every frame: meant for short recordings (EuRoC moving-90), not for a flight."""
+    import time
+
+    from fgslam.backend.method import MethodOutput
+    from fgslam.frontend.sfm import incremental_sfm
+    from fgslam.io.tum import trajectory_from_poses
+    from fgslam.types import Sensor
+
+    meta = reader.meta
+    if meta.camera is None or Sensor.CAMERA not in reader.streams or Sensor.IMU not in reader.streams:
+        raise FgslamError("vi-window needs a camera with its calibration and an IMU stream")
+    t0 = time.perf_counter()
+    t = np.asarray(reader.times(Sensor.CAMERA), dtype=np.int64)
+    images = [reader.read_image(f) for f in reader.image_files()]
+    cam = CameraModel.from_intrinsics(meta.camera)
+    sfm = incremental_sfm(images, cam)
+    keep = [k for k, T in enumerate(sfm.T_world_cam) if T is not None]
+    if len(keep) < len(t):  # frames that did not register are left out of the window (their tracks too)
+        raise FgslamError(f"vi-window: {len(t) - len(keep)} of {len(t)} frames did not register")
+    imu_t, imu = reader.times(Sensor.IMU), reader.values(Sensor.IMU)
+    T_bc = np.asarray(meta.T_body_cam, dtype=float)
+    k = min(INIT_FRAMES, len(t))
+    win = extend_window(vi_align(t[:k], sfm.T_world_cam[:k], T_bc, imu_t, imu), t, sfm.T_world_cam, T_bc)
+    win.points_m = scale_points(sfm.points_m, sfm.T_world_cam[0], win, T_bc)
+    ba = vi_bundle_adjust(win, sfm.tracks, cam, T_bc, imu_t, imu)
+    stats = {"frames": len(t), "frames_registered": sfm.registered, "landmarks": len(sfm.points_m),
+             "sfm_rms_px": sfm.rms_px_after, "vi_init_frames": k, "vi_scale": win.scale,
+             "gyro_bias_radps": [round(float(v), 5) for v in ba.gyro_bias_radps],
+             "accel_bias_mps2": [round(float(v), 4) for v in ba.accel_bias_mps2],
+             "method_wall_s": time.perf_counter() - t0}
+    return MethodOutput(trajectory_from_poses(list(t), ba.T_world_body, name="vi-window"), stats)
+
+
+__all__ = ["INIT_FRAMES", "ViWindow", "extend_window", "run_vi_window", "scale_points", "vi_align",
+           "vi_bundle_adjust"]

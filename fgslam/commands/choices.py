@@ -30,6 +30,7 @@ class Method(StrEnum):
     ekf_fe = "ekf-fe"
     isam2_imu = "isam2-imu"
     isam2_smart = "isam2-smart"
+    vi_window = "vi-window"
 
 
 class FlyMethod(StrEnum):
