@@ -28,8 +28,8 @@ ROOT = Path(__file__).resolve().parents[1]
 DEFAULT_DATASET = ROOT.parent / "shared" / "datasets" / "euroc_v101_moving_90"
 
 
-def camera_centres_from_truth(gt: Any, t_ns: np.ndarray, T_body_cam: np.ndarray) -> Any:
-    """The ground truth's camera poses at ``t_ns`` (inside its span): body pose times ``T_body_cam``."""
+def camera_poses(gt: Any, t_ns: np.ndarray, T_body_cam: np.ndarray) -> Any:
+    """The camera poses of the body trajectory ``gt`` at ``t_ns`` (inside its span): body pose times ``T_body_cam``."""
     from fgslam.eval.metrics import interpolate
     from fgslam.geometry import quat_wxyz_from_rot, rot_from_quat_wxyz
     from fgslam.types import Trajectory
@@ -182,12 +182,12 @@ def main(argv: list[str] | None = None) -> int:
         if traj is not None and len(traj) >= 2 and is_body:
             # fgslam's poses are the body's, at its output rate: the camera's at the frame times
             t = np.array([t for t, _ in frames if traj.t_ns[0] <= t <= traj.t_ns[-1]], dtype=np.int64)
-            traj = camera_centres_from_truth(interpolate(traj, t), t, T_bc) if len(t) else None
+            traj = camera_poses(interpolate(traj, t), t, T_bc) if len(t) else None
         if traj is not None and len(traj):
             inside = (traj.t_ns >= gt.t_ns[0]) & (traj.t_ns <= gt.t_ns[-1])
             if inside.sum() >= 3:
                 est = Trajectory(traj.t_ns[inside], traj.positions_m[inside], traj.quats_wxyz[inside])
-                row.update(sim3_ate(est, camera_centres_from_truth(gt, est.t_ns, T_bc)))
+                row.update(sim3_ate(est, camera_poses(gt, est.t_ns, T_bc)))
                 row["poses_scored"] = int(inside.sum())
         results[name] = row
 

@@ -79,8 +79,6 @@ def incremental_sfm(images: Sequence[np.ndarray], camera: CameraModel, *, max_co
                     min_tracks: int = 600, init_parallax_px: float = 40.0, min_ray_deg: float = 2.0,
                     reproj_px: float = 2.0, ba_every: int = 10) -> SfmResult:
     """Register every image of ``images`` (gray or BGR, in order) and adjust; see the module doc."""
-    import gtsam
-
     n = len(images)
     if n < 3:
         raise FrontendError(f"structure from motion needs at least 3 images, got {n}")
@@ -152,19 +150,19 @@ def incremental_sfm(images: Sequence[np.ndarray], camera: CameraModel, *, max_co
         add_points(k)
         if sum(p is not None for p in poses) - last_ba >= ba_every:
             last_ba = sum(p is not None for p in poses)
-            _, _ = _bundle_adjust(gtsam, poses, points, tracks, camera, (a, b))
-    rms_before, rms_after = _bundle_adjust(gtsam, poses, points, tracks, camera, (a, b))
+            _bundle_adjust(poses, points, tracks, camera, (a, b))
+    rms_before, rms_after = _bundle_adjust(poses, points, tracks, camera, (a, b))
     n_obs = sum(1 for t in points for j in tracks[t] if poses[j] is not None)
     return SfmResult(poses, points, n_obs, rms_before, rms_after, (a, b),
                      {"tracks": float(len(tracks)), "points": float(len(points))}, tracks)
 
 
-def _bundle_adjust(gtsam: object, poses: list[np.ndarray | None], points: dict[int, np.ndarray],
+def _bundle_adjust(poses: list[np.ndarray | None], points: dict[int, np.ndarray],
                    tracks: dict[int, dict[int, np.ndarray]], camera: CameraModel, gauge: tuple[int, int]
                    ) -> tuple[float, float]:
     """LM over every registered pose and point, in place; the gauge: the first pose fixed, the second's position
     (the unit baseline) held. Returns the reprojection RMS (px) before and after."""
-    g = gtsam  # the module, passed in so that importing this file does not load GTSAM
+    import gtsam as g
     i = camera.intrinsics
     K = g.Cal3_S2(i.fx, i.fy, 0.0, i.cx, i.cy)
     noise = g.noiseModel.Robust.Create(g.noiseModel.mEstimator.Huber.Create(1.345),
