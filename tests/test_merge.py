@@ -6,6 +6,7 @@ of keyframes along a line; a second map sees part of the same floor from its own
 
 from __future__ import annotations
 
+import copy
 import json
 import math
 from pathlib import Path
@@ -321,6 +322,33 @@ def test_shared_frame_places_a_drone_once_its_map_overlaps(maps: dict[str, MapDa
     T = frame.to_shared("b", np.eye(4))
     assert T is not None and np.linalg.norm(T[:3, 3] - T_A_B[:3, 3]) < 0.005
     assert [e.drone for e in frame.events] == ["far", "b", "far", "far"]  # far is tried against a, then b too
+
+
+def test_a_snapshot_with_a_keyframe_it_has_no_pose_of_is_still_verified(maps: dict[str, MapData]) -> None:
+    # a live map read while its smoother added a keyframe: observations of a keyframe without a pose
+    b = copy.deepcopy(maps["b"])
+    keep = b.keyframe_index != b.keyframe_index[0]
+    b.keyframe_index, b.keyframe_t_ns, b.keyframe_poses = (b.keyframe_index[keep], b.keyframe_t_ns[keep],
+                                                          b.keyframe_poses[keep])
+    v = verify_maps(maps["a"], b)
+    assert v.accepted, v.reason
+
+
+def test_a_verification_that_raises_is_an_attempt_not_the_merger_s_end(maps: dict[str, MapData],
+                                                                      monkeypatch: pytest.MonkeyPatch,
+                                                                      caplog: pytest.LogCaptureFixture) -> None:
+    from fgslam.maps import fleet
+    from fgslam.maps.fleet import FleetConfig, SharedFrame
+
+    def boom(*_a: object, **_k: object) -> None:
+        raise KeyError(33)
+
+    monkeypatch.setattr(fleet, "verify_maps", boom)
+    frame = SharedFrame(["a", "b"], FleetConfig())
+    assert frame.try_merge({"a": maps["a"], "b": maps["b"]}, 1.0) == []
+    assert frame.unmerged() == ["b"]
+    assert "verification failed: KeyError: 33" in frame.events[-1].verification.reason
+    assert "KeyError" in caplog.text
 
 
 def test_fleet_sources() -> None:

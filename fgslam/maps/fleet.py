@@ -61,6 +61,16 @@ class MergeEvent:
     wall_ms: float
 
 
+def _log_failed(e: Exception) -> None:
+    """Log a verification that raised (the frame where it did), so the merger can go on."""
+    import logging
+    import traceback
+
+    where = traceback.extract_tb(e.__traceback__)[-1]
+    logging.getLogger(__name__).warning("map verification raised %s: %s (%s:%d)", type(e).__name__, e,
+                                        where.filename, where.lineno)
+
+
 class SharedFrame:
     """Each drone's frame in the shared frame (the first drone's), once verified."""
 
@@ -86,7 +96,11 @@ class SharedFrame:
                 if ref_snap is None:
                     continue
                 t0 = time.perf_counter()
-                v = verify_maps(ref_snap, snap, self.config.verify)
+                try:
+                    v = verify_maps(ref_snap, snap, self.config.verify)
+                except Exception as e:  # noqa: BLE001 - a live map mid-update must not stop the merger: log, go on
+                    _log_failed(e)
+                    v = Verification(False, f"verification failed: {type(e).__name__}: {e}")
                 self.events.append(MergeEvent(name, t_s, ref, v, 1e3 * (time.perf_counter() - t0)))
                 if v.accepted:
                     self.T[name] = self.T[ref] @ v.T_a_b

@@ -224,6 +224,8 @@ def verify_maps(a: MapData, b: MapData, cfg: VerifyConfig | None = None, index_a
     best: tuple[int, np.ndarray | None, int, int] = (0, None, -1, -1)
     most_matched = 0  # the most matched observations (or RANSAC inliers) of a candidate keyframe PnP could not use
     for _, k_b, k_a in ranked[:cfg.candidate_keyframes]:
+        if k_b not in T_b:  # observations of a keyframe the map has no pose of (an inconsistent map): no PnP
+            continue
         n, T = _pnp(a, b, k_b, b_to_a, cfg, T_b)
         if T is None:
             most_matched = max(most_matched, n)

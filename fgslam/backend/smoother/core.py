@@ -431,6 +431,9 @@ class Smoother:
                     u, v = f.measured()
                     obs.append((j, gtsam.Symbol(kx).index(), u, v))
         obs_arr = np.asarray(obs, dtype=float).reshape(-1, 4)
+        # only the given keyframes' observations: a live snapshot's keyframes were read before its factors, and a
+        # keyframe added meanwhile has no pose in this map
+        obs_arr = obs_arr[np.isin(obs_arr[:, 1].astype(np.int64), idx)]
         ids = np.array(sorted(landmarks), dtype=np.int64)
         counts = {int(j): 0 for j in ids.tolist()}
         for j in obs_arr[:, 0].astype(int).tolist():
