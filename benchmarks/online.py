@@ -151,7 +151,7 @@ def _score(traj_file: Path, gt: Any) -> dict[str, Any]:
     return {k: m[k] for k in ("ate_rmse_m", "ate_rmse_se3_m", "final_position_error_m", "poses_compared") if k in m}
 
 
-def bench_ardrone(work: Path, scenario: str, seed: int) -> dict[str, Any]:
+def bench_ardrone(work: Path, scenario: str, seed: int, config: Path | None = None) -> dict[str, Any]:
     work.mkdir(parents=True, exist_ok=True)
     sim = work / f"sim-{scenario}"
     if not (sim / "meta.yaml").is_file():
@@ -164,7 +164,8 @@ def bench_ardrone(work: Path, scenario: str, seed: int) -> dict[str, Any]:
     time.sleep(3.0)  # the fake simulates its flight before it binds
     t0 = time.perf_counter()
     res = subprocess.run([*FGSLAM, "run", "--driver", "ardrone", "--host", "127.0.0.1", "--port-base", str(base),
-                          "--camera-from", str(sim), "--max-idle", "3", "--out", str(run), "--overwrite"],
+                          "--camera-from", str(sim), "--max-idle", "3", "--out", str(run), "--overwrite",
+                          *(["--config", str(config)] if config is not None else [])],
                          capture_output=True, text=True)
     wall = time.perf_counter() - t0
     fake.wait(timeout=120)
@@ -496,8 +497,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--scenario", default="back-and-forth-y-2m")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--seeds", type=int, nargs="+", default=[0], help="tud: the seeds of the rendered camera.")
-    ap.add_argument("--config", type=Path, default=None, help="tud: a config for the run and the replay (e.g. "
-                                                            "datasets/tud_ardrone2.yaml; default: none, the defaults).")
+    ap.add_argument("--config", type=Path, default=None, help="tud, ardrone: a config for the run (tud: and the "
+                    "replay; e.g. datasets/tud_ardrone2.yaml; default: none, the defaults).")
     ap.add_argument("--minutes", type=float, default=10.0, help="soak: how long to fly.")
     ap.add_argument("--keep", action="store_true", help="soak: keep the run's recorded RUN/log.")
     ap.add_argument("--json", type=Path, default=None, help="Also write the results here.")
@@ -514,7 +515,7 @@ def main(argv: list[str] | None = None) -> int:
             print(json.dumps(row, default=str), flush=True)
         print(json.dumps(out["soak"]["summary"], default=str), flush=True)
     if args.what in ("ardrone", "all"):
-        out["ardrone"] = bench_ardrone(args.work, args.scenario, args.seed)
+        out["ardrone"] = bench_ardrone(args.work, args.scenario, args.seed, args.config)
     if args.what in ("mavlink", "all"):
         out["mavlink"] = bench_mavlink(args.work, args.scenario, args.seed)
     if args.what in ("gil", "all"):
