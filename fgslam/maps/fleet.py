@@ -18,7 +18,9 @@ smoother, or run the drones' estimators in parallel processes (one loop steps al
 from __future__ import annotations
 
 import heapq
+import logging
 import time
+import traceback
 from collections.abc import Callable, Iterator
 from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import dataclass, field
@@ -61,14 +63,13 @@ class MergeEvent:
     wall_ms: float
 
 
+log = logging.getLogger(__name__)
+
+
 def _log_failed(e: Exception) -> None:
     """Log a verification that raised (the frame where it did), so the merger can go on."""
-    import logging
-    import traceback
-
     where = traceback.extract_tb(e.__traceback__)[-1]
-    logging.getLogger(__name__).warning("map verification raised %s: %s (%s:%d)", type(e).__name__, e,
-                                        where.filename, where.lineno)
+    log.warning("map verification raised %s: %s (%s:%d)", type(e).__name__, e, where.filename, where.lineno)
 
 
 class SharedFrame:
