@@ -127,6 +127,23 @@ def test_biased_attitude_factor_zero_at_truth_and_jacobians():
     assert walk.error(v) == pytest.approx(0.0, abs=1e-12)
 
 
+def test_bias_walk_with_a_step_kernel_lets_a_bias_jump():
+    """A robust walk (bias_step_kernel) lets a bias step where its measurements say so; a Gaussian walk smears it."""
+    def solve(kernel: str | None) -> tuple[np.ndarray, np.ndarray]:
+        g, v = gtsam.NonlinearFactorGraph(), gtsam.Values()
+        for i, b in ((0, 0.0), (1, 0.01)):  # the bias as measured on either side of a 0.6 deg jump
+            g.add(gtsam.PriorFactorPoint2(A(i), np.array([b, b]), gtsam.noiseModel.Isotropic.Sigma(2, 1e-3)))
+            v.insert(A(i), np.array([b, b]))  # (iSAM2 sees the jump as it grows: start from the measurements)
+        g.add(ahrs_bias_walk(A(0), A(1), 1e-4, 0.033, kernel, 1.0 if kernel else None))
+        r = gtsam.LevenbergMarquardtOptimizer(g, v).optimize()
+        return r.atPoint2(A(0)), r.atPoint2(A(1))
+
+    b0, b1 = solve(None)
+    assert np.allclose(b0, b1, atol=1e-4)  # 0.6 deg is 550 sigma of one walk step: no jump
+    b0, b1 = solve("cauchy")
+    assert np.allclose(b0, 0.0, atol=2e-4) and np.allclose(b1, 0.01, atol=2e-4)
+
+
 def test_navdata_integrator_recovers_relative_pose_and_grows_sigma():
     T = 1.0
     n = 200

@@ -115,3 +115,35 @@ def test_the_ground_model_follows_a_ramp_the_plane_cannot(simulated_log):
     assert Sensor.ALTITUDE in reader.streams
     assert errors[0.0] > 0.08  # the plane: the sonar's 15 cm less over the plateau
     assert errors[0.1] < 0.6 * errors[0.0]
+
+
+def test_the_sonar_bias_waits_for_a_climb_measured_without_the_sonar(simulated_log, tmp_path):
+    """A sonar bias variable (opt-in prior, step kernel) exists only once navdata reports a vz: without one (a real
+    AR.Drone) the bias would trade with the vision's scale; with it, the bias is estimated."""
+    import dataclasses
+    import shutil
+
+    from fgslam.backend.estimator import run_estimator
+    from fgslam.backend.run import method_backend
+    from fgslam.config import Config
+    from fgslam.io.logformat import LogReader
+
+    src = simulated_log("translate-y-2m", seed=1)
+    no_vz = tmp_path / "no-vz"
+    shutil.copytree(src, no_vz)
+    nav = (no_vz / "navdata.csv").read_text().splitlines()
+    head = nav[0].split(",")
+    iz = head.index("vz_mps")
+    rows = [r.split(",") for r in nav[1:]]
+    for r in rows:
+        r[iz] = "0.0"
+    (no_vz / "navdata.csv").write_text("\n".join([nav[0]] + [",".join(r) for r in rows]) + "\n")
+    cfg = Config()
+    backend = dataclasses.replace(method_backend(cfg.backend, "isam2"), sonar_bias_prior_sigma_m=0.05,
+                                  bias_step_kernel="cauchy", bias_step_k=0.3)
+    biases = {}
+    for name, path in (("vz", src), ("no vz", no_vz)):
+        est, _ = run_estimator(LogReader(path), backend, cfg.frontend)
+        biases[name] = est.fusion.sonar.bias_m()
+    assert biases["vz"] is not None and abs(biases["vz"]) < 0.03  # the simulated sonar has no bias
+    assert biases["no vz"] is None

@@ -153,8 +153,12 @@ def test_compare_tune_ekf_refuses_the_evaluation_set_in_one_line():
 def test_the_compare_sets_file_parses_and_is_split():
     sets = load_sets(SETS_FILE)
     stress = [f"stress-{k}" for k in ("ramp", "uneven", "checkerboard", "harsh", "blur")]
+    stress_tuning = [f"tuning-{k}" for k in ("flat", "ramp", "uneven", "harsh")]
     assert {k: s.role for k, s in sets.items()} == {"tuning": "tuning", "evaluation": "evaluation",
-                                                    **{k: "evaluation" for k in stress}}
+                                                    **{k: "evaluation" for k in stress},
+                                                    **{k: "tuning" for k in stress_tuning}}
+    # the stress worlds' tuning flights are the tuning set's (their flat rows: tuning-flat)
+    assert all(sets[k].flights == sets["tuning"].flights and sets[k].seeds == (7,) for k in stress_tuning)
     ev, tu = sets["evaluation"], sets["tuning"]
     assert ev.flights == tuple(("smooth", s) for s in range(101, 106)) and ev.seeds == (0, 1, 2)
     assert tu.flights == tuple(("smooth", s) for s in range(1, 6)) and tu.seeds == (7, 8)

@@ -64,3 +64,32 @@ sets:
     methods: [isam2, ekf-fe]
     baseline: ekf-fe
     sim: {render: {exposure_ms: 8.0}}
+  # the tuning flights under the same conditions: where a remedy for the stress worlds may be chosen (the
+  # stress-* sets above only report); each against the tuning set's flat-world row of the same flight and seed
+  tuning-harsh:
+    role: tuning
+    flights: {generator: smooth, seeds: [1, 2, 3, 4, 5], duration_s: 40}
+    seeds: [7]
+    methods: [isam2, ekf-fe]
+    baseline: ekf-fe
+    sim: {noise_profile: harsh}
+  tuning-ramp:
+    role: tuning
+    flights: {generator: smooth, seeds: [1, 2, 3, 4, 5], duration_s: 40}
+    seeds: [7]
+    methods: [isam2, ekf-fe]
+    baseline: ekf-fe
+    sim: {world: {floor: ramp}}
+  tuning-uneven:
+    role: tuning
+    flights: {generator: smooth, seeds: [1, 2, 3, 4, 5], duration_s: 40}
+    seeds: [7]
+    methods: [isam2, ekf-fe]
+    baseline: ekf-fe
+    sim: {world: {floor: uneven}}
+  tuning-flat:
+    role: tuning
+    flights: {generator: smooth, seeds: [1, 2, 3, 4, 5], duration_s: 40}
+    seeds: [7]
+    methods: [isam2, ekf-fe]
+    baseline: ekf-fe

@@ -72,6 +72,9 @@ class Isam2Config:
     sonar_bias_prior_sigma_m: float = 0.0
     # random walk of the sonar bias between states (speed of sound: 0.18 %/K; a few K over a flight at 1 m)
     sonar_bias_walk_m_per_sqrt_s: float = 5e-4
+    # ... only once navdata has measured a climb itself (vz not exactly 0): without an independent climb the bias
+    # trades with the vision's scale (TU Delft augment 3, vz never reported: 5.0 -> 44 cm ATE with a free bias)
+    sonar_bias_needs_vz: bool = True
     # the ground need not be flat: its height under the drone (minus the sonar bias O(i)) walks this much per
     # sqrt(m) flown where navdata measures vz (the climb is then known without the sonar), and floor landmarks lie on
     # the ground under the state that first saw them; 0 = the floor is the plane floor_z_m
@@ -243,6 +246,17 @@ class Isam2Config:
     ahrs_bias_prior_sigma_rad: float = 0.01
     # random walk of the AHRS bias between states: nearly constant, AR.Drone roll/pitch hold in flight (thesis)
     ahrs_bias_walk_rad_per_sqrt_s: float = 1e-4
+    # robust kernel of the bias random walks (AHRS A(i), navdata N(i), sonar O(i)): none, or huber/cauchy so a bias
+    # may step (a jump is an outlier of a walk) where the vision or the other sensors say so
+    bias_step_kernel: str = "none"
+    # width of that kernel in sigmas of the walk's step
+    bias_step_k: float = 3.0
+    # the walks it applies to (any of ahrs, navdata, sonar)
+    bias_step_walks: tuple[str, ...] = ("ahrs", "navdata", "sonar")
+
+    def bias_step(self, walk: str) -> tuple[str, float]:
+        """The robust kernel and its width of one bias walk (``ahrs``, ``navdata``, ``sonar``)."""
+        return (self.bias_step_kernel, self.bias_step_k) if walk in self.bias_step_walks else ("none", 1.0)
 
     def __post_init__(self) -> None:
         from fgslam.errors import ConfigError
@@ -257,6 +271,14 @@ class Isam2Config:
         parse_latency(self.replay_latency, "backend.replay_latency")
         if self.process not in (True, False, "online"):
             raise ConfigError(f"backend.process: must be true, false or online, got {self.process!r}")
+        from fgslam.factors.noise import ROBUST_KERNELS
+
+        if self.bias_step_kernel not in ROBUST_KERNELS or not self.bias_step_k > 0:
+            raise ConfigError(f"backend.bias_step_kernel: must be one of {', '.join(ROBUST_KERNELS)} with bias_step_k "
+                              f"> 0, got {self.bias_step_kernel!r}, {self.bias_step_k!r}")
+        if not set(self.bias_step_walks) <= {"ahrs", "navdata", "sonar"}:
+            raise ConfigError("backend.bias_step_walks: each must be ahrs, navdata or sonar, "
+                              f"got {self.bias_step_walks!r}")
         if self.window_boundary not in ("priors", "marginal"):
             raise ConfigError(f"backend.window_boundary: must be priors or marginal, got {self.window_boundary!r}")
         if not self.static_alignment_s >= 0:

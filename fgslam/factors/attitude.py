@@ -62,10 +62,12 @@ def ahrs_bias_prior(bias_key: int, sigma_rad: float, bias_rad: np.ndarray | None
     return gtsam.PriorFactorPoint2(bias_key, b, gtsam.noiseModel.Isotropic.Sigma(2, sigma_rad))
 
 
-def ahrs_bias_walk(key_from: int, key_to: int, walk_rad_per_sqrt_s: float, dt_s: float) -> gtsam.NonlinearFactor:
-    """Random walk between the AHRS bias of consecutive states ``dt_s`` apart."""
+def ahrs_bias_walk(key_from: int, key_to: int, walk_rad_per_sqrt_s: float, dt_s: float, kernel: str | None = None,
+                   k: float | None = None) -> gtsam.NonlinearFactor:
+    """Random walk between the AHRS bias of consecutive states ``dt_s`` apart (robust: a step may pass)."""
     sigma = max(walk_rad_per_sqrt_s * math.sqrt(max(dt_s, 0.0)), 1e-7)
-    return gtsam.BetweenFactorPoint2(key_from, key_to, np.zeros(2), gtsam.noiseModel.Isotropic.Sigma(2, sigma))
+    return gtsam.BetweenFactorPoint2(key_from, key_to, np.zeros(2),
+                                     robust(gtsam.noiseModel.Isotropic.Sigma(2, sigma), kernel, k))
 
 
 def attitude_factor(key: int, roll_rad: float, pitch_rad: float, sigma_rad: float, kernel: str | None = None,

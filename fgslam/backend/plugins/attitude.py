@@ -24,7 +24,8 @@ from fgslam.types import Measurement, Sensor
 
 class AhrsBias(PluginBase):
     name = "ahrs-bias"
-    config_keys = ("estimate_ahrs_bias", "ahrs_bias_prior_sigma_rad", "ahrs_bias_walk_rad_per_sqrt_s")
+    config_keys = ("estimate_ahrs_bias", "ahrs_bias_prior_sigma_rad", "ahrs_bias_walk_rad_per_sqrt_s",
+                   "bias_step_kernel", "bias_step_k", "bias_step_walks")
 
     def bind(self, core: Any) -> None:
         super().bind(core)
@@ -39,7 +40,8 @@ class AhrsBias(PluginBase):
         if prev is not None and prev.has_ahrs_bias and est.exists(A(prev.index)):
             values.insert(A(st.index), est.atPoint2(A(prev.index)))
             self.core.add(ahrs_bias_walk(A(prev.index), A(st.index), cfg.ahrs_bias_walk_rad_per_sqrt_s,
-                                         (st.t_ns - prev.t_ns) / 1e9), (prev.index, st.index))
+                                         (st.t_ns - prev.t_ns) / 1e9, *cfg.bias_step("ahrs")),
+                          (prev.index, st.index))
         else:
             b0 = np.zeros(2) if self.bias0 is None else np.asarray(self.bias0, dtype=float)
             values.insert(A(st.index), b0)

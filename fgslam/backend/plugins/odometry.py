@@ -32,7 +32,7 @@ from fgslam.backend.plugins.base import PluginBase
 from fgslam.backend.smoother.state import NavSample, State
 from fgslam.factors.keys import N, X
 from fgslam.factors.navdata import NavdataIntegrator
-from fgslam.factors.noise import diagonal, pose_sigmas
+from fgslam.factors.noise import diagonal, pose_sigmas, robust
 from fgslam.geometry import rot_from_euler
 from fgslam.types import Measurement, PoseEstimate, Sensor
 
@@ -200,8 +200,8 @@ class NavdataOdometry(PluginBase):
             values.insert(N(st.index), core.estimate.atVector(N(prev.index)))
             dt = max(odo.duration_s, 1e-3)
             walk = np.array([cfg.navdata_scale_walk_per_sqrt_s] * 2 + [cfg.navdata_bias_walk_mps_per_sqrt_s] * 2)
-            core.add(gtsam.BetweenFactorVector(N(prev.index), N(st.index), np.zeros(4),
-                                               diagonal(walk * math.sqrt(dt))), (prev.index, st.index))
+            core.add(gtsam.BetweenFactorVector(N(prev.index), N(st.index), np.zeros(4), robust(
+                diagonal(walk * math.sqrt(dt)), *cfg.bias_step("navdata"))), (prev.index, st.index))
         else:
             core.add(odo.factor(X(prev.index), X(st.index)), (prev.index, st.index))
 

@@ -26,6 +26,7 @@ from fgslam.backend.plugins.base import PluginBase
 from fgslam.backend.smoother.state import State
 from fgslam.factors.altitude import altitude_factor, biased_altitude_factor, ground_floor_factor, sonar_height_m
 from fgslam.factors.keys import L, O, X
+from fgslam.factors.noise import robust
 from fgslam.types import Measurement, Sensor
 
 log = logging.getLogger(__name__)
@@ -179,8 +180,8 @@ class Sonar(PluginBase):
     config_keys = ("sonar_sigma_m", "sonar_kernel", "sonar_k", "sonar_max_dt_s", "sonar_gate_m", "sonar_reaccept_s",
                    "sonar_max_climb_mps", "sonar_min_range_m", "sonar_offset_m", "sonar_vz_window_s",
                    "takeoff_imu_threshold_mps2", "takeoff_imu_max_s", "sonar_bias_prior_sigma_m",
-                   "sonar_bias_walk_m_per_sqrt_s", "terrain_walk_m_per_sqrt_m", "terrain_walk_k", "terrain_window_s",
-                   "terrain_detect_m", "terrain_hold_s", "terrain_confirm_radius_m")
+                   "sonar_bias_walk_m_per_sqrt_s", "sonar_bias_needs_vz", "terrain_walk_m_per_sqrt_m", "terrain_walk_k",
+                   "terrain_window_s", "terrain_detect_m", "terrain_hold_s", "terrain_confirm_radius_m")
 
     def bind(self, core: Any) -> None:
         super().bind(core)
@@ -240,8 +241,10 @@ class Sonar(PluginBase):
         terrain walk, where navdata measures vz, the ground's height under the drone may walk too (see
         :class:`Ground`)."""
         cfg, core = self.config, self.core
-        if cfg.sonar_bias_prior_sigma_m <= 0 and core.nav.raw_vz_t_ns < 0:
-            return  # terrain only: no ground variable before navdata has measured a climb (the floor is the plane)
+        if core.nav.raw_vz_t_ns < 0 and (cfg.sonar_bias_prior_sigma_m <= 0 or cfg.sonar_bias_needs_vz):
+            # no variable before navdata has measured a climb: the ground's height (terrain only) or the sonar's
+            # bias is told from the sonar only by a climb measured without it (else it trades with the scale)
+            return
         if prev is not None and core.estimate.exists(O(prev.index)):
             values.insert(O(st.index), core.estimate.atDouble(O(prev.index)))
             tight = cfg.sonar_bias_walk_m_per_sqrt_s * math.sqrt(max((st.t_ns - prev.t_ns) / 1e9, 1e-3))
@@ -260,8 +263,9 @@ class Sonar(PluginBase):
                 if h0 is not None and h1 is not None:
                     self.ground.observe(st.t_ns, core.nav.climb_m(prev.t_ns, st.t_ns) - (h1 - h0))
             else:
-                core.add(gtsam.BetweenFactorDouble(O(prev.index), O(st.index), 0.0,
-                                                   gtsam.noiseModel.Isotropic.Sigma(1, tight)), (prev.index, st.index))
+                core.add(gtsam.BetweenFactorDouble(O(prev.index), O(st.index), 0.0, robust(
+                    gtsam.noiseModel.Isotropic.Sigma(1, tight), *cfg.bias_step("sonar"))),
+                    (prev.index, st.index))
             if self.ground is not None:
                 self.ground.confirm(st.t_ns)
         else:
