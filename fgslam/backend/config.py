@@ -44,6 +44,10 @@ class NavdataNoiseConfig:
     vz_unreported_sigma_mps: float = 0.5
 
 
+# the bias random walks that backend.bias_step_kernel may make robust
+BIAS_STEP_WALKS: tuple[str, ...] = ("ahrs", "navdata", "sonar")
+
+
 @dataclass(frozen=True)
 class Isam2Config:
     """Settings of the iSAM2 smoother (the ``backend`` section); sigmas in SI units, pixels undistorted."""
@@ -73,7 +77,7 @@ class Isam2Config:
     # random walk of the sonar bias between states (speed of sound: 0.18 %/K; a few K over a flight at 1 m)
     sonar_bias_walk_m_per_sqrt_s: float = 5e-4
     # ... only once navdata has measured a climb itself (vz not exactly 0): without an independent climb the bias
-    # trades with the vision's scale (TU Delft augment 3, vz never reported: 5.0 -> 44 cm ATE with a free bias)
+    # trades with the vision's scale (decision log, "Bias walks that may step")
     sonar_bias_needs_vz: bool = True
     # the ground need not be flat: its height under the drone (minus the sonar bias O(i)) walks this much per
     # sqrt(m) flown where navdata measures vz (the climb is then known without the sonar), and floor landmarks lie on
@@ -252,7 +256,7 @@ class Isam2Config:
     # width of that kernel in sigmas of the walk's step
     bias_step_k: float = 3.0
     # the walks it applies to (any of ahrs, navdata, sonar)
-    bias_step_walks: tuple[str, ...] = ("ahrs", "navdata", "sonar")
+    bias_step_walks: tuple[str, ...] = BIAS_STEP_WALKS
 
     def bias_step(self, walk: str) -> tuple[str, float]:
         """The robust kernel and its width of one bias walk (``ahrs``, ``navdata``, ``sonar``)."""
@@ -276,8 +280,8 @@ class Isam2Config:
         if self.bias_step_kernel not in ROBUST_KERNELS or not self.bias_step_k > 0:
             raise ConfigError(f"backend.bias_step_kernel: must be one of {', '.join(ROBUST_KERNELS)} with bias_step_k "
                               f"> 0, got {self.bias_step_kernel!r}, {self.bias_step_k!r}")
-        if not set(self.bias_step_walks) <= {"ahrs", "navdata", "sonar"}:
-            raise ConfigError("backend.bias_step_walks: each must be ahrs, navdata or sonar, "
+        if not set(self.bias_step_walks) <= set(BIAS_STEP_WALKS):
+            raise ConfigError(f"backend.bias_step_walks: each must be one of {', '.join(BIAS_STEP_WALKS)}, "
                               f"got {self.bias_step_walks!r}")
         if self.window_boundary not in ("priors", "marginal"):
             raise ConfigError(f"backend.window_boundary: must be priors or marginal, got {self.window_boundary!r}")
