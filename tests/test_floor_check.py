@@ -88,7 +88,8 @@ def test_complement_sigma_makes_the_pair_as_tight_as_the_plane():
 
 def test_the_ground_model_follows_a_ramp_the_plane_cannot(simulated_log):
     """Over a 15 cm ramp the plane floor makes the sonar's height above the ramp the drone's height; the ground
-    model (opt-in) keeps the keyframes' height within centimetres; on the flat take-off area both agree."""
+    model (the default where navdata measures vz) keeps the keyframes' height within centimetres; on the flat
+    take-off area both agree."""
     import dataclasses
 
     from fgslam.backend.estimator import run_estimator
@@ -111,7 +112,12 @@ def test_the_ground_model_follows_a_ramp_the_plane_cannot(simulated_log):
               for st in core.states if core.estimate.exists(X(st.index))]
         errors[walk] = max(abs(d) for d in dz)
         if walk > 0:
-            assert core.sonar.ground is not None and core.sonar.ground.loose_states
+            ground = core.sonar.ground
+            assert ground is not None and ground.loose_states
+            # the states that flew over the ramp tie the floor landmarks under them to their own ground
+            assert ground.near_floors > 0
+            # a floor landmark waiting for its ground enters with parallax: no indeterminate system, no rebuild
+            assert core.recoveries == 0
     assert Sensor.ALTITUDE in reader.streams
     assert errors[0.0] > 0.08  # the plane: the sonar's 15 cm less over the plateau
     assert errors[0.1] < 0.6 * errors[0.0]

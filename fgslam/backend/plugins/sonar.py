@@ -56,6 +56,9 @@ class Ground:
     against the navdata climb, summed over the window, within ``terrain_detect_m``. A confirmation adds the factor
     that makes the pair as tight as on the plane (the bias walk; the floor prior's sigma) — on a flat floor the
     smoother then holds what it always held, ``terrain_window_s`` (floor landmarks ``terrain_hold_s``) later.
+    Once the ground changed, a new floor landmark waits until a state flies within ``terrain_confirm_radius_m`` of
+    it; then it lies on that state's ground: as tight as on the plane where no change is seen around the pass,
+    else within the walk over their horizontal distance (the sonar measured the ground right there).
     """
 
     def __init__(self, sonar: Sonar) -> None:
@@ -69,9 +72,10 @@ class Ground:
         self.loose_states: set[int] = set()  # states whose ground walked loosely from the previous one's
         self.changed_states: set[int] = set()  # ... and it was not confirmed flat
         self.confirmed_walks = self.confirmed_floors = 0
+        self.near_floors = 0  # landmarks tied to the ground of a state that flew near them, where it changes
         # floor landmarks left loose once the ground changed, until a state flies over them: (tight, loose)
         self.unconfirmed: dict[int, tuple[float, float]] = {}
-        self.passes: deque[tuple[int, int, int, float, float]] = deque()  # (t_ns, landmark, state, tight, loose)
+        self.passes: deque[tuple[int, int, int, float, float]] = deque()  # (t_ns, landmark, state, tight, distance m)
 
     def walk(self, st: State, prev: State, tight: float, loose: float) -> None:
         self.loose_states.add(st.index)
@@ -126,17 +130,19 @@ class Ground:
                 self.confirmed_floors += 1
         self._flown_over(now_ns)
         while self.passes and self.passes[0][0] + window <= now_ns:
-            t, j, k, tight, loose = self.passes.popleft()
-            if j not in vision.in_graph:
+            t, j, k, tight, near = self.passes.popleft()
+            if j not in vision.in_graph or not (est.exists(O(k)) and est.exists(L(j))):
                 continue
             if self.changed_between(t - window, t + window):
-                self.unconfirmed.setdefault(j, (tight, loose))  # the ground changes there: a later pass may tell
-                continue
-            if est.exists(O(k)) and est.exists(L(j)):
-                # on the ground the sonar measured under state k, which flew over it
-                core.add(ground_floor_factor(L(j), O(k), cfg.floor_z_m, tight, cfg.landmark_floor_kernel,
-                                             cfg.landmark_floor_k), (k,), (j,))
+                # the ground changes there: the landmark is still on the ground the sonar measured under state k,
+                # within the walk over their horizontal distance (a steady slope or bump is not flat, but smooth)
+                sigma = math.hypot(tight, cfg.terrain_walk_m_per_sqrt_m * math.sqrt(near))
+                self.near_floors += 1
+            else:
+                sigma = tight  # on the ground the sonar measured under state k, which flew over it
                 self.confirmed_floors += 1
+            core.add(ground_floor_factor(L(j), O(k), cfg.floor_z_m, sigma, cfg.landmark_floor_kernel,
+                                         cfg.landmark_floor_k), (k,), (j,))
         while self.changes and self.changes[0] < now_ns - 2 * (window + hold):
             self.changes.popleft()
 
@@ -146,9 +152,10 @@ class Ground:
         if not self.unconfirmed:
             return
         core = self.sonar.core
-        st = core.states[-1]
         est = core.estimate
-        if not est.exists(X(st.index)):
+        # the newest state with an estimate (the state being added has none yet)
+        st = next((s for s in reversed(core.states) if est.exists(X(s.index))), None)
+        if st is None:
             return
         c = est.atPose3(X(st.index)).translation()
         in_graph = core.vision.in_graph
@@ -158,14 +165,16 @@ class Ground:
         if not ids:
             return
         pts = np.array([est.atPoint3(L(j)) for j in ids])
-        near = np.hypot(pts[:, 0] - c[0], pts[:, 1] - c[1]) <= self.config.terrain_confirm_radius_m
-        for j in np.asarray(ids)[near].tolist():
-            tight, loose = self.unconfirmed.pop(j)
-            self.passes.append((now_ns, j, st.index, tight, loose))
+        d = np.hypot(pts[:, 0] - c[0], pts[:, 1] - c[1])
+        for j, dj in zip(np.asarray(ids).tolist(), d.tolist(), strict=True):
+            if dj <= self.config.terrain_confirm_radius_m:
+                tight, _ = self.unconfirmed.pop(j)
+                self.passes.append((now_ns, j, st.index, tight, dj))
 
     def stats(self) -> dict[str, Any]:
         return {"ground_loose_states": len(self.loose_states), "ground_changed_states": len(self.changed_states),
-                "ground_confirmed_walks": self.confirmed_walks, "ground_confirmed_floors": self.confirmed_floors}
+                "ground_confirmed_walks": self.confirmed_walks, "ground_confirmed_floors": self.confirmed_floors,
+                "ground_near_floors": self.near_floors}
 
 
 def complement_sigma(tight: float, loose: float) -> float:
@@ -189,6 +198,7 @@ class Sonar(PluginBase):
         self.heights: deque[tuple[int, float]] = deque(maxlen=400)
         self.ground = Ground(self) if cfg.terrain_walk_m_per_sqrt_m > 0 else None
         self._new_bias = -1  # the state whose O(i) is being added (not in the estimate yet)
+        self.bias_started = False  # a state has a bias / ground variable O(i) (the sonar is no world z then)
         self._ref: tuple[int, float] | None = None
         self._rejected_since: int | None = None
         # the take-off's climb from the IMU while navdata reports no vz and the sonar reads nothing yet
@@ -245,6 +255,7 @@ class Sonar(PluginBase):
             # no variable before navdata has measured a climb: the ground's height (terrain only) or the sonar's
             # bias is told from the sonar only by a climb measured without it (else it trades with the scale)
             return
+        self.bias_started = True
         if prev is not None and core.estimate.exists(O(prev.index)):
             values.insert(O(st.index), core.estimate.atDouble(O(prev.index)))
             tight = cfg.sonar_bias_walk_m_per_sqrt_s * math.sqrt(max((st.t_ns - prev.t_ns) / 1e9, 1e-3))
@@ -276,8 +287,9 @@ class Sonar(PluginBase):
 
     def height_at(self, t_ns: int) -> float | None:
         """The world z the sonar gives a state at ``t_ns`` (its plausible height nearest in time, within
-        ``sonar_max_dt_s``); None without one, or where a bias or ground variable makes it another quantity."""
-        if self.has_bias or self.ground is not None:
+        ``sonar_max_dt_s``); None without one, or once a bias or ground variable makes it another quantity (until
+        then, e.g. on an AR.Drone whose navdata reports no vz, the sonar is the world z as without them)."""
+        if self.bias_started:
             return None
         return nearest(self.heights, t_ns, self.config.sonar_max_dt_s)
 

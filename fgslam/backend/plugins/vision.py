@@ -89,7 +89,12 @@ class ExplicitLandmarks:
                 else:
                     # a floor prior taken on trust: checked when a later view gives the parallax
                     v.floor_unchecked[j] = (obs[0][0], obs[0][1], p, ground_z)
-            if not on_floor:
+            ground = v.core.sonar.ground
+            i0 = obs[0][0]
+            # a floor landmark that will wait for a state to fly over it (the ground changed) has no floor factor
+            # meanwhile: like an off-floor one, its depth then needs parallax (else the system is indeterminate)
+            deferred = on_floor and ground is not None and bool(ground.changes) and i0 in ground.loose_states
+            if not on_floor or deferred:
                 # off the floor, depth comes from parallax alone: wait until the rays spread enough
                 T_a = v.pose_of(obs[0][0], values) @ v.T_body_cam
                 T_b = v.pose_of(obs[-1][0], values) @ v.T_body_cam
@@ -101,8 +106,6 @@ class ExplicitLandmarks:
                 add(gtsam.PriorFactorPoint3(L(j), gtsam.Point3(p), gtsam.noiseModel.Isotropic.Sigma(
                     3, cfg.landmark_prior_sigma_m)), (), (j,))
             if on_floor:
-                i0 = obs[0][0]
-                ground = v.core.sonar.ground
                 if ground is not None and i0 in ground.loose_states and (values.exists(O(i0)) or
                                                                          v.core.estimate.exists(O(i0))):
                     # on the ground under the state that first saw it, not on the plane floor_z_m; the ground
