@@ -88,8 +88,7 @@ def test_complement_sigma_makes_the_pair_as_tight_as_the_plane():
 
 def test_the_ground_model_follows_a_ramp_the_plane_cannot(simulated_log):
     """Over a 15 cm ramp the plane floor makes the sonar's height above the ramp the drone's height; the ground
-    model (the default where navdata measures vz) keeps the keyframes' height within centimetres; on the flat
-    take-off area both agree."""
+    model (opt-in) keeps the keyframes' height within centimetres; on the flat take-off area both agree."""
     import dataclasses
 
     from fgslam.backend.estimator import run_estimator
