@@ -25,8 +25,9 @@ def register(app: typer.Typer) -> None:
     def fly_cmd(
         mission: Annotated[Path, typer.Option("--mission", help="Mission YAML: takeoff_height_m, steps (hold / "
                                                                 "goto), land (see docs/control.md).")],
+        # fixed-lag, as fgslam run: its cost per frame stays bounded, the full smoother's grows with the flight
         method: Annotated[FlyMethod, typer.Option("--method", "-m", help="The estimate the controller flies on.")
-                          ] = FlyMethod.isam2,
+                          ] = FlyMethod.fixed_lag,
         out: Annotated[Path, typer.Option("--out", "-o", help="RUN folder to write.")] = Path("runs/fly"),
         driver: Annotated[str, typer.Option("--driver", "-d", help="The vehicle: ardrone (a real AR.Drone 2.0 or "
                                                                    "fgslam fake-drone --dynamics).")] = "ardrone",
