@@ -12,7 +12,7 @@ from fgslam.backend.config import Isam2Config, NavdataNoiseConfig
 from fgslam.backend.estimator import run_estimator
 from fgslam.backend.isam2 import Isam2Fusion
 from fgslam.backend.smoother.recovery import culprit_landmark as _culprit_landmark
-from fgslam.errors import FgslamError
+from fgslam.errors import ConfigError, FgslamError
 from fgslam.eval.metrics import trajectory_metrics
 from fgslam.factors.keys import X
 from fgslam.frontend.config import FrontendConfig
@@ -493,3 +493,27 @@ def test_a_take_off_with_unreported_vz_follows_the_sonar_once_it_reads():
     _, held = _take_off_heights(Isam2Config(sensor_state_interval_s=0.1,
                                             navdata=NavdataNoiseConfig(vz_unreported_sigma_mps=0.0)))
     assert np.abs(held[climb]).max() > 0.25
+
+
+def test_bundle_adjustment_stops_at_its_relative_tolerance(ty2_run):
+    """The end-of-run adjustment stops once an iteration gains less than ``ba_relative_error_tol``."""
+    import dataclasses
+
+    _, est = ty2_run
+    fu = est.fusion
+    default = fu.config
+    try:
+        _, _, coarse = fu.batch_optimize()
+        fu.config = dataclasses.replace(default, ba_relative_error_tol=1e-9)
+        _, _, fine = fu.batch_optimize()
+    finally:
+        fu.config = default
+    assert coarse["ba_iterations"] <= fine["ba_iterations"]
+    assert fine["ba_error_after"] <= coarse["ba_error_after"] <= coarse["ba_error_before"]
+    assert (coarse["ba_error_after"] - fine["ba_error_after"]) <= 1e-3 * coarse["ba_error_before"]
+
+
+@pytest.mark.parametrize("tol", [0.0, 1.0, float("nan")])
+def test_bundle_adjustment_tolerance_is_checked(tol):
+    with pytest.raises(ConfigError, match="ba_relative_error_tol"):
+        Isam2Config(ba_relative_error_tol=tol)

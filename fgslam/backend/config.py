@@ -197,6 +197,9 @@ class Isam2Config:
     update_iteration_step: float = 0.03
     # iSAM2 factorization (CHOLESKY or QR): Cholesky, faster; the recovery switches to QR where it fails
     factorization: str = "CHOLESKY"
+    # the end-of-run bundle adjustment (Levenberg-Marquardt) stops when an iteration lowers the error by less than
+    # this fraction (GTSAM's 1e-5): 1e-3, the tail below it changed no ATE by > 0.1 mm (tuning sets flat and ramp)
+    ba_relative_error_tol: float = 1e-3
     # navdata kept behind the newest state, for keyframes and alignments that look back (initial value)
     navdata_buffer_s: float = 5.0
     # camera factors on (false: navdata, sonar and attitude only)
@@ -266,6 +269,9 @@ class Isam2Config:
     def __post_init__(self) -> None:
         from fgslam.errors import ConfigError
 
+        if not (math.isfinite(self.ba_relative_error_tol) and 0 < self.ba_relative_error_tol < 1):
+            raise ConfigError("backend.ba_relative_error_tol: must be in (0, 1), "
+                              f"got {self.ba_relative_error_tol!r}")
         if self.factorization not in ("CHOLESKY", "QR"):
             raise ConfigError(f"backend.factorization: must be CHOLESKY or QR, got {self.factorization!r}")
         if not (math.isfinite(self.update_iteration_step) and self.update_iteration_step >= 0):

@@ -394,6 +394,7 @@ class Smoother:
         graph, init = self.factor_graph()
         params = gtsam.LevenbergMarquardtParams()
         params.setMaxIterations(max_iterations)
+        params.setRelativeErrorTol(self.config.ba_relative_error_tol)
         t0 = time.perf_counter()
         opt = gtsam.LevenbergMarquardtOptimizer(graph, init, params)
         result = opt.optimize()
