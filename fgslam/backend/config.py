@@ -81,8 +81,9 @@ class Isam2Config:
     sonar_bias_needs_vz: bool = True
     # the ground need not be flat: its height under the drone (minus the sonar bias O(i)) walks this much per
     # sqrt(m) flown where navdata measures vz (the climb is then known without the sonar), and floor landmarks lie on
-    # the ground under the state that first saw them; 0 = the floor is the plane floor_z_m. Opt-in for its cost
-    # (decision log, "The ground under the drone, fixed"); inert while navdata reports no vz (a real AR.Drone)
+    # the ground under the state that first saw them; 0 = the floor is the plane floor_z_m. Opt-in: one evaluation
+    # flight worse, a longer update tail where the ground changes (decision log, "The ground model's cost was the
+    # end-of-run adjustment"); inert while navdata reports no vz (a real AR.Drone)
     terrain_walk_m_per_sqrt_m: float = 0.0
     # robust kernel width of the ground's walk in sigmas: a step (a riser, a box edge) is an outlier of a walk
     terrain_walk_k: float = 1.5
