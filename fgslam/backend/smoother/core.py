@@ -53,7 +53,7 @@ class Smoother:
     Unsolvable = FgslamError  # what update() raises when even the recovery cannot solve the graph
     # the settings the core itself owns (each plug-in names its own in ``config_keys``)
     config_keys = ("relinearize_threshold", "relinearize_skip", "update_iterations_max", "update_iteration_step",
-                   "factorization", "output_blend_s", "replay_latency",
+                   "factorization", "ba_relative_error_tol", "output_blend_s", "replay_latency",
                    "process")  # replay_latency: when replay delivers images
 
     def __init__(self, K_px: np.ndarray | None, T_body_cam: np.ndarray | None, config: Isam2Config | None = None,
