@@ -250,3 +250,39 @@ def test_without_shared_memory_frames_go_through_the_pipe(tmp_path: Path, monkey
     assert rec.metrics()["log_rows"] == {"cam0": 12, "navdata": 12} and rec.log_frames_dropped == 0
     frames = [x.data.image for x in LogReader(tmp_path / "log").stream() if x.sensor is Sensor.CAMERA]
     assert all(np.array_equal(img, _frame(k).data.image) for k, img in enumerate(frames))
+
+
+def test_a_frame_read_from_a_png_is_stored_as_that_file_and_any_other_is_encoded(tmp_path: Path) -> None:
+    import cv2
+
+    from fgslam.online.recorder import png_source
+
+    src = tmp_path / "src"
+    src.mkdir()
+    colour, gray = _frame(1).data.image, _frame(2).data.image[:, :, 0].copy()
+    assert cv2.imwrite(str(src / "c.png"), colour) and cv2.imwrite(str(src / "g.png"), gray)
+    assert cv2.imwrite(str(src / "c.jpg"), colour)
+    t0 = 2_000_000_000
+    frames = [
+        CameraFrame(colour, "cam0", str(src / "c.png")),  # as read: copied
+        CameraFrame(gray, "cam0", str(src / "g.png")),  # as read: copied
+        CameraFrame(cv2.cvtColor(colour, cv2.COLOR_BGR2GRAY), "cam0", str(src / "c.png")),  # converted: encoded
+        CameraFrame(colour[:100], "cam0", str(src / "c.png")),  # another size than its file: encoded
+        CameraFrame(colour, "cam0", str(src / "c.jpg")),  # not a PNG: encoded
+        CameraFrame(colour, "cam0", str(src / "gone.png")),  # no such file: encoded
+    ]
+    assert [png_source(f) is not None for f in frames] == [True, True, False, False, False, False]
+    rec = _recorder(tmp_path / "log")
+    rec.start(time.perf_counter())
+    for k, f in enumerate(frames):
+        rec.record(Measurement(t0 + k * 33_333_333, Sensor.CAMERA, f))
+    rec.stop()
+    rec.close({}, 1.0)
+    m = rec.metrics()
+    assert m["log_ok"] and m["log_rows"] == {"cam0": 6} and m["log_frames_copied"] == 2
+    reader = LogReader(tmp_path / "log")
+    files = reader.image_files()
+    assert files[0].read_bytes() == (src / "c.png").read_bytes()  # the same bytes, not re-encoded
+    assert files[1].read_bytes() == (src / "g.png").read_bytes()
+    stored = [x.data.image for x in reader.stream() if x.sensor is Sensor.CAMERA]
+    assert all(np.array_equal(img, f.image) for img, f in zip(stored, frames, strict=True))

@@ -3,10 +3,11 @@ child imports only this and :mod:`fgslam.io.logformat`, not the estimator).
 
 The parent sends batches of ``(sensor index, t_ns, values, frame)`` items through a pipe; a frame's image is in
 the shared-memory ring at ``frame = (offset, shape, dtype, end, None)`` (or, when no ring could be made, in the item:
-``(0, shape, dtype, end, image)``; ``end`` counts the bytes either way). The child writes them in order with a
-:class:`~fgslam.io.logformat.LogWriter` and keeps its counts in a shared int64 header (:data:`H_CONSUMED`: the
-ring's bytes it is done with; items processed; items lost; rows written per sensor), so that the parent knows
-them even if the child dies.
+``(0, shape, dtype, end, image)``; ``end`` counts the bytes either way), or, for a frame read from a PNG file as it
+is, ``values`` is that file's path and ``frame`` None: the file is copied (no decoding, no encoding). The child
+writes them in order with a :class:`~fgslam.io.logformat.LogWriter` and keeps its counts in a shared int64
+header (:data:`H_CONSUMED`: the ring's bytes it is done with; items processed; items lost; rows written per
+sensor), so that the parent knows them even if the child dies.
 """
 
 from __future__ import annotations
@@ -109,8 +110,8 @@ def _child_serve(conn: multiprocessing.connection.Connection, path: Path, meta: 
                             fast = int(header[H_HEAD]) - int(header[H_CONSUMED]) > FAST_ABOVE * ring_bytes
                             writer.png_compression = 0 if fast else png_compression
                             header[H_FAST] += int(fast)
-                        elif sensor is Sensor.CAMERA:
-                            m = Measurement(t_ns, sensor, CameraFrame(None, "cam0"))  # type: ignore[arg-type]
+                        elif sensor is Sensor.CAMERA:  # values: the PNG file to copy, or None (the row only)
+                            m = Measurement(t_ns, sensor, CameraFrame(None, "cam0", values))  # type: ignore[arg-type]
                         else:
                             m = Measurement(t_ns, sensor, values)
                         try:

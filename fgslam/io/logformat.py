@@ -26,6 +26,7 @@ import concurrent.futures
 import csv
 import logging
 import math
+import shutil
 from collections.abc import Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -238,6 +239,8 @@ class LogWriter:
             name = f"{t_ns}.png"
             if frame.image is not None:
                 self.write_image_file(t_ns, frame.image)
+            elif frame.path is not None:  # an image already stored as PNG elsewhere: copied, not decoded again
+                self.copy_image_file(t_ns, frame.path)
             w.writerow((t_ns, name))
         else:
             w.writerow((t_ns, *(_fmt(v) for v in m.data[: len(STREAM_COLUMNS[m.sensor])])))
@@ -250,6 +253,15 @@ class LogWriter:
         ok = cv2.imwrite(str(self.image_path(t_ns)), image, [cv2.IMWRITE_PNG_COMPRESSION, self.png_compression])
         if not ok:
             raise LogFormatError(self.image_path(t_ns), "could not write image")
+
+    def copy_image_file(self, t_ns: int, source: str | Path) -> None:
+        """Store the PNG file ``source`` as the image of time ``t_ns`` (a byte copy: the same pixels, no encoding)."""
+        dest = self.image_path(t_ns)
+        dest.parent.mkdir(parents=True, exist_ok=True)
+        try:
+            shutil.copyfile(source, dest)
+        except OSError as exc:
+            raise LogFormatError(dest, f"could not copy the image {source}: {exc.strerror or exc}") from exc
 
     def write_camera_row(self, t_ns: int) -> None:
         """Add the ``cam0/data.csv`` row of an image already stored by :meth:`write_image_file`."""

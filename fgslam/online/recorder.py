@@ -54,6 +54,8 @@ from fgslam.types import Measurement, Sensor
 
 log = logging.getLogger(__name__)
 
+_PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
+
 # sensor rows waiting for the log writer (they are never dropped: the driver thread waits beyond this)
 LOG_QUEUE_SIZE = 100_000
 # shared memory for frames waiting for the log writer (MB): 6 s of the AR.Drone's 640x360 BGR video at 30 Hz
@@ -91,6 +93,28 @@ def _stop_child(proc: Any, conn: multiprocessing.connection.Connection,
     shm.clear()
 
 
+
+def png_source(frame: Any) -> str | None:
+    """The file a camera frame's image was read from, when storing that file is storing the image: a PNG whose
+    header has the image's size and layout (8-bit gray for (H, W), 8-bit RGB for (H, W, 3)). None otherwise (no
+    file, another format, a frame converted after reading, e.g. to gray), and the image is encoded instead."""
+    path, image = getattr(frame, "path", None), getattr(frame, "image", None)
+    if not isinstance(path, str) or not path.lower().endswith(".png") or not isinstance(image, np.ndarray) or \
+            image.dtype != np.uint8:
+        return None
+    try:
+        with open(path, "rb") as f:
+            head = f.read(26)
+    except OSError:
+        return None
+    if len(head) < 26 or head[:8] != _PNG_SIGNATURE or head[12:16] != b"IHDR":
+        return None
+    width, height = int.from_bytes(head[16:20], "big"), int.from_bytes(head[20:24], "big")
+    depth, colour = head[24], head[25]
+    layout = {0: (height, width), 2: (height, width, 3)}.get(colour) if depth == 8 else None
+    return path if layout == image.shape else None
+
+
 class Recorder:
     """The ``RUN/log`` writer of a run: :class:`~fgslam.io.logformat.LogWriter` in a child process.
 
@@ -109,6 +133,7 @@ class Recorder:
         self.buffer_bytes = max(int(buffer_mb * 1e6), 1)
         self._t_start = time.perf_counter()
         self.log_frames_dropped = 0
+        self.frames_copied = 0  # frames stored by copying the PNG they were read from
         self.log_error: str | None = None
         self.log_error_at_s: float | None = None
         self._lost_here = 0  # rows lost in this process (after a failure, or never sent to a dead child)
@@ -194,7 +219,11 @@ class Recorder:
                 return
             if m.sensor is Sensor.CAMERA:
                 image = getattr(m.data, "image", None)
-                if isinstance(image, np.ndarray) and not image.dtype.hasobject:
+                source = png_source(m.data)
+                if source is not None:  # a frame read from a PNG as it is (a log played back): copied, not encoded
+                    self.frames_copied += 1
+                    self._pending.append((si, int(m.t_ns), source, None))
+                elif isinstance(image, np.ndarray) and not image.dtype.hasobject:
                     frame = self._reserve(np.ascontiguousarray(image))
                     if frame is None:
                         return  # left out (counted) or the run ended while waiting
@@ -465,7 +494,8 @@ class Recorder:
                 "log_rows_lost": self.log_rows_lost, "log_frames_dropped": self.log_frames_dropped,
                 "log_rows": dict(self.log_rows), "log_buffer_peak_mb": self.buffer_peak_bytes / 1e6,
                 "log_buffer_mb": self.buffer_bytes / 1e6, "log_writer_cpu_s": self.writer_cpu_s,
-                "log_frames_uncompressed": self.frames_uncompressed}
+                "log_frames_uncompressed": self.frames_uncompressed,
+                "log_frames_copied": self.frames_copied}
 
 
-__all__ = ["LOG_BUFFER_MB", "LOG_QUEUE_SIZE", "Recorder"]
+__all__ = ["LOG_BUFFER_MB", "LOG_QUEUE_SIZE", "Recorder", "png_source"]
