@@ -36,8 +36,8 @@ SENSORS = tuple(Sensor)
 # frames stored without deflate, then rows per sensor
 H_CONSUMED, H_HEAD, H_PROCESSED, H_LOST, H_FAST, H_ROWS = 0, 1, 2, 3, 4, 5
 HEADER_LEN = H_ROWS + len(SENSORS)
-# above this share of the frame buffer in use, a frame is stored without deflate (PNG level 0: ~40 % less CPU than
-# level 1, measured 15 vs 24 ms for a 640x360 BGR frame, for 3x the bytes) so that a writer short of CPU catches up
+# above this share of the frame buffer in use, a frame is stored without deflate (PNG level 0: 8.5 against 9.6 ms for
+# a 640x360 BGR frame at level 1 with the Up filter, for 3x the bytes) so that a writer short of CPU catches up
 # before frames must be left out
 FAST_ABOVE = 0.5
 

@@ -179,6 +179,15 @@ def _fmt(v: float) -> str:
     return repr(float(v))
 
 
+def png_params(level: int) -> list[int]:
+    """``cv2.imwrite`` parameters of a PNG at deflate ``level``: above 0 with the ``Up`` row filter only, not
+    libpng's adaptive choice among all five (a 640x360 frame: 38 % less time for 3-4 % more bytes; decision log)."""
+    params = [cv2.IMWRITE_PNG_COMPRESSION, int(level)]
+    if level > 0 and hasattr(cv2, "IMWRITE_PNG_FILTER"):
+        params += [cv2.IMWRITE_PNG_FILTER, cv2.IMWRITE_PNG_FILTER_UP]
+    return params
+
+
 class LogWriter:
     """Write a log folder, one measurement at a time (streams may interleave in any order of sensors).
 
@@ -250,7 +259,7 @@ class LogWriter:
     def write_image_file(self, t_ns: int, image: np.ndarray) -> None:
         """Encode and store an image (without adding its row; :meth:`write` does both)."""
         self.image_path(t_ns).parent.mkdir(parents=True, exist_ok=True)
-        ok = cv2.imwrite(str(self.image_path(t_ns)), image, [cv2.IMWRITE_PNG_COMPRESSION, self.png_compression])
+        ok = cv2.imwrite(str(self.image_path(t_ns)), image, png_params(self.png_compression))
         if not ok:
             raise LogFormatError(self.image_path(t_ns), "could not write image")
 
@@ -278,7 +287,7 @@ class LogWriter:
         """Store the moving target's template picture (PNG) and name it in ``meta.yaml`` (``target_image``)."""
         path = self.path / name
         path.parent.mkdir(parents=True, exist_ok=True)
-        if not cv2.imwrite(str(path), image, [cv2.IMWRITE_PNG_COMPRESSION, self.png_compression]):
+        if not cv2.imwrite(str(path), image, png_params(self.png_compression)):
             raise LogFormatError(path, "could not write the target image")
         self.meta.target_image = name
 
