@@ -4,8 +4,8 @@ The driver (and camera) threads hand measurements to :meth:`Recorder.record`, wh
 into a shared-memory ring (:data:`LOG_BUFFER_MB`), a sensor row into a list. A sender thread passes them in
 batches through a pipe to a spawned child process that owns the :class:`~fgslam.io.logformat.LogWriter`: it encodes
 the PNGs (or copies the file of a frame read from a PNG as it is: :func:`png_source`) and writes the files with a GIL
-of its own, so an estimator that holds the parent's GIL (gtsam does,
-through a ~250 ms iSAM2 update) cannot starve the recording. Sensor rows are never dropped (the caller waits
+of its own, so an estimator that holds the parent's GIL (gtsam does, through a ~250 ms iSAM2 update) cannot starve
+the recording. Sensor rows are never dropped (the caller waits
 when :data:`LOG_QUEUE_SIZE` rows are pending); a frame of a live run is left out only when the ring is full
 (counted in ``log_frames_dropped``, one warning), a recording waits instead.
 
