@@ -270,7 +270,7 @@ class LogWriter:
         try:
             shutil.copyfile(source, dest)
         except OSError as exc:
-            raise LogFormatError(dest, f"could not copy the image {source}: {exc.strerror or exc}") from exc
+            raise LogFormatError(dest, f"could not write image (a copy of {source}): {exc.strerror or exc}") from exc
 
     def write_camera_row(self, t_ns: int) -> None:
         """Add the ``cam0/data.csv`` row of an image already stored by :meth:`write_image_file`."""
