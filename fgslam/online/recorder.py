@@ -5,9 +5,9 @@ into a shared-memory ring (:data:`LOG_BUFFER_MB`), a sensor row into a list. A s
 batches through a pipe to a spawned child process that owns the :class:`~fgslam.io.logformat.LogWriter`: it encodes
 the PNGs (or copies the file of a frame read from a PNG as it is: :func:`png_source`) and writes the files with a GIL
 of its own, so an estimator that holds the parent's GIL (gtsam does, through a ~250 ms iSAM2 update) cannot starve
-the recording. Sensor rows are never dropped (the caller waits
-when :data:`LOG_QUEUE_SIZE` rows are pending); a frame of a live run is left out only when the ring is full
-(counted in ``log_frames_dropped``, one warning), a recording waits instead.
+the recording. Sensor rows are never dropped (the caller waits when :data:`LOG_QUEUE_SIZE` rows are pending); a
+frame of a live run is left out only when the ring is full (counted in ``log_frames_dropped``, one warning), a
+recording waits instead.
 
 A write failure (full disk, file-size limit) stops the recording, never the run: a
 :class:`~fgslam.errors.LogWriteError` is logged and shown, and the rows that follow are counted as lost. A child
@@ -94,11 +94,11 @@ def _stop_child(proc: Any, conn: multiprocessing.connection.Connection,
     shm.clear()
 
 
-
 def png_source(frame: Any) -> str | None:
     """The file a camera frame's image was read from, when storing that file is storing the image: a PNG whose
-    header has the image's size and layout (8-bit gray for (H, W), 8-bit RGB for (H, W, 3)). None otherwise (no
-    file, another format, a frame converted after reading, e.g. to gray), and the image is encoded instead."""
+    header has the image's size and layout (8-bit gray for (H, W), 8-bit RGB for (H, W, 3)); a driver that edits
+    pixels in place must drop ``path``. None otherwise (no file, another format, a frame converted after reading,
+    e.g. to gray), and the image is encoded instead."""
     path, image = getattr(frame, "path", None), getattr(frame, "image", None)
     if not isinstance(path, str) or not path.lower().endswith(".png") or not isinstance(image, np.ndarray) or \
             image.dtype != np.uint8:
@@ -214,13 +214,13 @@ class Recorder:
     def record(self, m: Measurement) -> None:
         """Hand ``m`` to the writer (see the module docstring for what waits and what is left out)."""
         si = _SENSOR_INDEX[m.sensor]
+        source = png_source(m.data) if m.sensor is Sensor.CAMERA else None  # a file read: not under the lock
         with self._lock:
             if self.log_error is not None or self._stopping:
                 self._lost_here += 1
                 return
             if m.sensor is Sensor.CAMERA:
                 image = getattr(m.data, "image", None)
-                source = png_source(m.data)
                 if source is not None:  # a frame read from a PNG as it is (a log played back): copied, not encoded
                     self.frames_copied += 1
                     self._pending.append((si, int(m.t_ns), source, None))
