@@ -44,8 +44,9 @@ def test_reader_frames_ground_truth_and_camera(cityu: Path) -> None:
     assert np.all(np.diff(t_cam) > 0)
     gt = r.ground_truth()
     assert gt is not None and len(gt) == 12127  # 500 Hz, the all-zero first row left out
-    assert np.allclose(gt.positions_m[0], 0.0)
-    assert -0.01 <= gt.positions_m[:, 2].min() and 1.0 < gt.positions_m[:, 2].max() < 1.25
+    # the horizontal origin at the first pose, z from the mocap's floor: 12.7 cm landed, 1.3 m at the top
+    assert np.allclose(gt.positions_m[0, :2], 0.0) and 0.12 < gt.positions_m[0, 2] < 0.135
+    assert 0.11 <= gt.positions_m[:, 2].min() and 1.1 < gt.positions_m[:, 2].max() < 1.4
     assert np.allclose(np.linalg.norm(gt.quats_wxyz, axis=1), 1.0)
     assert gt.t_ns[0] <= t_cam[0] and t_cam[-1] <= gt.t_ns[-1]
     # the optical axis (camera +z) is body -z: the camera looks down
@@ -68,7 +69,7 @@ def test_converter_writes_a_log(cityu_log: Path) -> None:
     assert len(log.times(Sensor.CAMERA)) == 1430
     assert np.allclose(log.meta.T_body_cam[:3, :3] @ [0, 0, 1], [0, 0, -1])
     gt = log.ground_truth()
-    assert gt is not None and np.allclose(gt.positions_m[0], 0.0)
+    assert gt is not None and np.allclose(gt.positions_m[0, :2], 0.0) and gt.positions_m[0, 2] > 0.1
 
 
 def _navdata_displacement_errors_m(log: LogReader, window_s: float = 1.0) -> np.ndarray:

@@ -7,8 +7,8 @@ sample. Streams:
 
 * CAMERA: image ``k`` stamped at the mocap time of the first sample with ``frame == k`` minus ``latency_s``
   (ids that never appear in ``frame`` are skipped; images missing on disk are skipped too).
-* GROUND_TRUTH: the mocap body poses, origin moved to the first pose's position (the flight starts at 0, yaw
-  kept). Mocap's Z is up (0.13 m on the ground to 1.3 m) and the body is FLU-like (z up at rest), so no axis
+* GROUND_TRUTH: the mocap body poses, the horizontal origin moved to the first pose's position, z kept (mocap's
+  z = 0 is the floor, as the world's is; yaw kept). Mocap's Z is up (0.13 m on the ground to 1.3 m) and the body is FLU-like (z up at rest), so no axis
   change is applied.
 
 The camera is not calibrated: the defaults below are a first guess, ``camera_info`` (a ROS camera_info YAML,
@@ -84,7 +84,7 @@ class CityuReader(RecordingReader):
         self.source = f"CityU downward camera + mocap {p.name} (ris-lab/opticflow-direct)"
         self.camera = cityu_camera(camera_info)
         self.T_body_cam = make_T(CITYU_R_CAM_BODY.T, [0.0, 0.0, 0.0])
-        self.extra = {"groundtruth_source": "motion capture 500 Hz, origin at the first pose",
+        self.extra = {"groundtruth_source": "motion capture 500 Hz, x-y origin at the first pose, z from the floor",
                       "camera_latency_s": float(latency_s),
                       "camera_info": str(camera_info) if camera_info is not None else "default (not calibrated)"}
 
@@ -100,7 +100,9 @@ class CityuReader(RecordingReader):
             raise DatasetError(p / "mocap_data.mat", "fewer than 2 motion-capture samples")
         t_ns = stamps_ns(mocap["time"][valid])
         q = np.hstack([np.sqrt(1.0 - (qv[valid] ** 2).sum(axis=1))[:, None], qv[valid]])
-        pos = xyz[valid] - xyz[valid][0]
+        # the horizontal origin at the first pose; z kept: mocap's z = 0 is the floor, the world's floor (the sonar
+        # of simulate --sensors-from and the estimator's floor prior measure from it)
+        pos = xyz[valid] - np.array([*xyz[valid][0, :2], 0.0])
         self._set_stream(Sensor.GROUND_TRUTH, t_ns,
                          [GroundTruthPose(*a, *b) for a, b in zip(pos.tolist(), q.tolist(), strict=True)])
         self._count_messages("mocap", t_ns)
