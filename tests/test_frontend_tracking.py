@@ -259,3 +259,50 @@ def test_parallax_keyframes_need_translation_not_rotation() -> None:
     assert reason(T_kf @ turn, derotate=False) == "parallax"  # the pixels alone: the tilt looks like baseline
     assert reason(T_kf @ turn, derotate=True) is None
     assert reason(shift @ T_kf, derotate=True) == "parallax"
+
+
+def test_deferred_loop_merge_gives_the_same_tracks_whenever_it_runs(simulated_log) -> None:
+    # loop_merge_deferred (default): a keyframe's loop merge waits; run at once after the keyframe's result (as an
+    # idle online caller does) or by the next track() (replay), the front-end gives the same tracks
+    log = simulated_log("back-and-forth-y-2m", 0)
+    reader, predict, frames = _frames(log)
+    cam = CameraModel.from_intrinsics(reader.meta.camera)
+    eager, lazy = Frontend(cam, reader.meta.T_body_cam), Frontend(cam, reader.meta.T_body_cam)
+    pending_seen = 0
+    for t_ns, img, alt in frames:
+        a = eager.track(t_ns, img, predict(t_ns), alt)
+        b = lazy.track(t_ns, img, predict(t_ns), alt)
+        assert a.obs_ids.tolist() == b.obs_ids.tolist() and np.allclose(a.obs_uv_px, b.obs_uv_px)
+        pending_seen += eager.has_pending
+        eager.finish_pending()
+        assert not eager.has_pending and eager.finish_pending() == 0
+    lazy.finish_pending()
+    assert pending_seen > 10 and eager.loop_merged_tracks == lazy.loop_merged_tracks > 100
+    # a rejected frame's tracks are dropped with the merge that would have carried them on
+    frames_iter = iter(frames)
+    fe = Frontend(cam, reader.meta.T_body_cam)
+    while not fe.has_pending:
+        t_ns, img, alt = next(frames_iter)
+        fe.track(t_ns, img, predict(t_ns), alt)
+    fe.drop_tracks()
+    assert not fe.has_pending and fe.finish_pending() == 0
+
+
+def test_the_estimator_runs_a_keyframes_loop_merge_when_idle(simulated_log) -> None:
+    # Estimator.idle_work (the online loop calls it when nothing waits): runs the pending merge, else says no
+    from fgslam.backend.estimator import Estimator
+    from fgslam.types import CameraFrame, Sensor
+
+    reader = LogReader(simulated_log("back-and-forth-y-2m", 0))
+    est = Estimator(CameraModel.from_intrinsics(reader.meta.camera), reader.meta.T_body_cam)
+    ran = 0
+    try:
+        for m in reader.stream():
+            est.step(m)
+            pending = est.frontend.has_pending
+            assert est.idle_work() is pending and not est.frontend.has_pending
+            assert not est.idle_work()
+            ran += pending and m.sensor is Sensor.CAMERA and isinstance(m.data, CameraFrame)
+    finally:
+        est.close()
+    assert ran > 10 and est.stats()["loop_merged_tracks"] > 100

@@ -361,6 +361,19 @@ class Estimator:
             return self._fuse_frame(*prev) if prev is not None else None
         return self._stepped(self._in_flight[0][0], Sensor.CAMERA, fuse)
 
+    def idle_work(self) -> bool:
+        """Online, when nothing is queued: the front-end's work left from the last keyframe that no pose waits for
+        (its deferred loop merge, ``frontend.loop_merge_deferred``); True when there was some. Replay never calls it:
+        the next frame's ``track`` runs the same work first, so the result is the same."""
+        fe = self.frontend
+        if fe is None or self.frontend_config.process or not getattr(fe, "has_pending", False):
+            return False
+        try:
+            fe.finish_pending()
+        except Exception as exc:  # noqa: BLE001 - map maintenance only: the tracks go on without the merge
+            log.warning("loop merge after a keyframe skipped: %s: %s", type(exc).__name__, exc)
+        return True
+
     def _consume(self, m: Measurement) -> PoseEstimate | None:
         if self._relocalising:
             return self._hold_or_relocalise(m)

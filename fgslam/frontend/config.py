@@ -84,6 +84,9 @@ class FrontendConfig:
     loop_max_candidates: int = 3
     # loop merge: old landmarks re-acquired at keyframes over old ground, although tracking is fine: closes loops
     loop_merge: bool = True
+    # the loop merge runs after the keyframe's result is out (when the caller is idle, else before the next frame):
+    # a keyframe's pose is not held up by map maintenance; the merged tracks count from the next frame on
+    loop_merge_deferred: bool = True
     # old also means unseen over this much of the camera's path: keeps hovering out of the loop merge
     loop_merge_min_path_m: float = 1.0
     # the loop merge's PnP pose must lie within this of the keyframe's: tighter gates hurt 2 of 3 test flights

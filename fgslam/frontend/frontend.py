@@ -188,6 +188,8 @@ class Frontend:
         self._target_last: TargetDetection | None = None
         self._target_age = 0
         self._frames = 0
+        # a keyframe's loop merge, deferred (loop_merge_deferred): (t_ns, gray, T_cam, target_poly)
+        self._pending_merge: tuple[int, np.ndarray, np.ndarray, np.ndarray | None] | None = None
 
     # -- public ------------------------------------------------------------------------------------------
     @property
@@ -263,11 +265,31 @@ class Frontend:
             self._birth_pose[self._birth_has_pose, 2, 3] += dz
         return n
 
+    @property
+    def has_pending(self) -> bool:
+        """True when a keyframe's deferred loop merge waits (see :meth:`finish_pending`)."""
+        return self._pending_merge is not None
+
+    def finish_pending(self) -> int:
+        """Run the last keyframe's deferred loop merge (``loop_merge_deferred``) now; returns the tracks it merged.
+
+        :meth:`track` runs it before the next frame anyway; an online caller runs it once the keyframe's pose is
+        published and nothing waits, so that the keyframe's latency does not include it. The result is the same
+        either way: the merge works on the keyframe's own image and pose, and its tracks go on from that image.
+        """
+        if self._pending_merge is None:
+            return 0
+        pending, self._pending_merge = self._pending_merge, None
+        n = self._merge_loops(*pending)
+        self.loop_merged_tracks += n
+        return n
+
     def close(self) -> None:
         """Nothing to release here (:class:`~fgslam.frontend.process.FrontendProcess` stops its child)."""
 
     def drop_tracks(self) -> None:
         """Forget every active track (e.g. after a relocalisation the caller rejects)."""
+        self._pending_merge = None  # its tracks would carry on from a frame the caller rejected
         self._keep(np.zeros(len(self._ids), bool))
 
     def relocalise_in_map(self, t_ns: int, image: np.ndarray, min_inliers: int) -> PnpPose | None:
@@ -275,6 +297,7 @@ class Frontend:
         in the map's frame, or None (fewer than ``min_inliers`` inliers). On success the inliers become tracks
         (with their landmark ids) for the next :meth:`track` call, which should be given the same image."""
         gray = self._check_image(image)
+        self._pending_merge = None  # the tracks go on from this image now, not from the last keyframe's
         self._frames += 1
         if float(gray.std()) < _BLANK_STD_DN or not self._landmarks:
             return None
@@ -293,9 +316,10 @@ class Frontend:
         bridge tracking losses; ``altitude_m`` the height of the body above the floor. A prediction with NaNs
         is ignored. A wrong image size or dtype raises :class:`~fgslam.errors.FrontendError`.
         """
-        t0 = time.perf_counter()
         gray = self._check_image(image)
         T_pred_cam = self._check_prediction(T_world_body_pred)
+        self.finish_pending()  # the last keyframe's deferred loop merge, on its own image, before this frame
+        t0 = time.perf_counter()
         alt = float(altitude_m) if altitude_m is not None and np.isfinite(altitude_m) else None
         cfg = self.config
         self._frames += 1
@@ -376,7 +400,10 @@ class Frontend:
             if T_cam is not None and pose is not None and cfg.loop_candidates:
                 loops = self._loop_candidates(t_ns, T_cam)
             if T_cam is not None and pose is not None and cfg.loop_merge:
-                self.loop_merged_tracks += self._merge_loops(int(t_ns), gray, T_cam, target_poly)
+                if cfg.loop_merge_deferred:
+                    self._pending_merge = (int(t_ns), gray, T_cam.copy(), target_poly)
+                else:
+                    self.loop_merged_tracks += self._merge_loops(int(t_ns), gray, T_cam, target_poly)
         self._state = state
 
         in_map = np.array([i in self._landmarks for i in self._ids.tolist()], bool)

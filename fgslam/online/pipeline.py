@@ -537,6 +537,9 @@ class Pipeline:
                         continue
                     if not est.frame_in_flight:
                         break  # (the frames still in the front-end's child were stepped first, as they came)
+                # the last keyframe's map work, once its pose is out (no frame waits for an output) and nothing queued
+                if not waiting_latency and est.idle_work():
+                    continue
                 # nothing wakes the loop when the child finishes a frame: poll for it while one is in flight
                 self._wake.wait(0.002 if est.frame_in_flight else 0.1)
         except BaseException as exc:
