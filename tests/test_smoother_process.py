@@ -177,6 +177,9 @@ def test_frames_are_refined_in_the_parent_without_waiting_for_the_child() -> Non
         traj = fu.trajectory()
         assert fu.frames_refined > 0
         assert fu.fused_frames and fu.fused_frames[-1][0] > 0
+        # the navdata sample after a frame does not wait for the child's pose (the child is fusing the frame);
+        # the samples once the child has it do
+        assert fu.pose_waits_skipped_for_frame > 0 and fu.pose_waits > 0
         assert np.linalg.norm(traj.positions_m[-1] - p_true) < 0.05
     finally:
         fu.close()

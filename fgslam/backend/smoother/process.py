@@ -10,8 +10,8 @@ uses, and runs the real one (``factory``, default ``Isam2Fusion``) in a spawned 
 the graph lives).
 
 What the parent publishes (one pose per navdata sample, at once): the child sends the pose it published for each
-navdata sample. When the child kept up (it had answered the previous sample), the parent waits up to
-``POSE_WAIT_S`` for it and publishes it as is, so an idle child gives the one-process output; while the child is in
+navdata sample. When the child kept up (it had answered the previous sample and fused the last frame posted),
+the parent waits up to ``POSE_WAIT_S`` for it and publishes it as is, so an idle child gives the one-process output; while the child is in
 an update, the parent publishes the child's newest pose moved on by the navdata the child has not fused yet (its own
 yaw re-reference filter; a sample without vz integrates none, as the child's does once tracking runs). Each frame
 is also refined here (``_track_frame``: the problem and gates of ``Vision.track_frame``, on the landmarks and newest
@@ -249,6 +249,8 @@ class SmootherProcess:
         self._closed = False
         self._pose_cv = threading.Condition()
         self._child_nav_t_ns = -1  # the newest navdata sample the child has published a pose for
+        self._child_frame_t_ns = -1  # the newest camera frame the child had fused when it published that pose
+        self._posted_frame_t_ns = -1  # the newest camera frame posted to the child
         self._prev_nav_t_ns = -1
         self._reader = threading.Thread(target=self._read, name="fgslam-smoother-reader", daemon=True)
         self._reader.start()
@@ -292,6 +294,8 @@ class SmootherProcess:
             self._projection = ProjectionFactors(self._K, self._T_body_cam, cfg.pixel_sigma_px, cfg.pixel_kernel,
                                                  cfg.pixel_k)
         self.anchors_applied = 0
+        self.pose_waits = 0  # navdata samples whose pose the parent waited for (the child had kept up)
+        self.pose_waits_skipped_for_frame = 0  # ... not waited for: the child had a posted frame to fuse first
         self.posted = 0
         self._wait_ready()
 
@@ -328,6 +332,7 @@ class SmootherProcess:
                     if op == "pose":
                         with self._pose_cv:
                             self._child_nav_t_ns = payload[0]
+                            self._child_frame_t_ns = max(self._child_frame_t_ns, int(payload[4]))
                             self._pose_cv.notify_all()
         except (EOFError, OSError):
             pass
@@ -529,8 +534,10 @@ class SmootherProcess:
         self._apply_inbox()
         self._send("m", m)
         self.posted += 1
-        if m.sensor is Sensor.CAMERA and not self.lockstep:
-            self._track_frame(m.data)
+        if m.sensor is Sensor.CAMERA:
+            self._posted_frame_t_ns = max(self._posted_frame_t_ns, int(m.t_ns))
+            if not self.lockstep:
+                self._track_frame(m.data)
         if self.lockstep or (sample is not None and (not self._started or self._provisional)):
             # (until the alignment ends nothing is published: it waits for the child at no latency cost, and the
             # output starts at the sample it starts at in one process)
@@ -538,8 +545,13 @@ class SmootherProcess:
         if sample is None:
             return None
         prev_t, self._prev_nav_t_ns = self._prev_nav_t_ns, sample[0]
-        # caught up: the child had published the previous sample's pose (it is not in an update)
-        if self._child_nav_t_ns >= prev_t:
+        # caught up: the child had published the previous sample's pose (it is not in an update), and it has no
+        # frame to fuse first (a frame starts an update: the parent refined that frame itself, nothing to wait for)
+        kept_up = self._child_nav_t_ns >= prev_t
+        if kept_up and self._child_frame_t_ns < self._posted_frame_t_ns:
+            self.pose_waits_skipped_for_frame += 1
+        elif kept_up:
+            self.pose_waits += 1
             # a child that kept up answers within a millisecond: publish its own pose then (the same as in one
             # process); one that is in an update is not waited for, the parent goes on from its last pose
             with self._pose_cv:
@@ -698,6 +710,8 @@ class SmootherProcess:
         s["process_errors"] = self.call("process_errors")
         s["process_anchors_applied"] = self.anchors_applied
         s["process_frames_refined"] = self.frames_refined
+        s["process_pose_waits"] = self.pose_waits
+        s["process_pose_waits_skipped_for_frame"] = self.pose_waits_skipped_for_frame
         return s
 
     def __getattr__(self, name: str) -> Any:
