@@ -146,6 +146,10 @@ def test_paced_run_uses_the_child_and_reports_the_fused_latency(tmp_path: Path) 
     assert metrics["outputs"] == outputs_after_alignment(metrics["counts"]["navdata"], metrics)
     assert metrics["fused_latency_ms_p95"] is not None and metrics["fused_latency_ms_p95"] >= 0
     assert metrics["frames_processed"] > 0 and metrics["keyframes"] > 1
+    # the start-up heap was frozen out of the full collections for the run, and given back after it
+    import gc
+
+    assert metrics["heap_frozen_objects"] > 10_000 and gc.get_freeze_count() == 0
     # an unpaced recording has no real time to keep up with: fused in this process
     unpaced = Pipeline(open_driver("log", log), Config(), tmp_path / "run2").run()
     assert unpaced["smoother_process"] is False

@@ -8,8 +8,8 @@ sample. Streams:
 * CAMERA: image ``k`` stamped at the mocap time of the first sample with ``frame == k`` minus ``latency_s``
   (ids that never appear in ``frame`` are skipped; images missing on disk are skipped too).
 * GROUND_TRUTH: the mocap body poses, the horizontal origin moved to the first pose's position, z kept (mocap's
-  z = 0 is the floor, as the world's is; yaw kept). Mocap's Z is up (0.13 m on the ground to 1.3 m) and the body is FLU-like (z up at rest), so no axis
-  change is applied.
+  z = 0 is the floor, as the world's is; yaw kept). Mocap's Z is up (0.13 m on the ground to 1.3 m) and the body
+  is FLU-like (z up at rest), so no axis change is applied.
 
 The camera is not calibrated: the defaults below are a first guess, ``camera_info`` (a ROS camera_info YAML,
 plumb_bob) replaces them. The camera axes and the latency were checked on the images (docs/datasets.md).

@@ -43,6 +43,8 @@ What the run costs (``metrics.json``, :mod:`fgslam.online.usage`): the process C
 children included once ended), as a fraction of the wall time (``cpu_utilisation``), each core's busy fraction
 (``cpu_per_core_utilisation``, the whole machine's, Linux), the estimator and driver threads' own CPU
 (``cpu_estimator_thread_s``, ``cpu_driver_thread_s``) and the resident memory (``rss_mb_end``, ``rss_mb_peak``).
+The objects alive at start-up are frozen out of the garbage collector's full collections for the run
+(``heap_frozen_objects``, :mod:`fgslam.heap`).
 ``per_minute`` holds one record per minute of the run (``minute_s``; the last one is shorter, see its
 ``span_s``): that minute's latency p50/p95/max, frames received/dropped/processed, outputs, CPU and the resident
 memory at its end, so that a long flight shows whether latency or memory drift.
@@ -78,6 +80,7 @@ from fgslam.backend.isam2 import Isam2Fusion
 from fgslam.backend.step import EstimatorStatus, StepResult
 from fgslam.config import Config
 from fgslam.errors import FgslamError
+from fgslam.heap import freeze_startup_heap, unfreeze_heap
 from fgslam.io.run_folder import RunFolder
 from fgslam.online.faults import FaultWatch
 from fgslam.online.queues import FRAME_QUEUE_SIZE, SENSOR_QUEUE_SIZE, FrameQueue, LatencyHistogram, percentile
@@ -179,6 +182,7 @@ class Pipeline:
         self._minute_start: tuple[CpuSnapshot, dict[str, int]] | None = None
         self._thread_cpu_s: dict[str, float] = {}  # each pipeline thread's own CPU time, when it ends
         self._cpu_run: dict[str, Any] = {}  # the run's CPU figures (CpuSnapshot.since), set when it ends
+        self._heap_frozen_objects = 0  # objects frozen out of the garbage collection for the run (fgslam/heap.py)
         self._first_output_wall: float | None = None
         self._last_output_wall: float | None = None
         self._estimator_status: EstimatorStatus | None = None  # of the last step, for the status line
@@ -264,6 +268,8 @@ class Pipeline:
                 self.driver.close()
                 recorder.discard()
                 raise
+        # the start-up heap out of the full collections: one of them stalled every thread for ~100 ms (fgslam/heap.py)
+        frozen = freeze_startup_heap()
         t_start = self.faults.t_start = time.perf_counter()
         cpu_start = CpuSnapshot.now()
         self._minute_start = (cpu_start, self._minute_counts())
@@ -321,6 +327,8 @@ class Pipeline:
                     if close_fusion is not None:
                         close_fusion()
             self.viewer.close()
+            unfreeze_heap()
+        self._heap_frozen_objects = frozen
         wall_s = time.perf_counter() - t_start
         self._cpu_run = CpuSnapshot.now().since(cpu_start)
         try:
@@ -815,7 +823,8 @@ class Pipeline:
             except FgslamError as exc:
                 metrics["ate_error"] = str(exc)
         metrics.update({"cpu_finish_s": CpuSnapshot.now().cpu_s - cpu_finish0.cpu_s,  # final BA, map
-                        "rss_mb_end": rss_mb(), "rss_mb_peak": peak_rss_mb()})
+                        "rss_mb_end": rss_mb(), "rss_mb_peak": peak_rss_mb(),
+                        "heap_frozen_objects": self._heap_frozen_objects})
         close_fusion = getattr(est.fusion, "close", None)
         if close_fusion is not None:
             close_fusion()  # the smoother's process, if any (everything was read from it)

@@ -11,9 +11,10 @@ the graph lives).
 
 What the parent publishes (one pose per navdata sample, at once): the child sends the pose it published for each
 navdata sample. When the child kept up (it had answered the previous sample and fused the last frame posted),
-the parent waits up to ``POSE_WAIT_S`` for it and publishes it as is, so an idle child gives the one-process output; while the child is in
-an update, the parent publishes the child's newest pose moved on by the navdata the child has not fused yet (its own
-yaw re-reference filter; a sample without vz integrates none, as the child's does once tracking runs). Each frame
+the parent waits up to ``POSE_WAIT_S`` for it and publishes it as is, so an idle child gives the one-process
+output; while the child is in an update, the parent publishes the child's newest pose moved on by the navdata
+the child has not fused yet (its own yaw re-reference filter; a sample without vz integrates none, as the child's
+does once tracking runs). Each frame
 is also refined here (``_track_frame``: the problem and gates of ``Vision.track_frame``, on the landmarks and newest
 state of the child's last snapshot), so a frame's pose is published without waiting; the child's poses are
 followed again once it has fused that frame (the step between the two blended out over ``output_blend_s``).
@@ -191,6 +192,9 @@ def _serve(conn: multiprocessing.connection.Connection, args: tuple[Any, ...]) -
     except BaseException as exc:  # noqa: BLE001 - the parent raises it at its next call
         conn.send(("error", _pack_error(exc)))
         return
+    from fgslam.heap import freeze_startup_heap
+
+    freeze_startup_heap()  # a full collection of the start-up heap would stall an update by ~100 ms (fgslam/heap.py)
     conn.send(("ready", None))
     while True:
         try:
