@@ -1,11 +1,10 @@
 """The garbage collector in a long-running estimator: the start-up heap frozen out of the full collections.
 
-A full (generation-2) collection walks every object the collector tracks and holds the GIL meanwhile. After its
-imports (gtsam, OpenCV, scipy, the CLI) an online run tracks about 110 000 objects, and a full collection of them
-took 90-105 ms on the 2-core VM, 3-4 times in the 73 s TU Delft flight: each one a stall of every thread of the
-process. :func:`freeze_startup_heap` moves what exists at start-up to the collector's permanent generation, which
-collections skip; what the run creates is collected as before (decision log: "... the start-up heap out of the GC").
-"""
+A full (generation-2) collection walks every object the collector tracks with the GIL held, so it stalls every
+thread of the process; after the imports (gtsam, OpenCV, scipy, the CLI) most of those objects are start-up state
+that never becomes garbage. :func:`freeze_startup_heap` moves it to the collector's permanent generation, which
+collections skip; what the run creates is collected as before. Figures: decision log, "... the start-up heap out
+of the GC"."""
 
 from __future__ import annotations
 

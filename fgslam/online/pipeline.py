@@ -268,7 +268,7 @@ class Pipeline:
                 self.driver.close()
                 recorder.discard()
                 raise
-        # the start-up heap out of the full collections: one of them stalled every thread for ~100 ms (fgslam/heap.py)
+        # the start-up heap out of the full collections, which stall every thread of the run (fgslam/heap.py)
         frozen = freeze_startup_heap()
         t_start = self.faults.t_start = time.perf_counter()
         cpu_start = CpuSnapshot.now()

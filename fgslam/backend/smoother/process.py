@@ -14,10 +14,10 @@ navdata sample. When the child kept up (it had answered the previous sample and 
 the parent waits up to ``POSE_WAIT_S`` for it and publishes it as is, so an idle child gives the one-process
 output; while the child is in an update, the parent publishes the child's newest pose moved on by the navdata
 the child has not fused yet (its own yaw re-reference filter; a sample without vz integrates none, as the child's
-does once tracking runs). Each frame
-is also refined here (``_track_frame``: the problem and gates of ``Vision.track_frame``, on the landmarks and newest
-state of the child's last snapshot), so a frame's pose is published without waiting; the child's poses are
-followed again once it has fused that frame (the step between the two blended out over ``output_blend_s``).
+does once tracking runs). Each frame is also refined here (``_track_frame``: the problem and gates of
+``Vision.track_frame``, on the landmarks and newest state of the child's last snapshot), so a frame's pose is
+published without waiting; the child's poses are followed again once it has fused that frame (the step between
+the two blended out over ``output_blend_s``).
 ``predict`` (the front-end's prediction) reads the published output. Until the alignment ends (nothing is
 published) and with ``lockstep`` every measurement waits for the child: the output then starts where it does in
 one process, and a lock-step run gives the one-process trajectory.
@@ -194,7 +194,7 @@ def _serve(conn: multiprocessing.connection.Connection, args: tuple[Any, ...]) -
         return
     from fgslam.heap import freeze_startup_heap
 
-    freeze_startup_heap()  # a full collection of the start-up heap would stall an update by ~100 ms (fgslam/heap.py)
+    freeze_startup_heap()  # full collections of the start-up heap would stall its updates (fgslam/heap.py)
     conn.send(("ready", None))
     while True:
         try:
