@@ -118,3 +118,18 @@ def test_record_cli_matches_served(flight: FlightData, tmp_path: Path) -> None:
     assert cmp["missing_in_span"] <= 0.03 * cmp["recorded_navdata"]
     assert cmp["frames_matched_by_timestamp"] >= 0.9 * cmp["recorded_frames"] - 3  # frames before the first time
     assert cmp["frame_mean_abs_diff_max"] < 5.0
+
+
+def test_clock_map_keeps_a_datagram_delayed_past_a_forward_jump() -> None:
+    from fgslam.drivers.ardrone.driver import _ClockMap
+
+    clock = _ClockMap()
+    host0, period = 10_000_000_000, 5_000_000
+    for k in range(20):
+        clock.update(k * period, host0 + k * period)
+    # the drone clock jumps 2 s ahead; one datagram sent just before the jump arrives after it
+    jumped = clock.update(20 * period + 2_000_000_000, host0 + 20 * period)
+    assert clock.jumps == 1 and jumped == host0 + 20 * period
+    late = clock.update(19 * period + period // 2, host0 + 21 * period)
+    assert late == host0 + 19 * period + period // 2  # at its own time, not 2 s in the past
+    assert clock.update(21 * period + 2_000_000_000, host0 + 21 * period) == host0 + 21 * period

@@ -153,6 +153,9 @@ class _ClockMap:
     wraps: int = 0
     jumps: int = 0
     _above: int = 0  # packets in a row above the envelope by more than CLOCK_JUMP_S
+    # (first drone ns after the last forward jump, the offset before it): a datagram sent before the jump that
+    # arrives after it is mapped with the old offset, not put CLOCK_JUMP_S+ in the past and dropped as late
+    _before_jump: tuple[int, int] | None = None
 
     def unwrap(self, raw_ns: int) -> int:
         if self.last_raw_ns is not None and raw_ns < self.last_raw_ns - DRONE_WRAP_NS // 2:
@@ -162,17 +165,21 @@ class _ClockMap:
 
     def update(self, drone_ns: int, host_ns: int) -> int:
         cand = host_ns - drone_ns
+        if self._before_jump is not None and drone_ns < self._before_jump[0]:
+            return drone_ns + self._before_jump[1]  # sent before the forward jump, delayed past it
         if self.offset_ns is None or self.last_drone_ns is None:
             self.offset_ns = cand
         else:
             grown = self.offset_ns + int(max(0, drone_ns - self.last_drone_ns) * CLOCK_DRIFT_ALLOWANCE)
             if cand < grown - CLOCK_JUMP_S * 1e9:
                 self.jumps += 1  # the drone clock jumped forward: the envelope follows it at once
+                self._before_jump = (drone_ns, self.offset_ns)
             self._above = self._above + 1 if cand > grown + CLOCK_JUMP_S * 1e9 else 0
             if self._above >= CLOCK_JUMP_PACKETS:
                 # it jumped back (not one late datagram): start the envelope again
                 self.jumps += 1
                 self._above = 0
+                self._before_jump = None  # older drone times belong to the new segment now
                 grown = cand
             self.offset_ns = min(grown, cand)
         # a reordered (older) datagram does not move the drift allowance's reference back
@@ -184,6 +191,7 @@ class _ClockMap:
         self.last_drone_ns = None
         self.last_raw_ns = None
         self.wraps = 0
+        self._before_jump = None
 
 
 @dataclass
@@ -263,6 +271,7 @@ class ArdroneDriver:
         self._frames: deque[Measurement] = deque()
         self._frames_lock = threading.Lock()
         self._stop = threading.Event()
+        self._receivers_done = threading.Event()  # set by close() once the receive threads have ended
         self._first_navdata = threading.Event()
         self._configured = threading.Event()
         self._threads: list[threading.Thread] = []
@@ -301,6 +310,7 @@ class ArdroneDriver:
             self._close_sockets()
             raise DriverError(f"ardrone: cannot open UDP links to {cfg.host}: {exc}") from exc
         self._stop.clear()
+        self._receivers_done.clear()
         self._open = True
         targets = [self._navdata_loop, self._at_loop] + ([self._video_loop] if cfg.video else [])
         self._threads = [threading.Thread(target=t, name=f"ardrone-{t.__name__}", daemon=True) for t in targets]
@@ -320,6 +330,7 @@ class ArdroneDriver:
         for t in self._threads:
             t.join(timeout=2.0)
         self._threads = []
+        self._receivers_done.set()
         self._close_sockets()
         self._open = False
 
@@ -345,6 +356,9 @@ class ArdroneDriver:
         delay_ns = int(self.config.reorder_s * 1e9)
         while True:
             stopped = self._stop.is_set()
+            # a receive thread may be between counting a datagram and queueing it when the stop comes: the stream
+            # ends only after those threads have, so every accepted packet is handed over
+            done = self._receivers_done.is_set()
             try:
                 m = self._queue.get(timeout=0.02)
                 heapq.heappush(heap, (m.t_ns, next(tie), m))
@@ -370,7 +384,7 @@ class ArdroneDriver:
                 self._last_t[m.sensor] = m.t_ns
                 self.stats.accepted[m.sensor.value] += 1
                 yield m
-            if stopped and self._queue.empty() and not self._frames:
+            if done and not heap and self._queue.empty() and not self._frames:
                 return
 
     def ground_truth(self) -> Trajectory | None:
