@@ -50,6 +50,12 @@ def test_pave_real_captures(datasets_dir: Path, name: str, frames: int, header: 
     pics = [p for f in got for p in dec.decode(f.payload)]
     first_idr = next(i for i, f in enumerate(got) if f.frame_type == 1)
     assert len(pics) == frames - first_idr and pics[0].shape == (360, 640, 3)
+    # the driver's default: the luma plane, the gray the BGR picture converts to (within the YUV rounding)
+    gray_dec = H264Decoder(color=False)
+    grays = [p for f in got for p in gray_dec.decode(f.payload)]
+    assert len(grays) == len(pics) and grays[0].shape == (360, 640) and grays[0].dtype == np.uint8
+    import cv2
+    assert np.abs(grays[-1].astype(int) - cv2.cvtColor(pics[-1], cv2.COLOR_BGR2GRAY).astype(int)).mean() < 3.0
     df = PaveDeframer()
     chunked = [f for i in range(0, len(data), 1000) for f in df.feed(b"junk" * (i == 0) + data[i:i + 1000])]
     assert [f.frame_number for f in chunked] == [f.frame_number for f in got]
@@ -73,6 +79,8 @@ def test_encode_pave_round_trip() -> None:
     assert len(frames) == 3 and frames[0].frame_type == 1 and frames[2].timestamp_ms == 1066
     dec = H264Decoder()
     assert dec.decode(frames[0].payload)[0].shape == (360, 640, 3)
+    back = H264Decoder(color=False).decode(frames[0].payload)[0]  # a gray image in, its luma out
+    assert back.shape == (360, 640) and np.abs(back.astype(int) - img.astype(int)).mean() < 40
 
 
 def test_cli_inspect_pave(datasets_dir: Path, tmp_path: Path) -> None:

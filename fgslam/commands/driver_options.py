@@ -39,6 +39,9 @@ VideoPort = Annotated[int, typer.Option("--video-port", help="Video (PaVE/H.264)
 AtPort = Annotated[int, typer.Option("--at-port", help="AT command UDP port.", rich_help_panel=ARDRONE_PANEL)]
 Video = Annotated[bool, typer.Option("--video/--no-video", help="Receive the video stream (--no-video: navdata "
                                      "only).", rich_help_panel=ARDRONE_PANEL)]
+VideoColor = Annotated[bool, typer.Option("--video-color/--no-video-color", help="Decode the camera to BGR "
+                                          "pictures instead of its gray luma plane (what the front-end uses; "
+                                          "color doubles the log's image cost).", rich_help_panel=ARDRONE_PANEL)]
 NavdataDemo = Annotated[bool, typer.Option("--navdata-demo/--no-navdata-demo", help="The drone's reduced "
                                            "navdata_demo mode (15 Hz) instead of the full navdata at 200 Hz.",
                                            rich_help_panel=ARDRONE_PANEL)]
@@ -76,7 +79,8 @@ Lenient = Annotated[bool, typer.Option("--lenient", help="Skip unreadable parts 
 # option name -> the drivers that take it, and the driver keyword it becomes (None: the option's own name)
 _OWNERS: dict[str, tuple[tuple[str, ...], str | None]] = {
     **{k: (("ardrone",), None) for k in ("host", "port_base", "navdata_port", "video_port", "at_port", "video",
-                                         "navdata_demo", "video_channel", "connect_timeout_s", "navdata_timeout_s")},
+                                         "video_color", "navdata_demo", "video_channel", "connect_timeout_s",
+                                         "navdata_timeout_s")},
     **{k: (("mavlink",), None) for k in ("connection", "baud", "source_system", "source_component", "pose_message",
                                          "frame", "heartbeat_timeout_s", "idle_timeout_s")},
     "path": (RECORDING_DRIVERS, None),
@@ -85,8 +89,8 @@ _OWNERS: dict[str, tuple[tuple[str, ...], str | None]] = {
 
 # the defaults shown in --help: the drivers' own (checked by tests/test_cli.py)
 ARDRONE_DEFAULTS: dict[str, Any] = {"host": "192.168.1.1", "navdata_port": 5554, "video_port": 5555, "at_port": 5556,
-                                    "video": True, "navdata_demo": False, "connect_timeout_s": 5.0,
-                                    "navdata_timeout_s": 0.5}
+                                    "video": True, "video_color": False, "navdata_demo": False,
+                                    "connect_timeout_s": 5.0, "navdata_timeout_s": 0.5}
 MAVLINK_DEFAULTS: dict[str, Any] = {"connection": "udpin:0.0.0.0:14550", "baud": 115200, "source_system": 1,
                                     "source_component": 197, "pose_message": PoseMessage.odometry,
                                     "frame": LocalFrame.local_frd, "heartbeat_timeout_s": 10.0,

@@ -76,6 +76,7 @@ def register(app: typer.Typer) -> None:
         video_port: dopt.VideoPort = dopt.ARDRONE_DEFAULTS["video_port"],
         at_port: dopt.AtPort = dopt.ARDRONE_DEFAULTS["at_port"],
         video: dopt.Video = dopt.ARDRONE_DEFAULTS["video"],
+        video_color: dopt.VideoColor = dopt.ARDRONE_DEFAULTS["video_color"],
         navdata_demo: dopt.NavdataDemo = dopt.ARDRONE_DEFAULTS["navdata_demo"],
         video_channel: dopt.Channel = None,
         connect_timeout_s: dopt.ConnectTimeout = dopt.ARDRONE_DEFAULTS["connect_timeout_s"],

@@ -86,6 +86,9 @@ class ArdroneConfig:
     at_port: int = 5556
     # receive the video stream (false: navdata only)
     video: bool = True
+    # the camera's pictures in color (BGR) instead of gray (the H.264 luma plane): the front-end uses gray, and a
+    # color picture costs the log's PNG writer twice the time (10.5 against 5.3 ms at 640 x 360, measured)
+    video_color: bool = False
     # the drone's reduced navdata_demo mode: off, the full navdata at 200 Hz
     navdata_demo: bool = False
     video_channel: str | None = None  # "front" / "bottom" / None (leave as is)
@@ -131,7 +134,7 @@ class ArdroneConfig:
                       "landed_timeout_s", "link_lost_s"):
                 if k in kw:
                     kw[k] = float(kw[k])
-            for k in ("video", "navdata_demo"):
+            for k in ("video", "navdata_demo", "video_color"):
                 if k in kw and isinstance(kw[k], str):
                     kw[k] = kw[k].lower() in ("1", "true", "yes", "on")
         except ValueError as exc:
@@ -712,7 +715,7 @@ class ArdroneDriver:
             self.stats.video_connects += 1
             conn.settimeout(0.1)
             deframer = PaveDeframer()
-            decoder = H264Decoder()
+            decoder = H264Decoder(color=cfg.video_color)
             try:
                 while not self._stop.is_set():
                     try:

@@ -153,17 +153,20 @@ def iter_pave_frames(data: bytes) -> Iterator[PaveFrame]:
 
 
 class H264Decoder:
-    """PyAV H.264 decoder of PaVE payloads; :meth:`decode` returns BGR pictures (H, W, 3) uint8.
+    """PyAV H.264 decoder of PaVE payloads; :meth:`decode` returns BGR pictures (H, W, 3) uint8, or with
+    ``color=False`` the luma plane (H, W) uint8: what a gray front-end uses, without a YUV -> BGR -> gray round
+    trip (and a third of the pixels for a log to write).
 
     Payloads before the first IDR frame cannot be decoded (no SPS/PPS yet); they return no picture and are
     counted in ``undecodable``.
     """
 
-    def __init__(self) -> None:
+    def __init__(self, color: bool = True) -> None:
         import av
 
         self._av = av
         self._ctx = av.CodecContext.create("h264", "r")
+        self._format = "bgr24" if color else "gray"
         self.undecodable = 0
 
     def decode(self, payload: bytes) -> list[np.ndarray]:
@@ -172,14 +175,14 @@ class H264Decoder:
         except self._av.error.FFmpegError:
             self.undecodable += 1
             return []
-        pics = [f.to_ndarray(format="bgr24") for f in frames]
+        pics = [f.to_ndarray(format=self._format) for f in frames]
         if not pics:
             self.undecodable += 1
         return pics
 
     def flush(self) -> list[np.ndarray]:
         try:
-            return [f.to_ndarray(format="bgr24") for f in self._ctx.decode(None)]
+            return [f.to_ndarray(format=self._format) for f in self._ctx.decode(None)]
         except self._av.error.FFmpegError:
             return []
 
@@ -214,8 +217,9 @@ class H264Encoder:
         self.codec_name = name
 
     def encode(self, image: np.ndarray) -> list[tuple[bytes, bool]]:
-        img = image if image.ndim == 3 else np.repeat(image[:, :, None], 3, axis=2)
-        frame = self._av.VideoFrame.from_ndarray(np.ascontiguousarray(img), format="bgr24")
+        # a gray image goes in as the luma plane (PyAV adds flat chroma): 2.4x cheaper than as BGR (measured)
+        frame = self._av.VideoFrame.from_ndarray(np.ascontiguousarray(image),
+                                                 format="bgr24" if image.ndim == 3 else "gray")
         frame.pts = self._pts
         self._pts += 1
         return [(bytes(p), bool(p.is_keyframe)) for p in self._ctx.encode(frame)]
