@@ -221,6 +221,33 @@ def test_klt_prewarp_by_the_rotation_homography_tracks_a_fast_turn() -> None:
     assert np.median(err_warped) < 0.5 * np.median(err_plain)
 
 
+def test_klt_backward_levels_check_the_same_tracks() -> None:
+    # a 12 px shift with some points made inconsistent: the backward track on fewer pyramid levels (it starts at
+    # the forward track's start) keeps the true tracks and drops the broken ones, like the full pyramid
+    from fgslam.errors import ConfigError
+    from fgslam.frontend.tracking import KltTracker
+
+    rng = np.random.default_rng(5)
+    img = cv2.GaussianBlur((rng.random((240, 320)) * 255).astype(np.uint8), (0, 0), 2.0)
+    nxt = np.roll(img, (5, 12), axis=(0, 1))
+    nxt[100:140, 140:180] = rng.integers(0, 255, (40, 40))  # an occluded patch: its tracks cannot be right
+    pts = np.column_stack([rng.uniform(40, 280, 300), rng.uniform(40, 200, 300)]).astype(np.float32)
+    truth = pts + np.array([12.0, 5.0], np.float32)
+    full, ok_full = KltTracker(21, 3, 1.0).track(img, nxt, pts)
+    short, ok_short = KltTracker(21, 3, 1.0, backward_levels=1).track(img, nxt, pts)
+    assert np.array_equal(full, short)  # the forward track is the same
+    # points whose window (21 px) reaches into the patch see part of it
+    near = (pts[:, 0] > 118) & (pts[:, 0] < 182) & (pts[:, 1] > 78) & (pts[:, 1] < 142)
+    inside = (pts[:, 0] > 140) & (pts[:, 0] < 180) & (pts[:, 1] > 100) & (pts[:, 1] < 140)
+    for pos, ok in ((full, ok_full), (short, ok_short)):
+        clear = ok & ~near
+        assert ok[~near].mean() > 0.95 and np.abs(pos[clear] - truth[clear]).max() < 0.5
+        assert ok[inside].mean() < 0.5
+    assert (ok_full != ok_short).mean() < 0.05
+    with pytest.raises(ConfigError, match="klt_backward_levels"):
+        FrontendConfig(klt_backward_levels=-2)
+
+
 def test_parallax_keyframes_need_translation_not_rotation() -> None:
     # the same floor features seen again after a pure 6-degree tilt (more image motion than the 40 px rule) and
     # after a 50 px translation: only the translation is baseline

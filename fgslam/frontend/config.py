@@ -40,6 +40,9 @@ class FrontendConfig:
     klt_levels: int = 3
     # a track whose backward LK track ends further than this from its start is dropped (initial value)
     fb_max_px: float = 1.0
+    # pyramid levels of that backward track, which starts at the forward track's start (-1: klt_levels); 1 was
+    # 10 % cheaper a frame and 3-5 % worse on the tuning set (decision log)
+    klt_backward_levels: int = -1
     # pre-warp KLT above this predicted turn about the optical axis a frame (0 = off): above the yaw noise
     klt_prewarp_min_deg: float = 0.5
     # keyframe when fewer than this share of the last keyframe's landmarks is still tracked (initial value)
@@ -121,6 +124,9 @@ class FrontendConfig:
             raise ConfigError(f"frontend.min_tracks: must be in 0..max_features, got {self.min_tracks}")
         if not 0.0 < self.kf_min_tracked_ratio <= 1.0:
             raise ConfigError(f"frontend.kf_min_tracked_ratio: must be in (0, 1], got {self.kf_min_tracked_ratio}")
+        if self.klt_backward_levels < -1:
+            raise ConfigError(f"frontend.klt_backward_levels: must be -1 (klt_levels) or >= 0, got "
+                              f"{self.klt_backward_levels}")
         if not 1 <= self.process_frames_ahead <= 16:
             raise ConfigError(f"frontend.process_frames_ahead: must be in 1..16, got {self.process_frames_ahead}")
         if self.klt_window_px % 2 == 0:

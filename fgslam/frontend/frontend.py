@@ -156,7 +156,8 @@ class Frontend:
         self.config = config or FrontendConfig()
         cfg = self.config
         self.extractor = FeatureExtractor(cfg.features, cfg)
-        self.klt = KltTracker(cfg.klt_window_px, cfg.klt_levels, cfg.fb_max_px)
+        self.klt = KltTracker(cfg.klt_window_px, cfg.klt_levels, cfg.fb_max_px,
+                              backward_levels=None if cfg.klt_backward_levels < 0 else cfg.klt_backward_levels)
         self.policy = KeyframePolicy(cfg)
         self.target = (TargetDetector(target_image, cfg.features, cfg.target_min_matches,
                                       n_features=cfg.target_detect_features) if target_image is not None else None)

@@ -10,9 +10,12 @@ class KltTracker:
     """Track points from the previous image to the next one; a track survives if tracking it back lands within
     ``fb_max_px`` of where it started (forward-backward check) and it stays inside the image."""
 
-    def __init__(self, window_px: int = 21, levels: int = 3, fb_max_px: float = 1.0) -> None:
+    def __init__(self, window_px: int = 21, levels: int = 3, fb_max_px: float = 1.0,
+                 backward_levels: int | None = None) -> None:
         self.window = (int(window_px), int(window_px))
         self.levels = int(levels)
+        # the backward track starts where the forward one started: fewer levels search less around it
+        self.backward_levels = self.levels if backward_levels is None else int(backward_levels)
         self.fb_max_px = float(fb_max_px)
         self.criteria = (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 20, 0.03)
 
@@ -45,7 +48,7 @@ class KltTracker:
         p1, st1, _ = cv2.calcOpticalFlowPyrLK(prev_img, next_img, p0, p1_init, winSize=self.window,
                                               maxLevel=self.levels, criteria=self.criteria, flags=flags)
         p0r, st2, _ = cv2.calcOpticalFlowPyrLK(next_img, prev_img, p1, p0.copy(), winSize=self.window,
-                                               maxLevel=self.levels, criteria=self.criteria,
+                                               maxLevel=self.backward_levels, criteria=self.criteria,
                                                flags=cv2.OPTFLOW_USE_INITIAL_FLOW)
         fb = np.linalg.norm((p0r - p0).reshape(-1, 2), axis=1)
         p1 = p1.reshape(-1, 2)
