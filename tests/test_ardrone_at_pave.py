@@ -5,6 +5,7 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
+import cv2
 import numpy as np
 import pytest
 
@@ -54,7 +55,6 @@ def test_pave_real_captures(datasets_dir: Path, name: str, frames: int, header: 
     gray_dec = H264Decoder(color=False)
     grays = [p for f in got for p in gray_dec.decode(f.payload)]
     assert len(grays) == len(pics) and grays[0].shape == (360, 640) and grays[0].dtype == np.uint8
-    import cv2
     assert np.abs(grays[-1].astype(int) - cv2.cvtColor(pics[-1], cv2.COLOR_BGR2GRAY).astype(int)).mean() < 3.0
     df = PaveDeframer()
     chunked = [f for i in range(0, len(data), 1000) for f in df.feed(b"junk" * (i == 0) + data[i:i + 1000])]

@@ -40,8 +40,8 @@ class FrontendConfig:
     klt_levels: int = 3
     # a track whose backward LK track ends further than this from its start is dropped (initial value)
     fb_max_px: float = 1.0
-    # pyramid levels of that backward track, which starts at the forward track's start (-1: klt_levels); 1 was
-    # 10 % cheaper a frame and 3-5 % worse on the tuning set (decision log)
+    # pyramid levels of that backward track, which starts at the forward track's start (-1: klt_levels); the
+    # default: fewer were cheaper and worse on the tuning set (decision log)
     klt_backward_levels: int = -1
     # pre-warp KLT above this predicted turn about the optical axis a frame (0 = off): above the yaw noise
     klt_prewarp_min_deg: float = 0.5

@@ -86,8 +86,8 @@ class ArdroneConfig:
     at_port: int = 5556
     # receive the video stream (false: navdata only)
     video: bool = True
-    # the camera's pictures in color (BGR) instead of gray (the H.264 luma plane): the front-end uses gray, and a
-    # color picture costs the log's PNG writer twice the time (10.5 against 5.3 ms at 640 x 360, measured)
+    # the camera's pictures in color (BGR) instead of gray (the H.264 luma plane): the front-end uses gray, and
+    # color doubles the log writer's PNG time (decision log)
     video_color: bool = False
     # the drone's reduced navdata_demo mode: off, the full navdata at 200 Hz
     navdata_demo: bool = False

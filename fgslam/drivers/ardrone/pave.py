@@ -217,7 +217,7 @@ class H264Encoder:
         self.codec_name = name
 
     def encode(self, image: np.ndarray) -> list[tuple[bytes, bool]]:
-        # a gray image goes in as the luma plane (PyAV adds flat chroma): 2.4x cheaper than as BGR (measured)
+        # a gray image goes in as the luma plane (PyAV adds flat chroma), not repeated into three channels
         frame = self._av.VideoFrame.from_ndarray(np.ascontiguousarray(image),
                                                  format="bgr24" if image.ndim == 3 else "gray")
         frame.pts = self._pts
