@@ -105,6 +105,22 @@ def test_the_same_state_counts_once_and_frames_without_a_state_are_passed_over()
     assert np.allclose(est.frontend.shifts, [0.2])
 
 
+def test_several_states_in_one_update_count_each() -> None:
+    """Online, one result of the smoother's child can bring several states: each counts, as in a replay."""
+    est = _estimator(0.05, 3)
+    T_body = np.eye(4)
+    T_body[2, 3] = 0.5
+    for t in (1, 2, 3):  # three frames tracked 20 cm low, their states arriving together
+        est._note_frontend_height(t, SimpleNamespace(pose=SimpleNamespace(T_world_cam=T_body @ T_BODY_CAM_BOTTOM)))
+        T_graph = np.eye(4)
+        T_graph[2, 3] = 0.7
+        est.fusion.states[t] = T_graph
+    est._sync_frontend_height()
+    assert np.allclose(est.frontend.shifts, [0.2])
+    est._sync_frontend_height()  # nothing new: state 3 again, and no second move
+    assert len(est.frontend.shifts) == 1
+
+
 def test_a_zero_gate_turns_it_off() -> None:
     assert Isam2Config().frontend_height_sync_m == 0.05
     est = _estimator(0.0, 1)

@@ -454,21 +454,31 @@ class Estimator:
             self.frontend.set_landmark_positions(self.fusion.pending_floor_points(), keep_method=True)
 
     def _sync_frontend_height(self) -> None:
-        """``frontend_height_sync_m``: where the front-end's PnP height of the newest state's frame (with the moves
-        made since that frame was submitted) is off the graph's by more than the gate for
-        ``frontend_height_sync_updates`` states in a row, its own tracked landmarks move by the difference (vision
-        alone cannot see a height offset of a floor map; the sonar in the graph can)."""
+        """``frontend_height_sync_m``: where the front-end's PnP height of a state's frame (with the moves made since
+        that frame was submitted) is off the graph's by more than the gate for ``frontend_height_sync_updates``
+        states in a row, its own tracked landmarks move by the difference (vision alone cannot see a height offset
+        of a floor map; the sonar in the graph can). Every state counts once, in capture order, however many an
+        update brought (online, one result of the smoother's child can hold several)."""
         gate = self.backend_config.frontend_height_sync_m
         state_pose = getattr(self.fusion, "state_pose", None)
         if gate <= 0 or state_pose is None:
             return
-        # the newest tracked frame that is a state (frames that are not, and sensor-only states, have no pair)
-        T_graph = None
+        # the tracked frames that are states newer than the one checked before (or that one again, re-estimated);
+        # frames that are not, and sensor-only states, have no pair
+        last = self._fe_dz_t_ns
+        todo = []
         for t_ns in itertools.islice(reversed(self._fe_heights), 32):
-            if (T_graph := state_pose(t_ns)) is not None:
+            if last is not None and t_ns < last:
                 break
-        if T_graph is None:
-            return
+            if (T_graph := state_pose(t_ns)) is not None:
+                todo.append((t_ns, T_graph))
+        if len(todo) > 1 and todo[-1][0] == last:
+            todo.pop()  # newer states came: the one checked before keeps the difference it counted
+        for t_ns, T_graph in reversed(todo):
+            self._check_frontend_height(t_ns, T_graph, gate)
+
+    def _check_frontend_height(self, t_ns: int, T_graph: np.ndarray, gate: float) -> None:
+        """One state's difference into the run of :meth:`_sync_frontend_height`; the move when the run is long."""
         z_fe, shift_then = self._fe_heights[t_ns]
         dz = float(T_graph[2, 3]) - (z_fe + self._fe_shift_m - shift_then)
         runs = self._fe_dz_run
