@@ -57,10 +57,16 @@ def _estimator(gate_m: float, updates: int) -> Estimator:
     est.backend_config = Isam2Config(frontend_height_sync_m=gate_m, frontend_height_sync_updates=updates)
     est.T_body_cam = T_BODY_CAM_BOTTOM
     est.fusion, est.frontend = _FakeFusion(), _FakeFrontend()
-    est._fe_shift_m, est._fe_shift_at, est._fe_dz_run, est._fe_dz_t_ns = 0.0, {}, [], None
+    est._fe_shift_m, est._fe_shift_at = 0.0, {}
     est._fe_heights = collections.OrderedDict()
     est.frontend_height_syncs = 0
     return est
+
+
+def _T_z(z_m: float) -> np.ndarray:
+    T = np.eye(4)
+    T[2, 3] = z_m
+    return T
 
 
 def _frame(est: Estimator, t_ns: int, z_fe_m: float, z_graph_m: float) -> None:
@@ -92,17 +98,29 @@ def test_only_a_lasting_offset_moves_the_map_once() -> None:
 
 def test_the_same_state_counts_once_and_frames_without_a_state_are_passed_over() -> None:
     est = _estimator(0.05, 3)
-    for _ in range(5):  # one state re-estimated at every update: one difference
+    for _ in range(5):  # one state re-estimated at every update: one state, no move
         _frame(est, 1, 0.50, 0.70)
-    assert est.frontend.shifts == [] and len(est._fe_dz_run) == 1
+    assert est.frontend.shifts == []
     T_body = np.eye(4)
     T_body[2, 3] = 0.5
     est._note_frontend_height(2, SimpleNamespace(pose=SimpleNamespace(T_world_cam=T_body @ T_BODY_CAM_BOTTOM)))
-    est._sync_frontend_height()  # frame 2 is no state: state 1 again
-    assert len(est._fe_dz_run) == 1
+    est._sync_frontend_height()  # frame 2 is no state: still one state
+    assert est.frontend.shifts == []
     _frame(est, 3, 0.50, 0.70)
     _frame(est, 4, 0.50, 0.70)
     assert np.allclose(est.frontend.shifts, [0.2])
+
+
+def test_a_state_re_estimated_within_the_gate_breaks_the_run() -> None:
+    """The decision uses each state's current estimate: a climb's states that the smoother brings back to the
+    PnP height no longer count."""
+    est = _estimator(0.05, 3)
+    for t in (1, 2, 3):
+        est._note_frontend_height(t, SimpleNamespace(pose=SimpleNamespace(T_world_cam=_T_z(0.5) @ T_BODY_CAM_BOTTOM)))
+        est.fusion.states[t] = _T_z(0.7)
+    est.fusion.states[2] = _T_z(0.52)  # state 2 re-estimated close to the PnP height
+    est._sync_frontend_height()
+    assert est.frontend.shifts == []
 
 
 def test_several_states_in_one_update_count_each() -> None:
@@ -117,7 +135,7 @@ def test_several_states_in_one_update_count_each() -> None:
         est.fusion.states[t] = T_graph
     est._sync_frontend_height()
     assert np.allclose(est.frontend.shifts, [0.2])
-    est._sync_frontend_height()  # nothing new: state 3 again, and no second move
+    est._sync_frontend_height()  # nothing new: the states now agree with the moved map, no second move
     assert len(est.frontend.shifts) == 1
 
 

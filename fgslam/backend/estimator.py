@@ -37,7 +37,6 @@ from __future__ import annotations
 
 import collections
 import dataclasses
-import itertools
 import logging
 import time
 from typing import Any
@@ -129,13 +128,11 @@ class Estimator:
         self.frames_rejected = 0
         self.frames_before_navdata = 0
         # backend.frontend_height_sync_m: the height the front-end's map has been moved by in all, that total when
-        # each frame was submitted, each tracked frame's PnP body height (t_ns -> (z, total then)), the moves
+        # each frame was submitted, each tracked frame's PnP body height (t_ns -> (z, total then))
         self._fe_shift_m = 0.0
         self._fe_shift_at: dict[int, float] = {}
         self._fe_heights: collections.OrderedDict[int, tuple[float, float]] = collections.OrderedDict()
         self.frontend_height_syncs = 0
-        self._fe_dz_run: list[float] = []
-        self._fe_dz_t_ns: int | None = None
         # the latency model a replay delivered the images with (run_estimator), and its delays
         self.replay_latency: Any = None
         self.replay_latency_stats: dict[str, Any] = {}
@@ -454,50 +451,38 @@ class Estimator:
             self.frontend.set_landmark_positions(self.fusion.pending_floor_points(), keep_method=True)
 
     def _sync_frontend_height(self) -> None:
-        """``frontend_height_sync_m``: where the front-end's PnP height of a state's frame (with the moves made since
-        that frame was submitted) is off the graph's by more than the gate for ``frontend_height_sync_updates``
-        states in a row, its own tracked landmarks move by the difference (vision alone cannot see a height offset
-        of a floor map; the sonar in the graph can). Every state counts once, in capture order, however many an
-        update brought (online, one result of the smoother's child can hold several)."""
+        """``frontend_height_sync_m``: where the front-end's PnP height of each of the newest
+        ``frontend_height_sync_updates`` states' frames (with the moves made since that frame was submitted) is off
+        the graph's current estimate by more than the gate, all to the same side, its own tracked landmarks move by
+        the median difference (vision alone cannot see a height offset of a floor map; the sonar in the graph can).
+        Decided on the states' current estimates, not on the order updates came in, so online (where one result of
+        the smoother's child can bring several states) and a replay decide alike."""
         gate = self.backend_config.frontend_height_sync_m
         state_pose = getattr(self.fusion, "state_pose", None)
         if gate <= 0 or state_pose is None:
             return
-        # the tracked frames that are states newer than the one checked before (or that one again, re-estimated);
-        # frames that are not, and sensor-only states, have no pair
-        last = self._fe_dz_t_ns
-        todo = []
-        for t_ns in itertools.islice(reversed(self._fe_heights), 32):
-            if last is not None and t_ns < last:
+        need = self.backend_config.frontend_height_sync_updates
+        diffs: list[float] = []
+        t_newest = T_newest = None
+        # the newest tracked frames that are states (frames that are not, and sensor-only states, have no pair)
+        for t_ns in reversed(self._fe_heights):
+            if (T_graph := state_pose(t_ns)) is None:
+                continue
+            z_fe, shift_then = self._fe_heights[t_ns]
+            diffs.append(float(T_graph[2, 3]) - (z_fe + self._fe_shift_m - shift_then))
+            if t_newest is None:
+                t_newest, T_newest = t_ns, T_graph
+            # only an offset that lasts: a climb makes the two disagree for a few states (timing, not the map)
+            if abs(diffs[-1]) <= gate or np.sign(diffs[-1]) != np.sign(diffs[0]) or len(diffs) >= need:
                 break
-            if (T_graph := state_pose(t_ns)) is not None:
-                todo.append((t_ns, T_graph))
-        if len(todo) > 1 and todo[-1][0] == last:
-            todo.pop()  # newer states came: the one checked before keeps the difference it counted
-        for t_ns, T_graph in reversed(todo):
-            self._check_frontend_height(t_ns, T_graph, gate)
-
-    def _check_frontend_height(self, t_ns: int, T_graph: np.ndarray, gate: float) -> None:
-        """One state's difference into the run of :meth:`_sync_frontend_height`; the move when the run is long."""
-        z_fe, shift_then = self._fe_heights[t_ns]
-        dz = float(T_graph[2, 3]) - (z_fe + self._fe_shift_m - shift_then)
-        runs = self._fe_dz_run
-        if t_ns == self._fe_dz_t_ns and runs:
-            runs.pop()  # the same state again, re-estimated: its newest difference counts, once
-        self._fe_dz_t_ns = t_ns
-        # only an offset that lasts: a climb makes the two disagree for a few states (timing, not the map)
-        if abs(dz) <= gate or (runs and np.sign(runs[-1]) != np.sign(dz)):
-            runs.clear()
-        if abs(dz) > gate:
-            runs.append(dz)
-        if len(runs) >= self.backend_config.frontend_height_sync_updates:
-            move = float(np.median(runs))
-            runs.clear()
-            log.info("front-end map moved %+.3f m in height at t_ns=%d (graph %.3f m, PnP %.3f m)", move, t_ns,
-                     T_graph[2, 3], z_fe + self._fe_shift_m - shift_then)
-            self.frontend.shift_landmarks_z(move)
-            self._fe_shift_m += move
-            self.frontend_height_syncs += 1
+        if len(diffs) < need or not all(abs(d) > gate and np.sign(d) == np.sign(diffs[0]) for d in diffs):
+            return
+        move = float(np.median(diffs))
+        log.info("front-end map moved %+.3f m in height at t_ns=%d (graph %.3f m, PnP %.3f m)", move, t_newest,
+                 T_newest[2, 3], T_newest[2, 3] - diffs[0])
+        self.frontend.shift_landmarks_z(move)
+        self._fe_shift_m += move
+        self.frontend_height_syncs += 1
 
     def _note_frontend_height(self, t_ns: int, fr: FrameResult) -> None:
         """A tracked frame's PnP body height, for :meth:`_sync_frontend_height` (the last 256 frames)."""
