@@ -179,12 +179,12 @@ class Isam2Config:
     bootstrap_state_interval_s: float = 0.1
     # the front-end's landmarks take the graph's estimates after each update: its own map drifts from the graph's
     sync_frontend_map: bool = True
-    # ... and the front-end's own tracked landmarks move in height to the graph's where its PnP height of the
-    # newest state's frame is off by more than this (m; 0 = never): the take-off can leave its map 20 cm low.
+    # ... and the front-end's own tracked landmarks move in height to the graph's where its PnP heights of the
+    # newest states' frames are off by more than this (m; 0 = never): the take-off can leave its map 20 cm low.
     # 5 cm: above the sonar's 4 % scale error at a 1 m hover (physics; docs/decisions.md, "Front-end height sync")
     frontend_height_sync_m: float = 0.05
-    # ... for this many states in a row (by their median): the take-off climb (about 1 s) puts the two apart
-    # for a few states (tuning set)
+    # ... for the newest this many states, all to one side (by their median): the take-off climb (about 1 s)
+    # puts the two apart for a few states (tuning set)
     frontend_height_sync_updates: int = 10
     # no camera frame for this long means no camera, then sensor-only states: 30 missed frames at 30 Hz
     camera_timeout_s: float = 1.0
