@@ -23,9 +23,11 @@ scored by the run itself and by the replay; the fake also scores the ODOMETRY it
 ``tud``: the real AR.Drone 2 flight of the TU Delft OptiTrack set (``getExpData10_29_25.mat``, 73 s): ``fgslam
 convert`` to a log, ``fgslam simulate --augment`` renders a camera along its ground truth (per seed; both cached in
 the work folder), then ``fgslam run --driver log --speed 1`` (real time, the online defaults) and ``fgslam replay
---method fixed-lag`` (offline, every frame). One JSON line per seed: the online run's frames dropped (count, %),
+--method fixed-lag`` (offline, every frame). One JSON line per seed and run: the online run's frames dropped (count, %),
 latency p50/p95/max, output rate and CPU; the online and the replay ATE (``ate_rmse_posyaw_m``) and their ratio;
-the replay's wall time over the flight's duration and its ``update_ms_p99``. ``--config`` (e.g.
+the replay's wall time over the flight's duration and its ``update_ms_p99``. ``--runs N``: N online runs per seed
+(their ATE and timings spread by about 10 % from run to run), one line each, then their min / median / max (one
+replay: it is deterministic). ``--config`` (e.g.
 ``datasets/tud_ardrone2.yaml``, the flight's own settings) goes to both; the default is none, the online defaults.
 
 ``soak``: ``fgslam simulate --scenario back-and-forth-y-2m --repeat N`` (N laps of 15 s, at least ``--minutes``)
@@ -269,28 +271,46 @@ def _flight_s(log: Path) -> float:
     return float(t[-1] - t[0]) / 1e9
 
 
-def bench_tud(work: Path, seed: int, config: Path | None = None) -> dict[str, Any]:
+def bench_tud(work: Path, seed: int, config: Path | None = None, runs: int = 1) -> list[dict[str, Any]]:
+    """``runs`` online runs of augment ``seed`` (the online ATE and timings spread from run to run), then one replay
+    (deterministic); one row per online run."""
     work.mkdir(parents=True, exist_ok=True)
     aug = _tud_log(work, seed)
     run, replay = work / f"tud-run{seed}", work / f"tud-replay{seed}"
     cfg = ["--config", str(config)] if config is not None else []  # e.g. datasets/tud_ardrone2.yaml, to both
-    _run_cli(["run", "--driver", "log", "--path", str(aug), "--speed", "1", "--out", str(run), "--overwrite",
-              "--quiet", *cfg])
+    onlines = []
+    for _ in range(runs):
+        _run_cli(["run", "--driver", "log", "--path", str(aug), "--speed", "1", "--out", str(run), "--overwrite",
+                  "--quiet", *cfg])
+        onlines.append(json.loads((run / "metrics.json").read_text()))
     shutil.rmtree(replay, ignore_errors=True)
     _run_cli(["replay", str(aug), "--method", "fixed-lag", "--out", str(replay), "--quiet", *cfg])
-    online = json.loads((run / "metrics.json").read_text())
     offline = json.loads((replay / "metrics.json").read_text())
     flight_s = _flight_s(aug)
-    ate_on, ate_off = online.get("ate_rmse_posyaw_m"), offline.get("ate_rmse_posyaw_m")
-    return {
-        "bench": "tud", "seed": seed, "config": str(config) if config is not None else None, "flight_s": flight_s,
-        **online_summary(online),
-        "online_ate_rmse_posyaw_m": ate_on, "replay_ate_rmse_posyaw_m": ate_off,
-        "ate_online_over_replay": ate_on / ate_off if ate_on is not None and ate_off else None,
-        "replay_wall_s": offline.get("wall_s"),
-        "replay_wall_over_flight": offline["wall_s"] / flight_s if offline.get("wall_s") else None,
-        "replay_update_ms_p99": offline.get("update_ms_p99"),
-    }
+    ate_off = offline.get("ate_rmse_posyaw_m")
+    rows = []
+    for k, online in enumerate(onlines):
+        ate_on = online.get("ate_rmse_posyaw_m")
+        rows.append({
+            "bench": "tud", "seed": seed, "run": k, "config": str(config) if config is not None else None,
+            "flight_s": flight_s, **online_summary(online),
+            "online_ate_rmse_posyaw_m": ate_on, "replay_ate_rmse_posyaw_m": ate_off,
+            "ate_online_over_replay": ate_on / ate_off if ate_on is not None and ate_off else None,
+            "frontend_height_shift_m": online.get("frontend_height_shift_m"),
+            "replay_wall_s": offline.get("wall_s"),
+            "replay_wall_over_flight": offline["wall_s"] / flight_s if offline.get("wall_s") else None,
+            "replay_update_ms_p99": offline.get("update_ms_p99"),
+        })
+    return rows
+
+
+def tud_spread(rows: list[dict[str, Any]]) -> dict[str, Any]:
+    """Min / median / max over the online runs of one seed, of the figures issue 20 limits."""
+    out: dict[str, Any] = {"bench": "tud-spread", "seed": rows[0]["seed"], "runs": len(rows)}
+    for key in ("ate_online_over_replay", "frames_dropped_pct", "latency_ms_p95"):
+        vals = sorted(float(r[key]) for r in rows if r.get(key) is not None)
+        out[key] = [vals[0], float(np.median(vals)), vals[-1]] if vals else None
+    return out
 
 
 # --- soak: a long flight through the online pipeline -----------------------------------------------------------
@@ -499,6 +519,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--seeds", type=int, nargs="+", default=[0], help="tud: the seeds of the rendered camera.")
     ap.add_argument("--config", type=Path, default=None, help="tud, ardrone: a config for the run (tud: and the "
                     "replay; e.g. datasets/tud_ardrone2.yaml; default: none, the defaults).")
+    ap.add_argument("--runs", type=int, default=1, help="tud: online runs per seed (one replay); with more than one, "
+                    "a min / median / max line per seed.")
     ap.add_argument("--minutes", type=float, default=10.0, help="soak: how long to fly.")
     ap.add_argument("--keep", action="store_true", help="soak: keep the run's recorded RUN/log.")
     ap.add_argument("--json", type=Path, default=None, help="Also write the results here.")
@@ -507,8 +529,13 @@ def main(argv: list[str] | None = None) -> int:
     if args.what in ("tud", "all"):
         out["tud"] = []
         for seed in args.seeds:
-            out["tud"].append(bench_tud(args.work, seed, args.config))
-            print(json.dumps(out["tud"][-1], default=str), flush=True)
+            rows = bench_tud(args.work, seed, args.config, args.runs)
+            out["tud"].extend(rows)
+            for row in rows:
+                print(json.dumps(row, default=str), flush=True)
+            if args.runs > 1:
+                out.setdefault("tud_spread", []).append(tud_spread(rows))
+                print(json.dumps(out["tud_spread"][-1], default=str), flush=True)
     if args.what == "soak":  # (not in all: it takes --minutes)
         out["soak"] = bench_soak(args.work, args.minutes, args.seed, keep_log=args.keep)
         for row in out["soak"]["per_minute"]:
