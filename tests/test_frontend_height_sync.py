@@ -126,13 +126,9 @@ def test_a_state_re_estimated_within_the_gate_breaks_the_run() -> None:
 def test_several_states_in_one_update_count_each() -> None:
     """Online, one result of the smoother's child can bring several states: each counts, as in a replay."""
     est = _estimator(0.05, 3)
-    T_body = np.eye(4)
-    T_body[2, 3] = 0.5
     for t in (1, 2, 3):  # three frames tracked 20 cm low, their states arriving together
-        est._note_frontend_height(t, SimpleNamespace(pose=SimpleNamespace(T_world_cam=T_body @ T_BODY_CAM_BOTTOM)))
-        T_graph = np.eye(4)
-        T_graph[2, 3] = 0.7
-        est.fusion.states[t] = T_graph
+        est._note_frontend_height(t, SimpleNamespace(pose=SimpleNamespace(T_world_cam=_T_z(0.5) @ T_BODY_CAM_BOTTOM)))
+        est.fusion.states[t] = _T_z(0.7)
     est._sync_frontend_height()
     assert np.allclose(est.frontend.shifts, [0.2])
     est._sync_frontend_height()  # nothing new: the states now agree with the moved map, no second move

@@ -463,23 +463,24 @@ class Estimator:
             return
         need = self.backend_config.frontend_height_sync_updates
         diffs: list[float] = []
-        t_newest = T_newest = None
+        t_newest, z_newest = 0, 0.0
         # the newest tracked frames that are states (frames that are not, and sensor-only states, have no pair)
         for t_ns in reversed(self._fe_heights):
             if (T_graph := state_pose(t_ns)) is None:
                 continue
             z_fe, shift_then = self._fe_heights[t_ns]
             diffs.append(float(T_graph[2, 3]) - (z_fe + self._fe_shift_m - shift_then))
-            if t_newest is None:
-                t_newest, T_newest = t_ns, T_graph
+            if len(diffs) == 1:
+                t_newest, z_newest = t_ns, float(T_graph[2, 3])
             # only an offset that lasts: a climb makes the two disagree for a few states (timing, not the map)
             if abs(diffs[-1]) <= gate or np.sign(diffs[-1]) != np.sign(diffs[0]) or len(diffs) >= need:
                 break
-        if len(diffs) < need or not all(abs(d) > gate and np.sign(d) == np.sign(diffs[0]) for d in diffs):
+        # (every state before the last one looked at passed; the last one decides)
+        if len(diffs) < need or abs(diffs[-1]) <= gate or np.sign(diffs[-1]) != np.sign(diffs[0]):
             return
         move = float(np.median(diffs))
         log.info("front-end map moved %+.3f m in height at t_ns=%d (graph %.3f m, PnP %.3f m)", move, t_newest,
-                 T_newest[2, 3], T_newest[2, 3] - diffs[0])
+                 z_newest, z_newest - diffs[0])
         self.frontend.shift_landmarks_z(move)
         self._fe_shift_m += move
         self.frontend_height_syncs += 1
