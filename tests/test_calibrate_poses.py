@@ -84,6 +84,26 @@ def test_recovers_intrinsics_at_known_poses(model: str, truth: list[float]) -> N
     assert r.std["fx_px"] < 1.0
 
 
+def test_fits_the_camera_mounting_that_the_poses_lack() -> None:
+    """Poses given without the camera's lever arm and a 2 deg mounting error: --fit-mounting recovers both (and the
+    intrinsics, which without it come out 5 % off with 11 % of the observations rejected)."""
+    from scipy.spatial.transform import Rotation
+
+    rng = np.random.default_rng(1)
+    T_true = _poses(120, rng)
+    E = np.eye(4)
+    E[:3, :3] = Rotation.from_euler("xyz", [1.5, -1.0, 1.2], degrees=True).as_matrix()
+    E[:3, 3] = [0.01, -0.013, 0.05]
+    tracks = _tracks(TRUE_RADTAN, "radtan", T_true, plane_z_m=0.0, rng=rng)
+    tracks = selfcal.select_tracks(tracks, np.ones(len(T_true), bool), 5, 1200)
+    r = selfcal.solve_selfcal(tracks, T_true @ np.linalg.inv(E), (W, H), "radtan", focal_px=225.0,
+                              centre_px=(160.0, 120.0), plane_z_m=0.0, fit_plane=False, fit_mounting=True)
+    err_deg = np.degrees(np.linalg.norm(Rotation.from_matrix(r.cam_correction[:3, :3].T @ E[:3, :3]).as_rotvec()))
+    assert err_deg < 0.1 and np.abs(r.cam_correction[:3, 3] - E[:3, 3]).max() < 0.002, r.cam_correction
+    assert abs(r.K[0, 0] - TRUE_RADTAN[0]) / TRUE_RADTAN[0] < 0.005 and r.outliers / r.observations < 0.01
+    assert np.all(r.cam_correction_std < 0.01)
+
+
 def test_constant_altitude_without_tilt_is_flagged() -> None:
     rng = np.random.default_rng(2)
     T = _poses(80, rng, vary_altitude=False, tilt=False)
@@ -133,4 +153,5 @@ def test_run_selfcal_with_tum_poses(tmp_path) -> None:
     assert abs(cam.intrinsics.fx - TRUE_RADTAN[0]) / TRUE_RADTAN[0] < 0.01, rep["parameters"]
     saved = json.loads((out / "report.json").read_text())
     assert saved["rms_px"] < 0.5 and saved["reliable"], saved["warnings"]
+    assert saved["mounting"]["fitted"] is False and saved["mounting"]["lever_arm_m"] == [0.0, 0.0, 0.0]
     assert (out / "undistorted.png").is_file()

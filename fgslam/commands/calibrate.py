@@ -61,6 +61,11 @@ def register(app: typer.Typer) -> None:
                                                "dropped.")] = 5,
         max_tracks: Annotated[int, typer.Option("--max-tracks", help="--poses: solve with at most N tracks.")] = 3000,
         focal_px: Annotated[float | None, typer.Option("--focal-px", help="--poses: the initial focal (px).")] = None,
+        fit_mounting: Annotated[bool, typer.Option(
+            "--fit-mounting", help="--poses: also solve for the camera's mounting in the body (a rotation and a "
+                                   "lever arm that the poses' camera-body transform lacks; report.json 'mounting'). "
+                                   "Its height trades with the plane's on level views: use --fix-plane where the "
+                                   "floor's height in the poses' frame is known.")] = False,
         quiet: Annotated[bool, typer.Option("--quiet", "-q", help=QUIET_HELP)] = False,
         as_json: Annotated[bool, typer.Option("--json", help=JSON_HELP)] = False,
     ) -> None:
@@ -79,6 +84,9 @@ def register(app: typer.Typer) -> None:
 
           fgslam calibrate cityu_downward_mocap --poses cityu_downward_mocap --every 3 --time-offset-s -0.084 \\
               --out cityu-selfcal
+
+          fgslam calibrate cityu_downward_mocap --poses cityu_downward_mocap --every 3 --fit-mounting --fix-plane \\
+              --out cityu-selfcal-mount
         """
         from fgslam.frontend.calibrate import parse_board, run_calibration
         from fgslam.progress import progress_counter
@@ -90,7 +98,7 @@ def register(app: typer.Typer) -> None:
                 rep = run_selfcal(source, poses, out, model=model.value, every=every, min_track=min_track,
                                   max_tracks=max_tracks, time_offset_s=time_offset_s, plane_z_m=plane_z,
                                   fit_plane=not fix_plane, focal_px=focal_px, stamps=stamps, camera_name=camera_name,
-                                  progress=progress)
+                                  progress=progress, fit_mounting=fit_mounting)
             if as_json:
                 echo_json({"path": str(out), **rep})
             elif not quiet:
@@ -102,6 +110,10 @@ def register(app: typer.Typer) -> None:
                            f"in {rep['frames']['used']} views, RMS {rep['rms_px']:.3f} px, fx {p['fx_px']:.2f} "
                            f"+- {rep['std']['fx_px']:.2f} fy {p['fy_px']:.2f} cx {p['cx_px']:.2f} "
                            f"cy {p['cy_px']:.2f} px, plane z {rep['plane_z_m']:.4f} m")
+                if rep["mounting"]["fitted"]:
+                    arm = ", ".join(f"{100 * a:.1f}" for a in rep["mounting"]["lever_arm_m"])
+                    rot = ", ".join(f"{a:.2f}" for a in rep["mounting"]["correction_rotation_deg"])
+                    typer.echo(f"mounting: lever arm ({arm}) cm in the body, rotation correction ({rot}) deg")
             return
 
         pattern = parse_board(board)

@@ -13,7 +13,9 @@ altitude (or a known rotation) fixes ``f``.
 3. **Solve** (:func:`solve_selfcal`): a GTSAM bundle adjustment. Unknowns: the calibration (``Cal3DS2`` for
    radtan ``k1 k2 p1 p2``, ``Cal3Fisheye`` for equidistant ``k1..k4``; skew held at 0), the floor points, and the
    plane height (a ``Point3`` whose z each point's z is tied to by a 1.5 mm ``BetweenFactorPoint3``); the poses are
-   held by tight priors. Huber pixel noise, Levenberg-Marquardt, then observations above ``OUTLIER_PX`` are dropped
+   held by tight priors (with ``fit_mounting``, tied to their given pose times one correction ``E`` shared by all
+   views, from the second stage on: the camera's rotation and lever arm in the body that the given ``T_body_cam``
+   lacks). Huber pixel noise, Levenberg-Marquardt, then observations above ``OUTLIER_PX`` are dropped
    and the problem solved again. Standard deviations come from ``gtsam.Marginals`` of the calibration key.
 4. A focal whose relative standard deviation exceeds ``DEGENERATE_REL_STD`` is flagged (``degenerate`` in the
    report and a warning): e.g. a constant altitude without tilt, where only ``f / (height - plane)`` is seen.
@@ -62,6 +64,11 @@ PLANE_PRIOR_SIGMA_M = 0.1
 OUTLIER_PX = 2.0
 # below this fraction of observations within OUTLIER_PX the model does not explain the data (flagged)
 MIN_INLIER_FRACTION = 0.5
+# fit_mounting: the prior on the mounting correction E (rad, m: a mount is known to a few degrees and centimetres,
+# these bound it) and how tightly each view's pose is tied to its given pose times E
+MOUNT_PRIOR_SIGMA_RAD = 0.1
+MOUNT_PRIOR_SIGMA_M = 0.2
+MOUNT_TIE_SIGMA = 1e-4
 # a focal whose std / value exceeds this is not observable from the input
 DEGENERATE_REL_STD = 0.01
 MODELS = ("radtan", "fisheye")
@@ -268,6 +275,10 @@ class SelfCalResult:
     final_error: float
     points_m: np.ndarray = field(repr=False, default_factory=lambda: np.zeros((0, 3)))
     cal: Any = field(repr=False, default=None)  # the gtsam calibration
+    # fit_mounting: the correction E of every view's T_world_cam (the fitted one is T_world_cam @ E) and the std of
+    # its tangent vector (rotation rad, translation m, in the camera frame); identity and NaN without
+    cam_correction: np.ndarray = field(default_factory=lambda: np.eye(4))
+    cam_correction_std: np.ndarray = field(default_factory=lambda: np.full(6, np.nan))
 
     def distortion_names(self) -> list[str]:
         from fgslam.frontend.calibrate import camera_parameter_names
@@ -335,19 +346,43 @@ def _log_stage(stage: int, model: str, cal: Any, plane_z_m: float, err_px: np.nd
              np.round(_cal_vector(model, cal), 4).tolist(), plane_z_m)
 
 
+def _mount_tie(C: Any, this: Any, values: Any, H: list[np.ndarray] | None) -> np.ndarray:
+    """Residual of a view's pose ``X`` against its given pose ``C`` times the shared correction ``E``:
+    ``Logmap((C E)^-1 X)``, with its Jacobians in ``E`` and ``X``."""
+    import gtsam
+
+    E, X = values.atPose3(this.keys()[0]), values.atPose3(this.keys()[1])
+    Hc1, Hc2 = np.zeros((6, 6), order="F"), np.zeros((6, 6), order="F")
+    A = C.compose(E, Hc1, Hc2)
+    Hb1, Hb2 = np.zeros((6, 6), order="F"), np.zeros((6, 6), order="F")
+    d = A.between(X, Hb1, Hb2)
+    Hl = np.zeros((6, 6), order="F")
+    r = gtsam.Pose3.Logmap(d, Hl)
+    if H is not None:
+        H[0] = Hl @ Hb1 @ Hc2
+        H[1] = Hl @ Hb2
+    return np.asarray(r)
+
+
 def solve_selfcal(tracks: Sequence[dict[int, np.ndarray]], T_world_cam: np.ndarray, size: tuple[int, int],
                   model: str = "radtan", focal_px: float | None = None, centre_px: tuple[float, float] | None = None,
                   dist0: Sequence[float] | None = None, plane_z_m: float = 0.0, fit_plane: bool = True,
-                  max_iterations: int = 100, centre_radius_frac: float = 0.4) -> SelfCalResult:
+                  max_iterations: int = 100, centre_radius_frac: float = 0.4,
+                  fit_mounting: bool = False) -> SelfCalResult:
     """Bundle-adjust the calibration, the floor points and (``fit_plane``) the plane height at fixed poses.
 
     ``tracks``: {view index: uv px} per floor point; ``T_world_cam``: (N, 4, 4) per view (NaN: no pose, unused).
     Stage 1 solves from the observations within ``centre_radius_frac`` of the half-diagonal with the distortion
-    held at ``dist0``; stage 2 frees it over all observations; stage 3 drops those above ``OUTLIER_PX``.
+    held at ``dist0``; stage 2 frees it over all observations (and, with ``fit_mounting``, solves for one
+    correction ``E`` of every view's pose, ``T_world_cam @ E``); stage 3 drops those above ``OUTLIER_PX``. A plane
+    height fitted together with ``E`` trades with its translation along the optical axis on level views: hold the
+    plane (``fit_plane=False``) where its height is known.
     """
+    import functools
+
     import gtsam
     from gtsam.symbol_shorthand import K as Kk
-    from gtsam.symbol_shorthand import L, P, X
+    from gtsam.symbol_shorthand import L, M, P, X
 
     if model not in MODELS:
         raise CalibrationError(f"--model: unknown model {model!r} (known: {', '.join(MODELS)})")
@@ -376,7 +411,7 @@ def solve_selfcal(tracks: Sequence[dict[int, np.ndarray]], T_world_cam: np.ndarr
         raise CalibrationError("no point track is seen at two views with a pose")
 
     def build(use: np.ndarray, cal_init: Any, points_init: dict[int, np.ndarray], plane_init: float,
-              hold_distortion: bool) -> tuple[Any, Any, list[int]]:
+              hold_distortion: bool, mount_init: np.ndarray | None = None) -> tuple[Any, Any, list[int]]:
         graph = gtsam.NonlinearFactorGraph()
         values = gtsam.Values()
         pix = gtsam.noiseModel.Robust.Create(gtsam.noiseModel.mEstimator.Huber.Create(HUBER_K),
@@ -384,10 +419,20 @@ def solve_selfcal(tracks: Sequence[dict[int, np.ndarray]], T_world_cam: np.ndarr
         factor_cls = gtsam.GeneralSFMFactor2Cal3Fisheye if model == "fisheye" else gtsam.GeneralSFMFactor2Cal3DS2
         views_used = sorted({v for (j, v, _), u in zip(obs, use, strict=True) if u})
         pose_noise = gtsam.noiseModel.Isotropic.Sigma(6, 1e-6)
+        if mount_init is not None:
+            E0 = gtsam.Pose3(mount_init)
+            values.insert(M(0), E0)
+            graph.add(gtsam.PriorFactorPose3(M(0), gtsam.Pose3(), gtsam.noiseModel.Diagonal.Sigmas(np.array(
+                [MOUNT_PRIOR_SIGMA_RAD] * 3 + [MOUNT_PRIOR_SIGMA_M] * 3))))
+            tie = gtsam.noiseModel.Isotropic.Sigma(6, MOUNT_TIE_SIGMA)
         for v in views_used:
             pose = gtsam.Pose3(T_world_cam[v])
-            values.insert(X(v), pose)
-            graph.add(gtsam.PriorFactorPose3(X(v), pose, pose_noise))
+            if mount_init is None:
+                values.insert(X(v), pose)
+                graph.add(gtsam.PriorFactorPose3(X(v), pose, pose_noise))
+            else:
+                values.insert(X(v), pose.compose(E0))
+                graph.add(gtsam.CustomFactor(tie, [M(0), X(v)], functools.partial(_mount_tie, pose)))
         pts_used = sorted({j for (j, _, _), u in zip(obs, use, strict=True) if u})
         for (j, v, uv), u in zip(obs, use, strict=True):
             if u:
@@ -425,7 +470,7 @@ def solve_selfcal(tracks: Sequence[dict[int, np.ndarray]], T_world_cam: np.ndarr
     def residuals(res: Any, cal: Any, points: dict[int, np.ndarray]) -> np.ndarray:
         e = np.full(len(obs), np.inf)
         for i, (j, v, uv) in enumerate(obs):
-            q = _project(model, cal, T_world_cam[v], points[j])
+            q = _project(model, cal, T_world_cam[v] @ mount, points[j])
             if q is not None:
                 e[i] = float(np.linalg.norm(q - uv))
         return e
@@ -435,8 +480,8 @@ def solve_selfcal(tracks: Sequence[dict[int, np.ndarray]], T_world_cam: np.ndarr
         out = dict(keep)
         for j in range(len(points0)):
             if j not in out:
-                hits = [x for x in (_ray_on_plane(model, cal, T_world_cam[v], uv, plane) for v, uv in obs_of[j])
-                        if x is not None]
+                hits = [x for x in (_ray_on_plane(model, cal, T_world_cam[v] @ mount, uv, plane)
+                                    for v, uv in obs_of[j]) if x is not None]
                 out[j] = np.median(np.array(hits), axis=0) if hits else points0[j]
         return out
 
@@ -455,6 +500,7 @@ def solve_selfcal(tracks: Sequence[dict[int, np.ndarray]], T_world_cam: np.ndarr
     use = enough(r_px <= centre_radius_frac * 0.5 * np.hypot(w, h))
     iterations, e0 = 0, float("nan")
     cal, plane, pts = cal0, plane_z_m, {j: points0[j] for j in range(len(points0))}
+    mount = np.eye(4)  # the views' pose correction E (fit_mounting), identity until stage 2 solves it
     if use.sum() >= 50:
         graph, values, used_pts = build(use, cal, pts, plane, hold_distortion=True)
         res, it, e0, _ = optimize(graph, values)
@@ -470,11 +516,14 @@ def solve_selfcal(tracks: Sequence[dict[int, np.ndarray]], T_world_cam: np.ndarr
             if use.sum() < 10:
                 raise CalibrationError(f"only {int(use.sum())} observations fit within {OUTLIER_PX} px after the "
                                        "first solve (a degenerate input, wrong poses or a wrong time offset)")
-        graph, values, used_pts = build(use, cal, pts, plane, hold_distortion=False)
+        graph, values, used_pts = build(use, cal, pts, plane, hold_distortion=False,
+                                        mount_init=mount if fit_mounting else None)
         res, it, e_start, e1 = optimize(graph, values)
         e0 = e_start if not np.isfinite(e0) else e0
         iterations += it
         cal, plane = get_cal(res), float(res.atPoint3(P(0))[2])
+        if fit_mounting:
+            mount = res.atPose3(M(0)).matrix()
         pts = reinit(cal, plane, {j: res.atPoint3(L(j)) for j in used_pts})
         _log_stage(stage, model, cal, plane, residuals(res, cal, pts)[use])
     err = residuals(res, cal, pts)
@@ -488,20 +537,24 @@ def solve_selfcal(tracks: Sequence[dict[int, np.ndarray]], T_world_cam: np.ndarr
         cov = marg.marginalCovariance(Kk(0))
         sd = np.sqrt(np.clip(np.diag(cov), 0.0, None))
         plane_sd = float(np.sqrt(max(marg.marginalCovariance(P(0))[2, 2], 0.0)))
+        mount_sd = (np.sqrt(np.clip(np.diag(marg.marginalCovariance(M(0))), 0.0, None)) if fit_mounting
+                    else np.full(6, np.nan))
     except RuntimeError as exc:  # an indeterminate system: nothing is observable with confidence
         log.warning("marginals failed (%s): the calibration is not determined", exc)
         sd = np.full(9, np.inf)
         plane_sd = float("inf")
+        mount_sd = np.full(6, np.inf)
     std = {n: float(s) for n, s in zip(names, sd, strict=True) if n != "skew_px"}
     K = np.array([[vec[0], vec[2], vec[3]], [0.0, vec[1], vec[4]], [0.0, 0.0, 1.0]])
     dist = vec[5:9] if model == "fisheye" else np.append(vec[5:9], 0.0)
-    used_e = err[use]
+    used_e = err[use & np.isfinite(err)]  # (a used observation whose point left the view's front projects to none)
     finite = err[np.isfinite(err)]
     pts_arr = np.array([res.atPoint3(L(j)) for j in pts_used])
     return SelfCalResult(model, w, h, K, dist, std, float(res.atPoint3(P(0))[2]), plane_sd,
                          float(np.sqrt(np.mean(used_e ** 2))), float(np.sqrt(np.mean(finite ** 2))),
                          len({v for (_, v, _), u in zip(obs, use, strict=True) if u}), len(pts_used),
-                         int(use.sum()), int(len(obs) - use.sum()), iterations, float(e0), float(e1), pts_arr, cal)
+                         int(use.sum()), int(len(obs) - use.sum()), iterations, float(e0), float(e1), pts_arr, cal,
+                         mount, mount_sd)
 
 
 @contextlib.contextmanager
@@ -531,6 +584,25 @@ def select_tracks(tracks: list[dict[int, np.ndarray]], keep_view: np.ndarray, mi
         rng = np.random.default_rng(seed)
         idx = np.sort(rng.choice(len(out), max_tracks, replace=False))
         out = [out[i] for i in idx]
+    return out
+
+
+def _mounting_report(R_cam_body: np.ndarray, r: SelfCalResult, fitted: bool) -> dict[str, Any]:
+    """The camera's mounting the calibration used: ``T_body_cam`` (the given one, times the fitted correction with
+    ``fit_mounting``), its lever arm in the body and the correction's rotation, with standard deviations."""
+    from scipy.spatial.transform import Rotation
+
+    T0 = np.eye(4)
+    T0[:3, :3] = np.asarray(R_cam_body, dtype=float).T
+    T = T0 @ r.cam_correction
+    out: dict[str, Any] = {"fitted": bool(fitted), "T_body_cam": T.tolist(), "lever_arm_m": T[:3, 3].tolist()}
+    if fitted:
+        sd = r.cam_correction_std
+        out["correction_rotation_deg"] = Rotation.from_matrix(r.cam_correction[:3, :3]).as_rotvec(degrees=True).tolist()
+        out["correction_rotation_std_deg"] = np.degrees(sd[:3]).tolist()
+        # (the tangent's translation is along the corrected camera's axes: rotated into the body, correlations left out)
+        A = T0[:3, :3] @ r.cam_correction[:3, :3]
+        out["lever_arm_std_m"] = np.sqrt(np.diag(A @ np.diag(sd[3:] ** 2) @ A.T)).tolist()
     return out
 
 
@@ -577,7 +649,8 @@ def run_selfcal(source: str | Path, poses: str | Path, out: str | Path, model: s
                 min_track: int = 5, max_tracks: int = 3000, time_offset_s: float = 0.0, plane_z_m: float = 0.0,
                 fit_plane: bool = True, focal_px: float | None = None, stamps: str | Path | None = None,
                 R_cam_body: np.ndarray | None = None, camera_name: str = "camera",
-                max_frames: int | None = None, progress: Callable[[int], None] | None = None) -> dict[str, Any]:
+                max_frames: int | None = None, progress: Callable[[int], None] | None = None,
+                fit_mounting: bool = False) -> dict[str, Any]:
     """Track, pair with poses, solve; write ``camera_info.yaml``, ``report.json``, ``undistorted.png``; the report."""
     import time
 
@@ -612,9 +685,10 @@ def run_selfcal(source: str | Path, poses: str | Path, out: str | Path, model: s
         raise CalibrationError(f"no track of at least {min_track} kept frames (every {every}) with a pose")
     f0 = focal_px if focal_px is not None else (CITYU_FOCAL_PX if ps.kind == "cityu" else None)
     with _stdout_to_stderr():
-        r = solve_selfcal(sel, T, (w, h), model, focal_px=f0, plane_z_m=plane_z_m, fit_plane=fit_plane)
+        r = solve_selfcal(sel, T, (w, h), model, focal_px=f0, plane_z_m=plane_z_m, fit_plane=fit_plane,
+                          fit_mounting=fit_mounting)
     t_solve = time.perf_counter() - t0 - t_track
-    heights = T[keep][:, 2, 3] - r.plane_z_m
+    heights = (T[keep] @ r.cam_correction)[:, 2, 3] - r.plane_z_m
     tilt_deg = np.degrees(np.arccos(np.clip(-T[keep][:, 2, 2], -1.0, 1.0)))
     warnings = []
     if r.degenerate:
@@ -653,6 +727,7 @@ def run_selfcal(source: str | Path, poses: str | Path, out: str | Path, model: s
         "plane_z_m": r.plane_z_m, "plane_z_std_m": r.plane_z_std_m,
         "height_above_plane_m": {"min": float(heights.min()), "max": float(heights.max())},
         "tilt_deg": {"median": float(np.median(tilt_deg)), "max": float(tilt_deg.max())},
+        "mounting": _mounting_report(ps.R_cam_body, r, fit_mounting),
         "degenerate": r.degenerate, "inlier_fraction": inlier_fraction,
         "reliable": bool(not r.degenerate and inlier_fraction >= MIN_INLIER_FRACTION), "warnings": warnings,
         "solver": {"iterations": r.iterations, "initial_error": r.initial_error, "final_error": r.final_error,
