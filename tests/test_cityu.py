@@ -11,7 +11,7 @@ from typer.testing import CliRunner
 from fgslam.cli import app
 from fgslam.config import SimConfig, merge
 from fgslam.errors import DatasetError
-from fgslam.io.cityu import CITYU_FOCAL_PX, CityuReader
+from fgslam.io.cityu import CITYU_CAMERA_LATENCY_S, CITYU_FX_PX, CITYU_LEVER_ARM_M, CityuReader
 from fgslam.io.convert import convert
 from fgslam.io.logformat import LogReader
 from fgslam.sim.sensors import _first_order_lowpass
@@ -48,10 +48,13 @@ def test_reader_frames_ground_truth_and_camera(cityu: Path) -> None:
     assert np.allclose(gt.positions_m[0, :2], 0.0) and 0.12 < gt.positions_m[0, 2] < 0.135
     assert 0.11 <= gt.positions_m[:, 2].min() and 1.1 < gt.positions_m[:, 2].max() < 1.4
     assert np.allclose(np.linalg.norm(gt.quats_wxyz, axis=1), 1.0)
-    assert gt.t_ns[0] <= t_cam[0] and t_cam[-1] <= gt.t_ns[-1]
+    # (the images' stamps are the mocap's frame times less the camera latency: the first one precedes the mocap)
+    lat_ns = round(CITYU_CAMERA_LATENCY_S * 1e9)
+    assert gt.t_ns[0] - lat_ns <= t_cam[0] and t_cam[-1] <= gt.t_ns[-1]
     # the optical axis (camera +z) is body -z: the camera looks down
-    assert np.allclose(r.T_body_cam[:3, :3] @ [0.0, 0.0, 1.0], [0.0, 0.0, -1.0])
-    assert r.camera is not None and r.camera.fx == CITYU_FOCAL_PX and (r.camera.width, r.camera.height) == (320, 240)
+    assert np.allclose(r.T_body_cam[:3, :3] @ [0.0, 0.0, 1.0], [0.0, 0.0, -1.0], atol=0.03)  # (1 deg mounting)
+    assert np.allclose(r.T_body_cam[:3, 3], CITYU_LEVER_ARM_M)
+    assert r.camera is not None and r.camera.fx == CITYU_FX_PX and (r.camera.width, r.camera.height) == (320, 240)
 
 
 def test_camera_info_replaces_the_default(cityu: Path, tmp_path: Path) -> None:
@@ -67,7 +70,7 @@ def test_converter_writes_a_log(cityu_log: Path) -> None:
     log = LogReader(cityu_log)
     assert set(log.streams) == {Sensor.CAMERA, Sensor.GROUND_TRUTH}
     assert len(log.times(Sensor.CAMERA)) == 1430
-    assert np.allclose(log.meta.T_body_cam[:3, :3] @ [0, 0, 1], [0, 0, -1])
+    assert np.allclose(log.meta.T_body_cam[:3, :3] @ [0, 0, 1], [0, 0, -1], atol=0.03)
     gt = log.ground_truth()
     assert gt is not None and np.allclose(gt.positions_m[0, :2], 0.0) and gt.positions_m[0, 2] > 0.1
 

@@ -138,7 +138,10 @@ def test_pipeline_against_fake_drone(tmp_path: Path) -> None:
     # load (the estimator catches up in bursts), so it is reported, not thresholded
     assert metrics["output_rate_hz"] is not None and metrics["output_rate_hz"] > 0
     assert metrics["latency_ms_p50"] is not None and 0 < metrics["latency_ms_p50"] <= metrics["latency_ms_p95"]
-    assert metrics["frames_processed"] + metrics["frames_dropped"] == metrics["frames_received"]
+    # every frame received is accounted for: processed, dropped by the queue, or skipped by the estimator (before
+    # the first navdata, which a loaded machine can deliver late, or rejected by the front-end)
+    assert metrics["frames_processed"] + metrics["frames_dropped"] + metrics["frames_before_navdata"] + \
+        metrics["frames_rejected"] == metrics["frames_received"]
     assert len(lines) >= 2 and "tracking" in lines[0]
     for name in RUN_FILES:
         assert (tmp_path / "run" / name).is_file(), name
