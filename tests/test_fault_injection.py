@@ -104,8 +104,8 @@ def test_run_through_a_faulty_fake_drone(tmp_path: Path) -> None:
     assert metrics["outputs"] > 200
     _check_log_equals_accepted(tmp_path / "run", metrics)
     assert metrics["log_rows"]["navdata"] == st["navdata_packets"]  # one NAVDATA row per packet accepted
-    # published across the clock jump: the poses run on without a gap of its size (half of it allows for the fake
-    # drone's thread stalling on a loaded machine: 0.69 s seen beside other jobs)
+    # published across the clock jump: the poses run on without a gap of its size (half of it leaves room for the
+    # fake drone's thread stalling on a loaded machine)
     traj = (tmp_path / "run" / "trajectory.tum").read_text().split("\n")
     ts = [float(line.split()[0]) for line in traj if line and not line.startswith("#")]
     assert max(b - a for a, b in zip(ts, ts[1:], strict=False)) < FAULTS.clock_jump_s / 2

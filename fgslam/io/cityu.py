@@ -30,9 +30,8 @@ from fgslam.io.tud import load_mat, stamps_ns
 from fgslam.types import CameraIntrinsics, GroundTruthPose, Sensor
 
 # The default camera: `fgslam calibrate DATASET --poses DATASET --every 3 --time-offset-s -0.028 --fit-mounting
-# --fix-plane` (the known-pose bundle adjustment with the mounting as an unknown, the floor at the mocap's z = 0,
-# the time offset scanned: docs/calibration.md). It explains 43 % of the observations within 2 px (its report
-# says unreliable) but halves isam2's error against the authors' focal of 235.5 px (20.4 -> 7.9-10.8 cm, seeds 0-2).
+# --fix-plane` on this recording (its report says unreliable, but it beats the authors' 235.5 px guess; figures in
+# the decision log, "CityU: the camera's mounting").
 CITYU_WIDTH_PX = 320
 CITYU_HEIGHT_PX = 240
 CITYU_FX_PX = 324.97
@@ -48,14 +47,12 @@ CITYU_R_CAM_BODY_SCRIPT = np.array([[0.0, -1.0, 0.0], [-1.0, 0.0, 0.0], [0.0, 0.
 # on the mocap body velocity / height gives u = -1.14 f v_body_y / Z and v = -1.0 f v_body_x / Z, i.e.
 # cam_x = +body_y and cam_y = +body_x (docs/datasets.md); the optical axis is body -z either way.
 CITYU_R_CAM_BODY = np.array([[0.0, 1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, -1.0]])
-# The mounting the calibration above fitted: a rotation of the camera (a rotation vector in the camera frame,
-# deg, +-0.06) after CITYU_R_CAM_BODY, and the camera's position in the body (m, +-0.2 mm). The 12.7 cm below the
-# mocap's body origin is more than the robot's build suggests (docs/calibration.md).
+# The mounting the same calibration fitted: a rotation of the camera after CITYU_R_CAM_BODY (a rotation vector in
+# the camera frame, deg) and the camera's position in the body (m).
 CITYU_MOUNT_ROTATION_DEG = (-0.654, -0.578, 0.926)
 CITYU_LEVER_ARM_M = (0.0032, -0.0162, -0.1266)
-# Camera latency (s) subtracted from the image stamps: the calibration's best time offset (43 % of the observations
-# within 2 px at 28 ms, 10 % at 0 and 14 % at 44 ms), inside the -48..0 ms the horizontal flow prefers
-# (docs/datasets.md). The authors' script shifts mocap by 42 samples (84 ms).
+# Camera latency (s) subtracted from the image stamps: the time offset that calibration fits best (its scan in
+# docs/calibration.md), within what the optical flow prefers (docs/datasets.md).
 CITYU_CAMERA_LATENCY_S = 0.028
 
 
